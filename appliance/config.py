@@ -1,0 +1,194 @@
+"""The appliance configuration: one frozen dataclass per section, loaded from YAML at one boundary.
+
+``config/appliance.example.yaml`` documents every key; a test checks that each key here appears
+there, so the two cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from appliance.errors import ConfigError
+from appliance.settings import build, setting
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BUILTIN_REGISTER_MAP = REPO_ROOT / "config" / "modbus_map.yaml"
+
+WordOrder = Literal["ABCD", "CDAB"]
+
+
+@dataclass(frozen=True)
+class SpoolSettings:
+    directory: Path = setting(doc="Spool directory the recognition system drops <id>.png then <id>.json into")
+    poll_interval_s: float = setting(0.02, doc="How often the spool is scanned for new pairs", min=0.001, max=5)
+    max_json_bytes: int = setting(1_000_000, doc="Larger recognition JSON files are refused", min=256)
+    image_wait_s: float = setting(
+        2.0, doc="A JSON whose image has not appeared after this long fails as 'missing image'", min=0
+    )
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    file: Path = setting(doc="Sorting calibration YAML (homography, intrinsics, encoder scale, camera offset)")
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    trigger_line_mm: float = setting(
+        0.0, doc="Belt x (sorting frame, mm) at which the predicted target centre triggers the camera"
+    )
+    encoder_bits: int = setting(32, doc="Width of the encoder counter; counts wrap modulo 2**bits", min=8, max=64)
+    speed_window_s: float = setting(0.5, doc="Time window of samples used for the belt speed estimate", min=0.01)
+    stopped_below_mm_s: float = setting(2.0, doc="Belt speeds below this count as a stopped belt", min=0)
+    encoder_stale_s: float = setting(
+        0.5, doc="No encoder sample for this long means the encoder link is dead", min=0.01
+    )
+    max_target_age_s: float = setting(
+        120.0, doc="A target that has not reached the trigger line after this long fails as 'expired'", min=1
+    )
+    search_margin_mm: float = setting(
+        90.0, doc="Margin around the predicted target box searched in the sorting image", min=0
+    )
+
+
+@dataclass(frozen=True)
+class ModbusEndpoint:
+    host: str = setting("127.0.0.1", doc="PLC address")
+    port: int = setting(502, doc="Modbus TCP port", min=1, max=65535)
+    device_id: int = setting(1, doc="Modbus unit / device id", min=0, max=255)
+    timeout_s: float = setting(0.5, doc="Timeout of one Modbus request", min=0.01, max=30)
+    word_order: WordOrder = setting("ABCD", doc="Order of the two 16-bit words of 32-bit values")
+    register_map: Path = setting(BUILTIN_REGISTER_MAP, doc="Register map YAML shared with the PLC program")
+
+
+@dataclass(frozen=True)
+class EncoderSettings:
+    backend: str = setting("modbus", doc="Encoder source backend: modbus")
+    poll_hz: float = setting(200.0, doc="Encoder polling rate", min=1, max=5000)
+    modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
+
+
+@dataclass(frozen=True)
+class FileCameraSettings:
+    pattern: str = setting("", doc="Glob of image files served in sorted order by the 'files' camera")
+    loop: bool = setting(True, doc="Start again at the first file after the last")
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    backend: str = setting("files", doc="Camera backend: files (sim is attached by the demo)")
+    grab_timeout_s: float = setting(1.0, doc="Longest wait for a triggered frame", min=0.01, max=60)
+    files: FileCameraSettings = field(default_factory=FileCameraSettings)
+
+
+@dataclass(frozen=True)
+class ClassicalLocatorSettings:
+    detector: Literal["akaze", "orb"] = setting("akaze", doc="Keypoint detector/descriptor")
+    max_features: int = setting(3000, doc="Keypoint budget per image", min=16)
+    ratio: float = setting(0.85, doc="Lowe ratio test threshold", min=0.1, max=1.0)
+    akaze_threshold: float = setting(0.0008, doc="AKAZE detector response threshold", min=0)
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    method: Literal["prosac", "ransac", "magsac"] = setting(
+        "prosac", doc="Robust homography estimator; PROSAC needs matches sorted best-first"
+    )
+    reproj_threshold_px: float = setting(4.0, doc="Inlier threshold in sorting pixels", min=0.1)
+    min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
+    min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)
+    scale_range: tuple[float, float] = setting((0.25, 6.0), doc="Allowed area scale of the homography, sqrt(det)")
+    max_perspective: float = setting(0.002, doc="Largest allowed |h31|,|h32| of the normalised homography", min=0)
+    mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
+
+
+@dataclass(frozen=True)
+class LocatorSettings:
+    backend: str = setting("classical", doc="Matching backend: classical")
+    enhance: bool = setting(False, doc="Apply the improved MSRCR enhancement before matching")
+    classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
+    geometry: GeometrySettings = field(default_factory=GeometrySettings)
+
+
+@dataclass(frozen=True)
+class ModbusPlcSettings(ModbusEndpoint):
+    retries: int = setting(2, doc="Retries of one request before the link counts as down", min=0, max=20)
+    reconnect_delay_s: float = setting(0.2, doc="First reconnect delay", min=0.01)
+    reconnect_delay_max_s: float = setting(5.0, doc="Reconnect delay cap (exponential backoff)", min=0.01)
+    heartbeat_period_s: float = setting(0.5, doc="Heartbeat register increment period", min=0.05, max=60)
+    ack_poll_s: float = setting(0.01, doc="How often mailbox acknowledgements are read", min=0.001, max=5)
+
+
+@dataclass(frozen=True)
+class PlcSettings:
+    backend: str = setting("modbus", doc="PLC link backend: modbus")
+    outbox_limit: int = setting(256, doc="Targets queued for the PLC; beyond this the oldest is dropped", min=1)
+    modbus: ModbusPlcSettings = field(default_factory=ModbusPlcSettings)
+
+
+@dataclass(frozen=True)
+class ApplianceConfig:
+    spool: SpoolSettings
+    calibration: CalibrationSettings
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
+    encoder: EncoderSettings = field(default_factory=EncoderSettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    locator: LocatorSettings = field(default_factory=LocatorSettings)
+    plc: PlcSettings = field(default_factory=PlcSettings)
+    classes: dict[str, int] = setting(
+        factory=lambda: {"gangue": 1, "coal": 2}, doc="Class name -> class code written to the PLC"
+    )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = setting("INFO", doc="Log level")
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> ApplianceConfig:
+    """Load and validate a configuration file. ``overrides`` is merged over the file (deep)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(str(path), "", f"not valid YAML: {exc}") from exc
+    return config_from_dict(data, file=str(path), base_dir=path.parent, overrides=overrides)
+
+
+def config_from_dict(
+    data: Any, *, file: str, base_dir: Path | None = None, overrides: dict[str, Any] | None = None
+) -> ApplianceConfig:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(file, "", f"top level must be a mapping, got {type(data).__name__}")
+    if overrides:
+        data = deep_merge(data, overrides)
+    config = build(ApplianceConfig, data, file=file, base_dir=base_dir)
+    _cross_check(config, file)
+    return config
+
+
+def _cross_check(config: ApplianceConfig, file: str) -> None:
+    if config.plc.modbus.reconnect_delay_max_s < config.plc.modbus.reconnect_delay_s:
+        raise ConfigError(file, "plc.modbus.reconnect_delay_max_s", "must be >= plc.modbus.reconnect_delay_s")
+    lo, hi = config.locator.geometry.scale_range
+    if not 0 < lo < hi:
+        raise ConfigError(file, "locator.geometry.scale_range", f"need 0 < low < high, got [{lo}, {hi}]")
+    for name, code in config.classes.items():
+        if not 0 <= code <= 0xFFFF:
+            raise ConfigError(file, f"classes.{name}", f"class code must fit 16 bits, got {code}")
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,62 @@
+"""Encoder source base class (python-can ``BusABC`` style: public methods here, ``_read`` per backend)."""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+from appliance.config import EncoderSettings
+from appliance.errors import EncoderError, GangueError
+from drivers.registry import BackendRegistry
+
+
+@dataclass(frozen=True)
+class EncoderSample:
+    """A raw encoder count and the host monotonic time at which it was valid."""
+
+    host_time: float
+    count: int
+
+
+class EncoderSource(ABC):
+    """Reads the belt encoder. ``read`` returns one sample; ``shutdown`` is safe to call twice."""
+
+    backend_name = "abstract"
+
+    def __init__(self, settings: EncoderSettings) -> None:
+        self.settings = settings
+        self._closed = False
+        self._lock = threading.Lock()
+
+    def read(self) -> EncoderSample:
+        if self._closed:
+            raise EncoderError("encoder source is shut down", backend=self.backend_name)
+        try:
+            return self._read()
+        except GangueError:
+            raise
+        except OSError as exc:
+            raise EncoderError(f"read failed: {exc}", backend=self.backend_name, errno=exc.errno) from exc
+
+    def shutdown(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._shutdown()
+
+    @abstractmethod
+    def _read(self) -> EncoderSample: ...
+
+    def _shutdown(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+
+registry: BackendRegistry[EncoderSource] = BackendRegistry(
+    "encoder", {"modbus": "drivers.encoder.modbus:ModbusEncoder"}
+)
+
+
+def open_encoder(settings: EncoderSettings) -> EncoderSource:
+    return registry.load(settings.backend)(settings)
