@@ -31,7 +31,7 @@ demo: $(STAMP)
 	$(VENV)/bin/gangue demo
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check appliance drivers calibration simulator tests
+	$(VENV)/bin/ruff check appliance drivers calibration simulator tests tools
 	$(VENV)/bin/mypy
 
 test: $(STAMP) system-packages lint
@@ -39,3 +39,6 @@ test: $(STAMP) system-packages lint
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+
+readme-table: $(STAMP)
+	$(PY) tools/update_readme_table.py

@@ -47,6 +47,9 @@ class TrackingSettings:
     encoder_stale_s: float = setting(
         0.5, doc="No encoder sample for this long means the encoder link is dead", min=0.01
     )
+    default_target_size_mm: float = setting(
+        220.0, doc="Target size assumed when the recognition JSON gives no size_mm", min=10
+    )
     max_target_age_s: float = setting(
         120.0, doc="A target that has not reached the trigger line after this long fails as 'expired'", min=1
     )
@@ -87,10 +90,11 @@ class CameraSettings:
 
 @dataclass(frozen=True)
 class ClassicalLocatorSettings:
-    detector: Literal["akaze", "orb"] = setting("akaze", doc="Keypoint detector/descriptor")
+    # AKAZE left the main OpenCV 5 modules (contrib only); ORB and SIFT remain.
+    detector: Literal["orb", "sift"] = setting("orb", doc="Keypoint detector/descriptor: orb or sift")
     max_features: int = setting(3000, doc="Keypoint budget per image", min=16)
     ratio: float = setting(0.85, doc="Lowe ratio test threshold", min=0.1, max=1.0)
-    akaze_threshold: float = setting(0.0008, doc="AKAZE detector response threshold", min=0)
+    fast_threshold: int = setting(10, doc="ORB: FAST corner threshold (lower finds more corners)", min=1, max=100)
 
 
 @dataclass(frozen=True)
@@ -101,15 +105,21 @@ class GeometrySettings:
     reproj_threshold_px: float = setting(4.0, doc="Inlier threshold in sorting pixels", min=0.1)
     min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
     min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)
-    scale_range: tuple[float, float] = setting((0.25, 6.0), doc="Allowed area scale of the homography, sqrt(det)")
-    max_perspective: float = setting(0.002, doc="Largest allowed |h31|,|h32| of the normalised homography", min=0)
+    scale_range: tuple[float, float] = setting(
+        (0.25, 6.0), doc="Allowed linear scale recognition -> sorting pixels, sqrt(det)"
+    )
+    max_perspective_ratio: float = setting(
+        1.3, doc="Largest ratio of the homogeneous scale w across the target outline (1 = affine)", min=1
+    )
+    max_anisotropy: float = setting(
+        1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
+    )
     mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
 
 
 @dataclass(frozen=True)
 class LocatorSettings:
     backend: str = setting("classical", doc="Matching backend: classical")
-    enhance: bool = setting(False, doc="Apply the improved MSRCR enhancement before matching")
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)
 
@@ -150,8 +160,8 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ap
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:  # a binary/corrupt file is unreadable too
+        raise ConfigError(str(path), "", f"cannot read: {getattr(exc, 'strerror', None) or exc}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

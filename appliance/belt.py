@@ -1,0 +1,81 @@
+"""Belt geometry: sorting-image pixels -> belt-plane millimetres, and the grasp pose of a rock."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibration.model import SortingCalibration
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+
+
+@dataclass(frozen=True)
+class GraspPose:
+    """Minimum-area rectangle of the target on the belt, mm and degrees.
+
+    ``angle_deg`` is the direction of the long side against +x (travel), in (-90, 90].
+    """
+
+    x_mm: float
+    y_mm: float
+    angle_deg: float
+    length_mm: float
+    width_mm: float
+
+
+def rect_pose(points: np.ndarray) -> GraspPose:
+    """Minimum-area rectangle of a polygon with the long-side convention of ``GraspPose``."""
+    (cx, cy), (w, h), angle = cv2.minAreaRect(np.asarray(points, dtype=np.float32).reshape(-1, 1, 2))
+    if w < h:
+        w, h, angle = h, w, angle + 90.0
+    angle = (angle + 90.0) % 180.0 - 90.0  # into [-90, 90)
+    if angle == -90.0:
+        angle = 90.0
+    return GraspPose(float(cx), float(cy), float(angle), float(w), float(h))
+
+
+class BeltGeometry:
+    """Applies a sorting calibration to pixel coordinates."""
+
+    def __init__(self, calibration: SortingCalibration) -> None:
+        self.calibration = calibration
+        self._h = calibration.homography
+        self._h_inv = calibration.inverse_homography
+        intr = calibration.intrinsics
+        self._k = intr.camera_matrix if intr is not None else None
+        self._d = intr.dist_coeffs if intr is not None else None
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if self._k is None:
+            return pts.reshape(-1, 2)
+        # P=K keeps the result in pixel units of the ideal (undistorted) camera. The default criteria run
+        # a fixed 5 iterations, which leaves ~0.1 px error towards the corners with k1=-0.2: iterate to convergence.
+        return cv2.undistortPoints(pts, self._k, self._d, P=self._k, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+
+    def distort(self, pixels: np.ndarray) -> np.ndarray:
+        """Ideal pixels -> raw image pixels (inverse of ``undistort``)."""
+        pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        if self._k is None:
+            return pts
+        norm = cv2.undistortPoints(pts.reshape(-1, 1, 2), self._k, None)  # pixel -> normalised (no distortion)
+        obj = np.concatenate([norm.reshape(-1, 2), np.ones((len(pts), 1))], axis=1)
+        raw, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), self._k, self._d)
+        return raw.reshape(-1, 2)
+
+    def pixels_to_belt(self, pixels: np.ndarray) -> np.ndarray:
+        ideal = self.undistort(pixels)
+        return cv2.perspectiveTransform(ideal.reshape(-1, 1, 2), self._h).reshape(-1, 2)
+
+    def belt_to_pixels(self, belt_mm: np.ndarray) -> np.ndarray:
+        pts = np.asarray(belt_mm, dtype=np.float64).reshape(-1, 1, 2)
+        ideal = cv2.perspectiveTransform(pts, self._h_inv).reshape(-1, 2)
+        return self.distort(ideal)
+
+    def grasp_from_polygon(self, polygon_px: np.ndarray) -> GraspPose:
+        """Map the target outline to the belt first, then fit the rectangle there: the homography is
+        not a similarity, so a rectangle fitted in pixels would not be a rectangle on the belt."""
+        return rect_pose(self.pixels_to_belt(polygon_px))

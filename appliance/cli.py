@@ -1,0 +1,137 @@
+"""``gangue``: the appliance's command line (also ``python -m appliance``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+
+from appliance import __version__
+from appliance.errors import GangueError
+
+log = logging.getLogger("appliance.cli")
+
+
+def _setup_logging(level: str) -> None:
+    # One event per line: journald and plain log files both read it well.
+    logging.basicConfig(
+        level=getattr(logging, level, logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from appliance.config import load_config
+    from appliance.service import Service
+
+    config = load_config(args.config)
+    _setup_logging(config.log_level)
+    service = Service(config)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    service.start()
+    stop.wait()
+    service.stop()
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from simulator.demo import run_demo
+
+    summary = run_demo(
+        targets=args.targets, seed=args.seed, state_dir=args.state_dir, quiet=args.quiet, log_level=args.log_level
+    )
+    summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
+    print(json.dumps(summary, sort_keys=False))
+    return 0 if summary["lost"] == 0 and summary["duplicated"] == 0 else 1
+
+
+def cmd_match(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from appliance.config import LocatorSettings, load_config
+    from appliance.locator import open_locator
+    from appliance.spool import parse_recognition
+
+    settings = load_config(args.config).locator if args.config else LocatorSettings()
+    rec = cv2.imread(str(args.recognition), cv2.IMREAD_COLOR)
+    sort = cv2.imread(str(args.sorting), cv2.IMREAD_COLOR)
+    for path, img in ((args.recognition, rec), (args.sorting, sort)):
+        if img is None:
+            raise GangueError(f"{path}: cannot read image")
+    assert rec is not None and sort is not None
+    if args.target is not None:
+        doc = json.loads(Path(args.target).read_text(encoding="utf-8"))
+        polygon = parse_recognition(doc, Path(args.target).stem, rec, {doc.get("class", "gangue"): 1}).polygon
+    else:
+        h, w = rec.shape[:2]
+        polygon = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float32)
+    locator = open_locator(settings)
+    result = locator.locate(rec, polygon, sort, None)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        if result.found and result.rect is not None:
+            r = result.rect
+            print(
+                f"found: centre ({r.x_mm:.1f}, {r.y_mm:.1f}) px, angle {r.angle_deg:.1f} deg, "
+                f"{r.length_mm:.1f} x {r.width_mm:.1f} px, {result.inliers}/{result.matches} inliers, "
+                f"{result.timings_ms.get('total', 0):.1f} ms"
+            )
+        else:
+            print(f"not found: {result.reason} ({result.inliers}/{result.matches} inliers)")
+    return 0 if result.found else 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gangue", description="Gangue sorter vision appliance")
+    p.add_argument("--version", action="version", version=f"gangue {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run the sorter service")
+    run.add_argument("--config", required=True, type=Path, help="appliance YAML configuration")
+    run.set_defaults(func=cmd_run)
+
+    demo = sub.add_parser("demo", help="run the service against the built-in simulated sorter")
+    demo.add_argument("--targets", type=int, default=50, help="number of recognised targets (default 50)")
+    demo.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
+    demo.add_argument("--state-dir", type=Path, default=None, help="keep spool and calibration here")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    demo.set_defaults(func=cmd_demo)
+
+    match = sub.add_parser("match", help="locate the target of one recognition image in one sorting image")
+    match.add_argument("recognition", type=Path)
+    match.add_argument("sorting", type=Path)
+    match.add_argument("--target", type=Path, help="recognition JSON giving the target box/outline")
+    match.add_argument("--config", type=Path, help="take the locator settings from this configuration")
+    match.add_argument("--json", action="store_true", help="print the result as JSON")
+    match.set_defaults(func=cmd_match)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command != "run":
+        _setup_logging("WARNING")
+    try:
+        rc: int = args.func(args)
+        return rc
+    except GangueError as exc:
+        print(f"gangue: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,179 @@
+"""The locator interface: (recognition image, target outline, sorting image, search box) -> result.
+
+A backend only produces matched point pairs sorted best-first (``_match``); cropping, masking,
+the robust homography, its verification and the outline in the sorting image are shared here.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from appliance.belt import GraspPose, rect_pose
+from appliance.config import LocatorSettings
+from appliance.locator.geometry import fit_homography, project
+from drivers.registry import BackendRegistry
+
+Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
+
+
+@dataclass(frozen=True)
+class MatchSet:
+    """Matched points, best first. ``src`` in recognition pixels, ``dst`` in the sorting crop."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    scores: np.ndarray  # higher is better
+    keypoints_src: int
+    keypoints_dst: int
+
+
+@dataclass(frozen=True)
+class LocateResult:
+    found: bool
+    reason: str | None  # why not found; None when found
+    homography: np.ndarray | None  # recognition pixels -> sorting pixels
+    polygon: np.ndarray | None  # target outline in sorting pixels
+    rect: GraspPose | None  # minimum-area rectangle in sorting pixels
+    matches: int
+    inliers: int
+    keypoints: tuple[int, int]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    src: np.ndarray | None = None  # matched points (recognition px), for the benchmark
+    dst: np.ndarray | None = None  # matched points (sorting px)
+    inlier_mask: np.ndarray | None = None
+
+    def summary(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "found": self.found,
+            "reason": self.reason,
+            "matches": self.matches,
+            "inliers": self.inliers,
+            "keypoints": list(self.keypoints),
+            "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
+        }
+        if self.rect is not None:
+            out["rect_px"] = {
+                "cx": round(self.rect.x_mm, 2),
+                "cy": round(self.rect.y_mm, 2),
+                "angle_deg": round(self.rect.angle_deg, 2),
+                "length": round(self.rect.length_mm, 2),
+                "width": round(self.rect.width_mm, 2),
+            }
+        if self.homography is not None:
+            out["homography"] = np.round(self.homography, 6).tolist()
+        if self.polygon is not None:
+            out["polygon_px"] = np.round(self.polygon, 2).tolist()
+        return out
+
+
+class Locator(ABC):
+    backend_name = "abstract"
+
+    def __init__(self, settings: LocatorSettings) -> None:
+        self.settings = settings
+
+    def warm_up(self) -> None:
+        """Run once on a synthetic pair so the first real target pays no start-up cost."""
+        rng = np.random.default_rng(0)
+        img = cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (0, 0), 2)
+        poly = np.array([[40, 40], [280, 40], [280, 200], [40, 200]], np.float32)
+        self.locate(img, poly, img, None)
+
+    def locate(
+        self, recognition: np.ndarray, polygon: np.ndarray, sorting: np.ndarray, search_box: Box | None
+    ) -> LocateResult:
+        t0 = time.perf_counter()
+        h, w = sorting.shape[:2]
+        x0, y0, x1, y1 = search_box if search_box is not None else (0, 0, w, h)
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return self._miss("empty_search_region", 0, 0, (0, 0), {"total": _ms(t0)})
+        crop = sorting[y0:y1, x0:x1]
+        mask: np.ndarray = np.zeros(recognition.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [np.round(polygon).astype(np.int32).reshape(-1, 1, 2)], 255)
+        grow = self.settings.geometry.mask_dilate_px
+        if grow > 0:
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+        timings: dict[str, float] = {}
+        ms = self._match(recognition, mask, crop, timings)
+        dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
+        t1 = time.perf_counter()
+        fit = fit_homography(ms.src, dst, self.settings.geometry, polygon)
+        timings["geometry"] = _ms(t1)
+        timings["total"] = _ms(t0)
+        kp = (ms.keypoints_src, ms.keypoints_dst)
+        if fit.reason is not None or fit.homography is None:
+            return LocateResult(
+                False,
+                fit.reason,
+                fit.homography,
+                None,
+                None,
+                len(ms.src),
+                fit.inliers,
+                kp,
+                timings,
+                ms.src,
+                dst,
+                fit.inlier_mask,
+            )
+        outline = project(fit.homography, polygon)
+        centre = outline.mean(axis=0)
+        if not (0 <= centre[0] < w and 0 <= centre[1] < h):
+            reason = "outside_view"
+            return LocateResult(
+                False,
+                reason,
+                fit.homography,
+                outline,
+                None,
+                len(ms.src),
+                fit.inliers,
+                kp,
+                timings,
+                ms.src,
+                dst,
+                fit.inlier_mask,
+            )
+        return LocateResult(
+            True,
+            None,
+            fit.homography,
+            outline,
+            rect_pose(outline),
+            len(ms.src),
+            fit.inliers,
+            kp,
+            timings,
+            ms.src,
+            dst,
+            fit.inlier_mask,
+        )
+
+    @staticmethod
+    def _miss(reason: str, matches: int, inliers: int, kp: tuple[int, int], t: dict[str, float]) -> LocateResult:
+        return LocateResult(False, reason, None, None, None, matches, inliers, kp, t)
+
+    @abstractmethod
+    def _match(
+        self, recognition: np.ndarray, mask: np.ndarray, sorting_crop: np.ndarray, timings: dict[str, float]
+    ) -> MatchSet:
+        """Matched points best-first; record stage timings (ms) in ``timings``."""
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+
+registry: BackendRegistry[Locator] = BackendRegistry(
+    "locator", {"classical": "appliance.locator.classical:ClassicalLocator"}
+)
+
+
+def open_locator(settings: LocatorSettings) -> Locator:
+    return registry.load(settings.backend)(settings)

@@ -1,0 +1,64 @@
+"""Classical locator: ORB (binary) or SIFT (float) features, Lowe's ratio test, matches sorted by ratio.
+
+The baseline the learned IMSSP backend is measured against, and a fallback that needs no models.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from appliance.config import LocatorSettings
+from appliance.locator.base import Locator, MatchSet
+
+
+class ClassicalLocator(Locator):
+    backend_name = "classical"
+
+    def __init__(self, settings: LocatorSettings) -> None:
+        super().__init__(settings)
+        cs = settings.classical
+        self._detector: cv2.Feature2D
+        if cs.detector == "sift":
+            self._detector = cv2.SIFT.create(nfeatures=cs.max_features)
+            self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+        else:
+            self._detector = cv2.ORB.create(nfeatures=cs.max_features, fastThreshold=cs.fast_threshold)
+            self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+
+    def _features(self, image: np.ndarray, mask: np.ndarray | None) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        kps, desc = self._detector.detectAndCompute(gray, mask)
+        budget = self.settings.classical.max_features
+        if desc is not None and len(kps) > budget:
+            order = np.argsort([-k.response for k in kps])[:budget]
+            kps = [kps[i] for i in order]
+            desc = desc[order]
+        return list(kps), desc
+
+    def _match(
+        self, recognition: np.ndarray, mask: np.ndarray, sorting_crop: np.ndarray, timings: dict[str, float]
+    ) -> MatchSet:
+        t0 = time.perf_counter()
+        kp1, d1 = self._features(recognition, mask)
+        kp2, d2 = self._features(sorting_crop, None)
+        t1 = time.perf_counter()
+        timings["features"] = (t1 - t0) * 1000.0
+        empty = np.zeros((0, 2), np.float64)
+        if d1 is None or d2 is None or len(kp1) < 2 or len(kp2) < 2:
+            timings["match"] = 0.0
+            return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2))
+        pairs = self._matcher.knnMatch(d1, d2, k=2)
+        ratio = self.settings.classical.ratio
+        good = [(p[0].queryIdx, p[0].trainIdx, p[0].distance / max(p[1].distance, 1e-6)) for p in pairs if len(p) == 2]
+        good = [g for g in good if g[2] < ratio]
+        good.sort(key=lambda g: g[2])  # best first: PROSAC samples from the top
+        timings["match"] = (time.perf_counter() - t1) * 1000.0
+        if not good:
+            return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2))
+        src = np.array([kp1[q].pt for q, _, _ in good], np.float64)
+        dst = np.array([kp2[t].pt for _, t, _ in good], np.float64)
+        scores = np.array([1.0 - r for _, _, r in good])
+        return MatchSet(src, dst, scores, len(kp1), len(kp2))

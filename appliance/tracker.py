@@ -1,0 +1,197 @@
+"""Belt tracking: encoder counts -> belt travel, speed, and when each target reaches the camera.
+
+Raw encoder counts are unsigned ``bits``-wide and wrap. Every sample is unwrapped onto one
+continuous count axis (Python ints do not overflow), so differences stay right across the wrap.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import threading
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+from appliance.spool import RecognitionTarget
+from drivers.encoder.base import EncoderSample
+
+BeltState = Literal["no_data", "stale", "stopped", "running"]
+
+
+def wrap_delta(new: int, old: int, bits: int = 32) -> int:
+    """Signed shortest difference ``new - old`` of two wrapping counter values."""
+    mod = 1 << bits
+    d = (new - old) % mod
+    return d - mod if d >= mod // 2 else d
+
+
+class EncoderTrack:
+    """Thread-safe history of timestamped, unwrapped encoder samples."""
+
+    def __init__(self, bits: int = 32, history_s: float = 10.0, speed_window_s: float = 0.5) -> None:
+        self.bits = bits
+        self.modulus = 1 << bits
+        self.history_s = history_s
+        self.speed_window_s = speed_window_s
+        self._times: deque[float] = deque()
+        self._counts: deque[int] = deque()
+        self._last_raw: int | None = None
+        self._lock = threading.Lock()
+
+    def add(self, sample: EncoderSample) -> None:
+        if not 0 <= sample.count < self.modulus:
+            raise ValueError(f"encoder count {sample.count} outside [0, 2**{self.bits})")
+        with self._lock:
+            if self._times and sample.host_time <= self._times[-1]:
+                return  # out of order or duplicate: the older reading adds nothing
+            if self._last_raw is None:
+                unwrapped = sample.count
+            else:
+                unwrapped = self._counts[-1] + wrap_delta(sample.count, self._last_raw, self.bits)
+            self._last_raw = sample.count
+            self._times.append(sample.host_time)
+            self._counts.append(unwrapped)
+            horizon = sample.host_time - self.history_s
+            while len(self._times) > 2 and self._times[0] < horizon:
+                self._times.popleft()
+                self._counts.popleft()
+
+    def latest(self) -> tuple[float, int] | None:
+        with self._lock:
+            return (self._times[-1], self._counts[-1]) if self._times else None
+
+    def unwrap(self, raw: int) -> int:
+        """Place a raw count (e.g. the one at recognition) on the continuous axis near the latest sample."""
+        with self._lock:
+            if self._last_raw is None:
+                raise LookupError("no encoder sample yet")
+            return self._counts[-1] + wrap_delta(raw, self._last_raw, self.bits)
+
+    def wrap(self, unwrapped: float) -> int:
+        return round(unwrapped) % self.modulus
+
+    def speed_counts_per_s(self, at: float | None = None) -> float:
+        """Least-squares slope of the samples in the speed window ending at ``at`` (default: latest)."""
+        with self._lock:
+            if len(self._times) < 2:
+                return 0.0
+            end = self._times[-1] if at is None else at
+            i0 = bisect.bisect_left(self._times, end - self.speed_window_s)
+            i1 = bisect.bisect_right(self._times, end)
+            if i1 - i0 < 2:
+                i0, i1 = max(0, i1 - 2), max(2, i1)
+            ts = list(itertools.islice(self._times, i0, i1))
+            cs = list(itertools.islice(self._counts, i0, i1))
+        t_mean = sum(ts) / len(ts)
+        c_mean = sum(cs) / len(cs)
+        var = sum((t - t_mean) ** 2 for t in ts)
+        if var <= 0:
+            return 0.0
+        return sum((t - t_mean) * (c - c_mean) for t, c in zip(ts, cs, strict=True)) / var
+
+    def count_at(self, t: float) -> float:
+        """Unwrapped count at host time ``t``: interpolated between the samples around it, or
+        extrapolated from the speed estimate when ``t`` lies outside the history."""
+        with self._lock:
+            if not self._times:
+                raise LookupError("no encoder sample yet")
+            i = bisect.bisect_left(self._times, t)
+            if 0 < i < len(self._times):
+                t0, t1 = self._times[i - 1], self._times[i]
+                c0, c1 = self._counts[i - 1], self._counts[i]
+                return c0 + (c1 - c0) * (t - t0) / (t1 - t0)
+            if i < len(self._times) and self._times[i] == t:
+                return float(self._counts[i])
+            ref_t, ref_c = (self._times[-1], self._counts[-1]) if i > 0 else (self._times[0], self._counts[0])
+        return ref_c + self.speed_counts_per_s(ref_t) * (t - ref_t)
+
+    def has_sample_after(self, t: float) -> bool:
+        with self._lock:
+            return bool(self._times) and self._times[-1] >= t
+
+    def state(self, now: float, stale_s: float, stopped_below_counts_s: float) -> BeltState:
+        last = self.latest()
+        if last is None:
+            return "no_data"
+        if now - last[0] > stale_s:
+            return "stale"  # the link is dead: a stopped belt still answers with fresh samples
+        if abs(self.speed_counts_per_s()) < stopped_below_counts_s:
+            return "stopped"
+        return "running"
+
+
+@dataclass(eq=False)  # identity: the field-wise __eq__ would compare the numpy arrays of the target
+class TrackedTarget:
+    target: RecognitionTarget
+    recognition_count: int  # unwrapped
+    added_at: float
+
+
+class Tracker:
+    """Predicts where each recognised target is and releases it when it reaches the trigger line.
+
+    Belt frame of the sorting camera: a target at recognition-frame x sits at
+    ``x - recognition_offset_mm`` in the sorting frame at the moment of recognition, and then moves
+    with the belt by (counts travelled) / counts_per_mm.
+    """
+
+    def __init__(
+        self,
+        track: EncoderTrack,
+        counts_per_mm: float,
+        recognition_offset_mm: float,
+        trigger_line_mm: float,
+        max_age_s: float,
+    ) -> None:
+        self.track = track
+        self.counts_per_mm = counts_per_mm
+        self.recognition_offset_mm = recognition_offset_mm
+        self.trigger_line_mm = trigger_line_mm
+        self.max_age_s = max_age_s
+        self._pending: list[TrackedTarget] = []
+        self._lock = threading.Lock()
+
+    def add(self, target: RecognitionTarget, now: float) -> TrackedTarget:
+        tracked = TrackedTarget(target, self.track.unwrap(target.encoder_count), now)
+        with self._lock:
+            self._pending.append(tracked)
+        return tracked
+
+    def pending(self) -> list[TrackedTarget]:
+        with self._lock:
+            return list(self._pending)
+
+    def predicted_xy(self, tracked: TrackedTarget, count: float) -> tuple[float, float]:
+        x_rec, y_rec = tracked.target.belt_xy_mm
+        travel = (count - tracked.recognition_count) / self.counts_per_mm
+        return (x_rec - self.recognition_offset_mm + travel, y_rec)
+
+    def take_due(self, now: float) -> list[TrackedTarget]:
+        """Remove and return the targets whose predicted centre has reached the trigger line."""
+        last = self.track.latest()
+        if last is None:
+            return []
+        count = self.track.count_at(now)
+        with self._lock:
+            due = [t for t in self._pending if self.predicted_xy(t, count)[0] >= self.trigger_line_mm]
+            self._pending = [t for t in self._pending if t not in due]
+        return due
+
+    def take_expired(self, now: float) -> list[TrackedTarget]:
+        with self._lock:
+            old = [t for t in self._pending if now - t.added_at > self.max_age_s]
+            self._pending = [t for t in self._pending if t not in old]
+        return old
+
+    def seconds_to_next(self, now: float) -> float | None:
+        """Time until the next pending target reaches the trigger line at the current speed."""
+        speed = self.track.speed_counts_per_s() / self.counts_per_mm
+        if speed <= 0 or self.track.latest() is None:
+            return None
+        count = self.track.count_at(now)
+        with self._lock:
+            gaps = [self.trigger_line_mm - self.predicted_xy(t, count)[0] for t in self._pending]
+        if not gaps:
+            return None
+        return max(0.0, min(gaps) / speed)

@@ -1,0 +1,134 @@
+# Gangue sorter vision appliance - example configuration (/etc/gangue/appliance.yaml).
+#
+# Every key the appliance knows is listed here with its default; unknown keys are refused at start,
+# and every error names this file, the key path and what is wrong. Relative paths are resolved
+# against the directory of this file. Units are in the key names (_s seconds, _mm millimetres).
+
+# --- Recognition source: the spool the upstream recognition system writes into ----------------
+spool:
+  # Where <id>.png and then <id>.json are dropped. claimed/, done/ and failed/ are made inside.
+  directory: /var/lib/gangue/spool
+  # How often the spool is scanned for new pairs.
+  poll_interval_s: 0.02
+  # Larger recognition JSON files are refused (moved to failed/ with a reason).
+  max_json_bytes: 1000000
+  # A JSON whose image has not appeared after this long fails as "missing image".
+  image_wait_s: 2.0
+
+# --- Calibration -----------------------------------------------------------------------------------
+calibration:
+  # Sorting calibration: belt homography, optional intrinsics, encoder counts/mm, camera offset.
+  # The appliance refuses to start when it is missing or invalid.
+  file: /etc/gangue/calibration/sorting.yaml
+
+# --- Tracker ---------------------------------------------------------------------------------------
+tracking:
+  # Belt x (sorting frame, mm) at which a target's predicted centre triggers the sorting camera.
+  trigger_line_mm: 0.0
+  # Width of the encoder counter; counts wrap modulo 2**bits.
+  encoder_bits: 32
+  # Time window of encoder samples used for the belt speed estimate.
+  speed_window_s: 0.5
+  # Belt speeds below this count as a stopped belt.
+  stopped_below_mm_s: 2.0
+  # No encoder sample for this long means the encoder link is dead (not a stopped belt).
+  encoder_stale_s: 0.5
+  # Target size assumed when the recognition JSON gives no size_mm.
+  default_target_size_mm: 220.0
+  # A target that has not reached the trigger line after this long fails as "expired".
+  max_target_age_s: 120.0
+  # Margin (mm) around the predicted target searched in the sorting image: covers slip and drift.
+  search_margin_mm: 90.0
+
+# --- Encoder source --------------------------------------------------------------------------------
+encoder:
+  # Backend: modbus (a counter register of the PLC, polled).
+  backend: modbus
+  # Polling rate; each sample is stamped with the midpoint of its request.
+  poll_hz: 200.0
+  modbus:
+    # PLC address and Modbus TCP port.
+    host: 192.0.2.10
+    port: 502
+    # Modbus unit / device id.
+    device_id: 1
+    # Timeout of one Modbus request.
+    timeout_s: 0.5
+    # Order of the two 16-bit words of 32-bit values: ABCD (high word first) or CDAB.
+    word_order: ABCD
+    # Register map shared with the PLC program (default: config/modbus_map.yaml of this release).
+    register_map: modbus_map.yaml
+
+# --- Sorting camera --------------------------------------------------------------------------------
+camera:
+  # Backend: files (images from disk, for commissioning and replay).
+  backend: files
+  # Longest wait for a triggered frame.
+  grab_timeout_s: 1.0
+  files:
+    # Glob of image files served in sorted order.
+    pattern: /var/lib/gangue/replay/*.png
+    # Start again at the first file after the last.
+    loop: true
+
+# --- Locator (matching) ----------------------------------------------------------------------------
+locator:
+  # Backend: classical.
+  backend: classical
+  classical:
+    # Keypoint detector/descriptor: orb or sift.
+    detector: orb
+    # Keypoint budget per image.
+    max_features: 3000
+    # Lowe ratio test threshold.
+    ratio: 0.85
+    # ORB: FAST corner threshold (lower finds more corners).
+    fast_threshold: 10
+  geometry:
+    # Robust homography estimator: prosac (matches sorted best-first), ransac, magsac.
+    method: prosac
+    # Inlier threshold in sorting pixels.
+    reproj_threshold_px: 4.0
+    # Fewer inliers: the target counts as not found (reason few_inliers).
+    min_inliers: 12
+    # Lower inlier ratio: not found.
+    min_inlier_ratio: 0.2
+    # Allowed linear scale recognition -> sorting pixels.
+    scale_range: [0.25, 6.0]
+    # Largest ratio of the homogeneous scale w across the target outline (1 = affine).
+    max_perspective_ratio: 1.3
+    # Largest ratio of the singular values of the linear part (shear/stretch).
+    max_anisotropy: 1.6
+    # Target outline grown by this many pixels before recognition keypoints are taken.
+    mask_dilate_px: 6
+
+# --- PLC link --------------------------------------------------------------------------------------
+plc:
+  # Backend: modbus.
+  backend: modbus
+  # Targets queued for the PLC; beyond this the oldest is dropped (alarm + counter, never silent).
+  outbox_limit: 256
+  modbus:
+    host: 192.0.2.10
+    port: 502
+    device_id: 1
+    timeout_s: 0.5
+    word_order: ABCD
+    register_map: modbus_map.yaml
+    # Retries of one request before the link counts as down.
+    retries: 2
+    # Reconnect with exponential backoff from this delay up to the cap.
+    reconnect_delay_s: 0.2
+    reconnect_delay_max_s: 5.0
+    # Heartbeat register increment period.
+    heartbeat_period_s: 0.5
+    # How often mailbox acknowledgements are read.
+    ack_poll_s: 0.01
+
+# --- Class codes written to the PLC ----------------------------------------------------------------
+classes:
+  gangue: 1
+  coal: 2
+
+# Log level: DEBUG, INFO, WARNING, ERROR.
+log_level: INFO

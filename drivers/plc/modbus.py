@@ -1,0 +1,412 @@
+"""Modbus TCP PLC link: grasp targets through the mailbox of ``config/modbus_map.yaml``.
+
+One background thread owns the synchronous pymodbus client (a pymodbus client is not shared across
+threads). Each cycle it writes the heartbeat when due, reads every mailbox slot, completes slots
+whose ack matches, and writes queued targets into free slots: seq + payload in one request, then
+valid = 1 in a second one (data-valid last). ``submit`` only touches the outbox under a lock.
+
+Delivery is at-most-once per sequence number: a target keeps its seq for life, and after a
+reconnect an unacknowledged slot is rewritten with that same seq, so a PLC that de-duplicates by seq
+never sees a duplicate. Nothing is dropped while the PLC is unreachable, except by outbox overflow
+(oldest first, counted, with a "dropped" event).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from pymodbus.client import ModbusTcpClient
+from pymodbus.exceptions import ModbusException
+
+from appliance.config import PlcSettings
+from appliance.errors import PlcConnectionError, PlcProtocolError
+from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
+from drivers.plc.register_map import (
+    MAX_READ_REGISTERS,
+    RegisterMap,
+    SlotState,
+    load_register_map,
+    to_registers,
+)
+
+log = logging.getLogger("drivers.plc.modbus")
+
+SEQ_MAX = 0xFFFF
+
+
+def next_seq(seq: int) -> int:
+    """1..65535, wrapping past 0 (0 means "slot never used" on the PLC)."""
+    return seq % SEQ_MAX + 1
+
+
+def connect_client(client: ModbusTcpClient, host: str, port: int, timeout_s: float) -> None:
+    """Open the client's socket ourselves so the caller gets the OSError (with errno).
+
+    ``ModbusTcpClient.connect`` logs and swallows it; it then reuses an already set ``socket``.
+    """
+    client.close()
+    sock = socket.create_connection((host, port), timeout=timeout_s)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small request/response frames
+    client.socket = sock
+
+
+@dataclass
+class _InFlight:
+    """A target that owns a slot (mutable; link thread only, slot list guarded by the lock)."""
+
+    target: GraspTarget
+    seq: int
+    published: bool = False  # seq + payload and valid = 1 written on the current connection
+    written_emitted: bool = False
+    acked: bool = False  # ack seen and reported; only valid = 0 is left to write
+
+
+class ModbusPlcLink(PlcLink):
+    """``PlcLink`` over Modbus TCP. ``register_map`` overrides the map named in the settings."""
+
+    backend_name = "modbus"
+
+    def __init__(self, settings: PlcSettings, *, register_map: RegisterMap | None = None) -> None:
+        super().__init__(settings)
+        self._mb = settings.modbus
+        self._map = register_map if register_map is not None else load_register_map(self._mb.register_map)
+        self._box = self._map.mailbox
+        self._wo = self._mb.word_order
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._wake = threading.Event()
+        self._stop_requested = False
+        self._thread: threading.Thread | None = None
+        # Guarded by _lock:
+        self._outbox: deque[GraspTarget] = deque()
+        self._slots: list[_InFlight | None] = [None] * self._box.slots
+        self._pending_events: deque[DeliveryEvent] = deque()
+        self._connected = False
+        self._written = self._acked = self._dropped = self._reconnects = 0
+        self._status = self._map.register("appliance_status").mask("running")
+        self._faults = 0
+        self._plc_heartbeat: int | None = None
+        self._plc_command: int | None = None
+        # Link thread only:
+        self._client: ModbusTcpClient | None = None
+        self._seq = 0  # last seq handed out
+        self._seq_seeded = False
+        self._resync = False
+        self._heartbeat = 0
+        self._next_heartbeat = 0.0
+
+    # ---------------------------------------------------------------------------------------- API
+
+    def start(self) -> None:
+        if self._closed:
+            raise PlcConnectionError("link is shut down", backend=self.backend_name)
+        if self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._run, name="plc-modbus", daemon=True)
+        self._thread.start()
+
+    def submit(self, target: GraspTarget) -> None:
+        """Queue ``target``. Raises ``RegisterRangeError`` at once if a field does not fit its register."""
+        self._box.encode_block(target, 1, self._wo)  # range check in the caller, not later in the thread
+        with self._lock:
+            if self._closed:
+                raise PlcConnectionError("link is shut down", backend=self.backend_name)
+            if len(self._outbox) >= self.settings.outbox_limit:
+                old = self._outbox.popleft()
+                self._dropped += 1
+                # Emitted by the link thread: listeners are promised that thread only.
+                self._pending_events.append(DeliveryEvent("dropped", old, 0, time.monotonic()))
+                log.warning(
+                    "dropped target_id=%s seq=0 reason=outbox_full limit=%d",
+                    old.target_id,
+                    self.settings.outbox_limit,
+                )
+            self._outbox.append(target)
+        self._wake.set()
+
+    def stats(self) -> PlcLinkStats:
+        with self._lock:
+            return PlcLinkStats(
+                connected=self._connected,
+                queued=len(self._outbox),
+                in_flight=sum(1 for s in self._slots if s is not None),
+                written=self._written,
+                acked=self._acked,
+                dropped=self._dropped,
+                reconnects=self._reconnects,
+            )
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while self._outbox or any(s is not None for s in self._slots):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(remaining)
+            return True
+
+    def set_status(self, status: int, faults: int) -> None:
+        """Status word and fault bits (see the map) written with the next heartbeat."""
+        for name, value in (("status", status), ("faults", faults)):
+            if not 0 <= value <= 0xFFFF:
+                raise ValueError(f"{name} must fit 16 bits, got {value}")
+        with self._lock:
+            self._status, self._faults = status, faults
+
+    @property
+    def plc_heartbeat(self) -> int | None:
+        """Last PLC heartbeat read (with each of our heartbeats); None before the first read."""
+        with self._lock:
+            return self._plc_heartbeat
+
+    @property
+    def plc_command(self) -> int | None:
+        """Last PLC command word read; None before the first read."""
+        with self._lock:
+            return self._plc_command
+
+    def _shutdown(self) -> None:
+        self._stop_requested = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10 + 2 * self._mb.timeout_s * (self._mb.retries + 1))
+            if self._thread.is_alive():
+                log.error("link thread did not stop")
+        with self._lock:
+            queued, in_flight = len(self._outbox), sum(1 for s in self._slots if s is not None)
+            self._connected = False
+            self._changed.notify_all()
+        if queued or in_flight:
+            log.warning("shutdown with %d target(s) queued and %d in flight undelivered", queued, in_flight)
+
+    # --------------------------------------------------------------------------------- link thread
+
+    def _run(self) -> None:
+        mb = self._mb
+        self._client = ModbusTcpClient(
+            mb.host, port=mb.port, timeout=mb.timeout_s, retries=mb.retries, name="plc"
+        )
+        # Backoff doubles on every failed connect or failed cycle and resets only after a good cycle,
+        # so a PLC that accepts connections but refuses requests is not hammered either.
+        delay = mb.reconnect_delay_s
+        ever_connected = False
+        announced_down = False  # one warning per outage; further retries only at debug level
+        try:
+            while not self._stop_requested:
+                self._flush_events()
+                if not self._connected:
+                    try:
+                        connect_client(self._client, mb.host, mb.port, mb.timeout_s)
+                    except OSError as exc:
+                        level = logging.DEBUG if announced_down else logging.WARNING
+                        log.log(
+                            level, "PLC %s:%d unreachable: %s; retry in %.2fs", mb.host, mb.port, exc, delay
+                        )
+                        announced_down = True
+                        self._sleep(delay, wake_early=False)
+                        delay = min(delay * 2, mb.reconnect_delay_max_s)
+                        continue
+                    with self._lock:
+                        self._connected = True
+                        if ever_connected:
+                            self._reconnects += 1
+                    log.info("connected to PLC %s:%d", mb.host, mb.port)
+                    ever_connected = True
+                    self._resync = True
+                    self._next_heartbeat = 0.0
+                try:
+                    self._cycle()
+                except (ModbusException, OSError, PlcProtocolError) as exc:
+                    level = logging.DEBUG if announced_down else logging.WARNING
+                    log.log(level, "PLC link down: %s; reconnect in %.2fs", exc, delay)
+                    announced_down = True
+                    self._client.close()
+                    with self._lock:
+                        self._connected = False
+                    self._sleep(delay, wake_early=False)
+                    delay = min(delay * 2, mb.reconnect_delay_max_s)
+                    continue
+                delay, announced_down = mb.reconnect_delay_s, False
+                self._sleep(mb.ack_poll_s, wake_early=True)
+        except Exception:  # a bug: log it rather than die silently in a daemon thread
+            log.exception("PLC link thread failed")
+            raise
+        finally:
+            self._client.close()
+            with self._lock:
+                self._connected = False
+                self._changed.notify_all()
+            self._flush_events()
+
+    def _sleep(self, duration_s: float, *, wake_early: bool) -> None:
+        """Wait, emitting queued events; ``wake_early``: return as soon as a target is submitted."""
+        end = time.monotonic() + duration_s
+        while not self._stop_requested:
+            self._flush_events()
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                return
+            woken = self._wake.wait(remaining)
+            self._wake.clear()
+            if woken and wake_early:
+                self._flush_events()
+                return
+
+    def _flush_events(self) -> None:
+        while True:
+            with self._lock:
+                if not self._pending_events:
+                    return
+                event = self._pending_events.popleft()
+            self._notify(event)
+
+    def _notify(self, event: DeliveryEvent) -> None:
+        try:
+            self._emit(event)
+        except Exception:  # a listener's bug must not stop deliveries
+            log.exception("delivery listener failed on %s target_id=%s", event.kind, event.target.target_id)
+
+    def _cycle(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._write_heartbeat()
+            self._next_heartbeat = now + self._mb.heartbeat_period_s
+        states = self._read_slots()
+        if not self._seq_seeded:
+            # Carry on after the highest seq left in the mailbox, so seqs keep rising across restarts.
+            self._seq = max(s.seq for s in states)
+            self._seq_seeded = True
+        for i, st in enumerate(states):
+            inf = self._slots[i]
+            if inf is None:
+                if st.valid and st.seq != 0 and st.ack == st.seq:
+                    # Left valid by an earlier run (or a failed release): acked now, so release it.
+                    self._write(self._box.address(i, "valid"), [0])
+                    log.info("released slot=%d seq=%d left valid by an earlier run", i, st.seq)
+                continue
+            if inf.acked:
+                self._release(i, inf)
+            elif st.ack == inf.seq:
+                self._complete(i, inf)
+            elif self._resync or not inf.published:
+                self._publish(i, inf)
+            elif st.seq != inf.seq or not st.valid:
+                # The PLC lost our data without dropping the connection (e.g. a warm restart).
+                log.warning(
+                    "slot lost target_id=%s seq=%d slot=%d plc_seq=%d valid=%d",
+                    inf.target.target_id,
+                    inf.seq,
+                    i,
+                    st.seq,
+                    st.valid,
+                )
+                self._publish(i, inf)
+        self._resync = False
+        for i, st in enumerate(states):
+            # Free: nothing of ours pending, and the PLC has nothing unconsumed here (an earlier run's
+            # unacked target keeps the slot busy until its ack arrives).
+            if self._slots[i] is not None or not (st.seq == 0 or st.ack == st.seq or not st.valid):
+                continue
+            with self._lock:
+                if not self._outbox:
+                    break
+                target = self._outbox.popleft()
+                seq = next_seq(self._seq)
+                if seq == st.ack:  # never hand out a seq the slot already shows as acknowledged
+                    seq = next_seq(seq)
+                self._seq = seq
+                inf = _InFlight(target, seq)
+                self._slots[i] = inf
+            self._publish(i, inf)
+
+    def _publish(self, slot: int, inf: _InFlight) -> None:
+        rewrite = inf.written_emitted
+        block = self._box.encode_block(inf.target, inf.seq, self._wo)
+        self._write(self._box.slot_address(slot) + self._box.block_offset, block)
+        self._write(self._box.address(slot, "valid"), [1])
+        inf.published = True
+        if rewrite:
+            log.warning(
+                "rewritten target_id=%s seq=%d slot=%d (same seq)", inf.target.target_id, inf.seq, slot
+            )
+            return
+        inf.written_emitted = True
+        with self._lock:
+            self._written += 1
+        log.info("written target_id=%s seq=%d slot=%d", inf.target.target_id, inf.seq, slot)
+        self._notify(DeliveryEvent("written", inf.target, inf.seq, time.monotonic()))
+
+    def _complete(self, slot: int, inf: _InFlight) -> None:
+        inf.acked = True
+        with self._lock:
+            self._acked += 1
+        log.info("acked target_id=%s seq=%d slot=%d", inf.target.target_id, inf.seq, slot)
+        self._notify(DeliveryEvent("acked", inf.target, inf.seq, time.monotonic()))
+        self._release(slot, inf)
+
+    def _release(self, slot: int, inf: _InFlight) -> None:
+        self._write(self._box.address(slot, "valid"), [0])
+        with self._lock:
+            self._slots[slot] = None
+            self._changed.notify_all()
+
+    def _write_heartbeat(self) -> None:
+        self._heartbeat = (self._heartbeat + 1) & 0xFFFF
+        with self._lock:
+            status, faults = self._status, self._faults
+        values = {
+            "appliance_heartbeat": self._heartbeat,
+            "appliance_status": status,
+            "appliance_faults": faults,
+        }
+        for name, value in values.items():
+            reg = self._map.register(name)
+            self._write(reg.address, to_registers(value, reg.type, self._wo, field=name))
+        hb, cmd = self._map.register("plc_heartbeat"), self._map.register("plc_command")
+        lo = min(hb.address, cmd.address)
+        hi = max(hb.address + hb.width, cmd.address + cmd.width)
+        if hi - lo <= MAX_READ_REGISTERS:
+            regs = self._read(lo, hi - lo)
+            with self._lock:
+                self._plc_heartbeat = regs[hb.address - lo]
+                self._plc_command = regs[cmd.address - lo]
+
+    def _read_slots(self) -> list[SlotState]:
+        box = self._box
+        per_read = max(1, MAX_READ_REGISTERS // box.stride)
+        states: list[SlotState] = []
+        for first in range(0, box.slots, per_read):
+            n = min(per_read, box.slots - first)
+            regs = self._read(box.slot_address(first), n * box.stride)
+            for k in range(n):
+                states.append(box.decode_slot(regs[k * box.stride : (k + 1) * box.stride], self._wo))
+        return states
+
+    def _read(self, address: int, count: int) -> list[int]:
+        assert self._client is not None
+        rr = self._client.read_holding_registers(address, count=count, device_id=self._mb.device_id)
+        if rr.isError():
+            raise PlcProtocolError(
+                f"read of {count} register(s) at {address} refused: {rr}", backend="modbus"
+            )
+        regs = list(rr.registers)
+        if len(regs) < count:
+            raise PlcProtocolError(
+                f"read at {address}: asked {count} registers, got {len(regs)}", backend="modbus"
+            )
+        return regs[:count]
+
+    def _write(self, address: int, values: list[int]) -> None:
+        # Function 16 even for one register: the PLC program then needs only functions 3 and 16.
+        assert self._client is not None
+        rr = self._client.write_registers(address, values, device_id=self._mb.device_id)
+        if rr.isError():
+            raise PlcProtocolError(
+                f"write of {len(values)} register(s) at {address} refused: {rr}", backend="modbus"
+            )

@@ -1,0 +1,73 @@
+"""The simulated sorting camera: a camera backend that renders the world at the trigger instant."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from appliance.config import CameraSettings
+from appliance.errors import CameraTimeoutError
+from drivers.camera.base import Camera, Frame
+from simulator.scene import CameraModel, Lighting, SceneRenderer
+from simulator.world import SimWorld
+
+
+class SimCamera(Camera):
+    """Renders the sorting view of ``world`` as it was at the moment of the trigger.
+
+    Lighting differs from the recognition camera's and varies a little frame to frame.
+    """
+
+    backend_name = "sim"
+
+    def __init__(
+        self,
+        settings: CameraSettings,
+        world: SimWorld,
+        model: CameraModel,
+        renderer: SceneRenderer,
+        seed: int = 0,
+        exposure_s: float = 0.0005,
+    ) -> None:
+        super().__init__(settings)
+        self.world = world
+        self.model = model
+        self.renderer = renderer
+        self.exposure_s = exposure_s
+        self._rng = np.random.default_rng(seed)
+        self._base_lighting = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_deg=30.0, noise_sigma=3.0)
+        self._pending: list[float] = []
+        self._cond = threading.Condition()
+        self._frame_id = 0
+
+    def _open(self) -> None:
+        pass
+
+    def _trigger(self) -> float:
+        t = time.monotonic()
+        with self._cond:
+            self._pending.append(t)
+            self._cond.notify()
+        return t
+
+    def _grab(self, timeout_s: float) -> Frame:
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._pending), timeout=timeout_s):
+                raise CameraTimeoutError(f"no trigger within {timeout_s:.3f} s", backend=self.backend_name)
+            t_trigger = self._pending.pop(0)
+        t_exp = t_trigger + self.exposure_s / 2  # mid-exposure is the instant the image shows
+        travel = self.world.belt.position_mm(t_exp)
+        rocks = self.world.visible(self.model, travel)
+        jitter = self._rng.normal(size=2)
+        light = Lighting(
+            gain=self._base_lighting.gain * (1 + 0.05 * float(jitter[0])),
+            gamma=self._base_lighting.gamma,
+            gradient=self._base_lighting.gradient,
+            gradient_angle_deg=self._base_lighting.gradient_angle_deg + 10 * float(jitter[1]),
+            noise_sigma=self._base_lighting.noise_sigma,
+        )
+        image = self.renderer.render(self.model, rocks, travel, light, self._rng)
+        self._frame_id += 1
+        return Frame(image=image, host_time=t_exp, frame_id=self._frame_id, camera_time=t_exp - self.world.belt.t0)

@@ -1,0 +1,29 @@
+# Embedded configuration of `gangue demo`: the simulated sorter on loopback.
+# spool.directory, calibration.file and the Modbus ports are filled in by the demo at start.
+spool:
+  directory: spool
+  poll_interval_s: 0.01
+calibration:
+  file: calibration.yaml
+tracking:
+  trigger_line_mm: 0.0
+  search_margin_mm: 70.0
+encoder:
+  backend: modbus
+  poll_hz: 250
+  modbus:
+    host: 127.0.0.1
+    timeout_s: 0.5
+camera:
+  backend: sim
+  grab_timeout_s: 1.0
+locator:
+  backend: classical
+plc:
+  backend: modbus
+  modbus:
+    host: 127.0.0.1
+    timeout_s: 0.5
+    reconnect_delay_s: 0.05
+    reconnect_delay_max_s: 1.0
+log_level: WARNING

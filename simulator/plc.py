@@ -1,0 +1,337 @@
+"""Simulated robot PLC: a real pymodbus Modbus TCP server on 127.0.0.1 plus a robot task.
+
+The server thread runs its own asyncio loop. Its holding registers follow the shared register map
+(``config/modbus_map.yaml``), addressed with 0-based protocol addresses through pymodbus 3.16's
+``SimDevice``/``SimData`` (the deprecated ``ModbusSequentialDataBlock`` shifts addresses by one).
+
+- The encoder register is computed from the ``encoder`` callable at the moment of each read (a
+  ``SimDevice`` action fills it in before the response is built).
+- The robot task polls the mailbox every ``poll_s``: a slot with valid == 1 and seq != ack is
+  latched into ``receipts`` and acknowledged (ack = seq) after ``ack_delay_s``.
+- Like a real robot program it remembers, per slot, the last seq it consumed in retentive memory,
+  so a slot rewritten with an already consumed seq (after a reconnect or a restart) is only
+  re-acknowledged, never received twice (``redelivered`` counts those).
+
+Faults for tests: ``ack_enabled = False`` (the robot takes no targets), ``ack_delay_s``,
+``restart()`` (registers reset as after a power cycle, same port; the encoder keeps counting) and
+``drop_connections()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+import time
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, TypeVar
+
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from appliance.config import BUILTIN_REGISTER_MAP, WordOrder
+from drivers.plc.register_map import (
+    DecodedTarget,
+    RegisterMap,
+    SlotState,
+    from_registers,
+    load_register_map,
+    to_registers,
+)
+
+T = TypeVar("T")
+
+_READ_CODES = frozenset({3, 4})  # read holding / input registers (one shared block here)
+_WRITE_CODE = 16
+
+
+@dataclass(frozen=True)
+class Receipt:
+    """One target the simulated robot latched from the mailbox."""
+
+    seq: int
+    slot: int
+    target: DecodedTarget
+    host_time: float
+
+
+class SimulatedPlc:
+    """Robot PLC on ``host``; ``port=0`` picks a free port (read ``.port`` after ``start``)."""
+
+    def __init__(
+        self,
+        register_map: str | Path | RegisterMap = BUILTIN_REGISTER_MAP,
+        *,
+        word_order: WordOrder = "ABCD",
+        encoder: Callable[[], int] | None = None,
+        ack_delay_s: float = 0.0,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        poll_s: float = 0.002,
+        heartbeat_period_s: float = 0.5,
+    ) -> None:
+        self.map = register_map if isinstance(register_map, RegisterMap) else load_register_map(register_map)
+        self.word_order: WordOrder = word_order
+        self.encoder = encoder
+        self.ack_enabled = True
+        self.ack_delay_s = ack_delay_s
+        self.host = host
+        self.port = port
+        self.poll_s = poll_s
+        self.heartbeat_period_s = heartbeat_period_s
+        self._lock = threading.Lock()
+        self._receipts: list[Receipt] = []
+        self._consumed: dict[int, int] = {}  # slot -> last seq consumed (survives restart())
+        self._redelivered = 0
+        self._restarts = 0
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: ModbusTcpServer | None = None
+        self._stop_event: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._start_error: BaseException | None = None
+
+    # ------------------------------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        """Start listening (returns once the port is open). No-op when already running."""
+        if self._thread is not None:
+            return
+        self._ready.clear()
+        self._start_error = None
+        self._thread = threading.Thread(target=self._thread_main, name="sim-plc", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(10):
+            raise RuntimeError("simulated PLC did not start within 10 s")
+        if self._start_error is not None:
+            self._thread.join(5)
+            self._thread = None
+            raise RuntimeError(
+                f"simulated PLC could not listen on {self.host}:{self.port}"
+            ) from self._start_error
+
+    def stop(self) -> None:
+        """Close the server and every connection. Safe to call twice."""
+        thread, loop, stop_event = self._thread, self._loop, self._stop_event
+        if thread is None:
+            return
+        if loop is not None and stop_event is not None:
+            with contextlib.suppress(RuntimeError):  # loop already closed
+                loop.call_soon_threadsafe(stop_event.set)
+        thread.join(10)
+        self._thread = None
+
+    def restart(self) -> None:
+        """Power cycle: stop, then listen again on the same port with all registers reset."""
+        self.stop()
+        with self._lock:
+            self._restarts += 1
+        self.start()
+
+    def drop_connections(self) -> int:
+        """Close every client connection (the server keeps listening); returns how many."""
+
+        async def drop() -> int:
+            server = self._require_server()
+            conns = list(server.active_connections.values())
+            for conn in conns:
+                conn.close()
+            return len(conns)
+
+        return self._call(drop())
+
+    def __enter__(self) -> SimulatedPlc:
+        self.start()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------------------- observation
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None
+
+    @property
+    def receipts(self) -> list[Receipt]:
+        """Copy of every target received so far, in the order the robot latched them."""
+        with self._lock:
+            return list(self._receipts)
+
+    @property
+    def redelivered(self) -> int:
+        """Times a slot showed a seq already consumed (re-acknowledged, not received again)."""
+        with self._lock:
+            return self._redelivered
+
+    @property
+    def restarts(self) -> int:
+        with self._lock:
+            return self._restarts
+
+    @property
+    def appliance_heartbeat(self) -> int:
+        return self.read_register("appliance_heartbeat")
+
+    def read_register(self, name: str) -> int:
+        """Current value of a named register (decoded with its type and the word order, unscaled)."""
+        reg = self.map.register(name)
+        regs = self._call(self._get(reg.address, reg.width))
+        return from_registers(regs, reg.type, self.word_order)
+
+    def write_register(self, name: str, value: int) -> None:
+        """Set a named register as the PLC program would (e.g. ``plc_command``)."""
+        reg = self.map.register(name)
+        regs = to_registers(value, reg.type, self.word_order, field=name)
+        self._call(self._set(reg.address, regs))
+
+    def read_slot(self, slot: int) -> SlotState:
+        box = self.map.mailbox
+        regs = self._call(self._get(box.slot_address(slot), box.stride))
+        return box.decode_slot(regs, self.word_order)
+
+    # ----------------------------------------------------------------------------- server thread
+
+    def _thread_main(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._main())
+        except BaseException as exc:  # reported by start() when it happens before listening
+            if not self._ready.is_set():
+                self._start_error = exc
+        finally:
+            pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
+            for task in pending:
+                task.cancel()
+            if pending:
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            loop.run_until_complete(loop.shutdown_asyncgens())
+            loop.close()
+            self._loop = None
+            self._ready.set()
+
+    async def _main(self) -> None:
+        self._stop_event = asyncio.Event()
+        # A fresh device per start: a restart resets every register, as a power cycle would.
+        device = SimDevice(
+            id=0,  # answers every device id
+            simdata=[SimData(address=0, count=self.map.size, values=0, datatype=DataType.REGISTERS)],
+            action=self._action,
+        )
+        server = ModbusTcpServer(device, address=(self.host, self.port))
+        await server.serve_forever(background=True)  # RuntimeError when it cannot listen
+        self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
+        self._server = server
+        cmd = self.map.register("plc_command")
+        await self._set(cmd.address, [cmd.mask("enable")])
+        robot = asyncio.create_task(self._robot(), name="sim-plc robot")
+        self._ready.set()
+        try:
+            await self._stop_event.wait()
+        finally:
+            robot.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await robot
+            self._server = None
+            await server.shutdown()
+
+    async def _action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        """Called by pymodbus on every access, before the response is built: fill in the encoder."""
+        enc = self.map.register("encoder_count")
+        if (
+            self.encoder is None
+            or set_values is not None
+            or function_code not in _READ_CODES
+            or address >= enc.address + enc.width
+            or address + count <= enc.address
+        ):
+            return None
+        try:
+            value = int(self.encoder()) & ((1 << (16 * enc.width)) - 1)  # a hardware counter wraps
+        except Exception:
+            return ExcCodes.DEVICE_FAILURE
+        at = enc.address - start_address
+        registers[at : at + enc.width] = to_registers(value, enc.type, self.word_order, field="encoder_count")
+        return None
+
+    async def _robot(self) -> None:
+        box = self.map.mailbox
+        hb = self.map.register("plc_heartbeat")
+        heartbeat, next_heartbeat = 0, 0.0
+        pending: dict[int, tuple[int, float]] = {}  # slot -> (seq, ack due); volatile, lost on restart
+        while True:
+            now = time.monotonic()
+            if now >= next_heartbeat:
+                heartbeat = (heartbeat + 1) & 0xFFFF
+                await self._set(hb.address, [heartbeat])
+                next_heartbeat = now + self.heartbeat_period_s
+            regs = await self._get(box.base_address, box.slots * box.stride)
+            for slot in range(box.slots):
+                st = box.decode_slot(regs[slot * box.stride : (slot + 1) * box.stride], self.word_order)
+                ack = self._serve_slot(slot, st, pending, now)
+                if ack is not None:
+                    await self._set(box.address(slot, "ack"), [ack])
+            await asyncio.sleep(self.poll_s)
+
+    def _serve_slot(
+        self, slot: int, st: SlotState, pending: dict[int, tuple[int, float]], now: float
+    ) -> int | None:
+        """The robot program for one slot; returns the seq to acknowledge now, if any."""
+        if not self.ack_enabled:
+            return None
+        if not st.valid or st.seq == 0 or st.seq == st.ack:
+            pending.pop(slot, None)
+            return None
+        if slot in pending and pending[slot][0] == st.seq:
+            pass  # latched, waiting for the robot's reaction time
+        else:
+            with self._lock:
+                if self._consumed.get(slot) == st.seq:
+                    self._redelivered += 1
+                else:
+                    self._consumed[slot] = st.seq
+                    self._receipts.append(Receipt(st.seq, slot, st.target, now))
+            pending[slot] = (st.seq, now + self.ack_delay_s)
+        seq, due = pending[slot]
+        if now < due:
+            return None
+        del pending[slot]
+        return seq
+
+    # ------------------------------------------------------------------------------- helpers
+
+    def _require_server(self) -> ModbusTcpServer:
+        if self._server is None:
+            raise RuntimeError("simulated PLC is not running")
+        return self._server
+
+    async def _get(self, address: int, count: int) -> list[int]:
+        values = await self._require_server().async_getValues(0, 3, address, count)
+        return [int(v) for v in values]
+
+    async def _set(self, address: int, values: list[int]) -> None:
+        await self._require_server().async_setValues(0, _WRITE_CODE, address, values)
+
+    def _call(self, coro: Coroutine[Any, Any, T]) -> T:
+        """Run a coroutine on the server loop from another thread."""
+        loop = self._loop
+        if loop is None or self._server is None:
+            coro.close()
+            raise RuntimeError("simulated PLC is not running")
+        return asyncio.run_coroutine_threadsafe(coro, loop).result(timeout=5)

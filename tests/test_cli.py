@@ -1,0 +1,105 @@
+"""The command line as an operator uses it: real processes, real files, exit codes and messages."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from appliance.config import REPO_ROOT
+from drivers.plc.register_map import load_register_map, markdown_table
+from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
+from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
+
+
+def gangue(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "appliance", *args], capture_output=True, text=True, timeout=120, cwd=cwd
+    )
+
+
+def test_help_lists_subcommands() -> None:
+    out = gangue("--help")
+    assert out.returncode == 0
+    for sub in ("run", "demo", "match"):
+        assert sub in out.stdout
+
+
+def test_run_refuses_bad_config_naming_the_key(tmp_path: Path) -> None:
+    example = (REPO_ROOT / "config" / "appliance.example.yaml").read_text()
+    bad = tmp_path / "appliance.yaml"
+    bad.write_text(example.replace("    port: 502\n", "    port: abc\n", 1))
+    out = gangue("run", "--config", str(bad))
+    assert out.returncode == 2
+    assert str(bad) in out.stderr
+    assert "encoder.modbus.port" in out.stderr
+    assert "expected an integer" in out.stderr
+
+
+def test_run_refuses_unknown_key(tmp_path: Path) -> None:
+    bad = tmp_path / "appliance.yaml"
+    bad.write_text("spool: {directory: /tmp/x}\ncalibration: {file: c.yaml}\ntracking: {trigger_lin_mm: 3}\n")
+    out = gangue("run", "--config", str(bad))
+    assert out.returncode == 2
+    assert "tracking.trigger_lin_mm" in out.stderr and "unknown key" in out.stderr
+
+
+def test_run_refuses_missing_calibration(tmp_path: Path) -> None:
+    cfg = tmp_path / "appliance.yaml"
+    cfg.write_text(f"spool: {{directory: {tmp_path / 'spool'}}}\ncalibration: {{file: {tmp_path / 'nope.yaml'}}}\n")
+    out = gangue("run", "--config", str(cfg))
+    assert out.returncode == 2
+    assert "nope.yaml" in out.stderr and "cannot read calibration" in out.stderr
+
+
+def test_match_finds_a_rendered_target(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    factory = RockFactory(5)
+    renderer = SceneRenderer(BeltTexture(5))
+    rock = factory.make("gangue", 1, size_mm=150)
+    clutter = [(factory.make("coal", 2, size_mm=110), Pose2D(140, 40, 20))]
+    rec_pose = Pose2D(0, 0, 10)
+    rec_cam = CameraModel.looking_down(RECOGNITION_SIZE, (0, 0), RECOGNITION_MM_PER_PX)
+    rec, polygon = recognition_view(renderer, rec_cam, rock, rec_pose, clutter, 0.0, Lighting(), rng)
+    sort_cam = CameraModel.looking_down((1440, 1080), (0, 0), 0.5, tilt_deg=(3.0, 2.0))
+    sort_pose = Pose2D(35, -20, 45)
+    sort = renderer.render(sort_cam, [(rock, sort_pose), *clutter], 0.0, Lighting(gain=0.85, gamma=1.2), rng)
+    cv2.imwrite(str(tmp_path / "rec.png"), rec)
+    cv2.imwrite(str(tmp_path / "sort.png"), sort)
+    doc = {
+        "class": "gangue",
+        "encoder_count": 0,
+        "belt_position_mm": [0, 0],
+        "target": {"polygon": polygon.tolist()},
+    }
+    (tmp_path / "rec.json").write_text(json.dumps(doc))
+    out = gangue(
+        "match", str(tmp_path / "rec.png"), str(tmp_path / "sort.png"), "--target", str(tmp_path / "rec.json"), "--json"
+    )
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["found"] is True
+    truth_px = sort_cam.world_to_image(sort_pose.transform(rock.outline_mm)).mean(axis=0)
+    got = np.mean(np.array(result["polygon_px"]), axis=0)
+    assert np.hypot(*(got - truth_px)) < 3.0
+    assert result["inliers"] >= 20
+
+
+def test_match_reports_not_found_on_unrelated_images(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur(rng.integers(0, 255, (360, 455, 3), dtype=np.uint8), (0, 0), 1.5)
+    b = np.full((1080, 1440, 3), 40, np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), a)
+    cv2.imwrite(str(tmp_path / "b.png"), b)
+    out = gangue("match", str(tmp_path / "a.png"), str(tmp_path / "b.png"))
+    assert out.returncode == 3
+    assert out.stdout.startswith("not found:")
+
+
+def test_readme_register_table_is_generated_from_the_map() -> None:
+    readme = (REPO_ROOT / "README.md").read_text()
+    assert markdown_table(load_register_map()) in readme
