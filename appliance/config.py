@@ -90,11 +90,12 @@ class CameraSettings:
 
 @dataclass(frozen=True)
 class ClassicalLocatorSettings:
-    # AKAZE left the main OpenCV 5 modules (contrib only); ORB and SIFT remain.
-    detector: Literal["orb", "sift"] = setting("orb", doc="Keypoint detector/descriptor: orb or sift")
+    # OpenCV 5 moved AKAZE to contrib's xfeatures2d (hence the contrib build in the dependencies).
+    detector: Literal["orb", "akaze", "sift"] = setting("orb", doc="Keypoint detector/descriptor: orb, akaze or sift")
     max_features: int = setting(3000, doc="Keypoint budget per image", min=16)
     ratio: float = setting(0.85, doc="Lowe ratio test threshold", min=0.1, max=1.0)
     fast_threshold: int = setting(10, doc="ORB: FAST corner threshold (lower finds more corners)", min=1, max=100)
+    akaze_threshold: float = setting(0.0008, doc="AKAZE: detector response threshold", min=0)
 
 
 @dataclass(frozen=True)

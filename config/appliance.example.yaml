@@ -76,7 +76,7 @@ locator:
   # Backend: classical.
   backend: classical
   classical:
-    # Keypoint detector/descriptor: orb or sift.
+    # Keypoint detector/descriptor: orb, akaze or sift.
     detector: orb
     # Keypoint budget per image.
     max_features: 3000
@@ -84,6 +84,8 @@ locator:
     ratio: 0.85
     # ORB: FAST corner threshold (lower finds more corners).
     fast_threshold: 10
+    # AKAZE: detector response threshold.
+    akaze_threshold: 0.0008
   geometry:
     # Robust homography estimator: prosac (matches sorted best-first), ransac, magsac.
     method: prosac

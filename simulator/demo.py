@@ -99,15 +99,16 @@ def run_demo(
         tmp = tempfile.TemporaryDirectory(prefix="gangue-demo-")
         state_dir = Path(tmp.name)
     state_dir.mkdir(parents=True, exist_ok=True)
-    # The belt starts a moment after the service so the first target finds everything warm.
-    sorter = SimulatedSorter.build(seed, t0=time.monotonic() + 1.0)
+    sorter = SimulatedSorter.build(seed, t0=time.monotonic())
+    first_u = -RECOGNITION_OFFSET_MM - 150.0
+    sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
+    # Building the rocks takes a while; the belt's clock starts once they lie ready, a moment ahead of
+    # the service so that the first target finds the appliance warm.
+    sorter.belt.t0 = time.monotonic() + 1.5
     sorter.plc.start()
     save_calibration(sorter.calibration, state_dir / "calibration.yaml")
     config = demo_config(state_dir, sorter.plc.port, log_level)
     camera = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed)
-
-    first_u = -RECOGNITION_OFFSET_MM - 150.0
-    sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
     recognition = SimRecognitionSystem(sorter.world, sorter.renderer, config.spool.directory, sim_targets, seed)
 
     events: dict[str, list[TargetEvent]] = defaultdict(list)

@@ -334,11 +334,13 @@ class Lighting:
         )
 
 
-def _illumination_map(width: int, height: int, lighting: Lighting) -> Float32Array:
-    """gain x (linear gradient) x (vignetting) for an image viewed as (H, W*3) single-channel float32.
+def _illumination_map(width: int, height: int, lighting: Lighting) -> tuple[Image, float]:
+    """gain x (linear gradient) x (vignetting) for an image viewed as (H, W*3) single channel.
 
-    Illumination is smooth, so it is built on a coarse grid and resized; resizing straight to 3*W
-    columns replicates it over the interleaved B, G, R samples without a merge.
+    Returns the map in 8-bit fixed point and its scale (factor = value * scale): a quarter of the memory
+    traffic of float32, at a quantisation far below the sensor noise. Illumination is smooth, so it is
+    built on a coarse grid and interpolated; going straight to 3*W columns replicates it over the
+    interleaved B, G, R samples without a merge.
     """
     step = 8
     gw, gh = width // step + 2, height // step + 2
@@ -349,11 +351,13 @@ def _illumination_map(width: int, height: int, lighting: Lighting) -> Float32Arr
     aspect = math.hypot(1.0, height / width)
     lin = 1.0 + lighting.gradient * (gx * math.cos(a) + gy * math.sin(a)) / aspect
     vig = 1.0 - 0.5 * lighting.gradient * (gx**2 + gy**2) / aspect**2
-    small = np.maximum(lighting.gain * lin * vig, 0.02).astype(np.float32)
+    small = np.maximum(lighting.gain * lin * vig, 0.02)
+    scale = max(float(small.max()), 1e-3) / 255.0
+    small_u8 = np.round(small / scale).astype(np.uint8)
     # Coarse node k sits at pixel k*step, i.e. at interleaved column 3*k*step + 1.
     m = np.array([[1.0 / (3 * step), 0.0, -1.0 / (3 * step)], [0.0, 1.0 / step, 0.0]])
-    full = cv2.warpAffine(small, m, (3 * width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(full, dtype=np.float32)
+    full = cv2.warpAffine(small_u8, m, (3 * width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(full, dtype=np.uint8), scale
 
 
 def _noise_table(sigma: float) -> Image:
@@ -390,10 +394,10 @@ def apply_lighting(image: Image, lighting: Lighting, rng: np.random.Generator) -
     if lighting.gain != 1.0 or lighting.gradient > 0.0:
         if channels not in (1, 3):
             raise ValueError("apply_lighting expects grey or BGR images")
-        illum = _illumination_map(w, h, lighting)
+        illum, scale = _illumination_map(w, h, lighting)
         if channels == 1:
             illum = np.ascontiguousarray(illum[:, 1::3])
-        flat = cv2.multiply(out.reshape(h, w * channels), illum, dtype=cv2.CV_8U)
+        flat = cv2.multiply(out.reshape(h, w * channels), illum, scale=scale, dtype=cv2.CV_8U)
         out = np.asarray(flat, dtype=np.uint8).reshape(image.shape)
     if lighting.blur_px > 0.0:
         kernel = _motion_kernel(lighting.blur_px)
@@ -457,9 +461,12 @@ def _periodic_value_noise(rng: np.random.Generator, shape: tuple[int, int], cell
     big = np.asarray(
         cv2.resize(grid, (grid.shape[1] * cell, gh * cell), interpolation=cv2.INTER_CUBIC), dtype=np.float32
     )
-    out = big[cell : cell + h, pad * cell : pad * cell + w]
-    out = out - out.mean()
-    return np.asarray(out / (out.std() + 1e-6), dtype=np.float32)
+    out = np.ascontiguousarray(big[cell : cell + h, pad * cell : pad * cell + w])
+    # Statistics from a subsample: tiles run to tens of megapixels and these are only normalisers.
+    sub = out[::7, ::7]
+    out -= np.float32(sub.mean())
+    out *= np.float32(1.0 / (float(sub.std()) + 1e-6))
+    return out
 
 
 def _periodic_noise_1d(rng: np.random.Generator, n: int, cell: float) -> FloatArray:
@@ -599,6 +606,22 @@ class Rock:
         ox, oy = self.texture_origin_mm
         return np.array([[s, 0.0, ox], [0.0, s, oy], [0.0, 0.0, 1.0]])
 
+    @cached_property
+    def mip_levels(self) -> tuple[tuple[Image, FloatArray], ...]:
+        """The texture and successive 2x area-averaged reductions, each with its local_from_texture."""
+        levels = [(self.texture, self.local_from_texture())]
+        while len(levels) < 5 and min(levels[-1][0].shape[:2]) >= 16:
+            prev, prev_m = levels[-1]
+            th, tw = prev.shape[:2]
+            nw, nh = (tw + 1) // 2, (th + 1) // 2
+            small = np.asarray(cv2.resize(prev, (nw, nh), interpolation=cv2.INTER_AREA), dtype=np.uint8)
+            small.setflags(write=False)
+            sx, sy = nw / tw, nh / th
+            # New pixel centre c sits at old pixel coordinate (c + 0.5) / s - 0.5.
+            old_from_new = np.array([[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]])
+            levels.append((small, prev_m @ old_from_new))
+        return tuple(levels)
+
     def outline_world(self, pose: Pose2D) -> FloatArray:
         return pose.transform(self.outline_mm)
 
@@ -618,6 +641,16 @@ def _rock_outline(rng: np.random.Generator, size_mm: float, aspect: float, n: in
         r[cut] = np.minimum(r[cut], d / cos_d[cut])
     stretch = math.sqrt(aspect)
     pts = np.column_stack([r * np.cos(phi) * stretch, r * np.sin(phi) / stretch])
+    # Cuts and harmonics change the elongation: turn the bounding rectangle's long side onto x and
+    # re-stretch until its length/width matches the requested aspect (a few rounds converge).
+    for _ in range(4):
+        (cx, cy), (length, width), angle = outline_rect(pts)
+        t = math.radians(-angle)
+        rot = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        pts = (pts - (cx, cy)) @ rot.T
+        f = math.sqrt(aspect / (length / width))
+        pts[:, 0] *= f
+        pts[:, 1] /= f
     pts *= size_mm / outline_rect(pts)[1][0]
     cx, cy = _polygon_centroid(pts)
     pts -= (cx, cy)
@@ -756,7 +789,7 @@ def _coal_texture(
     off, gx, gy, cx, cy = (np.zeros(n_lab, dtype=np.float32) for _ in range(5))
     # A few glassy (vitrain) facets stand out brighter than the rest.
     glassy = rng.random(n_facets) < 0.2
-    off[seed_labels] = rng.normal(0.0, 9.0, n_facets) + glassy * rng.uniform(12.0, 28.0, n_facets)
+    off[seed_labels] = rng.normal(0.0, 12.0, n_facets) + glassy * rng.uniform(15.0, 35.0, n_facets)
     gx[seed_labels] = rng.normal(0.0, 0.6, n_facets)
     gy[seed_labels] = rng.normal(0.0, 0.6, n_facets)
     cx[seed_labels] = sx / ppm
@@ -770,7 +803,7 @@ def _coal_texture(
     a = rng.uniform(0.0, math.pi)
     t = xs * np.float32(math.cos(a)) + ys * np.float32(math.sin(a))
     t += _value_noise(rng, shape, 30.0 * ppm) * np.float32(rng.uniform(1.0, 4.0))
-    lum += _layer_profile(rng, t, rng.uniform(2.0, 6.0), 0.2) * np.float32(rng.uniform(5.0, 11.0))
+    lum += _layer_profile(rng, t, rng.uniform(2.0, 6.0), 0.2) * np.float32(rng.uniform(7.0, 14.0))
     marks = _draw_layer(shape)
     # Conchoidal fractures: nested arcs, each a bright ridge with a dark trough just outside.
     for _ in range(int(rng.integers(3, 8))):
@@ -780,7 +813,7 @@ def _coal_texture(
         rot = rng.uniform(0.0, 360.0)
         start = rng.uniform(0.0, 360.0)
         span = rng.uniform(70.0, 220.0)
-        ridge = float(rng.uniform(18.0, 34.0))
+        ridge = float(rng.uniform(22.0, 40.0))
         for _ in range(int(rng.integers(3, 8))):
             axes = (round(radius), round(radius * ecc))
             centre = (round(cxp), round(cyp))
@@ -809,7 +842,7 @@ def _coal_texture(
             cv2.line(marks, _pt(*p0), _pt(*p1), -float(rng.uniform(8.0, 18.0)), 1, cv2.LINE_8, _SHIFT)
     # Specular flecks: glints of vitrinite and pyrite, clustered along the cleats, mostly dim.
     fleck_ang = math.degrees(c_ang)
-    for _ in range(int(area * rng.uniform(0.002, 0.004))):
+    for _ in range(int(area * rng.uniform(0.003, 0.006))):
         fx, fy = rng.uniform(0, w), rng.uniform(0, h)
         spread = rng.uniform(1.5, 6.0) * ppm
         for _ in range(1 + int(rng.poisson(3.0))):
@@ -825,10 +858,10 @@ def _coal_texture(
     lum += _value_noise(rng, shape, rng.uniform(1.0, 2.5) * ppm) * np.float32(rng.uniform(2.0, 4.0))
     gravel = photos.layer(rng, "gravel.png", shape, rng.uniform(0.7, 1.6))
     if gravel is not None:
-        lum += gravel * np.float32(rng.uniform(5.0, 9.0))
+        lum += gravel * np.float32(rng.uniform(7.0, 12.0))
     moon = photos.layer(rng, "moon.png", shape, rng.uniform(0.5, 1.0))
     if moon is not None:  # pits and pores
-        lum += moon * np.float32(rng.uniform(4.0, 8.0))
+        lum += moon * np.float32(rng.uniform(6.0, 10.0))
     grass = photos.layer(rng, "grass.png", shape, rng.uniform(0.5, 1.0))
     if grass is not None:
         lum += grass * np.float32(rng.uniform(1.5, 3.0))
@@ -969,14 +1002,28 @@ def _draw_wrapped(width: int, x_lo: float, x_hi: float, draw: Callable[[float], 
         draw(-float(width))
 
 
+def _periodic_zoom(small: Float32Array, factor: int) -> Float32Array:
+    """Upsample a tile that is periodic along x by an integer factor, keeping it seamless."""
+    pad = 2
+    wrapped = np.concatenate([small[:, -pad:], small, small[:, :pad]], axis=1)
+    big = cv2.resize(wrapped, (wrapped.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(np.asarray(big, dtype=np.float32)[:, pad * factor : (pad + small.shape[1]) * factor])
+
+
 def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float) -> Image:
+    """Rubber belt luminance, then BGR. The tile has tens of megapixels: every full-size pass counts."""
     h, w = shape
-    lum = np.full(shape, rng.uniform(36.0, 48.0), dtype=np.float32)
-    # Rubber grain and dirt mottling at several scales.
-    lum += _periodic_value_noise(rng, shape, 1.0) * np.float32(2.5)
-    lum += _periodic_value_noise(rng, shape, 1.5 * ppm) * np.float32(2.0)
-    lum += _periodic_value_noise(rng, shape, 30.0 * ppm) * np.float32(3.0)
-    lum += _periodic_value_noise(rng, shape, 150.0 * ppm) * np.float32(3.0)
+    # Rubber texture (~1.5 mm), then dirt mottling at 30 and 150 mm summed on a 1/8 grid and zoomed once.
+    lum = _periodic_value_noise(rng, shape, 1.5 * ppm)
+    lum *= np.float32(2.0)
+    coarse_shape = (h // 8, w // 8)
+    coarse = _periodic_value_noise(rng, coarse_shape, 30.0 * ppm / 8) * np.float32(3.0)
+    coarse += _periodic_value_noise(rng, coarse_shape, 150.0 * ppm / 8) * np.float32(3.0)
+    coarse += np.float32(rng.uniform(36.0, 48.0))
+    lum += _periodic_zoom(coarse, 8)
+    # Pixel-level grain from raw generator bytes (white noise is periodic anyway), added in place.
+    cv2.add(lum, _gaussian_noise(rng, shape, 3.0), dst=lum, dtype=cv2.CV_32F)
+    lum -= np.float32(128.0)
     # Longitudinal wear lines: narrow bands along x whose strength varies along the belt.
     rows = np.arange(h, dtype=np.float32)
     for _ in range(int(rng.integers(2, 5))):
@@ -985,43 +1032,39 @@ def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float
         amp = rng.choice([-1.0, 1.0]) * rng.uniform(4.0, 9.0)
         profile = np.exp(-0.5 * ((rows - y0) / sigma) ** 2).astype(np.float32)
         along = (1.0 + 0.6 * _periodic_noise_1d(rng, w, 120.0 * ppm)).clip(0.0, None).astype(np.float32)
-        lum += np.float32(amp) * profile[:, None] * along[None, :]
-    marks = np.zeros(shape, dtype=np.float32)
+        lo, hi = max(0, int(y0 - 4 * sigma)), min(h, int(y0 + 4 * sigma) + 1)  # only rows it reaches
+        lum[lo:hi] += (np.float32(amp) * profile[lo:hi])[:, None] * along[None, :]
+    base = float(np.median(coarse))
     area = (h / ppm) * (w / ppm)
-    # Scuffs: short polished or abraded streaks, mostly along travel.
-    for _ in range(int(area * 1.5e-4)):
+    # Scuffs, slag and dust are opaque: drawn straight into the luminance with absolute grey values.
+    for _ in range(int(area * 1.5e-4)):  # scuffs: polished or abraded streaks, mostly along travel
         x, y = rng.uniform(0, w), rng.uniform(0, h)
         half_len = rng.uniform(3.0, 30.0) * ppm
         axes = (max(1, round(half_len)), max(1, round(rng.uniform(0.2, 1.0) * ppm)))
         ang = float(rng.normal(0.0, 10.0))
-        val = float(rng.uniform(5.0, 16.0) if rng.random() < 0.7 else -rng.uniform(4.0, 8.0))
+        val = base + float(rng.uniform(5.0, 16.0) if rng.random() < 0.7 else -rng.uniform(4.0, 8.0))
 
         def scuff(
             dx: float, x: float = x, y: float = y, axes: tuple[int, int] = axes, ang: float = ang, val: float = val
         ) -> None:
-            cv2.ellipse(marks, (round(x + dx), round(y)), axes, ang, 0, 360, val, -1, cv2.LINE_8)
+            cv2.ellipse(lum, (round(x + dx), round(y)), axes, ang, 0, 360, val, -1, cv2.LINE_8)
 
         _draw_wrapped(w, x - half_len, x + half_len, scuff)
-    # Coal slag (dark) and rock dust (light) specks.
-    for _ in range(int(area * 1.2e-3)):
-        x, y = rng.uniform(0, w), rng.uniform(0, h)
-        r = min(rng.exponential(0.8) + 0.4, 4.0) * ppm
-        val = -float(rng.uniform(15.0, 30.0))
+    specks = [(1.2e-3, True), (2.5e-3, False)]  # (density per mm^2, coal slag?) else rock dust
+    for density, is_slag in specks:
+        for _ in range(int(area * density)):
+            x, y = rng.uniform(0, w), rng.uniform(0, h)
+            if is_slag:
+                r = min(rng.exponential(0.8) + 0.4, 4.0) * ppm
+                val = float(rng.uniform(10.0, 24.0))
+            else:
+                r = rng.uniform(0.25, 1.0) * ppm
+                val = base + float(rng.uniform(12.0, 40.0))
 
-        def slag(dx: float, x: float = x, y: float = y, r: float = r, val: float = val) -> None:
-            cv2.circle(marks, _pt(x + dx, y), round(r * _SHIFT_SCALE), val, -1, cv2.LINE_8, _SHIFT)
+            def speck(dx: float, x: float = x, y: float = y, r: float = r, val: float = val) -> None:
+                cv2.circle(lum, _pt(x + dx, y), round(r * _SHIFT_SCALE), val, -1, cv2.LINE_8, _SHIFT)
 
-        _draw_wrapped(w, x - r, x + r, slag)
-    for _ in range(int(area * 2.5e-3)):
-        x, y = rng.uniform(0, w), rng.uniform(0, h)
-        r = rng.uniform(0.25, 1.0) * ppm
-        val = float(rng.uniform(12.0, 40.0))
-
-        def dust(dx: float, x: float = x, y: float = y, r: float = r, val: float = val) -> None:
-            cv2.circle(marks, _pt(x + dx, y), round(r * _SHIFT_SCALE), val, -1, cv2.LINE_8, _SHIFT)
-
-        _draw_wrapped(w, x - r, x + r, dust)
-    lum += np.asarray(cv2.GaussianBlur(marks, (0, 0), 0.6), dtype=np.float32)
+            _draw_wrapped(w, x - r, x + r, speck)
     # Water stains: darker blotches with a faint lighter tide mark; columns wrap around the seam.
     for _ in range(int(rng.integers(3, 9))):
         size = int(rng.uniform(60.0, 250.0) * ppm)
@@ -1035,9 +1078,17 @@ def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float
         x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, max(1, h - ph)))
         cols = (x0 + np.arange(pw)) % w
         lum[y0 : y0 + ph, :][:, cols] += patch[: min(ph, h - y0)]
-    lum = np.maximum(lum, 6.0)
-    tint = np.array([1.0, 1.0, 1.0], dtype=np.float32) + rng.normal(0.0, 0.005, 3).astype(np.float32)
-    chans = [np.clip(lum * tint[c], 0.0, 255.0).astype(np.uint8) for c in range(3)]
+    # Soften the drawn edges and the grain a little, in place; GaussianBlur knows no wrap border, so the
+    # columns at the seam are redone from a wrapped strip.
+    strip = np.concatenate([lum[:, -16:], lum[:, :16]], axis=1)
+    cv2.GaussianBlur(lum, (0, 0), 0.6, dst=lum)
+    strip = np.asarray(cv2.GaussianBlur(strip, (0, 0), 0.6), dtype=np.float32)
+    lum[:, -8:] = strip[:, 8:16]
+    lum[:, :8] = strip[:, 16:24]
+    tint = 1.0 + rng.normal(0.0, 0.005, 3)
+    # convertScaleAbs saturates to uint8; values below 0 cannot occur after the clamp.
+    np.maximum(lum, 6.0, out=lum)
+    chans = [cv2.convertScaleAbs(lum, alpha=float(tint[c])) for c in range(3)]
     return np.asarray(cv2.merge(chans), dtype=np.uint8)
 
 
@@ -1131,23 +1182,16 @@ class SceneRenderer:
 
 
 def _texture_for_scale(rock: Rock, cam_px_per_mm: float) -> tuple[Image, FloatArray]:
-    """The rock texture pre-filtered for a camera sampling at cam_px_per_mm, and its local_from_texture.
+    """The coarsest mip level still sampled at least as finely as the camera, and its local_from_texture.
 
-    warpPerspective samples bilinearly and would alias when minifying by more than ~1.5x, so the
-    texture is first area-averaged down to ~1.25x the camera's rate.
+    warpPerspective samples bilinearly and would alias when minifying much more than 2x; the levels are
+    built once per rock, so a frame only pays for the warps.
     """
-    local_from_tex = rock.local_from_texture()
-    ratio = rock.texture_px_per_mm / max(cam_px_per_mm, 1e-9)
-    if ratio <= 1.5:
-        return rock.texture, local_from_tex
-    th, tw = rock.texture.shape[:2]
-    factor = 1.25 / ratio
-    nw, nh = max(2, round(tw * factor)), max(2, round(th * factor))
-    small = np.asarray(cv2.resize(rock.texture, (nw, nh), interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    sx, sy = nw / tw, nh / th
-    # New pixel centre c sits at old pixel coordinate (c + 0.5) / s - 0.5.
-    old_from_new = np.array([[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]])
-    return small, local_from_tex @ old_from_new
+    levels = rock.mip_levels
+    k = 0
+    while k + 1 < len(levels) and rock.texture_px_per_mm / 2 ** (k + 1) >= cam_px_per_mm:
+        k += 1
+    return levels[k]
 
 
 # --------------------------------------------------------------------------------------------------

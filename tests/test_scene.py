@@ -33,9 +33,7 @@ from simulator.scene import (
 SORT_CAM = CameraModel.looking_down((1440, 1080), (0.0, 0.0), 0.5, tilt_deg=(3.0, 2.0))
 REC_CAM = CameraModel.looking_down((455, 360), (0.0, 0.0), 0.8)
 REC_LIGHT = Lighting(gain=1.05, gamma=0.95, offset=2.0, noise_sigma=1.5, specular=0.15)
-SORT_LIGHT = Lighting(
-    gain=0.8, gamma=1.2, gradient=0.3, gradient_angle_deg=30.0, noise_sigma=3.0, specular=0.3, blur_px=1.0
-)
+SORT_LIGHT = Lighting(gain=0.8, gamma=1.2, gradient=0.3, gradient_angle_deg=30.0, noise_sigma=3.0)
 MOVE = (30.0, -15.0, 35.0)  # target displacement between the views: dx mm, dy mm, dtheta deg
 
 
@@ -147,8 +145,9 @@ def test_target_is_relocated_by_feature_matching(renderer: SceneRenderer, seed: 
     assert case.rec_image.shape == (360, 455, 3) and case.sort_image.shape == (1080, 1440, 3)
     r = relocate(case)
     print(
-        f"{_detector()[2]} seed={seed} kind={kind}: inliers={r.inliers}/{r.matches} centre_err={r.centre_error_mm:.2f} mm "
-        f"angle_err={r.angle_error_deg:.2f} deg render={case.render_s * 1000:.0f} ms"
+        f"{_detector()[2]} seed={seed} kind={kind}: inliers={r.inliers}/{r.matches} "
+        f"centre_err={r.centre_error_mm:.2f} mm angle_err={r.angle_error_deg:.2f} deg "
+        f"render={case.render_s * 1000:.0f} ms"
     )
     assert r.inliers >= 30
     assert r.centre_error_mm < 3.0

@@ -234,6 +234,7 @@ def test_16_bit_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
     drop(spool.root, "deep", photo.astype(np.uint16) * 256, doc("deep"))
     targets, failures = spool.poll(now=0.0)
     assert targets == []
+    assert [f.target_id for f in failures] == ["deep"]
     assert "8-bit" in reason_text(spool.root, "deep")
 
 
@@ -365,9 +366,7 @@ def test_second_orphan_of_the_same_id_gets_a_suffix(spool: SpoolDirectory) -> No
     assert json.loads((root / "failed" / "lost.1.json").read_text())["encoder_count"] == 1
 
 
-def test_same_id_dropped_again_while_still_claimed_overwrites_nothing(
-    spool: SpoolDirectory, photo: np.ndarray
-) -> None:
+def test_same_id_dropped_again_while_still_claimed_overwrites_nothing(spool: SpoolDirectory, photo: np.ndarray) -> None:
     root = spool.root
     drop(root, "dup", photo, doc("dup", encoder_count=1))
     (first,), _ = spool.poll(now=0.0)

@@ -30,6 +30,9 @@ class MatchSet:
     scores: np.ndarray  # higher is better
     keypoints_src: int
     keypoints_dst: int
+    # Every detected keypoint (not only the matched ones): the benchmark's recall needs them.
+    all_src: np.ndarray | None = None
+    all_dst: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,9 @@ class LocateResult:
     src: np.ndarray | None = None  # matched points (recognition px), for the benchmark
     dst: np.ndarray | None = None  # matched points (sorting px)
     inlier_mask: np.ndarray | None = None
+    scores: np.ndarray | None = None  # match confidences, best first, aligned with src/dst
+    all_src: np.ndarray | None = None  # every recognition keypoint (px)
+    all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
 
     def summary(self) -> dict[str, object]:
         out: dict[str, object] = {
@@ -106,54 +112,35 @@ class Locator(ABC):
         fit = fit_homography(ms.src, dst, self.settings.geometry, polygon)
         timings["geometry"] = _ms(t1)
         timings["total"] = _ms(t0)
-        kp = (ms.keypoints_src, ms.keypoints_dst)
-        if fit.reason is not None or fit.homography is None:
+        offset = np.array([x0, y0], dtype=np.float64)
+        all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
+
+        def result(found: bool, reason: str | None, outline: np.ndarray | None) -> LocateResult:
             return LocateResult(
-                False,
-                fit.reason,
-                fit.homography,
-                None,
-                None,
-                len(ms.src),
-                fit.inliers,
-                kp,
-                timings,
-                ms.src,
-                dst,
-                fit.inlier_mask,
+                found=found,
+                reason=reason,
+                homography=fit.homography,
+                polygon=outline,
+                rect=rect_pose(outline) if found and outline is not None else None,
+                matches=len(ms.src),
+                inliers=fit.inliers,
+                keypoints=(ms.keypoints_src, ms.keypoints_dst),
+                timings_ms=timings,
+                src=ms.src,
+                dst=dst,
+                inlier_mask=fit.inlier_mask,
+                scores=ms.scores,
+                all_src=ms.all_src,
+                all_dst=all_dst,
             )
+
+        if fit.reason is not None or fit.homography is None:
+            return result(False, fit.reason, None)
         outline = project(fit.homography, polygon)
         centre = outline.mean(axis=0)
         if not (0 <= centre[0] < w and 0 <= centre[1] < h):
-            reason = "outside_view"
-            return LocateResult(
-                False,
-                reason,
-                fit.homography,
-                outline,
-                None,
-                len(ms.src),
-                fit.inliers,
-                kp,
-                timings,
-                ms.src,
-                dst,
-                fit.inlier_mask,
-            )
-        return LocateResult(
-            True,
-            None,
-            fit.homography,
-            outline,
-            rect_pose(outline),
-            len(ms.src),
-            fit.inliers,
-            kp,
-            timings,
-            ms.src,
-            dst,
-            fit.inlier_mask,
-        )
+            return result(False, "outside_view", outline)
+        return result(True, None, outline)
 
     @staticmethod
     def _miss(reason: str, matches: int, inliers: int, kp: tuple[int, int], t: dict[str, float]) -> LocateResult:

@@ -1,4 +1,4 @@
-"""Classical locator: ORB (binary) or SIFT (float) features, Lowe's ratio test, matches sorted by ratio.
+"""Classical locator: ORB or AKAZE (binary) or SIFT (float) features, Lowe's ratio test, matches sorted by ratio.
 
 The baseline the learned IMSSP backend is measured against, and a fallback that needs no models.
 """
@@ -21,7 +21,10 @@ class ClassicalLocator(Locator):
         super().__init__(settings)
         cs = settings.classical
         self._detector: cv2.Feature2D
-        if cs.detector == "sift":
+        if cs.detector == "akaze":
+            self._detector = cv2.xfeatures2d.AKAZE.create(threshold=cs.akaze_threshold)
+            self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        elif cs.detector == "sift":
             self._detector = cv2.SIFT.create(nfeatures=cs.max_features)
             self._matcher = cv2.BFMatcher(cv2.NORM_L2)
         else:
@@ -56,9 +59,11 @@ class ClassicalLocator(Locator):
         good = [g for g in good if g[2] < ratio]
         good.sort(key=lambda g: g[2])  # best first: PROSAC samples from the top
         timings["match"] = (time.perf_counter() - t1) * 1000.0
+        all1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
+        all2 = np.array([k.pt for k in kp2], np.float64).reshape(-1, 2)
         if not good:
-            return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2))
+            return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2), all1, all2)
         src = np.array([kp1[q].pt for q, _, _ in good], np.float64)
         dst = np.array([kp2[t].pt for _, t, _ in good], np.float64)
         scores = np.array([1.0 - r for _, _, r in good])
-        return MatchSet(src, dst, scores, len(kp1), len(kp2))
+        return MatchSet(src, dst, scores, len(kp1), len(kp2), all1, all2)
