@@ -79,3 +79,16 @@ class BeltGeometry:
         """Map the target outline to the belt first, then fit the rectangle there: the homography is
         not a similarity, so a rectangle fitted in pixels would not be a rectangle on the belt."""
         return rect_pose(self.pixels_to_belt(polygon_px))
+
+    def search_box(
+        self, centre_mm: tuple[float, float], extent_mm: float, margin_mm: float, image_size: tuple[int, int]
+    ) -> tuple[int, int, int, int]:
+        """Pixel box (x0, y0, x1, y1) holding a square of side ``extent_mm + 2 * margin_mm`` on the belt
+        around ``centre_mm``: where the locator looks for a target predicted there."""
+        x, y = centre_mm
+        r = extent_mm / 2.0 + margin_mm
+        px = self.belt_to_pixels(np.array([[x - r, y - r], [x + r, y - r], [x + r, y + r], [x - r, y + r]]))
+        w, h = image_size
+        x0, y0 = np.floor(px.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(px.max(axis=0)).astype(int)
+        return (max(0, int(x0)), max(0, int(y0)), min(w, int(x1)), min(h, int(y1)))

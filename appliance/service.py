@@ -19,8 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from appliance.belt import BeltGeometry, GraspPose
 from appliance.config import ApplianceConfig
 from appliance.errors import CameraError, EncoderError, GangueError
@@ -283,19 +281,14 @@ class Service:
         self, tracked: TrackedTarget, count: float, image_size: tuple[int, int]
     ) -> tuple[int, int, int, int]:
         """Sorting-pixel box around the predicted target, grown by the configured margin."""
-        x, y = self.tracker.predicted_xy(tracked, count)
         size = tracked.target.extra.get("size_mm")
         if isinstance(size, list) and size and all(isinstance(v, int | float) for v in size):
-            half = max(float(v) for v in size) / 2.0
+            extent = max(float(v) for v in size)
         else:
-            half = self.config.tracking.default_target_size_mm / 2.0
-        r = half + self.config.tracking.search_margin_mm
-        corners = np.array([[x - r, y - r], [x + r, y - r], [x + r, y + r], [x - r, y + r]])
-        px = self.geometry.belt_to_pixels(corners)
-        w, h = image_size
-        x0, y0 = np.floor(px.min(axis=0)).astype(int)
-        x1, y1 = np.ceil(px.max(axis=0)).astype(int)
-        return (max(0, int(x0)), max(0, int(y0)), min(w, int(x1)), min(h, int(y1)))
+            extent = self.config.tracking.default_target_size_mm
+        return self.geometry.search_box(
+            self.tracker.predicted_xy(tracked, count), extent, self.config.tracking.search_margin_mm, image_size
+        )
 
     def _locate_one(self, frame: Frame, tracked: TrackedTarget) -> None:
         target = tracked.target

@@ -1,4 +1,4 @@
-"""Synthetic scenes of coal and gangue rocks on the sorting belt, seen by the recognition and the sorting camera.
+"""Synthetic scenes of coal and gangue rocks on the sorting belt, seen by both cameras.
 
 Conventions
 - World (belt) frame of the SORTING camera, millimetres: x along travel (rocks move towards +x), y across
@@ -110,9 +110,9 @@ def outline_rect(outline_world_mm: npt.ArrayLike) -> RotatedRect:
     length >= width; angle_deg is the direction of the long side w.r.t. +x (towards +y), in (-90, 90].
     This is the ground-truth convention of grasp targets; OpenCV's own angle convention is not used.
     """
-    pts = _as_points(outline_world_mm).astype(np.float32)
-    (cx, cy), _, _ = cv2.minAreaRect(pts)
-    box = np.asarray(cv2.boxPoints(cv2.minAreaRect(pts)), dtype=np.float64)
+    rect = cv2.minAreaRect(_as_points(outline_world_mm).astype(np.float32))
+    (cx, cy), _, _ = rect
+    box = np.asarray(cv2.boxPoints(rect), dtype=np.float64)
     e1, e2 = box[1] - box[0], box[2] - box[1]
     n1, n2 = float(np.hypot(*e1)), float(np.hypot(*e2))
     long_edge = e1 if n1 >= n2 else e2
@@ -354,9 +354,15 @@ def _illumination_map(width: int, height: int, lighting: Lighting) -> tuple[Imag
     small = np.maximum(lighting.gain * lin * vig, 0.02)
     scale = max(float(small.max()), 1e-3) / 255.0
     small_u8 = np.round(small / scale).astype(np.uint8)
-    # Coarse node k sits at pixel k*step, i.e. at interleaved column 3*k*step + 1.
+    # Coarse node k sits at pixel k*step, i.e. at interleaved column 3*k*step + 1 (dst -> src map).
     m = np.array([[1.0 / (3 * step), 0.0, -1.0 / (3 * step)], [0.0, 1.0 / step, 0.0]])
-    full = cv2.warpAffine(small_u8, m, (3 * width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    full = cv2.warpAffine(
+        small_u8,
+        m,
+        (3 * width, height),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     return np.asarray(full, dtype=np.uint8), scale
 
 
@@ -584,8 +590,8 @@ class Rock:
     def __post_init__(self) -> None:
         outline = np.array(self.outline_mm, dtype=np.float64).reshape(-1, 2)
         tex = np.ascontiguousarray(self.texture, dtype=np.uint8)
-        if outline.shape[0] < 3:
-            raise ValueError("a rock outline needs at least 3 points")
+        if outline.shape[0] < 3 or _polygon_area(outline) <= 0:
+            raise ValueError("a rock outline needs at least 3 points, counter-clockwise")
         if tex.ndim != 3 or tex.shape[2] != 3:
             raise ValueError(f"texture must be HxWx3 BGR uint8, got {tex.shape}")
         if self.kind not in _KIND_CODE:
@@ -618,7 +624,9 @@ class Rock:
             small.setflags(write=False)
             sx, sy = nw / tw, nh / th
             # New pixel centre c sits at old pixel coordinate (c + 0.5) / s - 0.5.
-            old_from_new = np.array([[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]])
+            old_from_new = np.array(
+                [[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]]
+            )
             levels.append((small, prev_m @ old_from_new))
         return tuple(levels)
 
@@ -657,6 +665,16 @@ def _rock_outline(rng: np.random.Generator, size_mm: float, aspect: float, n: in
     return np.asarray(pts, dtype=np.float64)
 
 
+def _random_polygon(rng: np.random.Generator, centre: tuple[float, float], radius: float) -> FloatArray:
+    """A small irregular convex polygon (4-7 vertices) around centre."""
+    n = int(rng.integers(4, 8))
+    angles = np.sort(rng.uniform(0.0, 2.0 * math.pi, n))
+    radii = radius * rng.uniform(0.55, 1.0, n)
+    pts = np.column_stack([centre[0] + radii * np.cos(angles), centre[1] + radii * np.sin(angles)])
+    hull = np.asarray(cv2.convexHull(pts.astype(np.float32)), dtype=np.float64).reshape(-1, 2)
+    return hull
+
+
 def _texture_grid(shape: tuple[int, int], ppm: float) -> tuple[Float32Array, Float32Array]:
     h, w = shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -664,7 +682,12 @@ def _texture_grid(shape: tuple[int, int], ppm: float) -> tuple[Float32Array, Flo
 
 
 def _random_walk(
-    rng: np.random.Generator, start: tuple[float, float], heading: float, length: float, step: float, jitter: float
+    rng: np.random.Generator,
+    start: tuple[float, float],
+    heading: float,
+    length: float,
+    step: float,
+    jitter: float,
 ) -> FloatArray:
     n = max(2, int(length / step))
     headings = heading + np.cumsum(rng.normal(0.0, jitter, n))
@@ -678,30 +701,40 @@ def _gangue_texture(
     """Grey banded sandstone/mudstone: layers, grains, mottling, cracks and calcite veins (BGR float)."""
     h, w = shape
     xs, ys = _texture_grid(shape, ppm)
-    base = rng.uniform(85.0, 145.0)
+    base = rng.uniform(80.0, 135.0)
     # Bedding: layers along a random direction, warped so they undulate.
     a = rng.uniform(0.0, math.pi)
     warp = _value_noise(rng, shape, 40.0 * ppm) * np.float32(rng.uniform(2.0, 8.0))
     t = xs * np.float32(math.cos(a)) + ys * np.float32(math.sin(a)) + warp
-    bands = _layer_profile(rng, t, rng.uniform(3.0, 12.0), rng.uniform(0.2, 1.0)) * np.float32(rng.uniform(8, 20))
-    bands += _layer_profile(rng, t, rng.uniform(0.8, 2.0), 0.15) * np.float32(rng.uniform(3, 7))
+    bands = _layer_profile(rng, t, rng.uniform(3.0, 12.0), rng.uniform(0.2, 1.0)) * np.float32(
+        rng.uniform(14, 30)
+    )
+    bands += _layer_profile(rng, t, rng.uniform(0.8, 2.0), 0.15) * np.float32(rng.uniform(5, 10))
     lum = np.full(shape, base, dtype=np.float32) + bands
     # Mottling (weathering, iron staining) at two scales.
-    lum += _value_noise(rng, shape, rng.uniform(8.0, 18.0) * ppm) * np.float32(rng.uniform(5, 12))
-    lum += _value_noise(rng, shape, rng.uniform(2.0, 5.0) * ppm) * np.float32(rng.uniform(3, 7))
+    lum += _value_noise(rng, shape, rng.uniform(8.0, 18.0) * ppm) * np.float32(rng.uniform(8, 16))
+    lum += _value_noise(rng, shape, rng.uniform(2.0, 5.0) * ppm) * np.float32(rng.uniform(5, 9))
     # Grains: a real gravel photo and a stipple of drawn grains.
     gravel = photos.layer(rng, "gravel.png", shape, rng.uniform(0.9, 1.8))
     if gravel is not None:
-        lum += gravel * np.float32(rng.uniform(9.0, 18.0))
+        lum += gravel * np.float32(rng.uniform(18.0, 30.0))
+    coarse = photos.layer(rng, "gravel.png", shape, rng.uniform(0.45, 0.7))  # a second, coarser grain
+    if coarse is not None:
+        lum += coarse * np.float32(rng.uniform(8.0, 14.0))
     moon = photos.layer(rng, "moon.png", shape, rng.uniform(0.5, 1.0))
     if moon is not None:
-        lum += moon * np.float32(rng.uniform(3.0, 7.0))
+        lum += moon * np.float32(rng.uniform(5.0, 10.0))
     marks = _draw_layer(shape)
     area = h * w / ppm**2
     for _ in range(int(area * rng.uniform(0.02, 0.05))):
         x, y = rng.uniform(0, w), rng.uniform(0, h)
-        radius = round(rng.uniform(0.3, 1.3) * ppm * _SHIFT_SCALE)
-        cv2.circle(marks, _pt(x, y), radius, float(rng.normal(0.0, 28.0)), -1, cv2.LINE_8, _SHIFT)
+        radius = round(math.exp(rng.uniform(math.log(0.4), math.log(2.0))) * ppm * _SHIFT_SCALE)
+        cv2.circle(marks, _pt(x, y), radius, float(rng.normal(0.0, 45.0)), -1, cv2.LINE_8, _SHIFT)
+    # Clasts: angular pebbles and mud flakes a few mm across, lighter or darker than the matrix.
+    for _ in range(int(area * rng.uniform(0.005, 0.012))):
+        poly = _random_polygon(rng, (rng.uniform(0, w), rng.uniform(0, h)), rng.uniform(1.0, 4.5) * ppm)
+        value = float(rng.choice([-1.0, 1.0]) * rng.uniform(20.0, 50.0))
+        cv2.fillConvexPoly(marks, _fixed_point(poly), value, cv2.LINE_8, _SHIFT)
     # Cracks (dark, branching random walks) and calcite veins (bright, straighter).
     for _ in range(int(rng.integers(2, 6))):
         start = (rng.uniform(0, w), rng.uniform(0, h))
@@ -789,9 +822,9 @@ def _coal_texture(
     off, gx, gy, cx, cy = (np.zeros(n_lab, dtype=np.float32) for _ in range(5))
     # A few glassy (vitrain) facets stand out brighter than the rest.
     glassy = rng.random(n_facets) < 0.2
-    off[seed_labels] = rng.normal(0.0, 12.0, n_facets) + glassy * rng.uniform(15.0, 35.0, n_facets)
-    gx[seed_labels] = rng.normal(0.0, 0.6, n_facets)
-    gy[seed_labels] = rng.normal(0.0, 0.6, n_facets)
+    off[seed_labels] = rng.normal(0.0, 18.0, n_facets) + glassy * rng.uniform(20.0, 45.0, n_facets)
+    gx[seed_labels] = rng.normal(0.0, 0.8, n_facets)
+    gy[seed_labels] = rng.normal(0.0, 0.8, n_facets)
     cx[seed_labels] = sx / ppm
     cy[seed_labels] = sy / ppm
     lum += off[labels] + gx[labels] * (xs - cx[labels]) + gy[labels] * (ys - cy[labels])
@@ -803,7 +836,7 @@ def _coal_texture(
     a = rng.uniform(0.0, math.pi)
     t = xs * np.float32(math.cos(a)) + ys * np.float32(math.sin(a))
     t += _value_noise(rng, shape, 30.0 * ppm) * np.float32(rng.uniform(1.0, 4.0))
-    lum += _layer_profile(rng, t, rng.uniform(2.0, 6.0), 0.2) * np.float32(rng.uniform(7.0, 14.0))
+    lum += _layer_profile(rng, t, rng.uniform(2.0, 6.0), 0.2) * np.float32(rng.uniform(10.0, 18.0))
     marks = _draw_layer(shape)
     # Conchoidal fractures: nested arcs, each a bright ridge with a dark trough just outside.
     for _ in range(int(rng.integers(3, 8))):
@@ -840,6 +873,17 @@ def _coal_texture(
             p0 = mid + nrm * k + d * s0
             p1 = mid + nrm * k + d * s1
             cv2.line(marks, _pt(*p0), _pt(*p1), -float(rng.uniform(8.0, 18.0)), 1, cv2.LINE_8, _SHIFT)
+    # Specular facets: small planes that mirror the light (the sparkle of a coal surface), in clusters.
+    for _ in range(int(area * rng.uniform(0.008, 0.014))):
+        fx, fy = rng.uniform(0, w), rng.uniform(0, h)
+        spread = rng.uniform(2.0, 7.0) * ppm
+        for _ in range(1 + int(rng.poisson(2.5))):
+            at = (fx + rng.normal(0.0, spread), fy + rng.normal(0.0, spread))
+            radius = math.exp(rng.uniform(math.log(1.0), math.log(4.0))) * ppm
+            glint = float(min(12.0 + rng.exponential(35.0), 170.0))  # mostly a dull sheen, a few mirrors
+            cv2.fillConvexPoly(
+                marks, _fixed_point(_random_polygon(rng, at, radius)), glint, cv2.LINE_8, _SHIFT
+            )
     # Specular flecks: glints of vitrinite and pyrite, clustered along the cleats, mostly dim.
     fleck_ang = math.degrees(c_ang)
     for _ in range(int(area * rng.uniform(0.003, 0.006))):
@@ -858,10 +902,10 @@ def _coal_texture(
     lum += _value_noise(rng, shape, rng.uniform(1.0, 2.5) * ppm) * np.float32(rng.uniform(2.0, 4.0))
     gravel = photos.layer(rng, "gravel.png", shape, rng.uniform(0.7, 1.6))
     if gravel is not None:
-        lum += gravel * np.float32(rng.uniform(7.0, 12.0))
+        lum += gravel * np.float32(rng.uniform(10.0, 16.0))
     moon = photos.layer(rng, "moon.png", shape, rng.uniform(0.5, 1.0))
     if moon is not None:  # pits and pores
-        lum += moon * np.float32(rng.uniform(6.0, 10.0))
+        lum += moon * np.float32(rng.uniform(8.0, 12.0))
     grass = photos.layer(rng, "grass.png", shape, rng.uniform(0.5, 1.0))
     if grass is not None:
         lum += grass * np.float32(rng.uniform(1.5, 3.0))
@@ -869,7 +913,9 @@ def _coal_texture(
     return np.asarray(lum[:, :, None] * tint[None, None, :], dtype=np.float32)
 
 
-def _shade(bgr: Float32Array, mask: Image, ppm: float, size_mm: float, rng: np.random.Generator) -> Float32Array:
+def _shade(
+    bgr: Float32Array, mask: Image, ppm: float, size_mm: float, rng: np.random.Generator
+) -> Float32Array:
     """Brighter centre, darker rim: the rock's curvature towards the belt under diffuse light."""
     dist = np.asarray(cv2.distanceTransform(mask, cv2.DIST_L2, 5), dtype=np.float32) / np.float32(ppm)
     rim_width = np.float32(rng.uniform(0.08, 0.16) * size_mm)
@@ -892,8 +938,14 @@ class RockFactory:
         self.texture_px_per_mm = float(texture_px_per_mm)
         self._photos = _PhotoBank(enabled=use_photos)
 
-    def make(self, kind: RockKind, rock_id: int, size_mm: float | None = None, aspect: float | None = None) -> Rock:
-        """A rock of the given kind; size_mm is the long side of its bounding rectangle (60..220 mm)."""
+    def make(
+        self, kind: RockKind, rock_id: int, size_mm: float | None = None, aspect: float | None = None
+    ) -> Rock:
+        """A rock of the given kind.
+
+        size_mm is the long side of its minimum-area rectangle (default: drawn from 70..190 mm; belt rocks
+        are 60..220 mm); aspect is that rectangle's length / width (default: drawn from 1.05..1.8).
+        """
         if kind not in _KIND_CODE:
             raise ValueError(f"unknown rock kind {kind!r}")
         if rock_id < 0:
@@ -942,7 +994,9 @@ class BeltTexture:
     (a seam at +-width/2, outside any normal view).
     """
 
-    def __init__(self, seed: int, px_per_mm: float = 2.0, period_mm: float = 4000.0, width_mm: float = 1200.0):
+    def __init__(
+        self, seed: int, px_per_mm: float = 2.0, period_mm: float = 4000.0, width_mm: float = 1200.0
+    ):
         if px_per_mm <= 0 or period_mm <= 0 or width_mm <= 0:
             raise ValueError("px_per_mm, period_mm and width_mm must be positive")
         # Multiples of 16 px keep the 2x/4x mip levels exact, and noise cells divide the period.
@@ -988,7 +1042,11 @@ class BeltTexture:
         ppm, tile = self._level_for(camera.px_per_mm_at(camera.centre_world()))
         m = self.tile_from_world(belt_offset_mm, ppm) @ camera.homography_world_from_img
         out = cv2.warpPerspective(
-            tile, m, camera.image_size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP
+            tile,
+            m,
+            camera.image_size,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_WRAP,
         )
         return np.asarray(out, dtype=np.uint8)
 
@@ -1006,8 +1064,12 @@ def _periodic_zoom(small: Float32Array, factor: int) -> Float32Array:
     """Upsample a tile that is periodic along x by an integer factor, keeping it seamless."""
     pad = 2
     wrapped = np.concatenate([small[:, -pad:], small, small[:, :pad]], axis=1)
-    big = cv2.resize(wrapped, (wrapped.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(np.asarray(big, dtype=np.float32)[:, pad * factor : (pad + small.shape[1]) * factor])
+    big = cv2.resize(
+        wrapped, (wrapped.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR
+    )
+    return np.ascontiguousarray(
+        np.asarray(big, dtype=np.float32)[:, pad * factor : (pad + small.shape[1]) * factor]
+    )
 
 
 def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float) -> Image:
@@ -1045,7 +1107,12 @@ def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float
         val = base + float(rng.uniform(5.0, 16.0) if rng.random() < 0.7 else -rng.uniform(4.0, 8.0))
 
         def scuff(
-            dx: float, x: float = x, y: float = y, axes: tuple[int, int] = axes, ang: float = ang, val: float = val
+            dx: float,
+            x: float = x,
+            y: float = y,
+            axes: tuple[int, int] = axes,
+            ang: float = ang,
+            val: float = val,
         ) -> None:
             cv2.ellipse(lum, (round(x + dx), round(y)), axes, ang, 0, 360, val, -1, cv2.LINE_8)
 
@@ -1123,7 +1190,13 @@ class SceneRenderer:
         return apply_lighting(frame, lighting, rng)
 
     def _composite(
-        self, frame: Image, camera: CameraModel, rock: Rock, pose: Pose2D, lighting: Lighting, light_dir: float
+        self,
+        frame: Image,
+        camera: CameraModel,
+        rock: Rock,
+        pose: Pose2D,
+        lighting: Lighting,
+        light_dir: float,
     ) -> None:
         """Warp, shade and blend one rock into its bounding box of the frame (in place)."""
         img_from_local = camera.homography_img_from_world @ pose.matrix()
@@ -1156,7 +1229,9 @@ class SceneRenderer:
         shadow = np.asarray(cv2.stackBlur(shadow, (k, k)), dtype=np.uint8)  # ~5x cheaper than GaussianBlur
         if lighting.specular > 0.0:
             glare = self._highlight(warped, local_pts, rock.kind, lighting.specular, light_dir)
-            warped = np.asarray(cv2.add(warped, cv2.merge([glare, glare, glare]), dtype=cv2.CV_8U), dtype=np.uint8)
+            warped = np.asarray(
+                cv2.add(warped, cv2.merge([glare, glare, glare]), dtype=cv2.CV_8U), dtype=np.uint8
+            )
         roi = frame[y0:y1, x0:x1]
         keep = shadow.astype(np.float32) * np.float32(-self.shadow_strength / 255.0) + np.float32(1.0)
         # blendLinear computes (w1*a + w2*b) / (w1 + w2): with b = 0 it is a plain per-pixel scale.
@@ -1165,7 +1240,9 @@ class SceneRenderer:
         roi[...] = cv2.blendLinear(warped, darkened, a, 1.0 - a)
 
     @staticmethod
-    def _highlight(warped: Image, pts: FloatArray, kind: str, strength: float, light_dir: float) -> Float32Array:
+    def _highlight(
+        warped: Image, pts: FloatArray, kind: str, strength: float, light_dir: float
+    ) -> Float32Array:
         """A soft view-dependent glare spot towards the light, brightest on already bright texture."""
         h, w = warped.shape[:2]
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -1231,7 +1308,9 @@ def place_touching(
     """A pose that puts rock against the anchor outline (within gap_mm + 0.25 mm), clear of avoid."""
     anchor = _as_points(anchor_world_mm)
     centre = np.array(_polygon_centroid(anchor))
-    reach = float(np.linalg.norm(anchor - centre, axis=1).max()) + float(np.linalg.norm(rock.outline_mm, axis=1).max())
+    reach = float(np.linalg.norm(anchor - centre, axis=1).max()) + float(
+        np.linalg.norm(rock.outline_mm, axis=1).max()
+    )
     for attempt in range(tries):
         theta = float(rng.uniform(-180.0, 180.0)) if theta_deg is None else float(theta_deg)
         if direction_deg is None or attempt > 0:
@@ -1277,7 +1356,9 @@ def scatter_rocks(
     for rock in rocks:
         for _ in range(tries):
             pose = Pose2D(
-                float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)), float(rng.uniform(-180.0, 180.0))
+                float(rng.uniform(xmin, xmax)),
+                float(rng.uniform(ymin, ymax)),
+                float(rng.uniform(-180.0, 180.0)),
             )
             outline = rock.outline_world(pose)
             if not any(polygons_overlap(outline, o, clearance_mm) for o in occupied):

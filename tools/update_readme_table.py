@@ -2,12 +2,13 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
-readme = open("README.md").read()
+readme_path = Path(__file__).resolve().parents[1] / "README.md"
+readme = readme_path.read_text(encoding="utf-8")
 table = subprocess.run(
     [sys.executable, "-m", "drivers.plc.register_map"], capture_output=True, text=True, check=True
 ).stdout
-begin = readme.index("<!-- register-map:begin")
-begin = readme.index("\n", begin) + 1
+begin = readme.index("\n", readme.index("<!-- register-map:begin")) + 1
 end = readme.index("<!-- register-map:end -->")
-open("README.md", "w").write(readme[:begin] + table + readme[end:])
+readme_path.write_text(readme[:begin] + table + readme[end:], encoding="utf-8")
