@@ -103,6 +103,11 @@ class MsrcrSettings:
     improved_clip_percent: float = setting(
         0.0, doc="Improved MSRCR: tail percent clipped before Eq. 1 (0 = the paper's raw min/max)", min=0, max=49
     )
+    # Eq. 4 as written, out = r ** (gamma * r), falls and rises again below r = 1/e: the darkest tones
+    # (coal!) would come out bright. Flooring beta at 1/e keeps the mapping monotonic; 0 = the paper as written.
+    beta_floor: float = setting(
+        1 / math.e, doc="Lower bound of the per-pixel exponent beta of Eq. 4 (0 = as written)", min=0, max=1
+    )
     # Plain MSRCR baseline only.
     clip_percent: float = setting(1.0, doc="Plain MSRCR: tail percent clipped per channel at each end", min=0, max=49)
     # Speed: 'reduced' is ~70x faster than 'full' at 455x360 and within 1 grey level of it (tested).
@@ -174,7 +179,13 @@ def power_law_eq2(unit: np.ndarray, gamma: float, *, out: np.ndarray | None = No
 
 
 def brightness_eq4(
-    iout2: np.ndarray, iout1: np.ndarray, lclip: float = 0.0, hclip: float = 255.0, *, overwrite_input: bool = False
+    iout2: np.ndarray,
+    iout1: np.ndarray,
+    lclip: float = 0.0,
+    hclip: float = 255.0,
+    *,
+    beta_floor: float = 0.0,
+    overwrite_input: bool = False,
 ) -> np.ndarray:
     """Eq. 4: ``a ** beta`` in [0, 1] (float32), ``a = (iout2 - lclip) / (hclip - lclip)``,
     ``beta = iout1 / max(iout1)`` per element. ``0 ** 0`` is 1, as in numpy.
@@ -194,6 +205,8 @@ def brightness_eq4(
         beta *= np.float32(1.0 / peak)
     else:
         beta[...] = 1.0
+    if beta_floor > 0:
+        np.maximum(beta, np.float32(beta_floor), out=beta)
     a = i2 if overwrite_input else i2.copy()
     a -= np.float32(lclip)
     a *= np.float32(1.0 / (hclip - lclip))
@@ -410,7 +423,7 @@ def improved_msrcr(image: np.ndarray, settings: MsrcrSettings = DEFAULT_SETTINGS
     np.subtract(iout1, np.float32(s.lclip), out=work)
     work *= np.float32(1.0 / span)  # Eq. 1 in [0, 1]: the base of the power law
     iout2 = normalise_eq1(power_law_eq2(work, s.gamma, out=work), s.lclip, s.hclip, out=work)  # Eqs. 2, 3
-    out = brightness_eq4(iout2, iout1, s.lclip, s.hclip, overwrite_input=True)  # Eq. 4, in [0, 1]
+    out = brightness_eq4(iout2, iout1, s.lclip, s.hclip, beta_floor=s.beta_floor, overwrite_input=True)  # Eq. 4
     return cv2.convertScaleAbs(out, alpha=span, beta=s.lclip).reshape(image.shape)  # rounds and saturates
 
 

@@ -122,16 +122,30 @@ def test_eq4_beta_is_one_at_the_brightest_pixel() -> None:
     np.testing.assert_allclose(res, out, rtol=1e-6)
 
 
-def test_improved_msrcr_is_the_closed_form_tone_curve() -> None:
-    # Lclip 0: Eqs. 1-4 reduce to 255 r^(gamma r), r the min-max-normalised retinex (float64 here).
+def test_improved_msrcr_as_written_is_the_closed_form_tone_curve() -> None:
+    # Lclip 0, beta_floor 0 (the paper as written): Eqs. 1-4 reduce to 255 r^(gamma r), r the
+    # min-max-normalised retinex (float64 here).
     img = photo("chelsea")
     r = retinex(img).astype(np.float64)
     r = (r - r.min()) / (r.max() - r.min())
     expected = 255.0 * np.power(r, 4.0 * r)
-    got = improved_msrcr(img)
+    got = improved_msrcr(img, MsrcrSettings(beta_floor=0.0))
     assert np.abs(got - expected).max() <= 0.51  # float32 pipeline vs float64, then rounding
     # The curve's minimum is exp(-gamma/e) at r = 1/e: nothing darker than that comes out.
     assert got.min() >= math.floor(255 * math.exp(-4.0 / math.e))
+
+
+def test_default_beta_floor_keeps_the_tone_curve_monotonic() -> None:
+    # With beta floored at 1/e: 255 r^(gamma max(r, 1/e)), which never decreases, so dark stays dark.
+    img = photo("chelsea")
+    r = retinex(img).astype(np.float64)
+    r = (r - r.min()) / (r.max() - r.min())
+    expected = 255.0 * np.power(r, 4.0 * np.maximum(r, 1 / math.e))
+    got = improved_msrcr(img)
+    assert np.abs(got - expected).max() <= 0.51
+    order = np.argsort(r, axis=None)
+    assert np.all(np.diff(got.reshape(-1)[order].astype(int)) >= 0)
+    assert got.min() == 0
 
 
 @pytest.mark.parametrize("name", ["astronaut", "camera"])
