@@ -52,7 +52,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from simulator.demo import run_demo
 
     summary = run_demo(
-        targets=args.targets, seed=args.seed, state_dir=args.state_dir, quiet=args.quiet, log_level=args.log_level
+        targets=args.targets,
+        seed=args.seed,
+        state_dir=args.state_dir,
+        quiet=args.quiet,
+        log_level=args.log_level,
+        locator=args.locator,
     )
     summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
     print(json.dumps(summary, sort_keys=False))
@@ -201,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
     demo.add_argument("--state-dir", type=Path, default=None, help="keep spool and calibration here")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--locator", default=None, help="matching backend (default: the embedded configuration's)")
     demo.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     demo.set_defaults(func=cmd_demo)
 

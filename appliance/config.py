@@ -12,7 +12,9 @@ from typing import Any, Literal
 
 import yaml
 
+from appliance.enhance import MsrcrSettings
 from appliance.errors import ConfigError
+from appliance.models.runtime import OnnxSettings
 from appliance.settings import build, setting
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -119,9 +121,30 @@ class GeometrySettings:
 
 
 @dataclass(frozen=True)
+class ImsspSettings:
+    # Defaults chosen with `gangue bench` (see docs/bench-results.md).
+    enhance: bool = setting(True, doc="Improved MSRCR on both images before feature extraction (the seed's step 1)")
+    rotations_deg: tuple[int, ...] = setting(
+        (0, 90, 180, 270),
+        doc="Recognition features are also computed turned by these angles (multiples of 90): a rock can land "
+        "any way up and the learned descriptors tolerate only moderate rotation",
+    )
+    rotation_candidates: int = setting(
+        2, doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first", min=1, max=4
+    )
+    rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
+    max_crop_side_px: int = setting(
+        640, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
+    )
+    onnx: OnnxSettings = field(default_factory=OnnxSettings)
+    msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
+
+
+@dataclass(frozen=True)
 class LocatorSettings:
-    backend: str = setting("classical", doc="Matching backend: classical")
+    backend: str = setting("classical", doc="Matching backend: imssp (learned, default) or classical")
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
+    imssp: ImsspSettings = field(default_factory=ImsspSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)
 
 

@@ -10,6 +10,7 @@ Threads, one job each:
 
 from __future__ import annotations
 
+import itertools
 import logging
 import queue
 import threading
@@ -83,7 +84,10 @@ class Service:
         self._stop = threading.Event()
         self._claiming = threading.Event()
         self._claiming.set()
-        self._jobs: queue.Queue[_Capture | None] = queue.Queue(maxsize=64)
+        # One worker, two kinds of job: captures first (the robot waits for them), then preparing the
+        # recognition features of targets still on their way (so no capture pays for that).
+        self._jobs: queue.PriorityQueue[tuple[int, int, _Capture | TrackedTarget | None]] = queue.PriorityQueue()
+        self._job_seq = itertools.count()
         self._threads: list[threading.Thread] = []
         self._waiting: list[RecognitionTarget] = []  # claimed before the first encoder sample
         self._trigger_times: dict[str, float] = {}
@@ -148,7 +152,7 @@ class Service:
         if self._plc is not None:
             self._plc.wait_idle(max(0.0, deadline - time.monotonic()))
         self._stop.set()
-        self._jobs.put(None)
+        self._jobs.put((9, next(self._job_seq), None))
         for th in self._threads:
             th.join(timeout=5.0)
         for dev in (self._plc, self._camera, self._encoder):
@@ -236,7 +240,8 @@ class Service:
         with self._lock:
             waiting, self._waiting = self._waiting, []
         for target in waiting:
-            self.tracker.add(target, now)
+            tracked = self.tracker.add(target, now)
+            self._jobs.put((1, next(self._job_seq), tracked))
 
     def _capture(self, due: list[TrackedTarget]) -> None:
         with self._lock:
@@ -253,13 +258,20 @@ class Service:
         for t in due:
             self._trigger_times[t.target.target_id] = trigger_time
             self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
-        self._jobs.put(_Capture(frame, due, trigger_time))
+        self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time)))
 
     def _locate_loop(self) -> None:
         while True:
-            job = self._jobs.get()
+            _, _, job = self._jobs.get()
             if job is None:
                 return
+            if isinstance(job, TrackedTarget):
+                if job.prepared is None:  # not already done inline by an early capture
+                    try:
+                        job.prepared = self.locator.prepare(job.target.image, job.target.polygon)
+                    except Exception:  # the capture will try again and fail the target with the reason
+                        log.exception("target %s: preparing recognition features failed", job.target.target_id)
+                continue
             for tracked in job.targets:
                 try:
                     self._locate_one(job.frame, tracked)
@@ -290,12 +302,22 @@ class Service:
             self.tracker.predicted_xy(tracked, count), extent, self.config.tracking.search_margin_mm, image_size
         )
 
+    def scale_hint(self, tracked: TrackedTarget, count: float) -> float | None:
+        """Expected sorting pixels per recognition pixel: the JSON's mm_per_px, else the calibration's."""
+        rec = tracked.target.extra.get("mm_per_px", self.calibration.recognition_mm_per_px)
+        if not isinstance(rec, int | float) or rec <= 0:
+            return None
+        return float(rec) / self.geometry.mm_per_px_at(self.tracker.predicted_xy(tracked, count))
+
     def _locate_one(self, frame: Frame, tracked: TrackedTarget) -> None:
         target = tracked.target
         count = self._capture_count(frame)
         h, w = frame.image.shape[:2]
         box = self.search_box(tracked, count, (w, h))
-        result: LocateResult = self.locator.locate(target.image, target.polygon, frame.image, box)
+        prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon)
+        result: LocateResult = self.locator.locate_prepared(
+            prepared, frame.image, box, self.scale_hint(tracked, count)
+        )
         if not result.found or result.polygon is None:
             self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)
             self._fail(target.target_id, f"not found: {result.reason} (inliers {result.inliers})", emit=False)

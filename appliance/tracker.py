@@ -11,7 +11,7 @@ import itertools
 import threading
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 from appliance.spool import RecognitionTarget
 from drivers.encoder.base import EncoderSample
@@ -126,6 +126,7 @@ class TrackedTarget:
     target: RecognitionTarget
     recognition_count: int  # unwrapped
     added_at: float
+    prepared: Any = None  # the locator's PreparedTarget, computed off the sorting-time path
 
 
 class Tracker:

@@ -39,6 +39,9 @@ class SortingCalibration:
     counts_per_mm: float
     recognition_offset_mm: float
     intrinsics: Intrinsics | None = None
+    # Belt mm per recognition-image pixel (from the recognition system's own calibration), when known:
+    # lets the locator resample the sorting crop to the recognition scale.
+    recognition_mm_per_px: float | None = None
     belt_rms_mm: float | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
     source: str = ""
@@ -55,6 +58,9 @@ class SortingCalibration:
             raise CalibrationError(where, f"encoder.counts_per_mm must be > 0, got {self.counts_per_mm}")
         if not np.isfinite(self.recognition_offset_mm):
             raise CalibrationError(where, "recognition.offset_mm must be finite")
+        r = self.recognition_mm_per_px
+        if r is not None and not (np.isfinite(r) and r > 0):
+            raise CalibrationError(where, f"recognition.mm_per_px must be > 0, got {r}")
         w, hgt = self.image_size
         if w <= 0 or hgt <= 0:
             raise CalibrationError(where, f"image_size must be positive, got {self.image_size}")
@@ -104,6 +110,8 @@ def calibration_from_dict(data: Any, source: str = "") -> SortingCalibration:
     try:
         cpm = float(_get(data, "encoder.counts_per_mm", source))
         offset = float(_get(data, "recognition.offset_mm", source))
+        rec = data["recognition"]
+        rec_mm_px = None if rec.get("mm_per_px") is None else float(rec["mm_per_px"])
     except (TypeError, ValueError) as exc:
         raise CalibrationError(source, f"not a number: {exc}") from exc
     belt = _get(data, "belt", source)
@@ -112,6 +120,7 @@ def calibration_from_dict(data: Any, source: str = "") -> SortingCalibration:
         homography=_matrix(_get(data, "belt.homography", source), (3, 3), source, "belt.homography"),
         counts_per_mm=cpm,
         recognition_offset_mm=offset,
+        recognition_mm_per_px=rec_mm_px,
         intrinsics=intr,
         belt_rms_mm=belt.get("rms_mm") if isinstance(belt, dict) else None,
         metadata=dict(data.get("metadata") or {}),
@@ -140,7 +149,7 @@ def calibration_to_dict(cal: SortingCalibration) -> dict[str, Any]:
         "image_size": [int(cal.image_size[0]), int(cal.image_size[1])],
         "belt": {"homography": cal.homography.tolist(), "rms_mm": cal.belt_rms_mm},
         "encoder": {"counts_per_mm": float(cal.counts_per_mm)},
-        "recognition": {"offset_mm": float(cal.recognition_offset_mm)},
+        "recognition": {"offset_mm": float(cal.recognition_offset_mm), "mm_per_px": cal.recognition_mm_per_px},
         "intrinsics": None,
     }
     if cal.intrinsics is not None:

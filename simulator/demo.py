@@ -27,7 +27,7 @@ from calibration.model import SortingCalibration, save_calibration
 from simulator.belt import BeltProfile, SimBelt
 from simulator.camera import SimCamera
 from simulator.plc import SimulatedPlc
-from simulator.recognition import SimRecognitionSystem
+from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem
 from simulator.scene import BeltTexture, CameraModel, SceneRenderer
 from simulator.world import SimWorld
 
@@ -62,6 +62,7 @@ class SimulatedSorter:
             homography=h / h[2, 2],
             counts_per_mm=belt.profile.counts_per_mm,
             recognition_offset_mm=RECOGNITION_OFFSET_MM,
+            recognition_mm_per_px=RECOGNITION_MM_PER_PX,
             metadata={"source": "simulator", "seed": seed},
         )
         plc = SimulatedPlc(
@@ -70,7 +71,7 @@ class SimulatedSorter:
         return cls(belt, world, renderer, cam, plc, calibration)
 
 
-def demo_config(state_dir: Path, plc_port: int, log_level: str) -> ApplianceConfig:
+def demo_config(state_dir: Path, plc_port: int, log_level: str, locator: str | None = None) -> ApplianceConfig:
     overrides: dict[str, Any] = {
         "spool": {"directory": str(state_dir / "spool")},
         "calibration": {"file": str(state_dir / "calibration.yaml")},
@@ -78,6 +79,8 @@ def demo_config(state_dir: Path, plc_port: int, log_level: str) -> ApplianceConf
         "plc": {"modbus": {"port": plc_port}},
         "log_level": log_level,
     }
+    if locator is not None:
+        overrides["locator"] = {"backend": locator}
     return load_config(DEMO_CONFIG, overrides=overrides)
 
 
@@ -92,6 +95,7 @@ def run_demo(
     quiet: bool = False,
     log_level: str = "WARNING",
     timeout_s: float | None = None,
+    locator: str | None = None,
 ) -> dict[str, Any]:
     logging.getLogger().setLevel(log_level)
     tmp = None
@@ -107,7 +111,7 @@ def run_demo(
     sorter.belt.t0 = time.monotonic() + 1.5
     sorter.plc.start()
     save_calibration(sorter.calibration, state_dir / "calibration.yaml")
-    config = demo_config(state_dir, sorter.plc.port, log_level)
+    config = demo_config(state_dir, sorter.plc.port, log_level, locator)
     camera = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed)
     recognition = SimRecognitionSystem(sorter.world, sorter.renderer, config.spool.directory, sim_targets, seed)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -77,6 +78,21 @@ class LocateResult:
         return out
 
 
+@dataclass
+class PreparedTarget:
+    """A recognition target made ready for matching once, when it arrives (not on the sorting-time path).
+
+    ``features`` is backend-specific (for example learned features of the image turned by 0/90/180/270
+    degrees); ``prepare_ms`` is what preparing cost.
+    """
+
+    image: np.ndarray
+    polygon: np.ndarray
+    mask: np.ndarray
+    features: Any = None
+    prepare_ms: float = 0.0
+
+
 class Locator(ABC):
     backend_name = "abstract"
 
@@ -90,23 +106,49 @@ class Locator(ABC):
         poly = np.array([[40, 40], [280, 40], [280, 200], [40, 200]], np.float32)
         self.locate(img, poly, img, None)
 
-    def locate(
-        self, recognition: np.ndarray, polygon: np.ndarray, sorting: np.ndarray, search_box: Box | None
-    ) -> LocateResult:
+    def prepare(self, recognition: np.ndarray, polygon: np.ndarray) -> PreparedTarget:
+        """Target mask (outline grown by ``mask_dilate_px``) and whatever the backend can compute ahead."""
         t0 = time.perf_counter()
+        mask: np.ndarray = np.zeros(recognition.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [np.round(polygon).astype(np.int32).reshape(-1, 1, 2)], 255)
+        grow = self.settings.geometry.mask_dilate_px
+        if grow > 0:
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+        prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask)
+        prepared.features = self._prepare_features(prepared)
+        prepared.prepare_ms = _ms(t0)
+        return prepared
+
+    def locate(
+        self,
+        recognition: np.ndarray,
+        polygon: np.ndarray,
+        sorting: np.ndarray,
+        search_box: Box | None = None,
+        scale_hint: float | None = None,
+    ) -> LocateResult:
+        """Prepare and locate in one call (``gangue match``, the benchmark's cold path)."""
+        return self.locate_prepared(self.prepare(recognition, polygon), sorting, search_box, scale_hint)
+
+    def locate_prepared(
+        self,
+        prepared: PreparedTarget,
+        sorting: np.ndarray,
+        search_box: Box | None = None,
+        scale_hint: float | None = None,
+    ) -> LocateResult:
+        """Find a prepared target in ``sorting`` within ``search_box``. ``scale_hint``: expected sorting
+        pixels per recognition pixel (from the calibrations), None when unknown."""
+        t0 = time.perf_counter()
+        polygon = prepared.polygon
         h, w = sorting.shape[:2]
         x0, y0, x1, y1 = search_box if search_box is not None else (0, 0, w, h)
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
         if x1 - x0 < 16 or y1 - y0 < 16:
             return self._miss("empty_search_region", 0, 0, (0, 0), {"total": _ms(t0)})
         crop = sorting[y0:y1, x0:x1]
-        mask: np.ndarray = np.zeros(recognition.shape[:2], np.uint8)
-        cv2.fillPoly(mask, [np.round(polygon).astype(np.int32).reshape(-1, 1, 2)], 255)
-        grow = self.settings.geometry.mask_dilate_px
-        if grow > 0:
-            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
         timings: dict[str, float] = {}
-        ms = self._match(recognition, mask, crop, timings)
+        ms = self._match(prepared, crop, timings, scale_hint)
         dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
         t1 = time.perf_counter()
         fit = fit_homography(ms.src, dst, self.settings.geometry, polygon)
@@ -146,11 +188,15 @@ class Locator(ABC):
     def _miss(reason: str, matches: int, inliers: int, kp: tuple[int, int], t: dict[str, float]) -> LocateResult:
         return LocateResult(False, reason, None, None, None, matches, inliers, kp, t)
 
+    def _prepare_features(self, prepared: PreparedTarget) -> Any:
+        """Backend hook: what can be computed from the recognition target alone (default: nothing)."""
+        return None
+
     @abstractmethod
     def _match(
-        self, recognition: np.ndarray, mask: np.ndarray, sorting_crop: np.ndarray, timings: dict[str, float]
+        self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
-        """Matched points best-first; record stage timings (ms) in ``timings``."""
+        """Matched points best-first (``dst`` in crop pixels); record stage timings (ms) in ``timings``."""
 
 
 def _ms(t0: float) -> float:
@@ -158,7 +204,8 @@ def _ms(t0: float) -> float:
 
 
 registry: BackendRegistry[Locator] = BackendRegistry(
-    "locator", {"classical": "appliance.locator.classical:ClassicalLocator"}
+    "locator",
+    {"classical": "appliance.locator.classical:ClassicalLocator", "imssp": "appliance.locator.imssp:ImsspLocator"},
 )
 
 

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from appliance.config import LocatorSettings
-from appliance.locator.base import Locator, MatchSet
+from appliance.locator.base import Locator, MatchSet, PreparedTarget
 
 
 class ClassicalLocator(Locator):
@@ -42,10 +42,11 @@ class ClassicalLocator(Locator):
         return list(kps), desc
 
     def _match(
-        self, recognition: np.ndarray, mask: np.ndarray, sorting_crop: np.ndarray, timings: dict[str, float]
+        self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
+        # Classical detectors are multi-scale themselves: the scale hint is not needed.
         t0 = time.perf_counter()
-        kp1, d1 = self._features(recognition, mask)
+        kp1, d1 = self._features(prepared.image, prepared.mask)
         kp2, d2 = self._features(sorting_crop, None)
         t1 = time.perf_counter()
         timings["features"] = (t1 - t0) * 1000.0

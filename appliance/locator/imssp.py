@@ -1,0 +1,144 @@
+"""IMSSP locator: improved MSRCR -> learned keypoints/descriptors (XFeat, ONNX) -> attention matcher
+(LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (shared geometry in ``base``).
+
+Speed by design: everything that depends on the recognition image alone (enhancement, features of the
+image turned by 0/90/180/270 degrees) is computed once in ``prepare``, when the target arrives. At
+sorting time only the crop around the tracker's prediction is enhanced and extracted, resampled to the
+recognition scale, and matched against the one or two turned copies whose descriptors agree best.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from appliance.config import LocatorSettings
+from appliance.enhance import improved_msrcr
+from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.models.runtime import Features, load_models
+
+_ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+
+
+@dataclass(frozen=True)
+class TurnedFeatures:
+    """Features of the recognition image turned by ``angle_deg`` (clockwise in image terms), with the
+    keypoints already mapped back to the unturned image."""
+
+    angle_deg: int
+    features: Features  # keypoints in turned-image pixels (what the matcher needs)
+    keypoints_original: np.ndarray  # the same keypoints in recognition-image pixels
+
+
+def _unturn(points: np.ndarray, angle: int, w: int, h: int) -> np.ndarray:
+    """Map pixel coordinates of the image turned clockwise by ``angle`` back to the original (w x h)."""
+    u, v = points[:, 0], points[:, 1]
+    if angle == 0:
+        x, y = u, v
+    elif angle == 90:  # turned image is h x w; (x, y) -> (h - 1 - y, x)
+        x, y = v, (h - 1) - u
+    elif angle == 180:
+        x, y = (w - 1) - u, (h - 1) - v
+    elif angle == 270:  # (x, y) -> (y, w - 1 - x)
+        x, y = (w - 1) - v, u
+    else:
+        raise ValueError(f"rotation must be a multiple of 90 degrees, got {angle}")
+    return np.stack([x, y], axis=1).astype(np.float64)
+
+
+class ImsspLocator(Locator):
+    backend_name = "imssp"
+
+    def __init__(self, settings: LocatorSettings) -> None:
+        super().__init__(settings)
+        self.imssp = settings.imssp
+        bad = [a for a in self.imssp.rotations_deg if a % 90 or not 0 <= a < 360]
+        if bad:
+            raise ValueError(f"locator.imssp.rotations_deg: multiples of 90 in [0, 360) only, got {bad}")
+        self.models = load_models(settings=self.imssp.onnx)  # verifies sha256 of every model file
+
+    def warm_up(self) -> None:
+        self.models.warm_up()
+        super().warm_up()
+
+    def _enhance(self, image: np.ndarray) -> np.ndarray:
+        return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
+
+    def _prepare_features(self, prepared: PreparedTarget) -> list[TurnedFeatures]:
+        image = self._enhance(prepared.image)
+        h, w = image.shape[:2]
+        k = self.imssp.onnx.top_k_recognition
+        out = []
+        for angle in self.imssp.rotations_deg:
+            img, mask = image, prepared.mask
+            if angle:
+                img, mask = cv2.rotate(image, _ROTATE[angle]), cv2.rotate(prepared.mask, _ROTATE[angle])
+            f = self.models.extractor.extract(img, top_k=k, mask=mask)
+            out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h)))
+        return out
+
+    def _match(
+        self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
+    ) -> MatchSet:
+        t0 = time.perf_counter()
+        turned: list[TurnedFeatures] = prepared.features
+        # Resample the crop to the recognition scale: the network then sees the rock at the size it was
+        # recognised at, and a smaller crop is faster.
+        ch, cw = sorting_crop.shape[:2]
+        f = 1.0
+        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
+            f = 1.0 / scale_hint
+        f = min(f, self.imssp.max_crop_side_px / max(ch, cw))
+        crop = sorting_crop
+        if abs(f - 1.0) > 0.02:
+            crop = cv2.resize(
+                sorting_crop, (max(32, round(cw * f)), max(32, round(ch * f))), interpolation=cv2.INTER_AREA
+            )
+        fx, fy = crop.shape[1] / cw, crop.shape[0] / ch
+        t1 = time.perf_counter()
+        crop = self._enhance(crop)
+        t2 = time.perf_counter()
+        fs = self.models.extractor.extract(crop, top_k=self.imssp.onnx.top_k_sorting)
+        t3 = time.perf_counter()
+        timings["resample"] = (t1 - t0) * 1e3
+        timings["enhance"] = (t2 - t1) * 1e3
+        timings["features"] = (t3 - t2) * 1e3
+        empty = np.zeros((0, 2), np.float64)
+        all_dst = fs.keypoints.astype(np.float64) / np.array([fx, fy])
+        all_src = turned[0].keypoints_original if turned else empty
+        if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
+            timings["match"] = 0.0
+            return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
+        # Pre-select the turn whose descriptors agree best (mutual nearest neighbours): a few
+        # microseconds of matrix algebra instead of one matcher run per turn.
+        order = sorted(range(len(turned)), key=lambda i: -_mutual_agreement(turned[i].features, fs))
+        best: tuple[int, np.ndarray, np.ndarray] | None = None
+        need = self.settings.geometry.min_inliers
+        for i in order[: self.imssp.rotation_candidates]:
+            m = self.models.matcher.match_features(turned[i].features, fs)
+            if best is None or len(m) > len(best[1]):
+                best = (i, m.matches, m.confidences)
+            if len(m) >= 2 * need:  # plenty for a verified fit: don't spend another matcher run
+                break
+        timings["match"] = (time.perf_counter() - t3) * 1e3
+        assert best is not None
+        i, pairs, conf = best
+        t = turned[i]
+        if len(pairs) == 0:
+            return MatchSet(empty, empty, np.zeros(0), len(t.features), len(fs), t.keypoints_original, all_dst)
+        src = t.keypoints_original[pairs[:, 0]]
+        dst = all_dst[pairs[:, 1]]
+        return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+
+
+def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:
+    if len(a) == 0 or len(b) == 0:
+        return 0
+    sim = a.descriptors @ b.descriptors.T
+    ab = sim.argmax(axis=1)
+    ba = sim.argmax(axis=0)
+    mutual = ba[ab] == np.arange(len(a))
+    return int(np.count_nonzero(mutual & (sim[np.arange(len(a)), ab] > min_sim)))

@@ -1,0 +1,38 @@
+"""The appliance's learned models: XFeat keypoints/descriptors and the LighterGlue matcher, as ONNX files.
+
+- ``appliance.models.runtime``: run the shipped ONNX files with ONNX Runtime (numpy only; what the service uses);
+- ``appliance.models.export``: ``gangue models export`` (torch, export environment only);
+- ``appliance.models.definitions``: the PyTorch definitions the ONNX files are exported from (torch).
+
+Importing this package imports neither torch nor onnxruntime.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models"  # the repository's shipped models
+MANIFEST_NAME = "manifest.json"
+MANIFEST_FORMAT = 1
+EXTRACTOR_NAME = "xfeat"
+MATCHER_NAME = "lighterglue"
+DESCRIPTOR_DIM = 64
+
+# Graph input/output names (the manifest and the runtime rely on them).
+EXTRACTOR_INPUTS = ("image",)
+EXTRACTOR_OUTPUTS = ("keypoints", "scores", "descriptors")
+MATCHER_INPUTS = ("kpts0", "kpts1", "desc0", "desc1", "size0", "size1")
+MATCHER_OUTPUTS = ("matches0", "mscores0")
+
+__all__ = [
+    "DESCRIPTOR_DIM",
+    "EXTRACTOR_INPUTS",
+    "EXTRACTOR_NAME",
+    "EXTRACTOR_OUTPUTS",
+    "MANIFEST_FORMAT",
+    "MANIFEST_NAME",
+    "MATCHER_INPUTS",
+    "MATCHER_NAME",
+    "MATCHER_OUTPUTS",
+    "MODELS_DIR",
+]

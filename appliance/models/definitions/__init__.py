@@ -1,0 +1,1 @@
+"""PyTorch definitions of the shipped models, written for ONNX export (import torch: export tooling only)."""

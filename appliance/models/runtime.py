@@ -1,0 +1,371 @@
+"""Run the shipped XFeat + LighterGlue ONNX files with ONNX Runtime (numpy only; no torch at run time).
+
+Coordinates are pixels of the image given to :meth:`Extractor.extract`: x to the right, y down, the centre
+of the top-left pixel at (0, 0). Image sizes are (width, height).
+
+    models = load_models(settings=OnnxSettings())        # checks manifest + sha256 of each ONNX file
+    models.warm_up()
+    f0 = models.extractor.extract(recognition_bgr, top_k=settings.top_k_recognition, mask=target_mask)
+    f1 = models.extractor.extract(sorting_crop_bgr, top_k=settings.top_k_sorting)
+    m = models.matcher.match_features(f0, f1)             # best first: PROSAC-ready
+    src, dst = f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from appliance.errors import LocatorError
+from appliance.models import (
+    DESCRIPTOR_DIM,
+    EXTRACTOR_INPUTS,
+    EXTRACTOR_NAME,
+    EXTRACTOR_OUTPUTS,
+    MANIFEST_FORMAT,
+    MANIFEST_NAME,
+    MATCHER_INPUTS,
+    MATCHER_NAME,
+    MATCHER_OUTPUTS,
+    MODELS_DIR,
+)
+from appliance.settings import setting
+
+# Short names accepted in ``OnnxSettings.providers``; full ONNX Runtime names are accepted too.
+PROVIDER_ALIASES = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+MIN_IMAGE_SIDE = 32  # XFeat works on the multiple of 32 below the image size
+
+
+@dataclass(frozen=True)
+class OnnxSettings:
+    """Settings of the ONNX models (wired into the appliance configuration by the locator integration)."""
+
+    models_dir: Path = setting(MODELS_DIR, doc="Folder holding manifest.json, xfeat.onnx and lighterglue.onnx")
+    threads: int = setting(
+        2, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
+    )
+    providers: tuple[str, ...] = setting(
+        ("cpu",),
+        doc="Execution providers in order of preference: cpu, cuda, tensorrt (or full ONNX Runtime names); "
+        "one that the installed onnxruntime lacks is an error",
+    )
+    top_k_recognition: int = setting(
+        512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
+    )
+    top_k_sorting: int = setting(384, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
+    match_threshold: float = setting(
+        0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
+    )
+
+
+@dataclass(frozen=True)
+class Features:
+    """XFeat output for one image, best first. ``keypoints`` (N, 2) float32 (x, y) pixels; ``scores`` (N,)
+    float32 in (0, 1], descending; ``descriptors`` (N, 64) float32, L2-normalised; ``image_size`` (w, h)."""
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@dataclass(frozen=True)
+class Matches:
+    """LighterGlue output, best first. ``matches`` (M, 2) int64: rows (index in image 0, index in image 1);
+    ``confidences`` (M,) float32 in (threshold, 1], descending."""
+
+    matches: np.ndarray
+    confidences: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.matches.shape[0])
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def resolve_providers(requested: tuple[str, ...] | list[str]) -> list[str]:
+    """Map short names to ONNX Runtime provider names; raise LocatorError for one the build lacks."""
+    available = available_providers()
+    out: list[str] = []
+    for name in requested:
+        full = PROVIDER_ALIASES.get(name.lower(), name)
+        if full not in available:
+            raise LocatorError(
+                f"ONNX execution provider {name!r} is not available in this onnxruntime build; "
+                f"available: {', '.join(available)}"
+            )
+        if full not in out:
+            out.append(full)
+    if not out:
+        raise LocatorError(f"no ONNX execution provider configured; available: {', '.join(available)}")
+    return out
+
+
+def _session(path: Path, threads: int, providers: list[str]) -> Any:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), so, providers=providers)
+    except Exception as exc:  # onnxruntime raises its own (untyped) exception classes
+        raise LocatorError(f"{path}: cannot load ONNX model: {exc}") from exc
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, C) uint8/uint16/float -> (1, 1, H, W) float32 in [0, 1]: the mean of the channels,
+    as XFeat was trained (so BGR and RGB give the same result)."""
+    if image.ndim == 3:
+        img = image.astype(np.float32).mean(axis=2)
+    elif image.ndim == 2:
+        img = image.astype(np.float32)
+    else:
+        raise ValueError(f"expected an (H, W) or (H, W, C) image, got shape {image.shape}")
+    if image.dtype == np.uint8:
+        img *= 1.0 / 255.0
+    elif image.dtype == np.uint16:
+        img *= 1.0 / 65535.0
+    elif not np.issubdtype(image.dtype, np.floating):
+        raise ValueError(f"unsupported image dtype {image.dtype}")
+    return np.ascontiguousarray(img[None, None])
+
+
+class Extractor:
+    """XFeat: image -> :class:`Features`. ``top_k_max`` is the keypoint count of the graph (from the manifest);
+    ``extract`` keeps the best ``top_k <= top_k_max`` of them, after the optional mask."""
+
+    def __init__(
+        self,
+        model_path: Path,
+        *,
+        top_k_max: int,
+        default_top_k: int = 512,
+        threads: int = 2,
+        providers: tuple[str, ...] | list[str] = ("cpu",),
+    ) -> None:
+        if not 1 <= default_top_k <= top_k_max:
+            raise LocatorError(f"{model_path}: top_k {default_top_k} outside [1, {top_k_max}] of the exported graph")
+        self.model_path = Path(model_path)
+        self.top_k_max = int(top_k_max)
+        self.default_top_k = int(default_top_k)
+        self.providers = resolve_providers(tuple(providers))
+        self._session = _session(self.model_path, threads, self.providers)
+        names = [i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()]
+        if tuple(names[0]) != EXTRACTOR_INPUTS or tuple(names[1]) != EXTRACTOR_OUTPUTS:
+            raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
+
+    def extract(self, image: np.ndarray, top_k: int | None = None, mask: np.ndarray | None = None) -> Features:
+        """``image``: (H, W) grey or (H, W, C) colour (any channel order), uint8, uint16 or float in [0, 1];
+        H, W >= 32. ``mask``: optional (H, W) array, keypoints where it is 0 are dropped (before the budget).
+        Returns at most ``top_k`` (default: the constructor's) keypoints, best first."""
+        k = self.default_top_k if top_k is None else int(top_k)
+        if not 1 <= k <= self.top_k_max:
+            raise ValueError(f"top_k must be in [1, {self.top_k_max}] (the exported graph's budget), got {k}")
+        h, w = image.shape[:2]
+        if h < MIN_IMAGE_SIDE or w < MIN_IMAGE_SIDE:
+            raise ValueError(f"image {w}x{h} is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
+        if mask is not None and mask.shape[:2] != (h, w):
+            raise ValueError(f"mask shape {mask.shape[:2]} differs from the image's {(h, w)}")
+        x = _grey(image)
+        kpts, scores, desc = self._session.run(None, {EXTRACTOR_INPUTS[0]: x})
+        kpts, scores, desc = kpts[0], scores[0], desc[0]
+        keep = scores > 0
+        if mask is not None:
+            xi = np.clip(np.rint(kpts[:, 0]).astype(np.intp), 0, w - 1)
+            yi = np.clip(np.rint(kpts[:, 1]).astype(np.intp), 0, h - 1)
+            keep &= mask[yi, xi] != 0
+        idx = np.flatnonzero(keep)[:k]
+        return Features(
+            keypoints=np.ascontiguousarray(kpts[idx], np.float32),
+            scores=np.ascontiguousarray(scores[idx], np.float32),
+            descriptors=np.ascontiguousarray(desc[idx], np.float32),
+            image_size=(int(w), int(h)),
+        )
+
+    __call__ = extract
+
+    def warm_up(self, size: tuple[int, int] = (640, 480)) -> None:
+        """One run on a synthetic image of ``size`` (w, h), so the first real image pays no start-up cost."""
+        rng = np.random.default_rng(0)
+        self.extract(rng.integers(0, 255, (size[1], size[0]), dtype=np.uint8))
+
+
+class Matcher:
+    """LighterGlue: two keypoint sets -> :class:`Matches` (mutual matches above ``threshold``, best first)."""
+
+    def __init__(
+        self,
+        model_path: Path,
+        *,
+        threshold: float = 0.1,
+        threads: int = 2,
+        providers: tuple[str, ...] | list[str] = ("cpu",),
+    ) -> None:
+        self.model_path = Path(model_path)
+        self.threshold = float(threshold)
+        self.providers = resolve_providers(tuple(providers))
+        self._session = _session(self.model_path, threads, self.providers)
+        names = [i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()]
+        if tuple(names[0]) != MATCHER_INPUTS or tuple(names[1]) != MATCHER_OUTPUTS:
+            raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
+
+    def match(
+        self,
+        kpts0: np.ndarray,
+        desc0: np.ndarray,
+        kpts1: np.ndarray,
+        desc1: np.ndarray,
+        size0: tuple[int, int],
+        size1: tuple[int, int],
+        threshold: float | None = None,
+    ) -> Matches:
+        """``kpts*`` (N, 2) (x, y) pixels inside their image, ``desc*`` (N, 64), ``size*`` (width, height).
+        Returns the mutual matches with confidence > ``threshold`` (default: the constructor's), best first."""
+        th = self.threshold if threshold is None else float(threshold)
+        k0, k1 = _points(kpts0, "kpts0"), _points(kpts1, "kpts1")
+        d0, d1 = _descriptors(desc0, len(k0), "desc0"), _descriptors(desc1, len(k1), "desc1")
+        if len(k0) == 0 or len(k1) == 0:
+            return Matches(np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
+        feed = {
+            "kpts0": k0[None],
+            "kpts1": k1[None],
+            "desc0": d0[None],
+            "desc1": d1[None],
+            "size0": np.array([size0], np.float32),
+            "size1": np.array([size1], np.float32),
+        }
+        matches0, mscores0 = self._session.run(None, feed)
+        m0, s0 = matches0[0], mscores0[0]
+        i0 = np.flatnonzero((m0 >= 0) & (s0 > th))
+        order = np.argsort(-s0[i0], kind="stable")
+        i0 = i0[order]
+        pairs = np.stack([i0, m0[i0]], axis=1).astype(np.int64) if len(i0) else np.zeros((0, 2), np.int64)
+        return Matches(pairs, np.ascontiguousarray(s0[i0], np.float32))
+
+    def match_features(self, f0: Features, f1: Features, threshold: float | None = None) -> Matches:
+        return self.match(
+            f0.keypoints, f0.descriptors, f1.keypoints, f1.descriptors, f0.image_size, f1.image_size, threshold
+        )
+
+    __call__ = match
+
+    def warm_up(self, count: int = 384) -> None:
+        """One run on random points, so the first real pair pays no start-up cost."""
+        rng = np.random.default_rng(0)
+        k = rng.uniform(0, 400, (count, 2)).astype(np.float32)
+        d = rng.standard_normal((count, DESCRIPTOR_DIM)).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        self.match(k, d, k, d, (400, 400), (400, 400))
+
+
+def _points(k: np.ndarray, name: str) -> np.ndarray:
+    a = np.ascontiguousarray(k, np.float32)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{name} must be (N, 2), got {k.shape}")
+    return a
+
+
+def _descriptors(d: np.ndarray, n: int, name: str) -> np.ndarray:
+    a = np.ascontiguousarray(d, np.float32)
+    if a.shape != (n, DESCRIPTOR_DIM):
+        raise ValueError(f"{name} must be ({n}, {DESCRIPTOR_DIM}), got {d.shape}")
+    return a
+
+
+@dataclass(frozen=True)
+class Models:
+    extractor: Extractor
+    matcher: Matcher
+    settings: OnnxSettings
+    manifest: dict[str, Any] = field(repr=False)
+    load_ms: float = 0.0
+
+    def warm_up(self) -> None:
+        self.extractor.warm_up()
+        self.matcher.warm_up(self.settings.top_k_sorting)
+
+
+def read_manifest(models_dir: Path) -> dict[str, Any]:
+    path = Path(models_dir) / MANIFEST_NAME
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise LocatorError(f"{path}: model manifest is missing (run gangue models export)") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise LocatorError(f"{path}: model manifest is unreadable: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT or not isinstance(doc.get("models"), dict):
+        raise LocatorError(f"{path}: not a model manifest of format {MANIFEST_FORMAT}")
+    return doc
+
+
+def verify_model(models_dir: Path, manifest: dict[str, Any], name: str) -> tuple[Path, dict[str, Any]]:
+    """Path and manifest entry of model ``name``; LocatorError naming the file if missing or if its sha256 differs."""
+    entry = manifest["models"].get(name)
+    manifest_path = Path(models_dir) / MANIFEST_NAME
+    if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or not entry.get("sha256"):
+        raise LocatorError(f"{manifest_path}: no entry for model {name!r}")
+    path = Path(models_dir) / entry["file"]
+    if not path.is_file():
+        raise LocatorError(f"{path}: model file is missing (listed in {manifest_path})")
+    digest = sha256_file(path)
+    if digest != entry["sha256"]:
+        raise LocatorError(
+            f"{path}: sha256 {digest} does not match the manifest ({entry['sha256']}): corrupt or replaced model file"
+        )
+    return path, entry
+
+
+def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | None = None) -> Models:
+    """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
+    the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
+    t0 = time.perf_counter()
+    settings = settings or OnnxSettings()
+    root = Path(models_dir) if models_dir is not None else settings.models_dir
+    manifest = read_manifest(root)
+    xpath, xentry = verify_model(root, manifest, EXTRACTOR_NAME)
+    mpath, _ = verify_model(root, manifest, MATCHER_NAME)
+    try:
+        top_k_max = int(xentry["export"]["top_k"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LocatorError(f"{root / MANIFEST_NAME}: {EXTRACTOR_NAME}.export.top_k is missing") from exc
+    for key in ("top_k_recognition", "top_k_sorting"):
+        if getattr(settings, key) > top_k_max:
+            raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
+    extractor = Extractor(
+        xpath,
+        top_k_max=top_k_max,
+        default_top_k=settings.top_k_sorting,
+        threads=settings.threads,
+        providers=settings.providers,
+    )
+    matcher = Matcher(mpath, threshold=settings.match_threshold, threads=settings.threads, providers=settings.providers)
+    return Models(extractor, matcher, settings, manifest, (time.perf_counter() - t0) * 1000.0)
