@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator).
 APT_PACKAGES ?=
 
-.PHONY: demo test lint typecheck venv system-packages clean
+.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,10 +35,21 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 test: $(STAMP) system-packages lint
-	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 1; fi; exit $$rc
+	$(PY) -m pytest -q -m "not export"; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 1; fi; exit $$rc
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
 
 readme-table: $(STAMP)
 	$(PY) tools/update_readme_table.py
+
+# Model tooling (torch CPU build from this machine's disk, never imported by the service).
+EXPORT_VENV := .venv-export
+$(EXPORT_VENV)/.installed: pyproject.toml
+	test -x $(EXPORT_VENV)/bin/python || $(PYTHON) -m venv $(EXPORT_VENV)
+	$(EXPORT_VENV)/bin/pip install -q torch==2.13.0
+	$(EXPORT_VENV)/bin/pip install -q -e '.[export,dev]' torch==2.13.0
+	touch $@
+
+test-export: $(EXPORT_VENV)/.installed
+	$(EXPORT_VENV)/bin/python -m pytest -q -m export

@@ -83,7 +83,7 @@ class BeltGeometry:
     def mm_per_px_at(self, belt_mm: tuple[float, float]) -> float:
         """Local scale of the sorting image on the belt (mm per pixel, geometric mean of both axes)."""
         c = self.belt_to_pixels(np.array([belt_mm], np.float64))[0]
-        pts = self.pixels_to_belt(np.array([c, c + (1.0, 0.0), c + (0.0, 1.0)]))
+        pts = self.pixels_to_belt(np.array([c, c + np.array([1.0, 0.0]), c + np.array([0.0, 1.0])]))
         jac = np.stack([pts[1] - pts[0], pts[2] - pts[0]], axis=1)
         return float(np.sqrt(abs(np.linalg.det(jac))))
 

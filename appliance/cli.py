@@ -85,8 +85,15 @@ def cmd_match(args: argparse.Namespace) -> int:
     else:
         h, w = rec.shape[:2]
         polygon = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float32)
+    box = None
+    if args.box:
+        try:
+            x0, y0, x1, y1 = (int(v) for v in args.box.split(","))
+        except ValueError:
+            raise GangueError(f"--box: expected x0,y0,x1,y1 in sorting pixels, got {args.box!r}") from None
+        box = (x0, y0, x1, y1)
     locator = open_locator(settings)
-    result = locator.locate(rec, polygon, sort, None)
+    result = locator.locate(rec, polygon, sort, box, args.scale_hint)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))
@@ -215,6 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
     match.add_argument("sorting", type=Path)
     match.add_argument("--target", type=Path, help="recognition JSON giving the target box/outline")
     match.add_argument("--config", type=Path, help="take the locator settings from this configuration")
+    match.add_argument("--box", help="search only this sorting-image box: x0,y0,x1,y1 (pixels)")
+    match.add_argument(
+        "--scale-hint", type=float, default=None, help="expected sorting pixels per recognition pixel, if known"
+    )
     match.add_argument("--json", action="store_true", help="print the result as JSON")
     match.set_defaults(func=cmd_match)
 

@@ -134,7 +134,7 @@ class ImsspSettings:
     )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
     max_crop_side_px: int = setting(
-        640, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
+        960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
     )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
@@ -142,7 +142,7 @@ class ImsspSettings:
 
 @dataclass(frozen=True)
 class LocatorSettings:
-    backend: str = setting("classical", doc="Matching backend: imssp (learned, default) or classical")
+    backend: str = setting("imssp", doc="Matching backend: imssp (learned, default) or classical")
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
     imssp: ImsspSettings = field(default_factory=ImsspSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)

@@ -8,6 +8,7 @@ names the file and the dotted key path of anything that is wrong.
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from pathlib import Path
@@ -148,7 +149,7 @@ def _convert(hint: Any, value: Any, *, file: str, key: str, base_dir: Path | Non
         p = Path(value).expanduser()
         if not p.is_absolute() and base_dir is not None:
             p = base_dir / p
-        return p
+        return Path(os.path.normpath(p))  # 'config/../models' and 'models' are the same place
     raise ConfigError(file, key, f"unsupported setting type {hint!r}")  # a programming error, named anyway
 
 

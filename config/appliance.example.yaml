@@ -73,8 +73,58 @@ camera:
 
 # --- Locator (matching) ----------------------------------------------------------------------------
 locator:
-  # Backend: classical.
-  backend: classical
+  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime) or classical (ORB/AKAZE/SIFT).
+  backend: imssp
+  imssp:
+    # Improved MSRCR on both images before feature extraction (the seed's step 1).
+    enhance: true
+    # Recognition features are also computed turned by these angles (multiples of 90): a rock can land
+    # any way up and learned descriptors tolerate only moderate rotation.
+    rotations_deg: [0, 90, 180, 270]
+    # Turned copies tried with the matcher, the best pre-selected by descriptor agreement first.
+    rotation_candidates: 2
+    # Resample the sorting crop to the recognition image's scale before matching.
+    rescale: true
+    # Longest side of the (rescaled) sorting crop given to the network.
+    max_crop_side_px: 960
+    onnx:
+      # Folder with manifest.json, xfeat.onnx, lighterglue.onnx (default: models/ of this release).
+      models_dir: ../models
+      # ONNX Runtime intra-op threads per session (0: all cores).
+      threads: 2
+      # Execution providers in order of preference: cpu, cuda, tensorrt (one the build lacks is an error).
+      providers: [cpu]
+      # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
+      top_k_recognition: 512
+      # Keypoint budget of the sorting crop (on the time-critical path).
+      top_k_sorting: 384
+      # Matches with a lower confidence are dropped.
+      match_threshold: 0.1
+    msrcr:
+      # Gaussian surround sigmas of the retinex scales (px) and the weight of each scale.
+      sigmas: [15.0, 80.0, 250.0]
+      weights: [0.3333333333333333, 0.3333333333333333, 0.3333333333333333]
+      # G and b in G (R C + b); they cancel under the Eq. 1 normalisation.
+      gain: 5.0
+      offset: 25.0
+      # Colour restoration: alpha in log(alpha I) - log(sum_c I), and its gain beta.
+      alpha: 125.0
+      beta_c: 46.0
+      # Eq. 2 power-law exponent.
+      gamma: 4.0
+      # Eq. 1 grey limits Lclip and Hclip (the seed uses 0 and 255).
+      lclip: 0.0
+      hclip: 255.0
+      # Tail percent clipped before Eq. 1 (0 = the paper's raw min/max).
+      improved_clip_percent: 0.0
+      # Lower bound of Eq. 4's per-pixel exponent beta (0 = as written; 1/e keeps dark tones dark).
+      beta_floor: 0.36787944117144233
+      # Plain MSRCR (comparison only): tail percent clipped per channel.
+      clip_percent: 1.0
+      # Large blurs on a reduced copy (fast) or at full size.
+      blur: reduced
+      # Largest blur sigma applied at the reduced size.
+      max_blur_sigma: 5.0
   classical:
     # Keypoint detector/descriptor: orb, akaze or sift.
     detector: orb

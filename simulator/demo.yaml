@@ -18,7 +18,7 @@ camera:
   backend: sim
   grab_timeout_s: 1.0
 locator:
-  backend: classical
+  backend: imssp
 plc:
   backend: modbus
   modbus:

@@ -84,7 +84,7 @@ def test_match_finds_a_rendered_target(tmp_path: Path) -> None:
     result = json.loads(out.stdout)
     assert result["found"] is True
     truth_px = sort_cam.world_to_image(sort_pose.transform(rock.outline_mm)).mean(axis=0)
-    got = np.mean(np.array(result["polygon_px"]), axis=0)
+    got = np.mean(np.array(result["polygon"]), axis=0)
     assert np.hypot(*(got - truth_px)) < 3.0
     assert result["inliers"] >= 20
 

@@ -84,7 +84,7 @@ def recognition(sorting: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def settings_for(detector: str) -> LocatorSettings:
-    base = LocatorSettings()
+    base = LocatorSettings(backend="classical")
     return dataclasses.replace(base, classical=dataclasses.replace(base.classical, detector=detector))
 
 
@@ -124,7 +124,8 @@ def test_finds_the_target(locator: Locator, recognition: np.ndarray, sorting: np
     assert result.rect.width_mm == pytest.approx(260 * SCALE, rel=0.02)
     assert {"features", "match", "geometry", "total"} <= set(result.timings_ms)
     summary = result.summary()
-    assert summary["found"] is True and len(summary["polygon_px"]) == 4  # type: ignore[arg-type]
+    assert summary["found"] is True and len(summary["polygon"]) == 4  # type: ignore[arg-type]
+    assert set(summary) >= {"homography", "rect", "matches", "inliers", "ms", "reason"}
 
 
 def test_finds_the_target_inside_a_search_box(

@@ -55,26 +55,26 @@ class LocateResult:
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
 
     def summary(self) -> dict[str, object]:
+        """The JSON of ``gangue match --json``: sorting-image pixels, milliseconds."""
         out: dict[str, object] = {
             "found": self.found,
             "reason": self.reason,
+            "homography": None if self.homography is None else np.round(self.homography, 8).tolist(),
+            "polygon": None if self.polygon is None else np.round(self.polygon, 2).tolist(),
+            "rect": None,
             "matches": self.matches,
             "inliers": self.inliers,
             "keypoints": list(self.keypoints),
+            "ms": round(self.timings_ms.get("total", 0.0), 2),
             "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
         }
         if self.rect is not None:
-            out["rect_px"] = {
-                "cx": round(self.rect.x_mm, 2),
-                "cy": round(self.rect.y_mm, 2),
-                "angle_deg": round(self.rect.angle_deg, 2),
-                "length": round(self.rect.length_mm, 2),
-                "width": round(self.rect.width_mm, 2),
+            r = self.rect
+            out["rect"] = {
+                "center": [round(r.x_mm, 2), round(r.y_mm, 2)],
+                "size": [round(r.length_mm, 2), round(r.width_mm, 2)],
+                "angle": round(r.angle_deg, 2),
             }
-        if self.homography is not None:
-            out["homography"] = np.round(self.homography, 6).tolist()
-        if self.polygon is not None:
-            out["polygon_px"] = np.round(self.polygon, 2).tolist()
         return out
 
 

@@ -1,0 +1,109 @@
+"""The imssp locator (improved MSRCR + XFeat + LighterGlue in ONNX Runtime + PROSAC) on rendered rocks."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.config import LocatorSettings
+from appliance.locator import Locator, open_locator
+from appliance.locator.geometry import METHODS
+from appliance.locator.imssp import TurnedFeatures, _unturn
+from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
+from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
+
+SORT_CAM = CameraModel.looking_down((1440, 1080), (0.0, 0.0), 0.5, tilt_deg=(3.0, 2.0))
+SCALE_HINT = RECOGNITION_MM_PER_PX / 0.5
+
+
+@pytest.fixture(scope="module")
+def imssp() -> Locator:
+    loc = open_locator(LocatorSettings())  # the default backend
+    assert loc.backend_name == "imssp"
+    loc.warm_up()
+    return loc
+
+
+@pytest.fixture(scope="module")
+def renderer() -> SceneRenderer:
+    return SceneRenderer(BeltTexture(11))
+
+
+def render_pair(
+    renderer: SceneRenderer, seed: int, turn_deg: float, kind: str = "gangue"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Recognition image + outline, sorting image, and the true outline in sorting pixels."""
+    rng = np.random.default_rng(seed)
+    factory = RockFactory(seed)
+    rock = factory.make(kind, 1, size_mm=150)  # type: ignore[arg-type]
+    clutter = [(factory.make("coal", 2, size_mm=110), Pose2D(145, 35, 20))]
+    rec_cam = CameraModel.looking_down(RECOGNITION_SIZE, (0.0, 0.0), RECOGNITION_MM_PER_PX)
+    rec, polygon = recognition_view(renderer, rec_cam, rock, Pose2D(0, 0, 10), clutter, 0.0, Lighting(), rng)
+    pose = Pose2D(30, -15, 10 + turn_deg)
+    moved = [(c, Pose2D(p.x_mm + 30, p.y_mm - 15, p.theta_deg)) for c, p in clutter]
+    light = Lighting(gain=0.85, gamma=1.2, gradient=0.25, noise_sigma=3.0)
+    sort = renderer.render(SORT_CAM, [(rock, pose), *moved], 0.0, light, rng)
+    truth = SORT_CAM.world_to_image(pose.transform(rock.outline_mm))
+    return rec, polygon, sort, truth
+
+
+def box_around(points: np.ndarray, half: int = 300) -> tuple[int, int, int, int]:
+    c = points.mean(axis=0)
+    return (int(c[0]) - half, int(c[1]) - half, int(c[0]) + half, int(c[1]) + half)
+
+
+@pytest.mark.parametrize(
+    ("seed", "turn", "kind"),
+    [(1, 0, "gangue"), (2, 35, "coal"), (3, 90, "gangue"), (4, 180, "coal"), (5, 255, "gangue")],
+)
+def test_finds_a_rock_any_way_up(imssp: Locator, renderer: SceneRenderer, seed: int, turn: float, kind: str) -> None:
+    rec, polygon, sort, truth = render_pair(renderer, seed, turn, kind)
+    result = imssp.locate(rec, polygon, sort, box_around(truth), SCALE_HINT)
+    assert result.found, result.summary()
+    assert result.polygon is not None
+    err = np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0))
+    assert err < 3.0, err
+    assert result.inliers >= 30
+    # Matches are handed to PROSAC best first.
+    assert result.scores is not None and np.all(np.diff(result.scores) <= 0)
+
+
+def test_prosac_is_what_runs_by_default() -> None:
+    settings = LocatorSettings()
+    assert settings.geometry.method == "prosac"
+    assert METHODS[settings.geometry.method] == cv2.USAC_PROSAC
+
+
+def test_unrelated_pair_is_not_found(imssp: Locator, renderer: SceneRenderer) -> None:
+    rec, polygon, _, _ = render_pair(renderer, 7, 0)
+    _, _, other, other_truth = render_pair(renderer, 8, 0)  # a different rock, different belt patch
+    result = imssp.locate(rec, polygon, other, box_around(other_truth), SCALE_HINT)
+    assert not result.found
+    assert result.reason is not None
+
+
+def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: SceneRenderer) -> None:
+    rec, polygon, _, _ = render_pair(renderer, 9, 0)
+    prepared = imssp.prepare(rec, polygon)
+    turned: list[TurnedFeatures] = prepared.features
+    assert [t.angle_deg for t in turned] == [0, 90, 180, 270]
+    h, w = rec.shape[:2]
+    for t in turned:
+        assert len(t.features) > 50
+        pts = np.rint(t.keypoints_original).astype(int)
+        assert pts[:, 0].min() >= 0 and pts[:, 0].max() < w and pts[:, 1].min() >= 0 and pts[:, 1].max() < h
+        inside = prepared.mask[pts[:, 1], pts[:, 0]] > 0
+        assert inside.mean() > 0.97, (t.angle_deg, inside.mean())
+
+
+@pytest.mark.parametrize("angle", [0, 90, 180, 270])
+def test_unturn_inverts_cv2_rotate(angle: int) -> None:
+    w, h = 7, 4
+    img = np.arange(w * h, dtype=np.int32).reshape(h, w)
+    codes = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+    turned = img if angle == 0 else cv2.rotate(img, codes[angle])
+    th, tw = turned.shape
+    uv = np.array([[u, v] for v in range(th) for u in range(tw)], np.float64)
+    xy = _unturn(uv, angle, w, h).astype(int)
+    assert np.array_equal(img[xy[:, 1], xy[:, 0]], turned[uv[:, 1].astype(int), uv[:, 0].astype(int)])
