@@ -19,6 +19,8 @@ from appliance.settings import build, setting
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BUILTIN_REGISTER_MAP = REPO_ROOT / "config" / "modbus_map.yaml"
+BUILTIN_DBC = REPO_ROOT / "config" / "gangue.dbc"
+DEFAULT_STATE_DIR = Path("/var/lib/gangue/state")
 
 WordOrder = Literal["ABCD", "CDAB"]
 
@@ -71,10 +73,30 @@ class ModbusEndpoint:
 
 
 @dataclass(frozen=True)
+class CanBusSettings:
+    interface: str = setting("socketcan", doc="python-can interface: socketcan in production, virtual in tests")
+    channel: str = setting("can0", doc="CAN channel (socketcan: the network interface; virtual: any name)")
+    bitrate: int = setting(
+        0, doc="Bit rate passed to the interface; 0 = leave it as configured (socketcan: ip link)", min=0
+    )
+    dbc: Path = setting(BUILTIN_DBC, doc="DBC file describing the frames, shared with the PLC program")
+    reopen_delay_s: float = setting(0.2, doc="First delay before re-opening the bus after bus-off", min=0.01)
+    reopen_delay_max_s: float = setting(5.0, doc="Re-open delay cap (exponential backoff)", min=0.01)
+
+
+@dataclass(frozen=True)
+class CanEncoderSettings(CanBusSettings):
+    timeout_s: float = setting(
+        0.2, doc="No encoder frame for this long: read() raises 'stale' (link dead, not a stopped belt)", min=0.001
+    )
+
+
+@dataclass(frozen=True)
 class EncoderSettings:
-    backend: str = setting("modbus", doc="Encoder source backend: modbus")
+    backend: str = setting("modbus", doc="Encoder source backend: modbus (PLC register, polled) or can (CAN node)")
     poll_hz: float = setting(200.0, doc="Encoder polling rate", min=1, max=5000)
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
+    can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
 
 
 @dataclass(frozen=True)
@@ -105,7 +127,8 @@ class GeometrySettings:
     method: Literal["prosac", "ransac", "magsac"] = setting(
         "prosac", doc="Robust homography estimator; PROSAC needs matches sorted best-first"
     )
-    reproj_threshold_px: float = setting(4.0, doc="Inlier threshold in sorting pixels", min=0.1)
+    reproj_threshold_px: float = setting(3.0, doc="Inlier threshold in sorting pixels", min=0.1)
+    refine: bool = setting(True, doc="Least-squares refit on the robust inliers, then re-select the inliers")
     min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
     min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)
     scale_range: tuple[float, float] = setting(
@@ -124,10 +147,10 @@ class GeometrySettings:
 class ImsspSettings:
     # Defaults chosen with `gangue bench` (see docs/bench-results.md).
     enhance: bool = setting(True, doc="Improved MSRCR on both images before feature extraction (the seed's step 1)")
-    rotations_deg: tuple[int, ...] = setting(
-        (0, 90, 180, 270),
-        doc="Recognition features are also computed turned by these angles (multiples of 90): a rock can land "
-        "any way up and the learned descriptors tolerate only moderate rotation",
+    rotations_deg: tuple[float, ...] = setting(
+        (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0),
+        doc="Recognition features are also computed turned by these angles (degrees, clockwise): a rock can "
+        "land any way up and the learned descriptors tolerate only about +-25 degrees",
     )
     rotation_candidates: int = setting(
         2, doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first", min=1, max=4
@@ -158,10 +181,30 @@ class ModbusPlcSettings(ModbusEndpoint):
 
 
 @dataclass(frozen=True)
+class CanPlcSettings(CanBusSettings):
+    window: int = setting(4, doc="Targets sent and not yet acknowledged at a time", min=1, max=64)
+    ack_timeout_s: float = setting(0.25, doc="A target not acknowledged after this long is sent again", min=0.001)
+    heartbeat_period_s: float = setting(0.1, doc="Appliance heartbeat frame period", min=0.01, max=60)
+    plc_timeout_s: float = setting(
+        1.0, doc="No PLC heartbeat frame for this long: the link counts as down", min=0.05, max=60
+    )
+
+
+@dataclass(frozen=True)
 class PlcSettings:
-    backend: str = setting("modbus", doc="PLC link backend: modbus")
+    backend: str = setting("modbus", doc="PLC link backend: modbus (TCP mailbox) or can (DBC frames)")
     outbox_limit: int = setting(256, doc="Targets queued for the PLC; beyond this the oldest is dropped", min=1)
+    max_target_age_s: float = setting(
+        5.0,
+        doc="A queued target older than this (since its sorting image) has passed the robot: dropped, with the "
+        "targets_dropped fault bit and a counter",
+        min=0.05,
+    )
+    journal: bool = setting(
+        True, doc="Journal unacknowledged targets under state_dir and replay them after a restart"
+    )
     modbus: ModbusPlcSettings = field(default_factory=ModbusPlcSettings)
+    can: CanPlcSettings = field(default_factory=CanPlcSettings)
 
 
 @dataclass(frozen=True)
@@ -173,6 +216,9 @@ class ApplianceConfig:
     camera: CameraSettings = field(default_factory=CameraSettings)
     locator: LocatorSettings = field(default_factory=LocatorSettings)
     plc: PlcSettings = field(default_factory=PlcSettings)
+    state_dir: Path = setting(
+        DEFAULT_STATE_DIR, doc="Persistent state of the appliance (the PLC delivery journal); must be writable"
+    )
     classes: dict[str, int] = setting(
         factory=lambda: {"gangue": 1, "coal": 2}, doc="Class name -> class code written to the PLC"
     )
@@ -210,6 +256,9 @@ def config_from_dict(
 def _cross_check(config: ApplianceConfig, file: str) -> None:
     if config.plc.modbus.reconnect_delay_max_s < config.plc.modbus.reconnect_delay_s:
         raise ConfigError(file, "plc.modbus.reconnect_delay_max_s", "must be >= plc.modbus.reconnect_delay_s")
+    for section, bus in (("plc.can", config.plc.can), ("encoder.can", config.encoder.can)):
+        if bus.reopen_delay_max_s < bus.reopen_delay_s:
+            raise ConfigError(file, f"{section}.reopen_delay_max_s", f"must be >= {section}.reopen_delay_s")
     lo, hi = config.locator.geometry.scale_range
     if not 0 < lo < hi:
         raise ConfigError(file, "locator.geometry.scale_range", f"need 0 < low < high, got [{lo}, {hi}]")

@@ -42,7 +42,8 @@ tracking:
 
 # --- Encoder source --------------------------------------------------------------------------------
 encoder:
-  # Backend: modbus (a counter register of the PLC, polled).
+  # Backend: modbus (a counter register of the PLC, polled) or can (an encoder that is a CAN node and
+  # sends ENCODER_COUNT frames, see config/gangue.dbc).
   backend: modbus
   # Polling rate; each sample is stamped with the midpoint of its request.
   poll_hz: 200.0
@@ -58,6 +59,20 @@ encoder:
     word_order: ABCD
     # Register map shared with the PLC program (default: config/modbus_map.yaml of this release).
     register_map: modbus_map.yaml
+  can:
+    # python-can interface (socketcan in production; virtual, in-process only, in tests) and channel.
+    interface: socketcan
+    channel: can0
+    # Bit rate handed to the interface; 0 leaves it as configured (socketcan: `ip link set can0 type
+    # can bitrate 500000 restart-ms 100`).
+    bitrate: 0
+    # DBC file describing the frames (default: config/gangue.dbc of this release).
+    dbc: gangue.dbc
+    # After bus-off or a failed open the bus is re-opened with exponential backoff up to the cap.
+    reopen_delay_s: 0.2
+    reopen_delay_max_s: 5.0
+    # No ENCODER_COUNT frame for this long: the encoder link is dead ("stale", not a stopped belt).
+    timeout_s: 0.2
 
 # --- Sorting camera --------------------------------------------------------------------------------
 camera:
@@ -78,9 +93,9 @@ locator:
   imssp:
     # Improved MSRCR on both images before feature extraction (the seed's step 1).
     enhance: true
-    # Recognition features are also computed turned by these angles (multiples of 90): a rock can land
-    # any way up and learned descriptors tolerate only moderate rotation.
-    rotations_deg: [0, 90, 180, 270]
+    # Recognition features are also computed turned by these angles (degrees, clockwise): a rock can
+    # land any way up and learned descriptors tolerate only about +-25 degrees.
+    rotations_deg: [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]
     # Turned copies tried with the matcher, the best pre-selected by descriptor agreement first.
     rotation_candidates: 2
     # Resample the sorting crop to the recognition image's scale before matching.
@@ -140,7 +155,9 @@ locator:
     # Robust homography estimator: prosac (matches sorted best-first), ransac, magsac.
     method: prosac
     # Inlier threshold in sorting pixels.
-    reproj_threshold_px: 4.0
+    reproj_threshold_px: 3.0
+    # Least-squares refit on the robust estimator's inliers, then re-select the inliers.
+    refine: true
     # Fewer inliers: the target counts as not found (reason few_inliers).
     min_inliers: 12
     # Lower inlier ratio: not found.
@@ -156,10 +173,17 @@ locator:
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:
-  # Backend: modbus.
+  # Backend: modbus (Modbus TCP mailbox, config/modbus_map.yaml) or can (frames of config/gangue.dbc).
   backend: modbus
   # Targets queued for the PLC; beyond this the oldest is dropped (alarm + counter, never silent).
   outbox_limit: 256
+  # A queued target older than this (since its sorting image) has passed the robot: it is dropped
+  # with the targets_dropped fault bit and a counter, never silently. Set it to the belt travel time
+  # from the sorting camera to the end of the robot's reach.
+  max_target_age_s: 5.0
+  # Journal targets the PLC has not acknowledged under state_dir (JSON lines, fsync'ed) and replay
+  # them after a restart, without duplicates.
+  journal: true
   modbus:
     host: 192.0.2.10
     port: 502
@@ -176,6 +200,27 @@ plc:
     heartbeat_period_s: 0.5
     # How often mailbox acknowledgements are read.
     ack_poll_s: 0.01
+  can:
+    interface: socketcan
+    channel: can0
+    bitrate: 0
+    dbc: gangue.dbc
+    reopen_delay_s: 0.2
+    reopen_delay_max_s: 5.0
+    # Targets sent and not yet acknowledged at a time (the CAN analogue of the mailbox slots).
+    window: 4
+    # A target not acknowledged after this long is sent again with the same seq.
+    ack_timeout_s: 0.25
+    # Period of the APPLIANCE_HEARTBEAT frame (status and fault bits).
+    heartbeat_period_s: 0.1
+    # No PLC_HEARTBEAT frame for this long: the link counts as down and nothing new is sent.
+    plc_timeout_s: 1.0
+
+# --- Persistent state ------------------------------------------------------------------------------
+# The PLC delivery journal lives here (plc-<backend>-journal.jsonl); the directory must be writable
+# and survive reboots. A journal that cannot be written raises the journal fault bit but does not
+# stop sorting.
+state_dir: /var/lib/gangue/state
 
 # --- Class codes written to the PLC ----------------------------------------------------------------
 classes:

@@ -9,7 +9,7 @@ import pytest
 from appliance.config import LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import METHODS
-from appliance.locator.imssp import TurnedFeatures, _unturn
+from appliance.locator.imssp import TurnedFeatures, _unturn, turn_matrix
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
 
@@ -87,7 +87,7 @@ def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: Scen
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     prepared = imssp.prepare(rec, polygon)
     turned: list[TurnedFeatures] = prepared.features
-    assert [t.angle_deg for t in turned] == [0, 90, 180, 270]
+    assert [t.angle_deg for t in turned] == [0, 45, 90, 135, 180, 225, 270, 315]
     h, w = rec.shape[:2]
     for t in turned:
         assert len(t.features) > 50
@@ -95,6 +95,16 @@ def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: Scen
         assert pts[:, 0].min() >= 0 and pts[:, 0].max() < w and pts[:, 1].min() >= 0 and pts[:, 1].max() < h
         inside = prepared.mask[pts[:, 1], pts[:, 0]] > 0
         assert inside.mean() > 0.97, (t.angle_deg, inside.mean())
+
+
+@pytest.mark.parametrize("angle", [30.0, 45.0, 137.0, 300.0])
+def test_turn_matrix_round_trip(angle: float) -> None:
+    w, h = 455, 360
+    m, (cw, ch) = turn_matrix(angle, w, h)
+    pts = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1], [200.5, 100.25]], np.float64)
+    turned = pts @ m[:, :2].T + m[:, 2]
+    assert turned.min() >= -1e-9 and turned[:, 0].max() <= cw - 1 + 1e-9 and turned[:, 1].max() <= ch - 1 + 1e-9
+    np.testing.assert_allclose(_unturn(turned, angle, w, h), pts, atol=1e-9)
 
 
 @pytest.mark.parametrize("angle", [0, 90, 180, 270])
@@ -105,5 +115,5 @@ def test_unturn_inverts_cv2_rotate(angle: int) -> None:
     turned = img if angle == 0 else cv2.rotate(img, codes[angle])
     th, tw = turned.shape
     uv = np.array([[u, v] for v in range(th) for u in range(tw)], np.float64)
-    xy = _unturn(uv, angle, w, h).astype(int)
+    xy = np.rint(_unturn(uv, angle, w, h)).astype(int)
     assert np.array_equal(img[xy[:, 1], xy[:, 0]], turned[uv[:, 1].astype(int), uv[:, 0].astype(int)])

@@ -45,11 +45,28 @@ def fit_homography(
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography")
     inliers = mask.ravel().astype(bool)
+    if settings.refine and inliers.sum() >= 8:
+        h, inliers = _refine(src, dst, h, inliers, settings.reproj_threshold_px)
     if inliers.sum() < settings.min_inliers:
         return HomographyFit(h, inliers, "few_inliers")
     if inliers.sum() / n < settings.min_inlier_ratio:
         return HomographyFit(h, inliers, "low_inlier_ratio")
     return HomographyFit(h, inliers, check_homography(h, settings, target_polygon))
+
+
+def _refine(
+    src: np.ndarray, dst: np.ndarray, h: np.ndarray, inliers: np.ndarray, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares refit on the inliers, then the inlier set again under the refit: the robust
+    estimate comes from a minimal sample, the refit from every consistent match."""
+    h2, _ = cv2.findHomography(src[inliers].astype(np.float32), dst[inliers].astype(np.float32), 0)
+    if h2 is None or not np.all(np.isfinite(h2)):
+        return h, inliers
+    residual = np.linalg.norm(project(h2, src) - dst, axis=1)
+    again = residual < threshold
+    if again.sum() < 8:
+        return h, inliers
+    return h2, again
 
 
 def check_homography(h: np.ndarray, settings: GeometrySettings, target_polygon: np.ndarray) -> str | None:

@@ -20,33 +20,46 @@ from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.models.runtime import Features, load_models
 
-_ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
-
 
 @dataclass(frozen=True)
 class TurnedFeatures:
     """Features of the recognition image turned by ``angle_deg`` (clockwise in image terms), with the
     keypoints already mapped back to the unturned image."""
 
-    angle_deg: int
+    angle_deg: float
     features: Features  # keypoints in turned-image pixels (what the matcher needs)
     keypoints_original: np.ndarray  # the same keypoints in recognition-image pixels
 
 
-def _unturn(points: np.ndarray, angle: int, w: int, h: int) -> np.ndarray:
-    """Map pixel coordinates of the image turned clockwise by ``angle`` back to the original (w x h)."""
-    u, v = points[:, 0], points[:, 1]
-    if angle == 0:
-        x, y = u, v
-    elif angle == 90:  # turned image is h x w; (x, y) -> (h - 1 - y, x)
-        x, y = v, (h - 1) - u
-    elif angle == 180:
-        x, y = (w - 1) - u, (h - 1) - v
-    elif angle == 270:  # (x, y) -> (y, w - 1 - x)
-        x, y = (w - 1) - v, u
-    else:
-        raise ValueError(f"rotation must be a multiple of 90 degrees, got {angle}")
-    return np.stack([x, y], axis=1).astype(np.float64)
+def turn_matrix(angle_deg: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Affine 2x3 taking pixels of a w x h image to the canvas of the image turned clockwise (on screen)
+    by ``angle_deg``, and that canvas's size; the canvas holds the whole turned image."""
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    rot = np.array([[c, -s], [s, c]])  # clockwise on screen: image y points down
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64) @ rot.T
+    lo = corners.min(axis=0)
+    size = np.ceil(corners.max(axis=0) - lo + 1).astype(int)
+    return np.hstack([rot, -lo.reshape(2, 1)]), (int(size[0]), int(size[1]))
+
+
+def turn_image(image: np.ndarray, angle_deg: float, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    h, w = image.shape[:2]
+    if angle_deg % 360 == 0:
+        return image
+    m, size = turn_matrix(angle_deg, w, h)
+    # Outside the original image the canvas is 0: the mask keeps keypoints off it.
+    return cv2.warpAffine(image, m, size, flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _unturn(points: np.ndarray, angle: float, w: int, h: int) -> np.ndarray:
+    """Map pixel coordinates of the turned canvas back to the original w x h image."""
+    if angle % 360 == 0:
+        return np.asarray(points, np.float64).reshape(-1, 2)
+    m, _ = turn_matrix(angle, w, h)
+    inv = cv2.invertAffineTransform(m)
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    return pts @ inv[:, :2].T + inv[:, 2]
 
 
 class ImsspLocator(Locator):
@@ -55,9 +68,9 @@ class ImsspLocator(Locator):
     def __init__(self, settings: LocatorSettings) -> None:
         super().__init__(settings)
         self.imssp = settings.imssp
-        bad = [a for a in self.imssp.rotations_deg if a % 90 or not 0 <= a < 360]
-        if bad:
-            raise ValueError(f"locator.imssp.rotations_deg: multiples of 90 in [0, 360) only, got {bad}")
+        bad = [a for a in self.imssp.rotations_deg if not 0 <= a < 360]
+        if bad or not self.imssp.rotations_deg:
+            raise ValueError(f"locator.imssp.rotations_deg: angles in [0, 360), at least one; got {bad}")
         self.models = load_models(settings=self.imssp.onnx)  # verifies sha256 of every model file
 
     def warm_up(self) -> None:
@@ -73,9 +86,9 @@ class ImsspLocator(Locator):
         k = self.imssp.onnx.top_k_recognition
         out = []
         for angle in self.imssp.rotations_deg:
-            img, mask = image, prepared.mask
-            if angle:
-                img, mask = cv2.rotate(image, _ROTATE[angle]), cv2.rotate(prepared.mask, _ROTATE[angle])
+            img = turn_image(image, angle)
+            # Erode the turned mask a little: keypoints on the canvas edge see the black border.
+            mask = turn_image(prepared.mask, angle, cv2.INTER_NEAREST)
             f = self.models.extractor.extract(img, top_k=k, mask=mask)
             out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h)))
         return out
