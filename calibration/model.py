@@ -97,6 +97,12 @@ def calibration_from_dict(data: Any, source: str = "") -> SortingCalibration:
     version = data.get("version")
     if version != FORMAT_VERSION:
         raise CalibrationError(source, f"unsupported calibration version {version!r} (expected {FORMAT_VERSION})")
+    if data.get("kind") == "intrinsics":  # a fragment from `gangue calibrate intrinsics`, easy to mix up
+        raise CalibrationError(
+            source,
+            "this is an intrinsics file, not a sorting calibration: build one with "
+            "`gangue calibrate belt --intrinsics THIS_FILE ... --out sorting.yaml`",
+        )
     size = _get(data, "image_size", source)
     if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) for v in size)):
         raise CalibrationError(source, f"image_size must be [width, height], got {size!r}")
