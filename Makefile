@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator).
-APT_PACKAGES ?=
+APT_PACKAGES ?= opencv-doc mbpoll
 
 .PHONY: demo test test-export lint typecheck venv system-packages clean readme-table
 

@@ -58,6 +58,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         log_level=args.log_level,
         locator=args.locator,
+        faults=args.faults,
+        fault_interval_s=args.fault_interval,
     )
     summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
     print(json.dumps(summary, sort_keys=False))
@@ -199,6 +201,29 @@ def _print_models(models_dir: Path, manifest: dict[str, object]) -> bool:
 # --- models (end) ---
 
 
+# --- bench: the matching benchmark of appliance/bench (begin) ---
+def cmd_bench(args: argparse.Namespace) -> int:
+    from appliance.bench.command import BenchOptions, run
+
+    options = BenchOptions(
+        quick=args.quick,
+        methods=args.methods,
+        datasets=args.datasets,
+        json_path=args.json,
+        plots_dir=args.plots,
+        markdown_path=args.markdown,
+        pairs=args.pairs,
+        seed=args.seed,
+        progress=not args.quiet,
+        save_run=args.save_run,
+        load_run=args.load_run,
+    )
+    return run(options)
+
+
+# --- bench (end) ---
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gangue", description="Gangue sorter vision appliance")
     p.add_argument("--version", action="version", version=f"gangue {__version__}")
@@ -215,6 +240,18 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.add_argument("--locator", default=None, help="matching backend (default: the embedded configuration's)")
     demo.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    # --- demo faults (begin) ---
+    demo.add_argument(
+        "--faults",
+        default=None,
+        metavar="LIST",
+        help="inject faults during the run, comma-separated: plc-restart, plc-drop, plc-refuse, slow-ack, "
+        "no-ack-burst, appliance-restart, or all",
+    )
+    demo.add_argument(
+        "--fault-interval", type=float, default=4.0, metavar="S", help="seconds between injected faults (default 4)"
+    )
+    # --- demo faults (end) ---
     demo.set_defaults(func=cmd_demo)
 
     match = sub.add_parser("match", help="locate the target of one recognition image in one sorting image")
@@ -256,6 +293,28 @@ def build_parser() -> argparse.ArgumentParser:
     m_list.add_argument("--json", action="store_true", help="print the manifest as JSON")
     m_list.set_defaults(func=cmd_models_list)
     # --- models (end) ---
+    # --- calibrate: intrinsics, belt, encoder, check, set (calibration/cli.py) (begin) ---
+    from calibration.cli import add_calibrate_parser
+
+    add_calibrate_parser(sub)
+    # --- calibrate (end) ---
+    # --- bench (begin) ---
+    bench = sub.add_parser(
+        "bench", help="benchmark the matching methods on the simulated GD-OT/ST/RT/CX datasets (the seed's tables)"
+    )
+    bench.add_argument("--quick", action="store_true", help="a few pairs per level (CI) instead of the full 200")
+    bench.add_argument("--methods", nargs="+", help="methods by name (default: every available one)")
+    bench.add_argument("--datasets", nargs="+", help="GD-OT, GD-ST, GD-RT, GD-CX (default: all)")
+    bench.add_argument("--json", type=Path, help="write every table, the P-R curves and the run's metadata as JSON")
+    bench.add_argument("--plots", type=Path, help="write P-R curves and match pictures (PNG) into this folder")
+    bench.add_argument("--markdown", type=Path, help="write the results file (machine, date, command, tables)")
+    bench.add_argument("--pairs", type=int, default=None, help="pairs per level (overrides --quick)")
+    bench.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.add_argument("--save-run", type=Path, help="also keep the per-pair records (pickle) for --load-run")
+    bench.add_argument("--load-run", type=Path, help="re-render the tables/JSON/plots of a saved run (no matching)")
+    bench.set_defaults(func=cmd_bench)
+    # --- bench (end) ---
     return p
 
 

@@ -95,6 +95,9 @@ class CanEncoderSettings(CanBusSettings):
 class EncoderSettings:
     backend: str = setting("modbus", doc="Encoder source backend: modbus (PLC register, polled) or can (CAN node)")
     poll_hz: float = setting(200.0, doc="Encoder polling rate", min=1, max=5000)
+    max_sample_uncertainty_s: float = setting(
+        0.0025, doc="Polled samples whose round trip / 2 exceeds this are not used (timestamp too uncertain)", min=0
+    )
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
     can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
 

@@ -4,34 +4,48 @@ Threads, one job each:
 - encoder: polls the encoder source and feeds the track;
 - control: claims spool pairs, releases targets at the trigger line, triggers and grabs frames;
 - locate: matches each captured target, converts to belt mm, hands the grasp to the PLC link;
+- status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
+  link (``appliance/status.py``), the belt state (no_data / stale / stopped / running) logged on change,
+  and the PLC's reset_faults edge applied;
 - the PLC link's own thread (inside the driver) delivers with the handshake.
 ``gangue run`` and ``gangue demo`` both run this class; the demo only attaches simulated devices.
+
+PLC enable = 0 (``plc_command.enable``): the service keeps claiming, tracking and locating (so a
+target found while the line is held is ready the moment it resumes) and the link holds delivery;
+queued targets that pass the robot meanwhile are dropped by the link's age policy, with the
+targets_dropped fault bit. ``delivery_held`` in the status word tells the PLC.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
+import os
 import queue
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from appliance.belt import BeltGeometry, GraspPose
 from appliance.config import ApplianceConfig
-from appliance.errors import CameraError, EncoderError, GangueError
+from appliance.errors import CameraError, EncoderError, EncoderStaleError, GangueError
 from appliance.locator import LocateResult, Locator, open_locator
 from appliance.spool import RecognitionTarget, SpoolDirectory
-from appliance.tracker import EncoderTrack, TrackedTarget, Tracker
+from appliance.status import FaultLatch, StatusBits, StatusWords
+from appliance.tracker import BeltState, EncoderTrack, TrackedTarget, Tracker
 from calibration.model import SortingCalibration, load_calibration
 from drivers.camera import Camera, Frame, open_camera
 from drivers.encoder import EncoderSource, open_encoder
 from drivers.plc import DeliveryEvent, GraspTarget, PlcLink, open_plc_link
+from drivers.plc.register_map import load_register_map
 
 log = logging.getLogger("appliance.service")
+
+STATUS_PERIOD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -67,7 +81,11 @@ class Service:
         self.calibration = calibration or load_calibration(config.calibration.file)
         self.geometry = BeltGeometry(self.calibration)
         self.spool = SpoolDirectory(config.spool, config.classes, config.tracking.encoder_bits)
-        self.track = EncoderTrack(config.tracking.encoder_bits, speed_window_s=config.tracking.speed_window_s)
+        self.track = EncoderTrack(
+            config.tracking.encoder_bits,
+            speed_window_s=config.tracking.speed_window_s,
+            max_uncertainty_s=config.encoder.max_sample_uncertainty_s,
+        )
         self.tracker = Tracker(
             self.track,
             self.calibration.counts_per_mm,
@@ -88,11 +106,35 @@ class Service:
         # recognition features of targets still on their way (so no capture pays for that).
         self._jobs: queue.PriorityQueue[tuple[int, int, _Capture | TrackedTarget | None]] = queue.PriorityQueue()
         self._job_seq = itertools.count()
+        # Preparing recognition features (enhancement, turned copies) runs in its own thread, so a capture
+        # never waits behind the preparation of a target that is still on its way.
+        self._prepare_jobs: queue.Queue[TrackedTarget | None] = queue.Queue()
         self._threads: list[threading.Thread] = []
         self._waiting: list[RecognitionTarget] = []  # claimed before the first encoder sample
         self._trigger_times: dict[str, float] = {}
         self._lock = threading.Lock()
         self._in_flight = 0
+        # Status and faults (status thread; the event set is filled from any thread under _lock).
+        self.status_bits = StatusBits(load_register_map(config.plc.modbus.register_map))
+        self._faults = FaultLatch()
+        self._fault_events: set[str] = set()
+        self._words = self.status_bits.words((), ())
+        self._belt_state: BeltState = "no_data"
+        self._camera_ok = True
+        self._ready = False
+        self._started_at = 0.0
+        self._last_command: int | None = None
+        self._last_held = False
+        self._seen_errors: dict[str, int] = {}
+        self._spool_ok = True
+        self._next_spool_check = 0.0
+        self._recovered: set[str] = set()  # ids the spool handed back after a crash
+
+    def journal_path(self) -> Path | None:
+        """Where the PLC link journals (None: journal disabled)."""
+        if not self.config.plc.journal:
+            return None
+        return self.config.state_dir / f"plc-{self.config.plc.backend}-journal.jsonl"
 
     # -- lifecycle ----------------------------------------------------------------------------
     @property
@@ -109,7 +151,7 @@ class Service:
         self._listeners.append(callback)
 
     def start(self) -> None:
-        self.spool.recover()
+        self._recovered = set(self.spool.recover())
         if self._camera is None:
             self._camera = open_camera(self.config.camera)
         else:
@@ -117,16 +159,20 @@ class Service:
         if self._encoder is None:
             self._encoder = open_encoder(self.config.encoder)
         if self._plc is None:
-            self._plc = open_plc_link(self.config.plc)
+            self._plc = open_plc_link(self.config.plc, journal_path=self.journal_path())
         self._plc.add_listener(self._on_delivery)
         self._plc.start()
         t0 = time.perf_counter()
         self.locator.warm_up()
         log.info("locator %s warmed up in %.0f ms", self.locator.backend_name, (time.perf_counter() - t0) * 1e3)
+        self._ready = True
+        self._started_at = time.monotonic()
         for name, fn in (
             ("encoder", self._encoder_loop),
             ("control", self._control_loop),
             ("locate", self._locate_loop),
+            ("prepare", self._prepare_loop),
+            ("status", self._status_loop),
         ):
             th = threading.Thread(target=fn, name=f"gangue-{name}", daemon=True)
             th.start()
@@ -144,7 +190,12 @@ class Service:
         return not busy and not self.tracker.pending() and self._jobs.empty()
 
     def stop(self, drain_timeout_s: float = 10.0) -> None:
-        """Graceful stop: no new claims, finish what is in flight, flush the PLC outbox."""
+        """Graceful stop: no new claims, finish what is in flight, flush the PLC outbox.
+
+        ``drain_timeout_s = 0`` stops at once, as a crash would (the demo's appliance-restart fault):
+        captures not yet located stay claimed in the spool, and what the PLC link holds stays in its
+        journal; the next start takes both over.
+        """
         self.stop_claiming()
         deadline = time.monotonic() + drain_timeout_s
         while time.monotonic() < deadline and not self.idle():
@@ -153,6 +204,7 @@ class Service:
             self._plc.wait_idle(max(0.0, deadline - time.monotonic()))
         self._stop.set()
         self._jobs.put((9, next(self._job_seq), None))
+        self._prepare_jobs.put(None)
         for th in self._threads:
             th.join(timeout=5.0)
         for dev in (self._plc, self._camera, self._encoder):
@@ -169,13 +221,122 @@ class Service:
 
     def _on_delivery(self, ev: DeliveryEvent) -> None:
         data: dict[str, Any] = {"seq": ev.seq}
+        if ev.replayed:
+            data["replayed"] = True
         trig = self._trigger_times.get(ev.target.target_id)
         if trig is not None:
             data["latency_ms"] = (ev.host_time - trig) * 1000.0
         if ev.kind != "written":
             self._trigger_times.pop(ev.target.target_id, None)
-        log.info("target %s %s seq=%d", ev.target.target_id, ev.kind, ev.seq)
+        if ev.kind == "dropped":
+            data["reason"] = ev.reason
+            self.counters[f"dropped_{ev.reason}"] += 1
+            self._fault_event("targets_dropped")
+            log.warning("target %s dropped by the PLC link: %s", ev.target.target_id, ev.reason)
+        else:
+            note = " (replayed from the journal)" if ev.replayed else ""
+            log.info("target %s %s seq=%d%s", ev.target.target_id, ev.kind, ev.seq, note)
         self._emit(ev.kind, ev.target.target_id, **data)
+
+    # -- status -------------------------------------------------------------------------------
+    def _fault_event(self, name: str) -> None:
+        with self._lock:
+            self._fault_events.add(name)
+
+    def status(self) -> StatusWords:
+        """The status word and latched faults last written to the PLC (names and words)."""
+        with self._lock:
+            return self._words
+
+    @property
+    def belt_state(self) -> BeltState:
+        return self._belt_state
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(STATUS_PERIOD_S):
+            try:
+                self.update_status(time.monotonic())
+            except Exception:  # the status must never take the service down
+                log.exception("status update failed")
+
+    def update_status(self, now: float) -> StatusWords:
+        """Compute status and faults now, apply a reset_faults edge, write both through the PLC link."""
+        tr = self.config.tracking
+        state = self.track.state(now, tr.encoder_stale_s, tr.stopped_below_mm_s * self.calibration.counts_per_mm)
+        self._log_belt_state(state, now)
+        plc = self.plc
+        stats = plc.stats()
+        conditions: set[str] = set()
+        if state == "stale" or (state == "no_data" and now - self._started_at > tr.encoder_stale_s):
+            conditions.add("encoder")
+        if not self._camera_ok:
+            conditions.add("camera")
+        if self.journal_path() is not None and not stats.journal_ok:
+            conditions.add("journal")
+        if now >= self._next_spool_check:
+            self._next_spool_check = now + 1.0
+            ok = os.access(self.spool.root, os.R_OK | os.W_OK | os.X_OK)
+            if ok != self._spool_ok:
+                level = logging.INFO if ok else logging.ERROR
+                log.log(level, "spool %s %s", self.spool.root, "readable again" if ok else "unreadable")
+            self._spool_ok = ok
+        if not self._spool_ok:
+            conditions.add("spool")
+        enc_counters = self._encoder.counters() if self._encoder is not None else {}
+        for key, value, fault in (
+            ("link_bus_errors", stats.bus_errors, "can_bus"),
+            ("encoder_bus_errors", enc_counters.get("bus_errors", 0), "can_bus"),
+            ("journal_errors", stats.journal_errors, "journal"),
+        ):
+            if value > self._seen_errors.get(key, 0):
+                self._fault_event(fault)
+            self._seen_errors[key] = value
+        cmd = plc.plc_command
+        reset_edge = self.status_bits.command_bit(cmd, "reset_faults") and not self.status_bits.command_bit(
+            self._last_command, "reset_faults"
+        )
+        self._last_command = cmd
+        if stats.held != self._last_held:
+            if stats.held:
+                log.warning("PLC enable = 0: delivery held (targets are still located and queued)")
+            else:
+                log.info("PLC enable = 1: delivery resumed")
+            self._last_held = stats.held
+        with self._lock:
+            events, self._fault_events = self._fault_events, set()
+        faults = self._faults.update(conditions, events, reset_edge)
+        status = {
+            name
+            for name, on in (
+                ("running", stats.connected),
+                ("ready", self._ready),
+                ("encoder_ok", state in ("stopped", "running")),
+                ("camera_ok", self._camera_ok),
+                ("fault", bool(faults)),
+                ("belt_moving", state == "running"),
+                ("delivery_held", stats.held),
+            )
+            if on
+        }
+        words = self.status_bits.words(status, faults)
+        plc.set_status(words.status, words.faults)
+        with self._lock:
+            self._words = words
+        return words
+
+    def _log_belt_state(self, state: BeltState, now: float) -> None:
+        old, self._belt_state = self._belt_state, state
+        if state == old:
+            return
+        tr = self.config.tracking
+        if state == "stale":
+            last = self.track.latest()
+            age = now - last[0] if last else float("nan")
+            log.error("encoder link dead: no sample for %.2fs (stale, not a stopped belt)", age)
+        elif state == "stopped":
+            log.warning("belt stopped: encoder samples fresh, speed below %g mm/s", tr.stopped_below_mm_s)
+        elif state == "running":
+            log.info("belt running (encoder %s)", "back" if old == "stale" else "ok")
 
     # -- threads ------------------------------------------------------------------------------
     def _encoder_loop(self) -> None:
@@ -192,7 +353,8 @@ class Service:
             except EncoderError as exc:
                 failures += 1
                 if failures == 1 or failures % 100 == 0:
-                    log.error("encoder read failed (%d in a row): %s", failures, exc)
+                    kind = "stale (no fresh encoder data)" if isinstance(exc, EncoderStaleError) else "failed"
+                    log.error("encoder read %s (%d in a row): %s", kind, failures, exc)
                 self._stop.wait(min(1.0, period * failures))
             next_t += period
             delay = next_t - time.monotonic()
@@ -241,7 +403,7 @@ class Service:
             waiting, self._waiting = self._waiting, []
         for target in waiting:
             tracked = self.tracker.add(target, now)
-            self._jobs.put((1, next(self._job_seq), tracked))
+            self._prepare_jobs.put(tracked)
 
     def _capture(self, due: list[TrackedTarget]) -> None:
         with self._lock:
@@ -250,20 +412,40 @@ class Service:
             trigger_time = self.camera.trigger()
             frame = self.camera.grab()
         except CameraError as exc:
+            if self._camera_ok:
+                log.error("sorting camera failing: %s", exc)
+            self._camera_ok = False
             for t in due:
                 self._fail(t.target.target_id, f"camera: {exc}")
             with self._lock:
                 self._in_flight -= len(due)
             return
+        if not self._camera_ok:
+            log.info("sorting camera answers again")
+        self._camera_ok = True
         for t in due:
             self._trigger_times[t.target.target_id] = trigger_time
             self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
         self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time)))
 
+    def _prepare_loop(self) -> None:
+        while True:
+            tracked = self._prepare_jobs.get()
+            if tracked is None or self._stop.is_set():
+                return
+            if tracked.prepared is not None:  # an early capture already prepared it inline
+                continue
+            try:
+                tracked.prepared = self.locator.prepare(tracked.target.image, tracked.target.polygon)
+            except Exception:  # the capture will try again and fail the target with the reason
+                log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
+
     def _locate_loop(self) -> None:
         while True:
             _, _, job = self._jobs.get()
-            if job is None:
+            if job is None or self._stop.is_set():
+                # Stopped (after the drain, if any): what is left stays claimed in the spool and is
+                # returned to the inbox at the next start, as after a crash.
                 return
             if isinstance(job, TrackedTarget):
                 if job.prepared is None:  # not already done inline by an early capture
@@ -277,6 +459,7 @@ class Service:
                     self._locate_one(job.frame, tracked)
                 except Exception as exc:  # a bug on one target must not kill the pipeline
                     log.exception("target %s: locate failed", tracked.target.target_id)
+                    self._fault_event("locator")
                     self._fail(tracked.target.target_id, f"internal error: {exc}")
                 finally:
                     with self._lock:
@@ -332,6 +515,7 @@ class Service:
             width_mm=pose.width_mm,
             class_code=target.class_code,
             encoder_count=self.track.wrap(count),
+            captured_at=time.time() - (time.monotonic() - frame.host_time),  # wall clock: survives restarts
         )
         log.info(
             "target %s located x=%.1f y=%.1f angle=%.1f inliers=%d match_ms=%.1f",
@@ -350,7 +534,12 @@ class Service:
             timings_ms=result.timings_ms,
             predicted_xy=self.tracker.predicted_xy(tracked, count),
         )
-        self.plc.submit(grasp)
+        recovered = target.target_id in self._recovered
+        self._recovered.discard(target.target_id)
+        if not self.plc.submit(grasp, recovered=recovered):
+            # Known to the link (journal): handed over before a crash, the spool returned the pair.
+            self.counters["duplicate_submit"] += 1
+            log.warning("target %s was handed to the PLC link before; not sent again", target.target_id)
         self.spool.finish(target.target_id, ok=True)
 
     def _fail(self, target_id: str, reason: str, emit: bool = True) -> None:

@@ -29,8 +29,12 @@ def wrap_delta(new: int, old: int, bits: int = 32) -> int:
 class EncoderTrack:
     """Thread-safe history of timestamped, unwrapped encoder samples."""
 
-    def __init__(self, bits: int = 32, history_s: float = 10.0, speed_window_s: float = 0.5) -> None:
+    def __init__(
+        self, bits: int = 32, history_s: float = 10.0, speed_window_s: float = 0.5, max_uncertainty_s: float = 1.0
+    ) -> None:
         self.bits = bits
+        self.max_uncertainty_s = max_uncertainty_s
+        self.rejected = 0  # samples dropped for a too uncertain timestamp
         self.modulus = 1 << bits
         self.history_s = history_s
         self.speed_window_s = speed_window_s
@@ -42,6 +46,9 @@ class EncoderTrack:
     def add(self, sample: EncoderSample) -> None:
         if not 0 <= sample.count < self.modulus:
             raise ValueError(f"encoder count {sample.count} outside [0, 2**{self.bits})")
+        if sample.uncertainty_s > self.max_uncertainty_s:
+            self.rejected += 1
+            return
         with self._lock:
             if self._times and sample.host_time <= self._times[-1]:
                 return  # out of order or duplicate: the older reading adds nothing

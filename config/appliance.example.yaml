@@ -47,6 +47,8 @@ encoder:
   backend: modbus
   # Polling rate; each sample is stamped with the midpoint of its request.
   poll_hz: 200.0
+  # Samples whose round trip / 2 exceeds this are not used: their timestamp is too uncertain.
+  max_sample_uncertainty_s: 0.0025
   modbus:
     # PLC address and Modbus TCP port.
     host: 192.0.2.10

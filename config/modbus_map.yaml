@@ -21,6 +21,12 @@
 #   Appliance:  sees ack == seq, writes valid = 0; the slot is free again.
 #   seq runs 1..65535 and wraps past 0 (0 = slot never used). Consume slots in increasing seq order
 #   (mind the wrap) if the order matters to the robot program.
+#   Keep the last consumed seq of every slot in retentive memory: after an appliance restart the
+#   appliance replays unacknowledged targets from its journal into the SAME slot with the SAME seq.
+#
+# Commands: plc_command.enable = 0 holds delivery (the appliance keeps locating and queueing; queued
+# targets that pass the robot meanwhile are dropped with appliance_faults.targets_dropped). A rising
+# edge of plc_command.reset_faults clears the latched fault bits whose cause is gone.
 
 version: 1
 
@@ -44,6 +50,8 @@ registers:
       - {bit: 2, name: encoder_ok, description: "Fresh encoder samples are arriving"}
       - {bit: 3, name: camera_ok, description: "The sorting camera answers"}
       - {bit: 4, name: fault, description: "At least one bit of appliance_faults is set"}
+      - {bit: 5, name: belt_moving, description: "Encoder samples are fresh and the belt moves (encoder_ok = 1 with belt_moving = 0: a stopped belt, not a dead link)"}
+      - {bit: 6, name: delivery_held, description: "plc_command.enable is 0: targets are still located and queued, but none is written until enable returns"}
 
   - name: appliance_faults
     address: 2
@@ -57,8 +65,10 @@ registers:
       - {bit: 1, name: camera, description: "Sorting camera missing, timed out or disconnected"}
       - {bit: 2, name: encoder, description: "Encoder link dead (no fresh samples)"}
       - {bit: 3, name: locator, description: "Matching backend failed (not a per-target miss)"}
-      - {bit: 4, name: targets_dropped, description: "Grasp targets were dropped because the outbox overflowed"}
+      - {bit: 4, name: targets_dropped, description: "Grasp targets were dropped: the outbox overflowed, or they had passed the robot (older than plc.max_target_age_s) before they could be written"}
       - {bit: 5, name: spool, description: "Recognition spool unreadable"}
+      - {bit: 6, name: journal, description: "The delivery journal under state_dir cannot be written, or held corrupt lines at start"}
+      - {bit: 7, name: can_bus, description: "CAN bus error frames or bus-off (CAN link or CAN encoder)"}
 
   - name: plc_heartbeat
     address: 4

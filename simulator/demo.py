@@ -4,16 +4,38 @@ The simulated PLC (a pymodbus server) serves the encoder of the simulated belt a
 grasp targets like a robot; the simulated recognition system feeds the spool; the simulated
 sorting camera renders the belt at each trigger. Errors are measured from what the PLC actually
 received against the simulator's ground truth at the encoder count written with the target.
+
+``faults`` (``gangue demo --faults LIST``, ``all`` for every one) injects faults on a schedule: the
+first ``fault_interval_s`` after the start, then one every ``fault_interval_s``, cycling through the
+list in order. After each fault the simulated PLC pulses plc_command.reset_faults (as an operator
+acknowledging the alarm), and once more at the end. The names (``FAULTS``):
+
+- ``plc-restart``: the PLC power-cycles (every register back to 0; its retained memory of consumed
+  seqs survives, as a real PLC's retentive data would);
+- ``plc-drop``: the PLC closes every open Modbus connection (it keeps listening);
+- ``plc-refuse``: the PLC stops listening for 1 s (connections refused), then listens again with
+  its registers as they were;
+- ``slow-ack``: the robot takes 0.3 s to acknowledge each target, for 3 s;
+- ``no-ack-burst``: the robot takes no target and acknowledges nothing for 1.5 s;
+- ``appliance-restart``: the appliance is stopped without draining (its PLC link shuts down with
+  targets queued and unacknowledged, as in a crash), a torn half line is appended to its journal (a
+  crash in the middle of a write) and a new service starts on the same state directory: it replays
+  the journal.
+
+The summary then still has to show lost = 0 and duplicated = 0. It also reports ``faults_injected``,
+the status and fault bits the PLC saw during the run and the fault bits left after the last reset.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import statistics
 import tempfile
 import threading
 import time
 from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +44,7 @@ import numpy as np
 from tqdm import tqdm
 
 from appliance.config import REPO_ROOT, ApplianceConfig, load_config
+from appliance.errors import GangueError
 from appliance.service import Service, TargetEvent
 from calibration.model import SortingCalibration, save_calibration
 from simulator.belt import BeltProfile, SimBelt
@@ -37,6 +60,28 @@ SORTING_MM_PER_PX = 0.5
 RECOGNITION_OFFSET_MM = 1500.0
 GROUP_SPACING_MM = 330.0
 TERMINAL = {"acked", "failed", "not_found", "dropped"}
+FAULTS = ("plc-restart", "plc-drop", "plc-refuse", "slow-ack", "no-ack-burst", "appliance-restart")
+RESET_PULSE_S = 0.7  # longer than the link's heartbeat period (0.5 s), so the appliance sees the edge
+
+log = logging.getLogger("simulator.demo")
+
+
+def parse_faults(text: str | Sequence[str] | None) -> list[str]:
+    """``"a,b"``, a list of names or ``"all"`` -> fault names in order; an unknown name is an error."""
+    if not text:
+        return []
+    items = [t.strip() for t in text.split(",")] if isinstance(text, str) else [t.strip() for t in text]
+    names: list[str] = []
+    for item in items:
+        if not item:
+            continue
+        if item == "all":
+            names.extend(FAULTS)
+        elif item in FAULTS:
+            names.append(item)
+        else:
+            raise GangueError(f"unknown fault {item!r}; valid: {', '.join(FAULTS)}, all")
+    return names
 
 
 @dataclass
@@ -77,6 +122,7 @@ def demo_config(state_dir: Path, plc_port: int, log_level: str, locator: str | N
         "calibration": {"file": str(state_dir / "calibration.yaml")},
         "encoder": {"modbus": {"port": plc_port}},
         "plc": {"modbus": {"port": plc_port}},
+        "state_dir": str(state_dir / "state"),
         "log_level": log_level,
     }
     if locator is not None:
@@ -88,6 +134,103 @@ def _percentile(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 2) if values else None
 
 
+class FaultInjector:
+    """Injects the named faults on a schedule and watches the status/fault words the PLC sees."""
+
+    def __init__(
+        self,
+        faults: Sequence[str],
+        plc: SimulatedPlc,
+        restart_appliance: Callable[[], None],
+        interval_s: float,
+    ) -> None:
+        self.faults = list(faults)
+        self.plc = plc
+        self.restart_appliance = restart_appliance
+        self.interval_s = interval_s
+        self.injected: Counter[str] = Counter()
+        self.status_seen: set[str] = set()
+        self.faults_seen: set[str] = set()
+        self._stop = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._schedule, name="demo-faults", daemon=True),
+            threading.Thread(target=self._watch, name="demo-watch", daemon=True),
+        ]
+
+    def start(self) -> None:
+        for th in self._threads if self.faults else self._threads[1:]:
+            th.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            if th.is_alive():
+                th.join(timeout=30)
+
+    def _schedule(self) -> None:
+        for name in itertools.cycle(self.faults):
+            if self._stop.wait(self.interval_s):
+                return
+            log.warning("injecting fault %s", name)
+            try:
+                self._inject(name)
+            except Exception:  # the demo goes on; the summary shows what was injected
+                log.exception("fault %s could not be injected", name)
+                continue
+            self.injected[name] += 1
+            self._stop.wait(0.2)
+            self.pulse_reset()
+
+    def _inject(self, name: str) -> None:
+        plc = self.plc
+        if name == "plc-restart":
+            plc.restart()
+        elif name == "plc-drop":
+            plc.drop_connections()
+        elif name == "plc-refuse":
+            plc.refuse_connections(1.0)
+        elif name == "slow-ack":
+            plc.ack_delay_s = 0.3
+            self._stop.wait(3.0)
+            plc.ack_delay_s = 0.0
+        elif name == "no-ack-burst":
+            plc.ack_enabled = False
+            self._stop.wait(1.5)
+            plc.ack_enabled = True
+        elif name == "appliance-restart":
+            self.restart_appliance()
+        else:  # parse_faults refuses unknown names earlier
+            raise ValueError(name)
+
+    def pulse_reset(self) -> None:
+        """The operator acknowledges the alarm: plc_command.reset_faults high for a moment, then low."""
+        cmd = self.plc.map.register("plc_command")
+        try:
+            self.plc.write_register("plc_command", cmd.mask("enable") | cmd.mask("reset_faults"))
+            time.sleep(RESET_PULSE_S)
+            self.plc.write_register("plc_command", cmd.mask("enable"))
+        except RuntimeError:  # the PLC is restarting: it comes back with reset_faults low
+            pass
+
+    def read_faults(self) -> set[str] | None:
+        reg = self.plc.map.register("appliance_faults")
+        try:
+            word = self.plc.read_register("appliance_faults")
+        except RuntimeError:
+            return None
+        return {b.name for b in reg.bits if word & (1 << b.bit)}
+
+    def _watch(self) -> None:
+        status = self.plc.map.register("appliance_status")
+        while not self._stop.wait(0.1):
+            try:
+                word = self.plc.read_register("appliance_status")
+            except RuntimeError:
+                continue
+            self.status_seen |= {b.name for b in status.bits if word & (1 << b.bit)}
+            self.faults_seen |= self.read_faults() or set()
+
+
 def run_demo(
     targets: int = 50,
     seed: int = 1,
@@ -96,7 +239,10 @@ def run_demo(
     log_level: str = "WARNING",
     timeout_s: float | None = None,
     locator: str | None = None,
+    faults: str | Sequence[str] | None = None,
+    fault_interval_s: float = 4.0,
 ) -> dict[str, Any]:
+    fault_names = parse_faults(faults)
     logging.getLogger().setLevel(log_level)
     tmp = None
     if state_dir is None:
@@ -128,11 +274,32 @@ def run_demo(
                 terminal.add(ev.target_id)
                 bar.update(1)
 
-    service = Service(config, calibration=sorter.calibration, camera=camera)
-    service.add_listener(on_event)
+    def new_service(cam: SimCamera) -> Service:
+        svc = Service(config, calibration=sorter.calibration, camera=cam)
+        svc.add_listener(on_event)
+        return svc
+
+    service = new_service(camera)
+    service_lock = threading.Lock()
+
+    def restart_appliance() -> None:
+        nonlocal service
+        with service_lock:
+            old = service
+            old.stop(drain_timeout_s=0.0)  # no drain: what the link holds stays in the journal
+            journal = old.journal_path()
+            if journal is not None and journal.exists():
+                with open(journal, "a", encoding="utf-8") as f:
+                    f.write('{"op":"ack","id":"t0')  # torn by the "crash": no newline, half a record
+            cam = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + 1)
+            service = new_service(cam)
+            service.start()
+
+    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s)
     t_start = time.monotonic()
     service.start()
     recognition.start()
+    injector.start()
     limit = timeout_s if timeout_s is not None else 60.0 + targets * 2.0
     try:
         while time.monotonic() - t_start < limit:
@@ -141,14 +308,34 @@ def run_demo(
                     break
             time.sleep(0.05)
     finally:
+        injector.stop()
         recognition.stop()
-        service.stop(drain_timeout_s=5.0)
+        faults_left = _final_reset(injector) if fault_names else None
+        with service_lock:
+            service.stop(drain_timeout_s=5.0)
         sorter.plc.stop()
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
+    if fault_names:
+        summary["faults_injected"] = dict(injector.injected)
+        summary["status_bits_seen"] = sorted(injector.status_seen)
+        summary["fault_bits_seen"] = sorted(injector.faults_seen)
+        summary["fault_bits_after_reset"] = sorted(faults_left) if faults_left is not None else None
     if tmp is not None:
         tmp.cleanup()
     return summary
+
+
+def _final_reset(injector: FaultInjector) -> set[str] | None:
+    """Pulse reset_faults (again while something stays latched, up to 3 times); the fault bits left."""
+    left = injector.read_faults()
+    for _ in range(3):
+        injector.pulse_reset()
+        time.sleep(0.3)  # a status period or two for the appliance to clear and write
+        left = injector.read_faults()
+        if not left:
+            break
+    return left
 
 
 def summarise(

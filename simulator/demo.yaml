@@ -21,6 +21,9 @@ locator:
   backend: imssp
 plc:
   backend: modbus
+  # The simulated robot has no reach limit; generous, so slow CPUs and the appliance-restart fault of
+  # `gangue demo --faults` do not age targets out (a real sorter sets its camera-to-robot travel time).
+  max_target_age_s: 15.0
   modbus:
     host: 127.0.0.1
     timeout_s: 0.5

@@ -12,9 +12,11 @@ The server thread runs its own asyncio loop. Its holding registers follow the sh
   so a slot rewritten with an already consumed seq (after a reconnect or a restart) is only
   re-acknowledged, never received twice (``redelivered`` counts those).
 
-Faults for tests: ``ack_enabled = False`` (the robot takes no targets), ``ack_delay_s``,
-``restart()`` (registers reset as after a power cycle, same port; the encoder keeps counting) and
-``drop_connections()``.
+Faults for tests and ``gangue demo --faults``: ``ack_enabled = False`` (the robot takes no targets),
+``ack_delay_s`` (slow robot), ``restart()`` (registers reset as after a power cycle, same port; the
+encoder keeps counting), ``drop_connections()`` (every open connection closed, still listening) and
+``refuse_connections(d)`` (the port closed for ``d`` seconds, so connects are refused, then open
+again with the registers as they were: a PLC whose Modbus server task was stopped, not a power cycle).
 """
 
 from __future__ import annotations
@@ -88,6 +90,8 @@ class SimulatedPlc:
         self._consumed: dict[int, int] = {}  # slot -> last seq consumed (survives restart())
         self._redelivered = 0
         self._restarts = 0
+        self._refusals = 0
+        self._restore: list[int] | None = None  # registers to load at the next start (refuse_connections)
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: ModbusTcpServer | None = None
@@ -130,6 +134,19 @@ class SimulatedPlc:
         self.stop()
         with self._lock:
             self._restarts += 1
+        self.start()
+
+    def refuse_connections(self, duration_s: float) -> None:
+        """Stop listening for ``duration_s`` (connections refused), then listen again, registers kept.
+
+        Blocks for ``duration_s``. The robot's retained memory of consumed seqs survives, as in restart().
+        """
+        snapshot = self._call(self._get(0, self.map.size))
+        self.stop()
+        with self._lock:
+            self._refusals += 1
+        time.sleep(duration_s)
+        self._restore = snapshot
         self.start()
 
     def drop_connections(self) -> int:
@@ -175,6 +192,11 @@ class SimulatedPlc:
     def restarts(self) -> int:
         with self._lock:
             return self._restarts
+
+    @property
+    def refusals(self) -> int:
+        with self._lock:
+            return self._refusals
 
     @property
     def appliance_heartbeat(self) -> int:
@@ -230,8 +252,12 @@ class SimulatedPlc:
         await server.serve_forever(background=True)  # RuntimeError when it cannot listen
         self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
         self._server = server
-        cmd = self.map.register("plc_command")
-        await self._set(cmd.address, [cmd.mask("enable")])
+        restore, self._restore = self._restore, None
+        if restore is not None:
+            await self._set(0, restore)
+        else:
+            cmd = self.map.register("plc_command")
+            await self._set(cmd.address, [cmd.mask("enable")])
         robot = asyncio.create_task(self._robot(), name="sim-plc robot")
         self._ready.set()
         try:

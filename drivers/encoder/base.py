@@ -17,6 +17,9 @@ class EncoderSample:
 
     host_time: float
     count: int
+    # Half the request round trip for a polled source: how far off host_time may be. Samples above the
+    # configured bound are not used (an overloaded host must not turn into a wrong grasp position).
+    uncertainty_s: float = 0.0
 
 
 class EncoderSource(ABC):
@@ -46,6 +49,10 @@ class EncoderSource(ABC):
             self._closed = True
         self._shutdown()
 
+    def counters(self) -> dict[str, int]:
+        """Health counters of the source (e.g. CAN: frames, malformed, bus_errors, reopens); {} if none."""
+        return {}
+
     @abstractmethod
     def _read(self) -> EncoderSample: ...
 
@@ -54,7 +61,7 @@ class EncoderSource(ABC):
 
 
 registry: BackendRegistry[EncoderSource] = BackendRegistry(
-    "encoder", {"modbus": "drivers.encoder.modbus:ModbusEncoder"}
+    "encoder", {"modbus": "drivers.encoder.modbus:ModbusEncoder", "can": "drivers.encoder.can:CanEncoder"}
 )
 
 

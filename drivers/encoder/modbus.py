@@ -66,7 +66,7 @@ class ModbusEncoder(EncoderSource):
                 self._client.close()
                 raise EncoderError(f"short answer reading encoder_count: {regs}", backend=self.backend_name)
         count = from_registers(regs, self._reg.type, mb.word_order)
-        return EncoderSample(host_time=(t_before + t_after) / 2, count=count)
+        return EncoderSample(host_time=(t_before + t_after) / 2, count=count, uncertainty_s=(t_after - t_before) / 2)
 
     def _shutdown(self) -> None:
         with self._io_lock:

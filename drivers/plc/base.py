@@ -4,7 +4,13 @@ A link owns an outbox of grasp targets. ``submit`` never blocks the vision pipel
 target, and the link's own thread writes it into a free mailbox slot (payload first, data-valid
 last), waits for the PLC to acknowledge its sequence number, and only then reuses the slot. While
 the PLC is unreachable targets stay queued; when the outbox is full the oldest is dropped and
-counted (never silently).
+counted (never silently), and so is a queued target older than ``max_target_age_s`` (it has passed
+the robot). With a journal (``drivers.plc.journal``) every target not yet acknowledged survives an
+appliance restart and is replayed with its sequence number.
+
+Status words: ``set_status`` takes the ``appliance_status`` / ``appliance_faults`` words and
+``plc_command`` returns the PLC's command word, all with the bit meanings of the register map
+(``config/modbus_map.yaml``) whatever the transport.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from appliance.config import PlcSettings
@@ -35,16 +42,27 @@ class GraspTarget:
     width_mm: float
     class_code: int
     encoder_count: int
+    # Wall-clock time (time.time(), comparable across restarts) of the sorting image; None: unknown,
+    # the target never ages out of the outbox.
+    captured_at: float | None = None
+
+
+DropReason = Literal["", "outbox_full", "too_old"]
 
 
 @dataclass(frozen=True)
 class DeliveryEvent:
-    """``kind``: written (data-valid set), acked (PLC acknowledged), dropped (outbox overflow)."""
+    """``kind``: written (data-valid set), acked (PLC acknowledged), dropped (see ``reason``).
+
+    ``replayed``: the target came from the journal of an earlier run of the appliance.
+    """
 
     kind: Literal["written", "acked", "dropped"]
     target: GraspTarget
     seq: int
     host_time: float
+    reason: DropReason = ""
+    replayed: bool = False
 
 
 @dataclass(frozen=True)
@@ -56,6 +74,14 @@ class PlcLinkStats:
     acked: int
     dropped: int
     reconnects: int
+    expired: int = 0  # of ``dropped``: too old (passed the robot) rather than outbox overflow
+    held: bool = False  # delivery held: the PLC's enable bit is 0
+    duplicates_ignored: int = 0  # submits of a target id already queued or delivered
+    replayed: int = 0  # targets taken over from the journal of an earlier run
+    journal_ok: bool = True  # False: journal could not be opened, or its last write failed
+    journal_errors: int = 0  # journal writes that failed + corrupt lines found at start
+    bus_errors: int = 0  # CAN error frames and bus-off events (CAN links only)
+    malformed: int = 0  # frames / answers that could not be decoded (counted, logged, ignored)
 
 
 EventCallback = Callable[[DeliveryEvent], None]
@@ -64,8 +90,9 @@ EventCallback = Callable[[DeliveryEvent], None]
 class PlcLink(ABC):
     backend_name = "abstract"
 
-    def __init__(self, settings: PlcSettings) -> None:
+    def __init__(self, settings: PlcSettings, *, journal_path: Path | None = None) -> None:
         self.settings = settings
+        self.journal_path = journal_path
         self._callbacks: list[EventCallback] = []
         self._closed = False
         self._close_lock = threading.Lock()
@@ -83,8 +110,13 @@ class PlcLink(ABC):
         """Start the link thread; connecting happens there (an unreachable PLC does not raise here)."""
 
     @abstractmethod
-    def submit(self, target: GraspTarget) -> None:
-        """Queue a target for delivery. Never blocks on the network."""
+    def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
+        """Queue a target for delivery. Never blocks on the network.
+
+        False (logged, counted) when a target of that id is already queued or in flight, or, with
+        ``recovered`` (the spool handed the pair back after a crash), when the journal shows it was
+        delivered or dropped within the last hour: its grasp had reached the link before the crash.
+        """
 
     @abstractmethod
     def stats(self) -> PlcLinkStats: ...
@@ -92,6 +124,15 @@ class PlcLink(ABC):
     @abstractmethod
     def wait_idle(self, timeout_s: float) -> bool:
         """True once the outbox is empty and every written target is acknowledged."""
+
+    @abstractmethod
+    def set_status(self, status: int, faults: int) -> None:
+        """``appliance_status`` and ``appliance_faults`` words (register-map bits), sent with the heartbeat."""
+
+    @property
+    @abstractmethod
+    def plc_command(self) -> int | None:
+        """The PLC's command word (register-map bits of ``plc_command``); None until first heard."""
 
     def shutdown(self) -> None:
         """Stop the link thread and close the connection. Safe to call twice."""
@@ -105,8 +146,11 @@ class PlcLink(ABC):
     def _shutdown(self) -> None: ...
 
 
-registry: BackendRegistry[PlcLink] = BackendRegistry("plc", {"modbus": "drivers.plc.modbus:ModbusPlcLink"})
+registry: BackendRegistry[PlcLink] = BackendRegistry(
+    "plc", {"modbus": "drivers.plc.modbus:ModbusPlcLink", "can": "drivers.plc.can:CanPlcLink"}
+)
 
 
-def open_plc_link(settings: PlcSettings) -> PlcLink:
-    return registry.load(settings.backend)(settings)
+def open_plc_link(settings: PlcSettings, *, journal_path: Path | None = None) -> PlcLink:
+    """The link named by ``settings.backend``; ``journal_path``: where it journals (None: no journal)."""
+    return registry.load(settings.backend)(settings, journal_path=journal_path)

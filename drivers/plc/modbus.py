@@ -8,7 +8,16 @@ valid = 1 in a second one (data-valid last). ``submit`` only touches the outbox 
 Delivery is at-most-once per sequence number: a target keeps its seq for life, and after a
 reconnect an unacknowledged slot is rewritten with that same seq, so a PLC that de-duplicates by seq
 never sees a duplicate. Nothing is dropped while the PLC is unreachable, except by outbox overflow
-(oldest first, counted, with a "dropped" event).
+(oldest first) or age (``plc.max_target_age_s``: it has passed the robot), each counted, logged and
+reported with a "dropped" event (``drivers.plc.outbox``).
+
+With a journal (``journal_path``) the seq and slot of a target are on disk before its first write;
+after an appliance restart the link puts every journalled target back into the same slot with the
+same seq, reads the slot first, and completes a target the PLC acknowledged meanwhile without
+sending it again.
+
+``plc_command.enable`` = 0 holds delivery: nothing new is written into a slot (targets in flight
+still complete their handshake) until enable returns; queued targets keep aging meanwhile.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
@@ -26,8 +36,10 @@ from pymodbus.exceptions import ModbusException
 from appliance.config import PlcSettings
 from appliance.errors import PlcConnectionError, PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
+from drivers.plc.outbox import Dropped, Outbox, OutboxEntry
 from drivers.plc.register_map import (
     MAX_READ_REGISTERS,
+    RegisterDef,
     RegisterMap,
     SlotState,
     load_register_map,
@@ -59,11 +71,23 @@ def connect_client(client: ModbusTcpClient, host: str, port: int, timeout_s: flo
 class _InFlight:
     """A target that owns a slot (mutable; link thread only, slot list guarded by the lock)."""
 
-    target: GraspTarget
+    entry: OutboxEntry
     seq: int
     published: bool = False  # seq + payload and valid = 1 written on the current connection
     written_emitted: bool = False
     acked: bool = False  # ack seen and reported; only valid = 0 is left to write
+
+    @property
+    def target(self) -> GraspTarget:
+        return self.entry.target
+
+
+def bit_mask(register: RegisterDef, name: str) -> int:
+    """Mask of a named bit of a register-map word, 0 when the map does not define it."""
+    for b in register.bits:
+        if b.name == name:
+            return 1 << b.bit
+    return 0
 
 
 class ModbusPlcLink(PlcLink):
@@ -71,8 +95,10 @@ class ModbusPlcLink(PlcLink):
 
     backend_name = "modbus"
 
-    def __init__(self, settings: PlcSettings, *, register_map: RegisterMap | None = None) -> None:
-        super().__init__(settings)
+    def __init__(
+        self, settings: PlcSettings, *, register_map: RegisterMap | None = None, journal_path: Path | None = None
+    ) -> None:
+        super().__init__(settings, journal_path=journal_path)
         self._mb = settings.modbus
         self._map = register_map if register_map is not None else load_register_map(self._mb.register_map)
         self._box = self._map.mailbox
@@ -82,12 +108,18 @@ class ModbusPlcLink(PlcLink):
         self._wake = threading.Event()
         self._stop_requested = False
         self._thread: threading.Thread | None = None
+        self._enable_mask = bit_mask(self._map.register("plc_command"), "enable")
         # Guarded by _lock:
-        self._outbox: deque[GraspTarget] = deque()
+        self._outbox = Outbox(
+            limit=settings.outbox_limit,
+            max_age_s=settings.max_target_age_s,
+            backend=self.backend_name,
+            journal_path=journal_path,
+        )
         self._slots: list[_InFlight | None] = [None] * self._box.slots
         self._pending_events: deque[DeliveryEvent] = deque()
         self._connected = False
-        self._written = self._acked = self._dropped = self._reconnects = 0
+        self._written = self._acked = self._reconnects = 0
         self._status = self._map.register("appliance_status").mask("running")
         self._faults = 0
         self._plc_heartbeat: int | None = None
@@ -99,6 +131,29 @@ class ModbusPlcLink(PlcLink):
         self._resync = False
         self._heartbeat = 0
         self._next_heartbeat = 0.0
+        self._replay()
+
+    def _replay(self) -> None:
+        """Take over the journal of an earlier run: journalled slots first, same slot, same seq."""
+        replay = self._outbox.load()
+        for entry in replay.in_flight:
+            assert entry.seq is not None
+            slot = entry.slot
+            if slot is not None and 0 <= slot < self._box.slots and self._slots[slot] is None:
+                self._slots[slot] = _InFlight(entry, entry.seq)
+                log.warning(
+                    "replaying target_id=%s seq=%d slot=%d from the journal", entry.target.target_id, entry.seq, slot
+                )
+            else:  # the map changed under it: any free slot, still the same seq
+                log.warning(
+                    "replaying target_id=%s seq=%d from the journal in a new slot (journalled slot %s unusable)",
+                    entry.target.target_id,
+                    entry.seq,
+                    slot,
+                )
+                self._outbox.push_front(entry)
+        if replay.last_seq is not None:
+            self._seq, self._seq_seeded = replay.last_seq, True
 
     # ---------------------------------------------------------------------------------------- API
 
@@ -110,41 +165,62 @@ class ModbusPlcLink(PlcLink):
         self._thread = threading.Thread(target=self._run, name="plc-modbus", daemon=True)
         self._thread.start()
 
-    def submit(self, target: GraspTarget) -> None:
+    def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
         """Queue ``target``. Raises ``RegisterRangeError`` at once if a field does not fit its register."""
         self._box.encode_block(target, 1, self._wo)  # range check in the caller, not later in the thread
         with self._lock:
             if self._closed:
                 raise PlcConnectionError("link is shut down", backend=self.backend_name)
-            if len(self._outbox) >= self.settings.outbox_limit:
-                old = self._outbox.popleft()
-                self._dropped += 1
-                # Emitted by the link thread: listeners are promised that thread only.
-                self._pending_events.append(DeliveryEvent("dropped", old, 0, time.monotonic()))
-                log.warning(
-                    "dropped target_id=%s seq=0 reason=outbox_full limit=%d",
-                    old.target_id,
-                    self.settings.outbox_limit,
-                )
-            self._outbox.append(target)
+            accepted, dropped = self._outbox.put(target, recovered=recovered)
+            self._queue_drops(dropped)
         self._wake.set()
+        return accepted
+
+    def _queue_drops(self, dropped: list[Dropped]) -> None:
+        """Under the lock. Emitted by the link thread: listeners are promised that thread only."""
+        now = time.monotonic()
+        for d in dropped:
+            e = d.entry
+            self._pending_events.append(
+                DeliveryEvent("dropped", e.target, e.seq or 0, now, reason=d.reason, replayed=e.replayed)
+            )
+        if dropped:
+            self._changed.notify_all()
+
+    def _expire(self) -> None:
+        with self._lock:
+            self._queue_drops(self._outbox.expire())
+
+    def _held(self) -> bool:
+        with self._lock:
+            cmd = self._plc_command
+        return bool(self._enable_mask) and cmd is not None and not cmd & self._enable_mask
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
+            ob = self._outbox
             return PlcLinkStats(
                 connected=self._connected,
-                queued=len(self._outbox),
+                queued=len(ob),
                 in_flight=sum(1 for s in self._slots if s is not None),
                 written=self._written,
                 acked=self._acked,
-                dropped=self._dropped,
+                dropped=ob.dropped,
                 reconnects=self._reconnects,
+                expired=ob.expired,
+                held=bool(self._enable_mask)
+                and self._plc_command is not None
+                and not self._plc_command & self._enable_mask,
+                duplicates_ignored=ob.duplicates,
+                replayed=ob.replayed,
+                journal_ok=ob.journal_ok,
+                journal_errors=ob.journal_errors,
             )
 
     def wait_idle(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         with self._changed:
-            while self._outbox or any(s is not None for s in self._slots):
+            while len(self._outbox) or any(s is not None for s in self._slots):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
@@ -181,9 +257,14 @@ class ModbusPlcLink(PlcLink):
         with self._lock:
             queued, in_flight = len(self._outbox), sum(1 for s in self._slots if s is not None)
             self._connected = False
+            journal_ok = self._outbox.journal_ok
+            self._outbox.close()
             self._changed.notify_all()
         if queued or in_flight:
-            log.warning("shutdown with %d target(s) queued and %d in flight undelivered", queued, in_flight)
+            kept = "kept in the journal" if self.journal_path is not None and journal_ok else "NOT journalled"
+            log.warning(
+                "shutdown with %d target(s) queued and %d in flight undelivered (%s)", queued, in_flight, kept
+            )
 
     # --------------------------------------------------------------------------------- link thread
 
@@ -199,6 +280,7 @@ class ModbusPlcLink(PlcLink):
         announced_down = False  # one warning per outage; further retries only at debug level
         try:
             while not self._stop_requested:
+                self._expire()
                 self._flush_events()
                 if not self._connected:
                     try:
@@ -252,7 +334,10 @@ class ModbusPlcLink(PlcLink):
             remaining = end - time.monotonic()
             if remaining <= 0:
                 return
-            woken = self._wake.wait(remaining)
+            woken = self._wake.wait(min(remaining, 0.25))
+            if not woken:
+                self._expire()  # a target passing the robot is reported even while the PLC is away
+                continue
             self._wake.clear()
             if woken and wake_early:
                 self._flush_events()
@@ -308,20 +393,27 @@ class ModbusPlcLink(PlcLink):
                 )
                 self._publish(i, inf)
         self._resync = False
+        if self._held():
+            return  # enable = 0: nothing new goes out; the targets in flight finish above
         for i, st in enumerate(states):
             # Free: nothing of ours pending, and the PLC has nothing unconsumed here (an earlier run's
             # unacked target keeps the slot busy until its ack arrives).
             if self._slots[i] is not None or not (st.seq == 0 or st.ack == st.seq or not st.valid):
                 continue
             with self._lock:
-                if not self._outbox:
+                entry, dropped = self._outbox.take()
+                self._queue_drops(dropped)
+                if entry is None:
                     break
-                target = self._outbox.popleft()
-                seq = next_seq(self._seq)
-                if seq == st.ack:  # never hand out a seq the slot already shows as acknowledged
-                    seq = next_seq(seq)
-                self._seq = seq
-                inf = _InFlight(target, seq)
+                if entry.seq is not None:
+                    seq = entry.seq  # replayed from the journal: its seq for life
+                else:
+                    seq = next_seq(self._seq)
+                    if seq == st.ack:  # never hand out a seq the slot already shows as acknowledged
+                        seq = next_seq(seq)
+                    self._seq = seq
+                self._outbox.assign(entry, seq, i)  # on disk before the PLC can see it
+                inf = _InFlight(entry, seq)
                 self._slots[i] = inf
             self._publish(i, inf)
 
@@ -340,14 +432,15 @@ class ModbusPlcLink(PlcLink):
         with self._lock:
             self._written += 1
         log.info("written target_id=%s seq=%d slot=%d", inf.target.target_id, inf.seq, slot)
-        self._notify(DeliveryEvent("written", inf.target, inf.seq, time.monotonic()))
+        self._notify(DeliveryEvent("written", inf.target, inf.seq, time.monotonic(), replayed=inf.entry.replayed))
 
     def _complete(self, slot: int, inf: _InFlight) -> None:
         inf.acked = True
         with self._lock:
             self._acked += 1
+            self._outbox.finish(inf.entry)
         log.info("acked target_id=%s seq=%d slot=%d", inf.target.target_id, inf.seq, slot)
-        self._notify(DeliveryEvent("acked", inf.target, inf.seq, time.monotonic()))
+        self._notify(DeliveryEvent("acked", inf.target, inf.seq, time.monotonic(), replayed=inf.entry.replayed))
         self._release(slot, inf)
 
     def _release(self, slot: int, inf: _InFlight) -> None:
@@ -373,9 +466,12 @@ class ModbusPlcLink(PlcLink):
         hi = max(hb.address + hb.width, cmd.address + cmd.width)
         if hi - lo <= MAX_READ_REGISTERS:
             regs = self._read(lo, hi - lo)
-            with self._lock:
-                self._plc_heartbeat = regs[hb.address - lo]
-                self._plc_command = regs[cmd.address - lo]
+            hb_value, cmd_value = regs[hb.address - lo], regs[cmd.address - lo]
+        else:
+            hb_value, cmd_value = self._read(hb.address, 1)[0], self._read(cmd.address, 1)[0]
+        with self._lock:
+            self._plc_heartbeat = hb_value
+            self._plc_command = cmd_value
 
     def _read_slots(self) -> list[SlotState]:
         box = self._box

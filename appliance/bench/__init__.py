@@ -1,0 +1,5 @@
+"""The matching benchmark (``gangue bench``): the seed's datasets, metrics and tables on simulated pairs.
+
+simulator.datasets makes the pairs; methods names the locator backends and settings compared; runner runs
+them like the service; metrics holds the definitions (pure functions); report writes tables, JSON and PNGs.
+"""

@@ -1,0 +1,125 @@
+"""``gangue bench``: run the benchmark, print the tables, optionally write JSON, Markdown and PNG plots."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import pickle
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from appliance.bench import report
+from appliance.bench.methods import Method, resolve_methods
+from appliance.bench.metrics import PairMetrics
+from appliance.bench.runner import BenchRun, run_bench
+from appliance.errors import GangueError
+from appliance.locator import LocateResult
+from simulator.datasets import DATASETS, Pair, get_dataset, pairs_per_level
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    quick: bool = False
+    methods: Sequence[str] | None = None
+    datasets: Sequence[str] | None = None
+    json_path: Path | None = None
+    plots_dir: Path | None = None
+    markdown_path: Path | None = None
+    pairs: int | None = None  # per level; default from --quick
+    seed: int = 0
+    progress: bool = True
+    save_run: Path | None = None  # keep the per-pair records (pickle) to re-render the reports later
+    load_run: Path | None = None  # re-render the reports of a saved run instead of running one
+    pictures_per_dataset: int = 2  # match pictures per method and dataset (first and last level, pair 0)
+
+
+def _datasets(names: Sequence[str] | None) -> list[str]:
+    if not names:
+        return list(DATASETS)
+    flat = [n.strip() for item in names for n in item.split(",") if n.strip()]
+    out: list[str] = []
+    for n in flat:
+        try:
+            name = get_dataset(n).name
+        except KeyError as exc:
+            raise GangueError(str(exc.args[0])) from None
+        if name not in out:
+            out.append(name)
+    return out
+
+
+def _methods(names: Sequence[str] | None) -> list[Method]:
+    try:
+        return resolve_methods(names)
+    except KeyError as exc:
+        raise GangueError(str(exc.args[0])) from None
+
+
+def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
+    if options.load_run is not None:
+        try:
+            saved = pickle.loads(options.load_run.read_bytes())  # our own file, written by --save-run
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
+            raise GangueError(f"{options.load_run}: cannot read a saved bench run: {exc}") from exc
+        meta = dict(saved["meta"], rendered_by=report.command_line(argv))
+        return _outputs(options, saved["run"], meta)
+    datasets = _datasets(options.datasets)
+    methods = _methods(options.methods)
+    pairs = options.pairs if options.pairs is not None else pairs_per_level(options.quick)
+    started = _dt.datetime.now(_dt.UTC)
+    load_start = report.load_average()
+
+    # A few match pictures: pair 0 of the first and last level of each dataset, every method.
+    picture_levels: set[tuple[str, str]] = set()
+    for d in datasets:
+        names = get_dataset(d).level_names
+        picture_levels.update((d, n) for n in [names[0], names[-1]][: options.pictures_per_dataset])
+    pictures: list[Path] = []
+
+    def on_pair(pair: Pair, method: Method, result: LocateResult, metrics: PairMetrics) -> None:
+        if options.plots_dir is None or pair.scene.index != 0:
+            return
+        if (pair.scene.dataset, pair.scene.level) not in picture_levels:
+            return
+        path = options.plots_dir / "matches" / f"{method.name}_{pair.scene.dataset}_{pair.scene.level}.png"
+        report.write_png(path, report.match_picture(pair, method.name, result, metrics))
+        pictures.append(path)
+
+    # Explicitly named methods must run; of the default (every registered one) those that cannot start are
+    # skipped with the reason printed.
+    result = run_bench(
+        methods, datasets, pairs, options.seed, strict=bool(options.methods), progress=options.progress, on_pair=on_pair
+    )
+    if not result.methods:
+        raise GangueError("no bench method could run: " + "; ".join(f"{k}: {v}" for k, v in result.skipped.items()))
+    meta = report.run_meta(result, report.command_line(argv), started, load_start)
+    if options.save_run is not None:
+        options.save_run.parent.mkdir(parents=True, exist_ok=True)
+        options.save_run.write_bytes(pickle.dumps({"run": result, "meta": meta}))
+    rc = _outputs(options, result, meta)
+    if options.plots_dir is not None:
+        print(f"wrote {len(pictures)} match pictures under {options.plots_dir / 'matches'}")
+    sys.stdout.flush()
+    return rc
+
+
+def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> int:
+    """Print the tables; write the JSON, the results file and the P-R plots where asked."""
+    text = report.format_report(result)
+    print(text, end="")
+    print(
+        f"({len(result.datasets)} datasets, {result.pairs_per_level} pairs per level, {len(result.methods)} "
+        f"methods; {meta['elapsed_s']:.0f} s, of which pair generation {meta['generation_s']:.0f} s)"
+    )
+    if options.json_path is not None:
+        report.write_json(options.json_path, report.to_json(result, meta))
+        print(f"wrote {options.json_path}")
+    if options.markdown_path is not None:
+        report.write_results(options.markdown_path, report.markdown_results(text, meta, report.summary_table(result)))
+        print(f"wrote {options.markdown_path}")
+    if options.plots_dir is not None:
+        for path in report.write_pr_plots(result, options.plots_dir):
+            print(f"wrote {path}")
+    return 0

@@ -1,0 +1,710 @@
+"""Benchmark pairs like the seed's: a recognition image and a sorting image of one target, with ground truth.
+
+Datasets (named after the seed's, Section "Experiment"; each level is one test condition):
+
+- GD-OT, object distance: the eye-in-hand sorting camera 80 / 70 / 60 / 50 cm above the belt (scale alpha, 0 deg).
+- GD-ST, scale: 0.3 / 0.5 / 0.7 / 0.9 alpha at 50 cm, 0 deg.
+- GD-RT, rotation: the target turned by an extra -90 / -45 / 0 / +45 / +90 deg between the cameras at 50 cm and
+  alpha; plus "full", a turn drawn uniformly from 0..360 deg (a rock can land any way up).
+- GD-CX, complex belt at 50 cm, alpha, 0 deg: "water" (glossy stains, wet rocks), "slag" (coal fines and lumps
+  on the belt and stuck to the rocks), "foreign" (wood, rubber, metal, plastic, some touching the target), and
+  "mixed": all three, with harsher lighting, blur and JPEG, at a distance, scale and turn drawn per pair
+  (50-80 cm, 0.7-1 alpha, -90..90 deg), as the seed's complex-belt figures mix those conditions.
+  The seed sets 50 cm / alpha / 0 deg for its scale and rotation sets, and those defaults hold here wherever a
+  dataset does not vary a condition.
+
+Cameras and conventions (world = the sorting camera's belt frame, mm, x along travel, y across, as in scene.py):
+
+- Recognition camera: 455 x 360 px at 0.8 mm/px (as simulator.recognition), a crop holding the whole target but
+  not centred on it.
+- Sorting camera: 1440 x 1080 px, pinhole looking down, small random tilt (perspective). Object distance d sets
+  the scale: mm_per_px = 0.5 * d / 60 cm (focal length 1200 px: 0.417 mm/px at 50 cm, 0.667 at 80 cm). Scale
+  a (GD-ST) zooms the view out: mm_per_px = mm_per_px(50 cm) / a, so the target covers a times as many pixels
+  along each axis (a^2 the area) as at nominal alpha = 1; the image stays 1440 x 1080 and shows more belt.
+  Eye-in-hand: the robot brings the camera over the position the tracker predicts (+- 10 mm).
+- Rotation: Pose2D theta turns from +x towards +y; with image x = world x and image y = world y (y down), a
+  positive turn is clockwise on screen, the seed's positive direction.
+- Between the cameras every target is disturbed (slip 15 mm, drift 10 mm, turn 4 deg: sigmas, clipped at 2.5
+  sigma); the slip includes the rock lagging or leading at belt speed changes. The tracker does not know it:
+  the predicted position is the recognised centre (+- 3 mm recognition noise), and the search box is built
+  from it exactly as the service does (BeltGeometry.search_box, size_mm from the recognition, the default
+  margin of 90 mm).
+- Clutter: 1-3 rocks touching the target in both views (jostled between them), more rocks scattered over the
+  belt (about 22 % cover), each with its own smaller disturbance. The target is never covered.
+- Lighting differs between the cameras (gain, gamma, offset, gradient and vignetting, highlights), both get
+  sensor noise, motion blur along travel, and JPEG half of the time.
+
+Ground truth per pair: H (recognition px -> sorting px, exact for points on the target: both cameras see the
+belt plane), the outline in both images, the sorting CameraModel, the true GraspPose (rect_pose of the outline
+in belt mm) and the tracker's prediction with its search box.
+
+Determinism: pair (dataset, level, index, seed) -> the same images bit for bit. Levels of one dataset share
+the scene of an index (target, clutter, disturbance, lighting): they differ only in the condition varied.
+Per-process caches (belt texture, rock pools, targets) make a pair cost about 0.1-0.3 s.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from appliance.belt import BeltGeometry, GraspPose, rect_pose
+from appliance.config import TrackingSettings
+from calibration.model import SortingCalibration
+from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
+from simulator.scene import (
+    FOREIGN_MATERIALS,
+    BeltContamination,
+    BeltTexture,
+    CameraModel,
+    Float32Array,
+    FloatArray,
+    Image,
+    Lighting,
+    Pose2D,
+    Rock,
+    RockFactory,
+    RockKind,
+    SceneRenderer,
+    dusted,
+    make_foreign_object,
+    outline_rect,
+    place_touching,
+    polygons_overlap,
+    random_slag,
+    random_water_stains,
+    wetted,
+)
+
+Box = tuple[int, int, int, int]
+
+SORTING_SIZE = (1440, 1080)
+REFERENCE_DISTANCE_CM = 60.0
+REFERENCE_MM_PER_PX = 0.5  # at REFERENCE_DISTANCE_CM: a 1200 px focal length
+DEFAULT_DISTANCE_CM = 50.0  # the seed's GD-ST and GD-RT conditions
+SEARCH_MARGIN_MM: float = TrackingSettings().search_margin_mm  # what the service uses by default
+QUICK_PAIRS = 3
+FULL_PAIRS = 200
+
+SLIP_MM, DRIFT_MM, TURN_DEG, CLIP_SIGMA = 15.0, 10.0, 4.0, 2.5
+RECOGNITION_NOISE_MM = 3.0
+ROBOT_POSITION_MM = 10.0
+BELT_COVER = 0.22
+
+
+def sorting_mm_per_px(distance_cm: float, alpha: float = 1.0) -> float:
+    """Pinhole scale of the sorting camera: proportional to the object distance, divided by the scale alpha."""
+    if distance_cm <= 0 or alpha <= 0:
+        raise ValueError("distance_cm and alpha must be positive")
+    return REFERENCE_MM_PER_PX * distance_cm / REFERENCE_DISTANCE_CM / alpha
+
+
+# --------------------------------------------------------------------------------------------------
+# Dataset definitions
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Level:
+    """One condition. A tuple of several values is drawn from per pair; rotation is uniform in [lo, hi]."""
+
+    name: str
+    distances_cm: tuple[float, ...] = (DEFAULT_DISTANCE_CM,)
+    alphas: tuple[float, ...] = (1.0,)
+    rotation_deg: tuple[float, float] = (0.0, 0.0)
+    water: bool = False
+    slag: bool = False
+    foreign: bool = False
+    harsh: bool = False  # harsher lighting, blur and JPEG
+
+    def describe(self) -> str:
+        def vals(v: tuple[float, ...], unit: str) -> str:
+            return f"{v[0]:g}{unit}" if len(v) == 1 else "/".join(f"{x:g}" for x in v) + unit + " (drawn)"
+
+        lo, hi = self.rotation_deg
+        rot = f"{lo:+g} deg" if lo == hi else f"{lo:g}..{hi:g} deg (uniform)"
+        extra = [n for n, on in (("water", self.water), ("slag", self.slag), ("foreign", self.foreign)) if on]
+        if self.harsh:
+            extra.append("harsh light/blur/JPEG")
+        return ", ".join([vals(self.distances_cm, " cm"), vals(self.alphas, " alpha"), rot, *extra])
+
+
+@dataclass(frozen=True)
+class Dataset:
+    name: str
+    title: str
+    code: int  # part of every random stream: datasets do not share scenes
+    levels: tuple[Level, ...]
+
+    def level(self, name: str) -> Level:
+        for lv in self.levels:
+            if lv.name == name:
+                return lv
+        raise KeyError(f"{self.name} has no level {name!r}; valid levels: {', '.join(self.level_names)}")
+
+    @property
+    def level_names(self) -> list[str]:
+        return [lv.name for lv in self.levels]
+
+    def level_index(self, name: str) -> int:
+        return self.level_names.index(self.level(name).name)
+
+
+DATASETS: dict[str, Dataset] = {
+    d.name: d
+    for d in (
+        Dataset(
+            "GD-OT", "object distance", 1, tuple(Level(f"{d}cm", distances_cm=(float(d),)) for d in (80, 70, 60, 50))
+        ),
+        Dataset("GD-ST", "scale", 2, tuple(Level(f"{a}alpha", alphas=(a,)) for a in (0.3, 0.5, 0.7, 0.9))),
+        Dataset(
+            "GD-RT",
+            "rotation",
+            3,
+            (
+                *(
+                    Level(f"{r:+d}deg" if r else "0deg", rotation_deg=(float(r), float(r)))
+                    for r in (-90, -45, 0, 45, 90)
+                ),
+                Level("full", rotation_deg=(0.0, 360.0)),
+            ),
+        ),
+        Dataset(
+            "GD-CX",
+            "complex belt",
+            4,
+            (
+                Level("water", water=True),
+                Level("slag", slag=True),
+                Level("foreign", foreign=True),
+                Level(
+                    "mixed",
+                    distances_cm=(50.0, 60.0, 70.0, 80.0),
+                    alphas=(0.7, 0.9, 1.0),
+                    rotation_deg=(-90.0, 90.0),
+                    water=True,
+                    slag=True,
+                    foreign=True,
+                    harsh=True,
+                ),
+            ),
+        ),
+    )
+}
+
+
+def get_dataset(name: str) -> Dataset:
+    """A dataset by name (case-insensitive); the error lists the valid names."""
+    for key, ds in DATASETS.items():
+        if key.lower() == name.strip().lower():
+            return ds
+    raise KeyError(f"unknown dataset {name!r}; valid datasets: {', '.join(DATASETS)}")
+
+
+def pairs_per_level(quick: bool) -> int:
+    return QUICK_PAIRS if quick else FULL_PAIRS
+
+
+# --------------------------------------------------------------------------------------------------
+# Scenes and pairs
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Conditions:
+    distance_cm: float
+    alpha: float
+    rotation_deg: float  # extra turn of the target between the cameras, clockwise on screen positive
+    mm_per_px: float  # sorting camera, at the image centre
+
+
+@dataclass(frozen=True, eq=False)
+class PairScene:
+    """Everything a pair is rendered from (geometry, surfaces, lighting), before any pixel is drawn."""
+
+    dataset: str
+    level: str
+    index: int
+    seed: int
+    conditions: Conditions
+    recognition_camera: CameraModel
+    sorting_camera: CameraModel
+    target_kind: RockKind
+    target_recognition: Rock  # the target's surface in each view (slag fines differ a little)
+    target_sorting: Rock
+    recognition_pose: Pose2D
+    sorting_pose: Pose2D
+    recognition_clutter: tuple[tuple[Rock, Pose2D], ...]
+    sorting_clutter: tuple[tuple[Rock, Pose2D], ...]
+    recognition_lighting: Lighting
+    sorting_lighting: Lighting
+    belt_offset_mm: float
+    contamination: BeltContamination | None
+    predicted_mm: tuple[float, float]  # where the tracker expects the target centre (sorting belt frame)
+    size_mm: tuple[float, float]  # recognised length, width (what the recognition JSON carries)
+    disturbance: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))  # slip mm, drift mm, turn deg
+
+    @property
+    def homography(self) -> FloatArray:
+        """True recognition px -> sorting px for points on the target (both cameras see the belt plane)."""
+        h = (
+            self.sorting_camera.homography_img_from_world
+            @ self.sorting_pose.matrix()
+            @ np.linalg.inv(self.recognition_pose.matrix())
+            @ self.recognition_camera.homography_world_from_img
+        )
+        return np.asarray(h / h[2, 2], dtype=np.float64)
+
+    @property
+    def render_streams(self) -> tuple[np.random.Generator, np.random.Generator]:
+        base = _stream_base(self.seed, get_dataset(self.dataset), self.index)
+        li = get_dataset(self.dataset).level_index(self.level)
+        return np.random.default_rng([*base, 7, li]), np.random.default_rng([*base, 8, li])
+
+
+@dataclass(frozen=True, eq=False)
+class Pair:
+    """One benchmark pair, as the service would see it, with its ground truth."""
+
+    scene: PairScene
+    recognition: Image  # 455 x 360 BGR
+    recognition_outline: Float32Array  # (N, 2) target outline, recognition px
+    sorting: Image  # 1440 x 1080 BGR
+    homography: FloatArray  # true recognition px -> sorting px
+    sorting_outline: FloatArray  # (N, 2) target outline, sorting px
+    truth: GraspPose  # minimum-area rectangle of the target on the belt, mm
+    search_box: Box  # sorting px, as the service builds it
+
+    @property
+    def key(self) -> str:
+        return f"{self.scene.dataset}/{self.scene.level}/{self.scene.index:04d}"
+
+    @property
+    def sorting_camera(self) -> CameraModel:
+        return self.scene.sorting_camera
+
+    @property
+    def geometry(self) -> BeltGeometry:
+        return belt_geometry(self.scene.sorting_camera)
+
+    @property
+    def scale_hint(self) -> float:
+        """Expected sorting px per recognition px at the prediction, computed as the service does."""
+        return RECOGNITION_MM_PER_PX / self.geometry.mm_per_px_at(self.scene.predicted_mm)
+
+
+def belt_geometry(camera: CameraModel) -> BeltGeometry:
+    """The service's pixel <-> belt mapping for a simulated sorting camera (no lens distortion)."""
+    calib = SortingCalibration(
+        image_size=camera.image_size,
+        homography=np.array(camera.homography_world_from_img),
+        counts_per_mm=1.0,
+        recognition_offset_mm=0.0,
+        recognition_mm_per_px=RECOGNITION_MM_PER_PX,
+        metadata={"source": "simulator.datasets"},
+    )
+    return BeltGeometry(calib)
+
+
+def _stream_base(seed: int, ds: Dataset, index: int) -> list[int]:
+    if seed < 0 or index < 0:
+        raise ValueError("seed and index must be >= 0")
+    return [int(seed), 0x6A7D, ds.code, int(index)]
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-process assets
+# --------------------------------------------------------------------------------------------------
+
+_POOL_SIZE = 96
+_FOREIGN_POOL = 48
+
+
+class _Assets:
+    """Belt, renderer and rock pools of one seed; rocks are made on first use and kept."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.belt = BeltTexture(seed, px_per_mm=2.5, period_mm=2400.0, width_mm=1800.0)
+        self.renderer = SceneRenderer(self.belt)
+        self.factory = RockFactory(seed)
+        sizes = np.random.default_rng([seed, 0xC1]).uniform(45.0, 140.0, _POOL_SIZE)
+        self.pool_sizes = [float(s) for s in sizes]
+        self._pool: dict[int, Rock] = {}
+        self._foreign: dict[int, Rock] = {}
+        self._targets: dict[tuple[RockKind, int, float, float], Rock] = {}
+
+    def clutter(self, i: int) -> Rock:
+        rock = self._pool.get(i)
+        if rock is None:
+            kind: RockKind = "coal" if i % 5 < 3 else "gangue"  # 60 % coal, as on the simulated belt
+            rock = self.factory.make(kind, 10_000 + i, size_mm=self.pool_sizes[i])
+            self._pool[i] = rock
+        return rock
+
+    def foreign(self, i: int) -> Rock:
+        obj = self._foreign.get(i)
+        if obj is None:
+            obj = make_foreign_object(self.seed, FOREIGN_MATERIALS[i % len(FOREIGN_MATERIALS)], i)
+            self._foreign[i] = obj
+        return obj
+
+    def target(self, kind: RockKind, rock_id: int, size_mm: float, aspect: float) -> Rock:
+        key = (kind, rock_id, size_mm, aspect)
+        rock = self._targets.get(key)
+        if rock is None:
+            if len(self._targets) >= 8:  # the levels of one index come together: a few suffice
+                self._targets.pop(next(iter(self._targets)))
+            rock = self.factory.make(kind, rock_id, size_mm=size_mm, aspect=aspect)
+            self._targets[key] = rock
+        return rock
+
+
+@functools.lru_cache(maxsize=2)
+def _assets(seed: int) -> _Assets:
+    return _Assets(seed)
+
+
+def belt_texture(seed: int = 0) -> BeltTexture:
+    """The belt every pair of this seed lies on (shared, read-only)."""
+    return _assets(seed).belt
+
+
+def clear_caches() -> None:
+    """Forget the per-process belt, rocks and targets (they are rebuilt, identical, on the next pair)."""
+    _assets.cache_clear()
+
+
+# --------------------------------------------------------------------------------------------------
+# Building a scene
+# --------------------------------------------------------------------------------------------------
+
+
+def _clipped_normal(rng: np.random.Generator, sigma: float) -> float:
+    return float(np.clip(rng.normal(), -CLIP_SIGMA, CLIP_SIGMA) * sigma)
+
+
+def _lighting(rng: np.random.Generator, sorting: bool, harsh: bool) -> Lighting:
+    """Lighting of one camera. The draws are the same whatever the level (levels stay paired); harsh maps
+    them onto wider ranges."""
+    u = rng.random(10)
+    z = np.clip(rng.standard_normal(2), -2.5, 2.5)
+
+    def lerp(x: float, lo: float, hi: float) -> float:
+        return lo + (hi - lo) * float(x)
+
+    if not sorting:
+        g_mu, g_sd, gm_mu, gm_sd = (0.1, 0.2, -0.1, 0.12) if harsh else (0.05, 0.08, -0.05, 0.06)
+        grad = (0.1, 0.4) if harsh else (0.0, 0.15)
+        noise, spec, blur = ((2.0, 4.0), (0.2, 0.6), (0.5, 2.0)) if harsh else ((1.0, 2.5), (0.05, 0.3), (0.0, 1.0))
+        jpeg = (60, 80) if harsh else (85, 95)
+        offset = 10.0 if harsh else 4.0
+    else:
+        g_mu, g_sd, gm_mu, gm_sd = (-0.3, 0.2, 0.25, 0.12) if harsh else (-0.15, 0.1, 0.12, 0.06)
+        grad = (0.3, 0.6) if harsh else (0.1, 0.35)
+        noise, spec, blur = ((3.0, 6.0), (0.4, 0.9), (1.5, 4.0)) if harsh else ((2.0, 4.0), (0.1, 0.5), (0.5, 2.5))
+        jpeg = (55, 80) if harsh else (85, 95)
+        offset = 10.0 if harsh else 6.0
+    use_jpeg = harsh or u[9] < 0.5
+    return Lighting(
+        gain=float(math.exp(g_mu + g_sd * z[0])),
+        gamma=float(math.exp(gm_mu + gm_sd * z[1])),
+        offset=lerp(u[2], -offset, offset),
+        gradient=lerp(u[3], *grad),
+        gradient_angle_deg=lerp(u[4], 0.0, 360.0),
+        noise_sigma=lerp(u[5], *noise),
+        specular=lerp(u[6], *spec),
+        blur_px=lerp(u[7], *blur),
+        jpeg_quality=round(lerp(u[8], *jpeg)) if use_jpeg else None,
+    )
+
+
+def _recognition_camera(rng: np.random.Generator, outline_world: FloatArray) -> CameraModel:
+    """The recognition crop: not centred on the target, but always holding all of it (as simulator.recognition)."""
+    (cx, cy), _, _ = outline_rect(outline_world)
+    w, h = RECOGNITION_SIZE
+    jitter = rng.normal(scale=20.0, size=2)
+    for scale in (1.0, 0.5, 0.0):
+        cam = CameraModel.looking_down(
+            RECOGNITION_SIZE, (cx + scale * float(jitter[0]), cy + scale * float(jitter[1])), RECOGNITION_MM_PER_PX
+        )
+        px = cam.world_to_image(outline_world)
+        if px.min() >= 1 and px[:, 0].max() <= w - 2 and px[:, 1].max() <= h - 2:
+            break
+    return cam
+
+
+def _region_half_size(ds: Dataset) -> tuple[float, float]:
+    """Half-size (mm) of the belt area clutter is scattered over: the largest sorting footprint of the dataset."""
+    mpp = max(sorting_mm_per_px(d, a) for lv in ds.levels for d in lv.distances_cm for a in lv.alphas)
+    w, h = SORTING_SIZE
+    return w * mpp / 2.0 + 120.0, h * mpp / 2.0 + 120.0
+
+
+def _footprint_box(cam: CameraModel, margin_mm: float) -> tuple[FloatArray, FloatArray]:
+    fp = cam.footprint_world()
+    return fp.min(axis=0) - margin_mm, fp.max(axis=0) + margin_mm
+
+
+def _near(box: tuple[FloatArray, FloatArray], x: float, y: float, r: float) -> bool:
+    lo, hi = box
+    return bool(lo[0] - r <= x <= hi[0] + r and lo[1] - r <= y <= hi[1] + r)
+
+
+def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScene:
+    """The scene of pair (dataset, level, index, seed); deterministic."""
+    ds = get_dataset(dataset)
+    lv = ds.level(level)
+    li = ds.level_index(level)
+    assets = _assets(seed)
+    base = _stream_base(seed, ds, index)
+    r_scene = np.random.default_rng([*base, 1])
+    r_cond = np.random.default_rng([*base, 2, li])
+    r_cam = np.random.default_rng([*base, 3])
+    r_light = np.random.default_rng([*base, 4])
+    r_touch = np.random.default_rng([*base, 5, li])
+
+    # Condition of this pair (drawn only where the level lists several values).
+    distance = float(lv.distances_cm[int(r_cond.integers(0, len(lv.distances_cm)))])
+    alpha = float(lv.alphas[int(r_cond.integers(0, len(lv.alphas)))])
+    rotation = (
+        float(r_cond.uniform(*lv.rotation_deg)) if lv.rotation_deg[0] != lv.rotation_deg[1] else lv.rotation_deg[0]
+    )
+    mpp = sorting_mm_per_px(distance, alpha)
+    conditions = Conditions(distance, alpha, rotation, mpp)
+
+    # The target: half gangue, half coal (the seed's 500 + 500 images), elongated enough for a grasp angle.
+    kind: RockKind = "gangue" if index % 2 == 0 else "coal"
+    size = float(r_scene.uniform(110.0, 190.0))
+    aspect = float(r_scene.uniform(1.15, 1.8))
+    target = assets.target(kind, 1_000_000 + ds.code * 100_000 + index, size, aspect)
+    rec_pose = Pose2D(
+        float(r_scene.uniform(-20.0, 20.0)),
+        float(r_scene.uniform(-150.0, 150.0)),
+        float(r_scene.uniform(-180.0, 180.0)),
+    )
+    slip, drift, turn = (_clipped_normal(r_scene, s) for s in (SLIP_MM, DRIFT_MM, TURN_DEG))
+    sort_pose = rec_pose.moved(slip, drift, turn + rotation)
+    t_rec = target.outline_world(rec_pose)
+    t_sort = target.outline_world(sort_pose)
+    (rcx, rcy), (length, width), _ = outline_rect(t_rec)
+    noise = r_scene.normal(0.0, RECOGNITION_NOISE_MM, 2)
+    predicted = (rcx + float(noise[0]), rcy + float(noise[1]))
+    size_mm = (round(length, 1), round(width, 1))
+    belt_offset = float(r_scene.uniform(0.0, assets.belt.period_mm))
+
+    # Cameras: the recognition crop, and the eye-in-hand sorting camera over the prediction.
+    rec_cam = _recognition_camera(r_cam, t_rec)
+    at = np.asarray(predicted) + r_cam.normal(0.0, ROBOT_POSITION_MM, 2)
+    tilt = (float(np.clip(r_cam.normal(0.0, 1.0), -2.5, 2.5)), float(np.clip(r_cam.normal(0.0, 1.0), -2.5, 2.5)))
+    sort_cam = CameraModel.looking_down(
+        SORTING_SIZE, (float(at[0]), float(at[1])), mpp, tilt_deg=tilt, distance_mm=distance * 10.0
+    )
+
+    # Rocks touching the target in both views, jostled in between: same side, own small turn.
+    rec_group: list[tuple[Rock, Pose2D]] = []
+    sort_group: list[tuple[Rock, Pose2D]] = []
+    for _ in range(int(r_scene.integers(1, 4))):
+        rock = assets.clutter(int(r_scene.integers(0, _POOL_SIZE)))
+        p_rec = place_touching(t_rec, rock, r_scene, avoid=[r.outline_world(p) for r, p in rec_group])
+        direction = math.degrees(math.atan2(p_rec.y_mm - rec_pose.y_mm, p_rec.x_mm - rec_pose.x_mm))
+        own_turn, own_dir = float(r_scene.normal(0.0, 6.0)), float(r_scene.normal(0.0, 10.0))
+        try:
+            p_sort = place_touching(
+                t_sort,
+                rock,
+                r_touch,
+                theta_deg=p_rec.theta_deg + own_turn,
+                direction_deg=direction + own_dir,
+                avoid=[r.outline_world(p) for r, p in sort_group],
+            )
+        except RuntimeError:
+            continue  # no room in the sorting view: it rolled away
+        rec_group.append((rock, p_rec))
+        sort_group.append((rock, p_sort))
+
+    # Contamination and foreign objects (own streams: a level without them leaves the rest unchanged).
+    contamination: BeltContamination | None = None
+    t_rec_surface = t_sort_surface = target
+    region = _region_half_size(ds)
+    if lv.water:
+        r_w = np.random.default_rng([*base, 10])
+        contamination = random_water_stains(r_w, (rcx, rcy), 160.0, int(r_w.integers(2, 6)))
+        contamination += random_water_stains(r_w, (rcx, rcy), 30.0, 1)  # one under the target, showing around it
+        if r_w.random() < 0.5:  # a wet target, and wet neighbours
+            t_rec_surface = t_sort_surface = wetted(target, float(r_w.uniform(0.65, 0.85)))
+            rec_group = [(wetted(r), p) for r, p in rec_group]
+            sort_group = [(wetted(r), p) for r, p in sort_group]
+    if lv.slag:
+        r_s = np.random.default_rng([*base, 11])
+        slag = random_slag(r_s, (rcx, rcy), 150.0, region, int(r_s.integers(2, 5)))
+        contamination = slag if contamination is None else contamination + slag
+        # Fines stuck to the target: most stay put, some fall off or land between the cameras.
+        density = float(r_s.uniform(0.05, 0.15))
+        shared = dusted(t_rec_surface, r_s, density)
+        t_rec_surface = dusted(shared, np.random.default_rng([*base, 12, 0]), 0.3 * density)
+        t_sort_surface = dusted(shared, np.random.default_rng([*base, 12, 1]), 0.3 * density)
+    if lv.foreign:
+        r_f = np.random.default_rng([*base, 13])
+        r_ft = np.random.default_rng([*base, 14, li])
+        n_obj = int(r_f.integers(4, 10))
+        touching = int(r_f.integers(1, 3))
+        for k in range(n_obj):
+            obj = assets.foreign(int(r_f.integers(0, _FOREIGN_POOL)))
+            others_rec = [r.outline_world(p) for r, p in rec_group]
+            others_sort = [r.outline_world(p) for r, p in sort_group]
+            try:
+                if k < touching:
+                    p_rec = place_touching(t_rec, obj, r_f, avoid=others_rec)
+                    direction = math.degrees(math.atan2(p_rec.y_mm - rec_pose.y_mm, p_rec.x_mm - rec_pose.x_mm))
+                    p_sort = place_touching(
+                        t_sort,
+                        obj,
+                        r_ft,
+                        theta_deg=p_rec.theta_deg + float(r_f.normal(0.0, 8.0)),
+                        direction_deg=direction + float(r_f.normal(0.0, 10.0)),
+                        avoid=others_sort,
+                    )
+                else:
+                    d = float(r_f.uniform(140.0, 380.0))
+                    a = float(r_f.uniform(0.0, 2.0 * math.pi))
+                    p_rec = Pose2D(rcx + d * math.cos(a), rcy + d * math.sin(a), float(r_f.uniform(-180.0, 180.0)))
+                    p_sort = p_rec.moved(
+                        _clipped_normal(r_f, 8.0), _clipped_normal(r_f, 6.0), _clipped_normal(r_f, 6.0)
+                    )
+                    o_rec, o_sort = obj.outline_world(p_rec), obj.outline_world(p_sort)
+                    if any(polygons_overlap(o_rec, o, 1.0) for o in [t_rec, *others_rec]) or any(
+                        polygons_overlap(o_sort, o, 1.0) for o in [t_sort, *others_sort]
+                    ):
+                        continue
+            except RuntimeError:
+                continue
+            rec_group.append((obj, p_rec))
+            sort_group.append((obj, p_sort))
+
+    # Scattered clutter over the belt: circles keep rocks mostly apart (a few overlap, as on a loaded belt);
+    # exact outlines keep them off the target and its group in both views.
+    rec_box = _footprint_box(rec_cam, 0.0)
+    sort_box = _footprint_box(sort_cam, 0.0)
+    hx, hy = region
+    area = 4.0 * hx * hy
+    mean_area = float(np.mean([0.4 * s * s for s in assets.pool_sizes]))
+    n_scatter = int(BELT_COVER * area / mean_area)
+    centres = np.zeros((0, 2))
+    radii = np.zeros(0)
+    group_rec = [t_rec, *(r.outline_world(p) for r, p in rec_group)]
+    group_sort = [t_sort, *(r.outline_world(p) for r, p in sort_group)]
+    reach = float(np.linalg.norm(t_rec - (rcx, rcy), axis=1).max()) + 140.0
+    rec_clutter = list(rec_group)
+    sort_clutter = list(sort_group)
+    for _ in range(n_scatter):
+        i = int(r_scene.integers(0, _POOL_SIZE))
+        r = 0.55 * assets.pool_sizes[i]
+        for _try in range(6):
+            c = np.array([rcx + r_scene.uniform(-hx, hx), rcy + r_scene.uniform(-hy, hy)])
+            if not len(radii) or np.all(np.hypot(*(centres - c).T) > 0.8 * (radii + r)):
+                break
+        else:
+            continue
+        theta = float(r_scene.uniform(-180.0, 180.0))
+        own = (_clipped_normal(r_scene, 8.0), _clipped_normal(r_scene, 6.0), _clipped_normal(r_scene, 5.0))
+        centres = np.vstack([centres, c])
+        radii = np.append(radii, r)
+        p_rec = Pose2D(float(c[0]), float(c[1]), theta)
+        p_sort = p_rec.moved(*own)
+        in_rec = _near(rec_box, p_rec.x_mm, p_rec.y_mm, r)
+        in_sort = _near(sort_box, p_sort.x_mm, p_sort.y_mm, r)
+        if not (in_rec or in_sort):
+            continue  # never seen: no need to make the rock
+        if math.hypot(c[0] - rcx, c[1] - rcy) < reach + r + abs(slip) + abs(drift):
+            rock = assets.clutter(i)
+            o_rec, o_sort = rock.outline_world(p_rec), rock.outline_world(p_sort)
+            if any(polygons_overlap(o_rec, o, 1.0) for o in group_rec) or any(
+                polygons_overlap(o_sort, o, 1.0) for o in group_sort
+            ):
+                continue
+        rock = assets.clutter(i)
+        # Scattered rocks go under the target's group: drawn first.
+        if in_rec:
+            rec_clutter.insert(0, (rock, p_rec))
+        if in_sort:
+            sort_clutter.insert(0, (rock, p_sort))
+
+    return PairScene(
+        dataset=ds.name,
+        level=lv.name,
+        index=index,
+        seed=seed,
+        conditions=conditions,
+        recognition_camera=rec_cam,
+        sorting_camera=sort_cam,
+        target_kind=kind,
+        target_recognition=t_rec_surface,
+        target_sorting=t_sort_surface,
+        recognition_pose=rec_pose,
+        sorting_pose=sort_pose,
+        recognition_clutter=tuple(rec_clutter),
+        sorting_clutter=tuple(sort_clutter),
+        recognition_lighting=_lighting(r_light, sorting=False, harsh=lv.harsh),
+        sorting_lighting=_lighting(r_light, sorting=True, harsh=lv.harsh),
+        belt_offset_mm=belt_offset,
+        contamination=contamination,
+        predicted_mm=predicted,
+        size_mm=size_mm,
+        disturbance=(slip, drift, turn),
+    )
+
+
+def render_scene(scene: PairScene, renderer: SceneRenderer | None = None) -> Pair:
+    """Draw both images of a scene and compute the ground truth; the target is drawn last in each view."""
+    renderer = renderer or _assets(scene.seed).renderer
+    r_rec, r_sort = scene.render_streams
+    rec = renderer.render(
+        scene.recognition_camera,
+        [*scene.recognition_clutter, (scene.target_recognition, scene.recognition_pose)],
+        scene.belt_offset_mm,
+        scene.recognition_lighting,
+        r_rec,
+        scene.contamination,
+    )
+    sort = renderer.render(
+        scene.sorting_camera,
+        [*scene.sorting_clutter, (scene.target_sorting, scene.sorting_pose)],
+        scene.belt_offset_mm,
+        scene.sorting_lighting,
+        r_sort,
+        scene.contamination,
+    )
+    outline_mm = scene.target_sorting.outline_mm
+    rec_outline = scene.recognition_camera.world_to_image(scene.recognition_pose.transform(outline_mm))
+    sort_world = scene.sorting_pose.transform(outline_mm)
+    geometry = belt_geometry(scene.sorting_camera)
+    box = geometry.search_box(scene.predicted_mm, max(scene.size_mm), SEARCH_MARGIN_MM, scene.sorting_camera.image_size)
+    return Pair(
+        scene=scene,
+        recognition=rec,
+        recognition_outline=rec_outline.astype(np.float32),
+        sorting=sort,
+        homography=scene.homography,
+        sorting_outline=scene.sorting_camera.world_to_image(sort_world),
+        truth=rect_pose(sort_world),
+        search_box=box,
+    )
+
+
+def make_pair(dataset: str, level: str, index: int, seed: int = 0) -> Pair:
+    """Pair (dataset, level, index, seed): the same images bit for bit on every call."""
+    return render_scene(build_scene(dataset, level, index, seed))
+
+
+def iter_pairs(dataset: str, pairs: int, seed: int = 0, levels: list[str] | None = None) -> Iterator[Pair]:
+    """Index by index, every level of that index in turn (the levels of one index share a scene)."""
+    ds = get_dataset(dataset)
+    names = ds.level_names if levels is None else [ds.level(n).name for n in levels]
+    for index in range(pairs):
+        for name in names:
+            yield make_pair(ds.name, name, index, seed)

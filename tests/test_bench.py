@@ -1,0 +1,144 @@
+"""``gangue bench``: method presets, the runner and report in process, the command line, the committed results."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from appliance.bench import report
+from appliance.bench.methods import PRESETS, Method, available_methods, get_method, resolve_methods
+from appliance.bench.metrics import PairMetrics
+from appliance.bench.runner import run_bench
+from appliance.config import REPO_ROOT
+from appliance.errors import ConfigError
+from appliance.locator import LocateResult, registry
+from appliance.locator.classical import ClassicalLocator
+from simulator.datasets import Pair
+
+CLASSICAL = ["orb-ransac", "orb-prosac", "akaze-ransac", "akaze-prosac", "sift-ransac", "sift-prosac"]
+
+
+def gangue(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "appliance", *args], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT
+    )
+
+
+def test_classical_presets() -> None:
+    for name in CLASSICAL:
+        detector, method = name.split("-")
+        s = get_method(name).settings()
+        assert (s.backend, s.classical.detector, s.geometry.method) == ("classical", detector, method)
+    assert [m.name for m in resolve_methods(["orb-prosac,sift-ransac", "orb-prosac"])] == ["orb-prosac", "sift-ransac"]
+    assert set(CLASSICAL) <= {m.name for m in resolve_methods(None)}
+
+
+def test_unknown_method_lists_the_valid_names() -> None:
+    with pytest.raises(KeyError) as info:
+        get_method("surf-prosac")
+    message = str(info.value)
+    assert "unknown bench method 'surf-prosac'" in message
+    assert "valid methods: " in message and all(name in message for name in CLASSICAL)
+
+
+def test_method_overrides_are_validated_like_a_config() -> None:
+    with pytest.raises(ConfigError, match=r"classical\.detector"):
+        Method("bad", "classical", "", {"classical": {"detector": "brisk"}}).settings()
+    with pytest.raises(ConfigError, match="unknown key"):
+        Method("bad", "classical", "", {"geometry": {"methd": "ransac"}}).settings()
+
+
+@pytest.fixture
+def extra_backend() -> Iterator[str]:
+    name = "bench-test-backend"
+    registry.register(name, ClassicalLocator)
+    yield name
+    registry._targets.pop(name, None)  # the registry has no unregister: tests only
+
+
+def test_a_registered_backend_without_preset_joins_by_name(extra_backend: str) -> None:
+    methods = available_methods()
+    assert extra_backend in methods and extra_backend not in PRESETS
+    assert methods[extra_backend].settings().backend == extra_backend
+    assert "classical" not in methods  # classical has presets: it runs through them
+
+
+def test_runner_and_report_in_process(tmp_path: Path) -> None:
+    pictures: list[np.ndarray] = []
+
+    def hook(pair: Pair, method: Method, result: LocateResult, metrics: PairMetrics) -> None:
+        if pair.scene.index == 0 and len(pictures) < 1:
+            pictures.append(report.match_picture(pair, method.name, result, metrics))
+
+    run = run_bench([get_method("orb-prosac")], ["GD-OT"], 1, progress=False, on_pair=hook)
+    assert len(run.records) == 4 and {r.level for r in run.records} == {"80cm", "70cm", "60cm", "50cm"}
+    assert all(r.metrics.time_ms > 0 for r in run.records)
+    text = report.format_report(run)
+    for needle in ("### GD-OT", "80cm", "### Summary", "P %", "R %", "success %", "t p99 ms", "within 3 px"):
+        assert needle in text
+    meta = report.run_meta(run, "gangue bench test", datetime.datetime.now(datetime.UTC), [0.0])
+    data = report.to_json(run, meta)
+    json.dumps(data)
+    assert data["summary"][0]["method"] == "orb-prosac" and data["thresholds"]["centre_mm"] == 5.0
+    assert data["pr_curves"]["GD-OT"]["orb-prosac"]["recall"]
+    md = report.markdown_results(text, meta, report.summary_table(run))
+    assert report.summary_block(md) == report.summary_table(run)
+    plot = report.pr_plot(report.curves(run), "test")
+    assert plot.shape == (720, 960, 3)
+    assert pictures and pictures[0].ndim == 3
+    written = report.write_pr_plots(run, tmp_path)
+    assert [p.name for p in written] == ["pr_all.png", "pr_GD-OT.png"]
+
+
+def test_bench_command_quick(tmp_path: Path) -> None:
+    out = gangue(
+        "bench",
+        "--quick",
+        "--methods",
+        "orb-prosac",
+        "--datasets",
+        "GD-RT",
+        "--quiet",
+        "--json",
+        str(tmp_path / "r.json"),
+    )
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert (
+        "Thresholds: match correct within 3 px; localized when the centre is within 5 mm and the angle within 2 deg"
+        in text
+    )
+    assert "### GD-RT: rotation" in text and "### Summary" in text
+    for level in ("-90deg", "-45deg", "0deg", "+45deg", "+90deg", "full"):
+        assert f"| {level}" in text
+    for column in ("P %", "R %", "success %", "err p50 mm", "err p95 mm", "t p50 ms", "t p95 ms", "t p99 ms"):
+        assert column in text
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["meta"]["pairs_per_level"] == 3 and data["meta"]["methods"] == ["orb-prosac"]
+    assert len(data["levels"]) == 6
+
+
+def test_bench_command_refuses_unknown_names() -> None:
+    out = gangue("bench", "--quick", "--datasets", "GD-XX")
+    assert out.returncode == 2
+    assert "valid datasets: GD-OT, GD-ST, GD-RT, GD-CX" in out.stderr
+    out = gangue("bench", "--quick", "--methods", "nope")
+    assert out.returncode == 2 and "valid methods: orb-ransac" in out.stderr
+
+
+def test_readme_summary_matches_the_results_file() -> None:
+    results = (REPO_ROOT / "docs" / "bench-results.md").read_text(encoding="utf-8")
+    readme = (REPO_ROOT / "README.md").read_text(encoding="utf-8")
+    table = report.summary_block(results)
+    assert table.startswith("| method")
+    assert report.summary_block(readme) == table
+    data = json.loads((REPO_ROOT / "docs" / "bench-results.json").read_text(encoding="utf-8"))
+    assert data["meta"]["pairs_per_level"] >= 200
+    assert [row["method"] for row in data["summary"]] == [line.split("|")[1].strip() for line in table.splitlines()[2:]]

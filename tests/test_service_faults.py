@@ -1,0 +1,176 @@
+"""The service's status word and latched fault bits (written through the PLC link), and the demo with
+every fault injected: the real service against the simulated sorter, lost = 0 and duplicated = 0."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from plc_support import make_target
+
+from appliance.config import PlcSettings, config_from_dict
+from appliance.service import Service
+from appliance.status import FaultLatch
+from calibration.model import SortingCalibration
+from drivers.encoder.base import EncoderSample
+from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
+from drivers.plc.register_map import load_register_map
+from simulator.demo import FAULTS, parse_faults, run_demo
+
+RMAP = load_register_map()
+STATUS = {b.name: 1 << b.bit for b in RMAP.register("appliance_status").bits}
+FAULT = {b.name: 1 << b.bit for b in RMAP.register("appliance_faults").bits}
+CMD = {b.name: 1 << b.bit for b in RMAP.register("plc_command").bits}
+
+
+class FakeLink(PlcLink):
+    """A PLC link whose stats and command word the test sets, recording set_status calls."""
+
+    backend_name = "fake"
+
+    def __init__(self) -> None:
+        super().__init__(PlcSettings())
+        self.st = PlcLinkStats(connected=True, queued=0, in_flight=0, written=0, acked=0, dropped=0, reconnects=0)
+        self.command: int | None = CMD["enable"]
+        self.writes: list[tuple[int, int]] = []
+
+    def start(self) -> None:
+        pass
+
+    def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
+        return True
+
+    def stats(self) -> PlcLinkStats:
+        return self.st
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        return True
+
+    def set_status(self, status: int, faults: int) -> None:
+        self.writes.append((status, faults))
+
+    @property
+    def plc_command(self) -> int | None:
+        return self.command
+
+    def _shutdown(self) -> None:
+        pass
+
+
+def make_service(tmp_path: Path, link: FakeLink) -> Service:
+    config = config_from_dict(
+        {
+            "spool": {"directory": str(tmp_path / "spool")},
+            "calibration": {"file": str(tmp_path / "unused.yaml")},
+            "state_dir": str(tmp_path / "state"),
+            "locator": {"backend": "classical"},
+        },
+        file="test",
+    )
+    cal = SortingCalibration(image_size=(640, 480), homography=np.eye(3), counts_per_mm=20.0, recognition_offset_mm=0)
+    return Service(config, calibration=cal, plc=link)
+
+
+def feed(service: Service, now: float, counts_per_s: float) -> None:
+    """Fresh encoder samples over the last 0.5 s at the given speed (0: a stopped belt)."""
+    base = 1_000_000 + int(now * 1000)
+    for k in range(50, -1, -1):
+        t = now - k * 0.01
+        service.track.add(EncoderSample(t, int(base + counts_per_s * (t - now)) % 2**32))
+
+
+def bits(word: int, table: dict[str, int]) -> set[str]:
+    return {n for n, m in table.items() if word & m}
+
+
+def test_status_and_fault_bits_from_belt_link_and_events(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    link = FakeLink()
+    svc = make_service(tmp_path, link)
+    now = time.monotonic()
+    svc._started_at = now - 10  # started a while ago, never an encoder sample: the link is dead
+
+    w = svc.update_status(now)
+    assert link.writes[-1] == (w.status, w.faults)
+    assert bits(w.faults, FAULT) == {"encoder"}
+    assert bits(w.status, STATUS) == {"running", "camera_ok", "fault"}  # not ready: never started
+
+    feed(svc, now, 8000.0)  # 400 mm/s
+    w = svc.update_status(now)
+    assert {"encoder_ok", "belt_moving"} <= bits(w.status, STATUS)
+    assert bits(w.faults, FAULT) == {"encoder"}  # latched after the cause went away
+    link.command = CMD["enable"] | CMD["reset_faults"]  # rising edge
+    w = svc.update_status(now)
+    assert w.faults == 0 and "fault" not in bits(w.status, STATUS)
+    assert "faults reset by the PLC" in caplog.text
+    w = svc.update_status(now)  # reset still high: no new edge, nothing to clear anyway
+    link.command = CMD["enable"]
+
+    now += 1.0
+    feed(svc, now, 0.0)  # fresh samples, same count: a stopped belt, not a dead link
+    w = svc.update_status(now)
+    assert svc.belt_state == "stopped"
+    assert "encoder_ok" in bits(w.status, STATUS) and "belt_moving" not in bits(w.status, STATUS)
+    assert w.faults == 0
+    assert "belt stopped" in caplog.text
+
+    w = svc.update_status(now + 2.0)  # no sample for 2 s: stale
+    assert svc.belt_state == "stale"
+    assert "encoder_ok" not in bits(w.status, STATUS) and bits(w.faults, FAULT) == {"encoder"}
+    assert "encoder link dead" in caplog.text
+
+    t: GraspTarget = make_target(1)
+    svc._on_delivery(DeliveryEvent("dropped", t, 0, now, reason="too_old"))
+    link.st = PlcLinkStats(
+        connected=True, queued=3, in_flight=0, written=0, acked=0, dropped=1, reconnects=0, held=True, bus_errors=2
+    )
+    w = svc.update_status(now + 2.0)
+    assert bits(w.faults, FAULT) == {"encoder", "targets_dropped", "can_bus"}
+    assert "delivery_held" in bits(w.status, STATUS)
+    assert svc.counters["dropped_too_old"] == 1
+    assert "delivery held" in caplog.text
+
+    feed(svc, now + 3.0, 8000.0)  # the encoder is back, the drop and the bus errors are history
+    link.command = CMD["enable"] | CMD["reset_faults"]
+    w = svc.update_status(now + 3.0)
+    assert w.faults == 0
+
+
+def test_fault_latch_keeps_what_is_still_active() -> None:
+    latch = FaultLatch()
+    assert latch.update({"camera"}, {"targets_dropped"}, False) == {"camera", "targets_dropped"}
+    assert latch.update(set(), set(), False) == {"camera", "targets_dropped"}
+    assert latch.update({"camera"}, set(), True) == {"camera"}  # the cause is still there
+    assert latch.update(set(), {"locator"}, True) == {"locator"}  # a new event in the same update stays
+    assert latch.update(set(), set(), True) == set()
+
+
+def test_fault_names_are_checked() -> None:
+    assert parse_faults("all") == list(FAULTS)
+    assert parse_faults("plc-restart, slow-ack") == ["plc-restart", "slow-ack"]
+    assert parse_faults(None) == []
+    with pytest.raises(Exception, match="unknown fault 'melt'"):
+        parse_faults("plc-drop,melt")
+
+
+@pytest.mark.slow
+def test_demo_with_every_fault_loses_and_duplicates_nothing(tmp_path: Path) -> None:
+    # appliance-restart in the middle, while targets are claimed, located and in flight.
+    order = "plc-drop,plc-restart,appliance-restart,no-ack-burst,plc-refuse,slow-ack"
+    summary: dict[str, Any] = run_demo(
+        targets=16, seed=4, state_dir=tmp_path, quiet=True, locator="classical", faults=order, fault_interval_s=0.5
+    )
+    assert summary["lost"] == 0, summary
+    assert summary["duplicated"] == 0, summary
+    assert summary["located"] >= 8, summary  # restarts cost targets that passed the camera meanwhile
+    assert summary["acked"] == summary["located"] == summary["received_by_plc"]
+    assert set(summary["faults_injected"]) == set(FAULTS), summary["faults_injected"]
+    assert {"running", "ready", "encoder_ok", "camera_ok", "belt_moving", "fault"} <= set(summary["status_bits_seen"])
+    assert {"encoder", "journal"} <= set(summary["fault_bits_seen"])  # encoder: plc-refuse; journal: torn line
+    assert summary["fault_bits_after_reset"] == []
+    journal = tmp_path / "state" / "plc-modbus-journal.jsonl"
+    assert journal.exists()
