@@ -312,7 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.add_argument("--save-run", type=Path, help="also keep the per-pair records (pickle) for --load-run")
-    bench.add_argument("--load-run", type=Path, help="re-render the tables/JSON/plots of a saved run (no matching)")
+    bench.add_argument(
+        "--load-run", type=Path, nargs="+", help="re-render the tables/JSON/plots of saved runs, merged (no matching)"
+    )
     bench.set_defaults(func=cmd_bench)
     # --- bench (end) ---
     return p

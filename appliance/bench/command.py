@@ -31,7 +31,9 @@ class BenchOptions:
     seed: int = 0
     progress: bool = True
     save_run: Path | None = None  # keep the per-pair records (pickle) to re-render the reports later
-    load_run: Path | None = None  # re-render the reports of a saved run instead of running one
+    # Re-render the reports of saved runs instead of running one; several runs of the same pairs (same
+    # datasets, pairs per level and seed) merge into one table, e.g. methods run in parallel processes.
+    load_run: Sequence[Path] | None = None
     pictures_per_dataset: int = 2  # match pictures per method and dataset (first and last level, pair 0)
 
 
@@ -57,14 +59,55 @@ def _methods(names: Sequence[str] | None) -> list[Method]:
         raise GangueError(str(exc.args[0])) from None
 
 
-def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
-    if options.load_run is not None:
+def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
+    """Saved runs (``--save-run``) merged into one: they must cover the same pairs, and a method may appear
+    in only one of them."""
+    runs: list[tuple[BenchRun, dict[str, Any]]] = []
+    for path in paths:
         try:
-            saved = pickle.loads(options.load_run.read_bytes())  # our own file, written by --save-run
+            saved = pickle.loads(Path(path).read_bytes())  # our own file, written by --save-run
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
-            raise GangueError(f"{options.load_run}: cannot read a saved bench run: {exc}") from exc
-        meta = dict(saved["meta"], rendered_by=report.command_line(argv))
-        return _outputs(options, saved["run"], meta)
+            raise GangueError(f"{path}: cannot read a saved bench run: {exc}") from exc
+        runs.append((saved["run"], dict(saved["meta"])))
+    first, meta = runs[0]
+    merged = BenchRun(
+        list(first.methods),
+        list(first.datasets),
+        first.pairs_per_level,
+        first.seed,
+        records=list(first.records),
+        skipped=dict(first.skipped),
+        errors=first.errors,
+        elapsed_s=first.elapsed_s,
+        generation_s=first.generation_s,
+        load_samples=list(getattr(first, "load_samples", [])),
+    )
+    commands = [meta["command"]]
+    for path, (other, other_meta) in zip(paths[1:], runs[1:], strict=True):
+        if (other.datasets, other.pairs_per_level, other.seed) != (first.datasets, first.pairs_per_level, first.seed):
+            raise GangueError(f"{path}: not the same pairs as {paths[0]} (datasets, pairs per level, seed differ)")
+        clash = {m.name for m in other.methods} & {m.name for m in merged.methods}
+        if clash:
+            raise GangueError(f"{path}: methods already in an earlier run: {', '.join(sorted(clash))}")
+        merged.methods.extend(other.methods)
+        merged.records.extend(other.records)
+        merged.skipped.update(other.skipped)
+        merged.errors += other.errors
+        merged.elapsed_s = max(merged.elapsed_s, other.elapsed_s)
+        merged.load_samples.extend(getattr(other, "load_samples", []))
+        commands.append(other_meta["command"])
+    if len(runs) > 1:
+        meta["command"] = " ; ".join(commands) + "  (run in parallel processes, merged by --load-run)"
+        meta["methods"] = [m.name for m in merged.methods]
+        meta["merged_runs"] = [m for _, m in runs]
+    return merged, meta
+
+
+def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
+    if options.load_run:
+        saved_run, meta = load_runs(options.load_run)
+        meta["rendered_by"] = report.command_line(argv)
+        return _outputs(options, saved_run, meta)
     datasets = _datasets(options.datasets)
     methods = _methods(options.methods)
     pairs = options.pairs if options.pairs is not None else pairs_per_level(options.quick)
