@@ -217,6 +217,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         save_run=args.save_run,
         load_run=args.load_run,
+        resume=args.resume,
     )
     return run(options)
 
@@ -311,7 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--pairs", type=int, default=None, help="pairs per level (overrides --quick)")
     bench.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
-    bench.add_argument("--save-run", type=Path, help="also keep the per-pair records (pickle) for --load-run")
+    bench.add_argument(
+        "--save-run", type=Path, help="keep the per-pair records (pickle, checkpointed every 25 pairs) for --load-run"
+    )
+    bench.add_argument("--resume", action="store_true", help="continue the interrupted run checkpointed in --save-run")
     bench.add_argument(
         "--load-run", type=Path, nargs="+", help="re-render the tables/JSON/plots of saved runs, merged (no matching)"
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import datetime
 import json
 import subprocess
@@ -15,9 +16,9 @@ import pytest
 from appliance.bench import report
 from appliance.bench.methods import PRESETS, Method, available_methods, get_method, resolve_methods
 from appliance.bench.metrics import PairMetrics
-from appliance.bench.runner import run_bench
+from appliance.bench.runner import BenchRun, run_bench
 from appliance.config import REPO_ROOT
-from appliance.errors import ConfigError
+from appliance.errors import ConfigError, GangueError
 from appliance.locator import LocateResult, registry
 from appliance.locator.classical import ClassicalLocator
 from simulator.datasets import Pair
@@ -95,6 +96,28 @@ def test_runner_and_report_in_process(tmp_path: Path) -> None:
     assert pictures and pictures[0].ndim == 3
     written = report.write_pr_plots(run, tmp_path)
     assert [p.name for p in written] == ["pr_all.png", "pr_GD-OT.png"]
+
+
+def test_an_interrupted_run_resumes_from_its_checkpoint() -> None:
+    class Killed(Exception):
+        pass
+
+    saved: list[BenchRun] = []
+
+    def checkpoint(run: BenchRun) -> None:
+        saved.append(copy.deepcopy(run))
+        raise Killed  # the process dies right after its first checkpoint
+
+    method = get_method("orb-prosac")
+    with pytest.raises(Killed):
+        run_bench([method], ["GD-OT"], 1, progress=False, checkpoint=checkpoint, checkpoint_every=2)
+    partial = saved[0]
+    assert [(r.level, r.index) for r in partial.records] == [("80cm", 0), ("70cm", 0)]
+    done = run_bench([method], ["GD-OT"], 1, progress=False, resume=partial)
+    assert [(r.level, r.index) for r in done.records] == [("80cm", 0), ("70cm", 0), ("60cm", 0), ("50cm", 0)]
+    assert done.records[:2] == partial.records and done.elapsed_s > partial.elapsed_s
+    with pytest.raises(GangueError, match="cannot resume"):
+        run_bench([get_method("orb-ransac")], ["GD-OT"], 1, progress=False, resume=partial)
 
 
 def test_bench_command_quick(tmp_path: Path) -> None:

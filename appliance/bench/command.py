@@ -34,6 +34,7 @@ class BenchOptions:
     # Re-render the reports of saved runs instead of running one; several runs of the same pairs (same
     # datasets, pairs per level and seed) merge into one table, e.g. methods run in parallel processes.
     load_run: Sequence[Path] | None = None
+    resume: bool = False  # continue the partial run checkpointed in save_run (same command otherwise)
     pictures_per_dataset: int = 2  # match pictures per method and dataset (first and last level, pair 0)
 
 
@@ -130,17 +131,54 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         report.write_png(path, report.match_picture(pair, method.name, result, metrics))
         pictures.append(path)
 
+    command = report.command_line(argv)
+    resume: BenchRun | None = None
+    resumed_by: list[str] = []
+    if options.resume:
+        if options.save_run is None or not options.save_run.is_file():
+            raise GangueError("--resume needs --save-run FILE naming the checkpoint of the interrupted run")
+        try:
+            saved = pickle.loads(options.save_run.read_bytes())  # our own file, written by --save-run
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
+            raise GangueError(f"{options.save_run}: cannot read a saved bench run: {exc}") from exc
+        if not saved.get("partial", False):
+            raise GangueError(f"{options.save_run}: that run is complete; re-render it with --load-run")
+        resume, old = saved["run"], saved["meta"]
+        started = _dt.datetime.fromisoformat(old["date"])
+        load_start = old["load_average_start"]
+        resumed_by = [*old.get("resumed_by", []), command]
+        command = old["command"]
+
+    def save(run_so_far: BenchRun, partial: bool) -> None:
+        if options.save_run is None:
+            return
+        meta = report.run_meta(run_so_far, command, started, load_start)
+        if resumed_by:
+            meta["resumed_by"] = resumed_by
+        options.save_run.parent.mkdir(parents=True, exist_ok=True)
+        tmp = options.save_run.with_name(options.save_run.name + ".tmp")
+        tmp.write_bytes(pickle.dumps({"run": run_so_far, "meta": meta, "partial": partial}))
+        tmp.replace(options.save_run)  # a kill mid-write leaves the previous checkpoint intact
+
     # Explicitly named methods must run; of the default (every registered one) those that cannot start are
     # skipped with the reason printed.
     result = run_bench(
-        methods, datasets, pairs, options.seed, strict=bool(options.methods), progress=options.progress, on_pair=on_pair
+        methods,
+        datasets,
+        pairs,
+        options.seed,
+        strict=bool(options.methods),
+        progress=options.progress,
+        on_pair=on_pair,
+        resume=resume,
+        checkpoint=lambda r: save(r, partial=True),
     )
     if not result.methods:
         raise GangueError("no bench method could run: " + "; ".join(f"{k}: {v}" for k, v in result.skipped.items()))
-    meta = report.run_meta(result, report.command_line(argv), started, load_start)
-    if options.save_run is not None:
-        options.save_run.parent.mkdir(parents=True, exist_ok=True)
-        options.save_run.write_bytes(pickle.dumps({"run": result, "meta": meta}))
+    meta = report.run_meta(result, command, started, load_start)
+    if resumed_by:
+        meta["resumed_by"] = resumed_by
+    save(result, partial=False)
     rc = _outputs(options, result, meta)
     if options.plots_dir is not None:
         print(f"wrote {len(pictures)} match pictures under {options.plots_dir / 'matches'}")

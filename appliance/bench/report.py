@@ -311,7 +311,8 @@ def markdown_results(report_text: str, meta: dict[str, Any], summary: str) -> st
         "Written by `gangue bench --markdown`; numbers as measured on this machine, nothing edited."
         + (f" Tables re-rendered from the saved run by `{meta['rendered_by']}`." if meta.get("rendered_by") else ""),
         "",
-        f"- command: `{meta['command']}`",
+        f"- command: `{meta['command']}`"
+        + "".join(f"; interrupted and resumed with `{c}`" for c in meta.get("resumed_by", [])),
         f"- date: {meta['date']}",
         f"- machine: {m['nproc']} cores (nproc), {m['cpu']}; {m['platform']}",
         f"- software: Python {m['python']}, OpenCV {m['opencv']}, NumPy {m['numpy']}",

@@ -26,6 +26,7 @@ from simulator.datasets import Pair, get_dataset, make_pair
 log = logging.getLogger("appliance.bench")
 
 PairHook = Callable[[Pair, Method, LocateResult, PairMetrics], None]
+Checkpoint = Callable[["BenchRun"], None]
 
 
 @dataclass(frozen=True)
@@ -97,21 +98,46 @@ def run_bench(
     strict: bool = False,
     progress: bool = True,
     on_pair: PairHook | None = None,
+    resume: BenchRun | None = None,
+    checkpoint: Checkpoint | None = None,
+    checkpoint_every: int = 25,
 ) -> BenchRun:
-    """Every (dataset, index, level) pair once, every method on it."""
+    """Every (dataset, index, level) pair once, every method on it.
+
+    resume: a partial run of the same methods and pairs (a checkpoint); its pairs are not run again.
+    checkpoint: called with the run so far every checkpoint_every pairs (a long run survives being killed).
+    """
     if pairs_per_level < 1:
         raise GangueError(f"pairs per level must be >= 1, got {pairs_per_level}")
     t_start = time.perf_counter()
     ds_list = [get_dataset(d) for d in datasets]
     opened, skipped = open_methods(methods, strict)
     run = BenchRun([m for m, _ in opened], [d.name for d in ds_list], pairs_per_level, seed, skipped=skipped)
+    done: set[tuple[str, str, int]] = set()
+    base_elapsed = 0.0
+    if resume is not None:
+        same = (
+            [m.name for m in resume.methods] == [m.name for m in run.methods]
+            and resume.datasets == run.datasets
+            and (resume.pairs_per_level, resume.seed) == (pairs_per_level, seed)
+        )
+        if not same:
+            raise GangueError("cannot resume: the saved run has other methods, datasets, pairs per level or seed")
+        run.records = list(resume.records)
+        run.errors, run.generation_s = resume.errors, resume.generation_s
+        run.load_samples = list(getattr(resume, "load_samples", []))
+        base_elapsed = resume.elapsed_s
+        done = {(r.dataset, r.level, r.index) for r in resume.records}
     total = sum(len(d.levels) for d in ds_list) * pairs_per_level
-    bar = tqdm(total=total, unit="pair", desc="bench", disable=not progress, dynamic_ncols=True)
-    turn = 0
+    bar = tqdm(total=total, initial=len(done), unit="pair", desc="bench", disable=not progress, dynamic_ncols=True)
+    turn = len(done)
+    since_checkpoint = 0
     try:
         for ds in ds_list:
             for index in range(pairs_per_level):
                 for level in ds.level_names:
+                    if (ds.name, level, index) in done:
+                        continue
                     bar.set_postfix_str(f"{ds.name} {level} #{index}", refresh=False)
                     t0 = time.perf_counter()
                     pair = make_pair(ds.name, level, index, seed)
@@ -134,9 +160,14 @@ def run_bench(
                             on_pair(pair, method, result, metrics)
                     bar.update(1)
                     run.load_samples.append(os.getloadavg()[0])
+                    since_checkpoint += 1
+                    if checkpoint is not None and since_checkpoint >= checkpoint_every:
+                        run.elapsed_s = base_elapsed + time.perf_counter() - t_start
+                        checkpoint(run)
+                        since_checkpoint = 0
     finally:
         bar.close()
-        run.elapsed_s = time.perf_counter() - t_start
+        run.elapsed_s = base_elapsed + time.perf_counter() - t_start
     # Records in method order, then dataset, level and index: the report reads them that way.
     rank = {m.name: i for i, m in enumerate(run.methods)}
     run.records.sort(key=lambda r: rank[r.method])
