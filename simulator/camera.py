@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 
 from appliance.config import CameraSettings
-from appliance.errors import CameraTimeoutError
-from drivers.camera.base import Camera, Frame
+from drivers.camera.base import Camera, Frame, SoftwareTriggers
 from simulator.scene import CameraModel, Lighting, SceneRenderer
 from simulator.world import SimWorld
 
@@ -38,25 +34,17 @@ class SimCamera(Camera):
         self.exposure_s = exposure_s
         self._rng = np.random.default_rng(seed)
         self._base_lighting = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_deg=30.0, noise_sigma=3.0)
-        self._pending: list[float] = []
-        self._cond = threading.Condition()
+        self._triggers = SoftwareTriggers(self.backend_name)
         self._frame_id = 0
 
     def _open(self) -> None:
         pass
 
     def _trigger(self) -> float:
-        t = time.monotonic()
-        with self._cond:
-            self._pending.append(t)
-            self._cond.notify()
-        return t
+        return self._triggers.fire()
 
     def _grab(self, timeout_s: float) -> Frame:
-        with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._pending), timeout=timeout_s):
-                raise CameraTimeoutError(f"no trigger within {timeout_s:.3f} s", backend=self.backend_name)
-            t_trigger = self._pending.pop(0)
+        t_trigger = self._triggers.take(timeout_s)
         t_exp = t_trigger + self.exposure_s / 2  # mid-exposure is the instant the image shows
         travel = self.world.belt.position_mm(t_exp)
         rocks = self.world.visible(self.model, travel)

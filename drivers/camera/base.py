@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import threading
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
 from appliance.config import CameraSettings
-from appliance.errors import CameraError
+from appliance.errors import CameraError, CameraTimeoutError
 from drivers.registry import BackendRegistry
 
 
@@ -21,6 +22,30 @@ class Frame:
     host_time: float
     frame_id: int
     camera_time: float | None = None
+
+
+class SoftwareTriggers:
+    """Software triggers waiting for their grab, oldest first: the shared part of the cameras that
+    produce a frame on demand (files, simulator)."""
+
+    def __init__(self, backend: str) -> None:
+        self.backend = backend
+        self._pending: list[float] = []
+        self._cond = threading.Condition()
+
+    def fire(self) -> float:
+        t = time.monotonic()
+        with self._cond:
+            self._pending.append(t)
+            self._cond.notify()
+        return t
+
+    def take(self, timeout_s: float) -> float:
+        """Host time of the oldest unserved trigger; CameraTimeoutError when none comes in time."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._pending), timeout=timeout_s):
+                raise CameraTimeoutError(f"no trigger within {timeout_s:.3f} s", backend=self.backend)
+            return self._pending.pop(0)
 
 
 class Camera(ABC):

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import glob
-import threading
-import time
 
 import cv2
 
-from appliance.errors import CameraError, CameraNotFoundError, CameraTimeoutError
-from drivers.camera.base import Camera, Frame
+from appliance.errors import CameraError, CameraNotFoundError
+from drivers.camera.base import Camera, Frame, SoftwareTriggers
 
 
 class FileCamera(Camera):
@@ -23,22 +21,14 @@ class FileCamera(Camera):
         if not self._paths:
             raise CameraNotFoundError(f"no image matches {pattern!r}", backend=self.backend_name)
         self._index = 0
-        self._pending: list[float] = []
-        self._cond = threading.Condition()
+        self._triggers = SoftwareTriggers(self.backend_name)
         self._frame_id = 0
 
     def _trigger(self) -> float:
-        t = time.monotonic()
-        with self._cond:
-            self._pending.append(t)
-            self._cond.notify()
-        return t
+        return self._triggers.fire()
 
     def _grab(self, timeout_s: float) -> Frame:
-        with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._pending), timeout=timeout_s):
-                raise CameraTimeoutError(f"no trigger within {timeout_s:.3f} s", backend=self.backend_name)
-            t = self._pending.pop(0)
+        t = self._triggers.take(timeout_s)
         if self._index >= len(self._paths):
             if not self.settings.files.loop:
                 raise CameraError("all image files served (camera.files.loop is false)", backend=self.backend_name)
