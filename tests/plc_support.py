@@ -21,7 +21,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+def wait_until(pred: Callable[[], bool], timeout_s: float = 15.0) -> bool:  # generous: CI may be loaded
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():

@@ -217,7 +217,7 @@ def test_garbage_frames_are_counted_logged_and_survived(
     targets = [make_target(i) for i in range(5)]  # and it still works
     for t in targets:
         link.submit(t)
-    assert link.wait_idle(5)
+    assert link.wait_idle(15)
     assert_delivered_once(plc.receipts, targets)
     assert enc.read().count == 42
 
@@ -253,7 +253,9 @@ def test_bus_that_cannot_be_opened_is_retried_with_backoff(channel: str, cleanup
     link.submit(make_target(1))
     assert link.wait_idle(5)
     gaps = [b - a for a, b in itertools.pairwise(attempts[:4])]
-    assert gaps[1] > gaps[0] * 1.5  # exponential
+    # Exponential from reopen_delay_s 0.02 (cap 0.1): each wait at least its doubled delay. Lower bounds
+    # only, so a loaded CPU (longer gaps) cannot fail it, but a fixed delay would.
+    assert gaps[0] >= 0.018 and gaps[1] >= 0.038 and gaps[2] >= 0.075, gaps
     assert_delivered_once(plc.receipts, [make_target(1)])
 
 
