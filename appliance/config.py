@@ -167,10 +167,21 @@ class ImsspSettings:
 
 
 @dataclass(frozen=True)
+class DelayedLocatorSettings:
+    # The 'delayed' backend: another backend plus a fixed extra time per target (soak tests, a hung matcher).
+    inner: str = setting("classical", doc="Backend that does the matching behind the delay: classical or imssp")
+    delay_s: float = setting(0.0, doc="Extra time spent on each delayed target before matching", min=0)
+    every: int = setting(1, doc="Delay every Nth target only (1: every target)", min=1)
+
+
+@dataclass(frozen=True)
 class LocatorSettings:
-    backend: str = setting("imssp", doc="Matching backend: imssp (learned, default) or classical")
+    backend: str = setting(
+        "imssp", doc="Matching backend: imssp (learned, default), classical, or delayed (tests: slow matching)"
+    )
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
     imssp: ImsspSettings = field(default_factory=ImsspSettings)
+    delayed: DelayedLocatorSettings = field(default_factory=DelayedLocatorSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)
 
 
@@ -211,6 +222,34 @@ class PlcSettings:
 
 
 @dataclass(frozen=True)
+class HttpSettings:
+    enabled: bool = setting(True, doc="Serve /metrics (Prometheus text) and /health (JSON) over HTTP")
+    host: str = setting("127.0.0.1", doc="Address the health/metrics endpoint binds to (loopback by default)")
+    port: int = setting(9310, doc="Port of the health/metrics endpoint (0: any free port, logged)", min=0, max=65535)
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    http: HttpSettings = field(default_factory=HttpSettings)
+    watchdog_stall_s: float = setting(
+        10.0,
+        doc="A pipeline thread that has not come round its loop for this long counts as hung: the systemd "
+        "watchdog pings stop (and systemd restarts the service)",
+        min=0.1,
+    )
+    ready_timeout_s: float = setting(
+        10.0, doc="At start, wait up to this long for the PLC link before READY=1 (STATUS then says what is degraded)",
+        min=0,
+    )
+    drain_timeout_s: float = setting(
+        10.0,
+        doc="On SIGTERM: time to finish the targets in flight and flush the PLC outbox; what is left stays "
+        "journalled and claimed for the next start",
+        min=0,
+    )
+
+
+@dataclass(frozen=True)
 class ApplianceConfig:
     spool: SpoolSettings
     calibration: CalibrationSettings
@@ -219,6 +258,7 @@ class ApplianceConfig:
     camera: CameraSettings = field(default_factory=CameraSettings)
     locator: LocatorSettings = field(default_factory=LocatorSettings)
     plc: PlcSettings = field(default_factory=PlcSettings)
+    service: ServiceSettings = field(default_factory=ServiceSettings)
     state_dir: Path = setting(
         DEFAULT_STATE_DIR, doc="Persistent state of the appliance (the PLC delivery journal); must be writable"
     )

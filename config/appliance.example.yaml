@@ -90,7 +90,8 @@ camera:
 
 # --- Locator (matching) ----------------------------------------------------------------------------
 locator:
-  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime) or classical (ORB/AKAZE/SIFT).
+  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime) or classical (ORB/AKAZE/SIFT);
+  # delayed (tests and soaks only): the `inner` backend plus a fixed extra time per target.
   backend: imssp
   imssp:
     # Improved MSRCR on both images before feature extraction (the seed's step 1).
@@ -153,6 +154,14 @@ locator:
     fast_threshold: 10
     # AKAZE: detector response threshold.
     akaze_threshold: 0.0008
+  delayed:
+    # Backend that does the matching behind the delay: classical or imssp.
+    inner: classical
+    # Extra time spent on each delayed target before matching (a huge value hangs the pipeline: the
+    # systemd watchdog test uses that).
+    delay_s: 0.0
+    # Delay every Nth target only (1: every target).
+    every: 1
   geometry:
     # Robust homography estimator: prosac (matches sorted best-first), ransac, magsac.
     method: prosac
@@ -217,6 +226,26 @@ plc:
     heartbeat_period_s: 0.1
     # No PLC_HEARTBEAT frame for this long: the link counts as down and nothing new is sent.
     plc_timeout_s: 1.0
+
+# --- Service: systemd watchdog, health and metrics, graceful stop --------------------------------------
+service:
+  http:
+    # Serve GET /metrics (Prometheus text format) and GET /health (JSON document) over HTTP.
+    enabled: true
+    # Address to bind: loopback by default; the plant network only on purpose (no authentication).
+    host: 127.0.0.1
+    # Port (0: any free port; the one chosen is logged and shown in the systemd STATUS line).
+    port: 9310
+  # A pipeline thread (encoder, control, locate, prepare, status) that has not come round its loop
+  # for this long counts as hung: WATCHDOG=1 pings stop and systemd (WatchdogSec) restarts the service.
+  watchdog_stall_s: 10.0
+  # At start, wait up to this long for the PLC link before READY=1; READY=1 then comes anyway, with a
+  # STATUS line saying what is degraded.
+  ready_timeout_s: 10.0
+  # On SIGTERM: stop claiming, finish the targets in flight and flush the PLC outbox for up to this long;
+  # what is left stays journalled (and claimed in the spool) and the next start resumes it. Keep it
+  # below the unit's TimeoutStopSec.
+  drain_timeout_s: 10.0
 
 # --- Persistent state ------------------------------------------------------------------------------
 # The PLC delivery journal lives here (plc-<backend>-journal.jsonl); the directory must be writable
