@@ -78,15 +78,56 @@ encoder:
 
 # --- Sorting camera --------------------------------------------------------------------------------
 camera:
-  # Backend: files (images from disk, for commissioning and replay).
+  # Backend: aravis (GenICam: GigE Vision / USB3 Vision cameras, through Aravis), v4l2 (USB/UVC
+  # cameras through OpenCV), files (images from disk, for commissioning and replay). Check a camera
+  # with `gangue camera list` and `gangue camera grab --config FILE --out frame.png`.
   backend: files
   # Longest wait for a triggered frame.
   grab_timeout_s: 1.0
+  # software: the appliance triggers the camera when a target reaches the trigger line (encoder
+  # tick); hardware: the camera's trigger input is wired to the encoder (aravis only; the line is
+  # camera.aravis.trigger_line).
+  trigger: software
+  # Exposure time in microseconds; null = leave the camera's setting (V4L2: manual exposure is
+  # switched on and the value sent in the driver's 100 us units).
+  exposure_us: null
+  # Gain (GenICam Gain, usually dB; V4L2: the driver's raw value); null = leave the camera's.
+  gain: null
+  # GenICam PixelFormat: Mono8, Mono16, RGB8, BGR8, BayerRG8/GR8/GB8/BG8; empty = the camera's.
+  # Frames are handed to the locator as 8-bit BGR whatever the camera sends. (V4L2: camera.v4l2.fourcc.)
+  pixel_format: ""
+  # Region of interest in sensor pixels; width = height = 0 leaves the camera's region (offsets 0).
+  width: 0
+  height: 0
+  offset_x: 0
+  offset_y: 0
+  # A camera that stops answering mid-run (cable pulled, power cut) is reopened on the next
+  # trigger after this wait, doubled after each failed attempt up to the cap. Meanwhile triggers
+  # fail at once with a "disconnected" error (the targets fail, the service keeps running).
+  reconnect_delay_s: 0.5
+  reconnect_delay_max_s: 10.0
   files:
-    # Glob of image files served in sorted order.
+    # Folder, or glob, of image files served in sorted order, one per trigger.
     pattern: /var/lib/gangue/replay/*.png
     # Start again at the first file after the last.
     loop: true
+  aravis:
+    # Camera to open: Aravis device id (Vendor-Model-Serial, as `gangue camera list` prints it),
+    # serial number, IP address or MAC; empty = the first camera found.
+    device: ""
+    # TriggerSource used when trigger is hardware.
+    trigger_line: Line0
+    # Stream buffers queued to the camera.
+    buffers: 4
+    # GigE Vision packet size in bytes; 0 = negotiate the largest the network carries (jumbo frames).
+    packet_size: 0
+  v4l2:
+    # Device path; /dev/v4l/by-id/... names the same camera after re-plugging.
+    device: /dev/video0
+    # Pixel format requested from the driver (MJPG, YUYV, ...); empty = the driver's default.
+    fourcc: MJPG
+    # Frame rate requested from the driver; 0 = leave the driver's.
+    fps: 0.0
 
 # --- Locator (matching) ----------------------------------------------------------------------------
 locator:
