@@ -17,34 +17,52 @@ from appliance.errors import GangueError
 log = logging.getLogger("appliance.cli")
 
 
+class _JournaldPriority(logging.Filter):
+    """Under systemd (``JOURNAL_STREAM`` set): prefix each line with its syslog priority, ``<3>`` etc."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.priority = {"DEBUG": 7, "INFO": 6, "WARNING": 4, "ERROR": 3, "CRITICAL": 2}.get(record.levelname, 6)
+        return True
+
+
 def _setup_logging(level: str) -> None:
-    # One event per line: journald and plain log files both read it well.
-    logging.basicConfig(
-        level=getattr(logging, level, logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-        force=True,
-    )
+    # One event per line: journald and plain log files both read it well. Under journald (the
+    # unit's stdout/stderr) the journal stamps the time and reads the <priority> prefix.
+    import os
+
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("JOURNAL_STREAM"):
+        handler.addFilter(_JournaldPriority())
+        handler.setFormatter(logging.Formatter("<%(priority)d>%(levelname)s %(name)s: %(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=getattr(logging, level, logging.INFO), handlers=[handler], force=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from appliance.config import load_config
     from appliance.service import Service
+    from appliance.supervisor import Supervisor
 
     config = load_config(args.config)
     _setup_logging(config.log_level)
-    service = Service(config)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal %s: stopping", signal.Signals(signum).name)
+        if stop.is_set():
+            log.warning("signal %s: already stopping", signal.Signals(signum).name)
+            return
+        name = signal.Signals(signum).name
+        log.info("signal %s: stopping (graceful: no new claims, drain, flush the PLC outbox)", name)
         stop.set()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    service.start()
-    stop.wait()
-    service.stop()
+    supervisor = Supervisor(Service(config))  # READY=1, WATCHDOG=1, STATUS=, STOPPING=1 (sd_notify)
+    supervisor.start()
+    while not stop.wait(1.0):  # a timed wait: signal handlers run in the main thread between waits
+        pass
+    supervisor.stop()
     return 0
 
 

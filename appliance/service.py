@@ -8,6 +8,11 @@ Threads, one job each:
   link (``appliance/status.py``), the belt state (no_data / stale / stopped / running) logged on change,
   and the PLC's reset_faults edge applied;
 - the PLC link's own thread (inside the driver) delivers with the handshake.
+
+Every pipeline thread beats (``progress``) each time round its loop, also while idle; one that has not
+beaten for ``service.watchdog_stall_s`` counts as hung (``stalled``): ``appliance/supervisor.py`` then
+withholds the systemd watchdog pings and ``/health`` says so. ``metrics`` holds the Prometheus
+counters and histograms fed by the target events (``appliance/metrics.py``).
 ``gangue run`` and ``gangue demo`` both run this class; the demo only attaches simulated devices.
 
 PLC enable = 0 (``plc_command.enable``): the service keeps claiming, tracking and locating (so a
@@ -34,8 +39,18 @@ from appliance.belt import BeltGeometry, GraspPose
 from appliance.config import ApplianceConfig
 from appliance.errors import CameraError, EncoderError, EncoderStaleError, GangueError
 from appliance.locator import LocateResult, Locator, open_locator
+from appliance.locator import registry as locator_registry
+from appliance.metrics import (
+    INLIER_BUCKETS,
+    LATENCY_BUCKETS,
+    CounterMetric,
+    GaugeMetric,
+    HistogramMetric,
+    LabelValues,
+    MetricsRegistry,
+)
 from appliance.spool import RecognitionTarget, SpoolDirectory
-from appliance.status import FaultLatch, StatusBits, StatusWords
+from appliance.status import FAULT_BITS, STATUS_BITS, FaultLatch, StatusBits, StatusWords
 from appliance.tracker import BeltState, EncoderTrack, TrackedTarget, Tracker
 from calibration.model import SortingCalibration, load_calibration
 from drivers.camera import Camera, Frame, open_camera
@@ -46,6 +61,27 @@ from drivers.plc.register_map import load_register_map
 log = logging.getLogger("appliance.service")
 
 STATUS_PERIOD_S = 0.1
+IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
+PIPELINE_THREADS = ("encoder", "control", "locate", "prepare", "status")
+EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
+STAGES = ("capture", "queue", "match", "write", "ack")
+
+# Tests and soaks: another backend behind a fixed delay per target (a real selectable backend).
+locator_registry.register("delayed", "appliance.delayed_locator:DelayedLocator")
+
+
+def failure_kind(reason: str) -> str:
+    """Coarse class of a failure reason, for the metrics label (the full text is in failed/<id>.reason)."""
+    for prefix, kind in (
+        ("camera", "camera"),
+        ("expired", "expired"),
+        ("internal", "internal"),
+        ("duplicate", "duplicate_id"),
+        ("not found", "not_found"),
+    ):
+        if reason.startswith(prefix):
+            return kind
+    return "bad_input"  # the spool refused the recognition files (malformed JSON, image, values)
 
 
 @dataclass(frozen=True)
@@ -63,6 +99,7 @@ class _Capture:
     frame: Frame
     targets: list[TrackedTarget]
     trigger_time: float
+    grabbed_at: float = 0.0
 
 
 class Service:
@@ -129,6 +166,11 @@ class Service:
         self._spool_ok = True
         self._next_spool_check = 0.0
         self._recovered: set[str] = set()  # ids the spool handed back after a crash
+        self._beats: dict[str, float] = {}  # pipeline thread -> last time round its loop
+        self._busy: dict[str, str] = {}  # pipeline thread -> what it is doing now (health document)
+        self._written_at: dict[str, float] = {}
+        self.metrics = MetricsRegistry()
+        self._build_metrics()
 
     def journal_path(self) -> Path | None:
         """Where the PLC link journals (None: journal disabled)."""
@@ -167,6 +209,8 @@ class Service:
         log.info("locator %s warmed up in %.0f ms", self.locator.backend_name, (time.perf_counter() - t0) * 1e3)
         self._ready = True
         self._started_at = time.monotonic()
+        for name in PIPELINE_THREADS:
+            self._beats[name] = self._started_at
         for name, fn in (
             ("encoder", self._encoder_loop),
             ("control", self._control_loop),
@@ -215,6 +259,7 @@ class Service:
     # -- events -------------------------------------------------------------------------------
     def _emit(self, kind: str, target_id: str, **data: Any) -> None:
         self.counters[kind] += 1
+        self._count_metrics(kind, data)
         event = TargetEvent(kind, target_id, time.monotonic(), data)
         for cb in self._listeners:
             cb(event)
@@ -223,11 +268,19 @@ class Service:
         data: dict[str, Any] = {"seq": ev.seq}
         if ev.replayed:
             data["replayed"] = True
-        trig = self._trigger_times.get(ev.target.target_id)
+        tid = ev.target.target_id
+        trig = self._trigger_times.get(tid)
         if trig is not None:
             data["latency_ms"] = (ev.host_time - trig) * 1000.0
-        if ev.kind != "written":
-            self._trigger_times.pop(ev.target.target_id, None)
+            if ev.kind == "written":
+                self._m_stage.observe(ev.host_time - trig, "write")
+        if ev.kind == "written":
+            self._written_at[tid] = ev.host_time
+        else:
+            self._trigger_times.pop(tid, None)
+            written = self._written_at.pop(tid, None)
+            if ev.kind == "acked" and written is not None:
+                self._m_stage.observe(max(0.0, ev.host_time - written), "ack")
         if ev.kind == "dropped":
             data["reason"] = ev.reason
             self.counters[f"dropped_{ev.reason}"] += 1
@@ -254,6 +307,7 @@ class Service:
 
     def _status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):
+            self._beat("status")
             try:
                 self.update_status(time.monotonic())
             except Exception:  # the status must never take the service down
@@ -345,6 +399,7 @@ class Service:
         next_t = time.monotonic()
         failures = 0
         while not self._stop.is_set():
+            self._beat("encoder")
             try:
                 self.track.add(self._encoder.read())
                 if failures:
@@ -367,6 +422,7 @@ class Service:
         poll_every = self.config.spool.poll_interval_s
         next_poll = 0.0
         while not self._stop.is_set():
+            self._beat("control")
             now = time.monotonic()
             try:
                 if self._claiming.is_set() and now >= next_poll:
@@ -423,26 +479,39 @@ class Service:
         if not self._camera_ok:
             log.info("sorting camera answers again")
         self._camera_ok = True
+        grabbed = time.monotonic()
+        self._m_stage.observe(max(0.0, grabbed - trigger_time), "capture")
         for t in due:
             self._trigger_times[t.target.target_id] = trigger_time
             self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
-        self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time)))
+        self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time, grabbed)))
 
     def _prepare_loop(self) -> None:
         while True:
-            tracked = self._prepare_jobs.get()
+            self._beat("prepare")
+            try:
+                tracked = self._prepare_jobs.get(timeout=IDLE_BEAT_S)
+            except queue.Empty:
+                continue
             if tracked is None or self._stop.is_set():
                 return
             if tracked.prepared is not None:  # an early capture already prepared it inline
                 continue
+            self._busy["prepare"] = tracked.target.target_id
             try:
                 tracked.prepared = self.locator.prepare(tracked.target.image, tracked.target.polygon)
             except Exception:  # the capture will try again and fail the target with the reason
                 log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
+            finally:
+                self._busy.pop("prepare", None)
 
     def _locate_loop(self) -> None:
         while True:
-            _, _, job = self._jobs.get()
+            self._beat("locate")
+            try:
+                _, _, job = self._jobs.get(timeout=IDLE_BEAT_S)
+            except queue.Empty:
+                continue
             if job is None or self._stop.is_set():
                 # Stopped (after the drain, if any): what is left stays claimed in the spool and is
                 # returned to the inbox at the next start, as after a crash.
@@ -454,7 +523,11 @@ class Service:
                     except Exception:  # the capture will try again and fail the target with the reason
                         log.exception("target %s: preparing recognition features failed", job.target.target_id)
                 continue
+            if job.grabbed_at:
+                self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
             for tracked in job.targets:
+                self._beat("locate")
+                self._busy["locate"] = tracked.target.target_id
                 try:
                     self._locate_one(job.frame, tracked)
                 except Exception as exc:  # a bug on one target must not kill the pipeline
@@ -462,6 +535,7 @@ class Service:
                     self._fault_event("locator")
                     self._fail(tracked.target.target_id, f"internal error: {exc}")
                 finally:
+                    self._busy.pop("locate", None)
                     with self._lock:
                         self._in_flight -= 1
 
@@ -498,9 +572,11 @@ class Service:
         h, w = frame.image.shape[:2]
         box = self.search_box(tracked, count, (w, h))
         prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon)
+        t_match = time.monotonic()
         result: LocateResult = self.locator.locate_prepared(
             prepared, frame.image, box, self.scale_hint(tracked, count)
         )
+        self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
             self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)
             self._fail(target.target_id, f"not found: {result.reason} (inliers {result.inliers})", emit=False)
@@ -546,3 +622,176 @@ class Service:
         self.spool.finish(target_id, ok=False, reason=reason)
         if emit:
             self._emit("failed", target_id, reason=reason)
+
+    # -- progress, health and metrics -----------------------------------------------------------
+    def _beat(self, name: str) -> None:
+        self._beats[name] = time.monotonic()
+
+    def progress(self, now: float | None = None) -> dict[str, float]:
+        """Seconds since each pipeline thread last came round its loop (empty before start)."""
+        now = time.monotonic() if now is None else now
+        return {name: max(0.0, now - t) for name, t in self._beats.items()}
+
+    def stalled(self, now: float | None = None) -> list[str]:
+        """Pipeline threads that are hung (no beat for watchdog_stall_s) or have died."""
+        if not self._ready or self._stop.is_set():
+            return []
+        limit = self.config.service.watchdog_stall_s
+        out = [name for name, age in self.progress(now).items() if age > limit]
+        out += [th.name.removeprefix("gangue-") for th in self._threads if not th.is_alive()]
+        return sorted(set(out))
+
+    def degraded(self) -> list[str]:
+        """What works less than it should, in words (STATUS line, /health); empty when all is well."""
+        out: list[str] = []
+        if not self._ready:
+            return ["starting"]
+        if self._plc is not None and not self._plc.stats().connected:
+            out.append("PLC link down")
+        if self._belt_state in ("stale", "no_data"):
+            out.append(f"encoder {'link dead' if self._belt_state == 'stale' else 'no data'}")
+        if not self._camera_ok:
+            out.append("camera failing")
+        if self._plc is not None and self.journal_path() is not None and not self._plc.stats().journal_ok:
+            out.append("journal not writable")
+        if not self._spool_ok:
+            out.append("spool unreadable")
+        return out
+
+    def health(self) -> tuple[bool, dict[str, Any]]:
+        """(healthy, the JSON health document of ``GET /health``)."""
+        now = time.monotonic()
+        stalled, degraded = self.stalled(now), self.degraded()
+        words = self.status()
+        doc: dict[str, Any] = {
+            "status": "hung" if stalled else ("degraded" if degraded else "ok"),
+            "ready": self._ready,
+            "claiming": self._claiming.is_set(),
+            "uptime_s": round(now - self._started_at, 3) if self._started_at else 0.0,
+            "locator": self.locator.backend_name,
+            "degraded": degraded,
+            "stalled_threads": stalled,
+            "thread_age_s": {k: round(v, 3) for k, v in self.progress(now).items()},
+            "busy": dict(self._busy),
+            "belt": {"state": self._belt_state, "speed_mm_s": round(self._speed_mm_s(), 2)},
+            "camera_ok": self._camera_ok,
+            "status_bits": sorted(words.status_bits),
+            "fault_bits": sorted(words.fault_bits),
+            "counters": dict(self.counters),
+        }
+        if self._plc is not None:
+            st = self._plc.stats()
+            doc["plc"] = {
+                "backend": self.config.plc.backend,
+                "connected": st.connected,
+                "queued": st.queued,
+                "in_flight": st.in_flight,
+                "written": st.written,
+                "acked": st.acked,
+                "dropped": st.dropped,
+                "reconnects": st.reconnects,
+                "held": st.held,
+                "journal_ok": st.journal_ok,
+                "replayed": st.replayed,
+            }
+        return not stalled and not degraded, doc
+
+    def _speed_mm_s(self) -> float:
+        if self.track.latest() is None:
+            return 0.0
+        return self.track.speed_counts_per_s() / self.calibration.counts_per_mm
+
+    def _build_metrics(self) -> None:
+        m = self.metrics
+        self._m_events = m.add(
+            CounterMetric("gangue_targets_total", "Target events by kind", ["event"], [(k,) for k in EVENT_KINDS])
+        )
+        self._m_not_found = m.add(
+            CounterMetric("gangue_targets_not_found_total", "Targets the locator did not find, by reason", ["reason"])
+        )
+        self._m_failed = m.add(
+            CounterMetric(
+                "gangue_targets_failed_total",
+                "Targets moved to failed/ (other than not found), by kind of reason",
+                ["reason"],
+            )
+        )
+        self._m_dropped = m.add(
+            CounterMetric(
+                "gangue_targets_dropped_total",
+                "Located targets the PLC link dropped, by reason",
+                ["reason"],
+                [("outbox_full",), ("too_old",)],
+            )
+        )
+        self._m_stage = m.add(
+            HistogramMetric(
+                "gangue_stage_latency_seconds",
+                "Latency per stage: capture (trigger to frame), queue (frame to matching), match, write "
+                "(trigger to data-valid written), ack (written to acknowledged)",
+                LATENCY_BUCKETS,
+                ["stage"],
+                [(s,) for s in STAGES],
+            )
+        )
+        self._m_inliers = m.add(
+            HistogramMetric("gangue_match_inliers", "Verified homography inliers of located targets", INLIER_BUCKETS)
+        )
+
+        def plc(attr: str) -> Callable[[], float]:
+            return lambda: float(getattr(self.plc.stats(), attr))
+
+        for name, attr, doc in (
+            ("gangue_plc_link_up", "connected", "1 while the PLC link is connected"),
+            ("gangue_plc_outbox_queued", "queued", "Targets waiting in the PLC outbox"),
+            ("gangue_plc_in_flight", "in_flight", "Targets written to the PLC and not yet acknowledged"),
+            ("gangue_plc_reconnects", "reconnects", "PLC link reconnects since start"),
+            ("gangue_plc_delivery_held", "held", "1 while the PLC holds delivery (enable = 0)"),
+            ("gangue_plc_journal_ok", "journal_ok", "1 while the delivery journal is writable"),
+            ("gangue_plc_journal_errors", "journal_errors", "Journal write failures and corrupt lines since start"),
+        ):
+            m.add(GaugeMetric(name, doc, plc(attr)))
+        m.add(GaugeMetric("gangue_encoder_speed_mm_per_second", "Belt speed from the encoder", self._speed_mm_s))
+        m.add(
+            GaugeMetric(
+                "gangue_belt_state",
+                "Belt state (1 for the current one)",
+                lambda: {(s,): float(s == self._belt_state) for s in ("no_data", "stale", "stopped", "running")},
+                ["state"],
+            )
+        )
+        m.add(GaugeMetric("gangue_ready", "1 once calibration and locator are loaded", lambda: float(self._ready)))
+        m.add(GaugeMetric("gangue_camera_ok", "1 while the last capture worked", lambda: float(self._camera_ok)))
+        m.add(
+            GaugeMetric(
+                "gangue_uptime_seconds",
+                "Seconds since the pipeline started",
+                lambda: time.monotonic() - self._started_at if self._started_at else 0.0,
+            )
+        )
+
+        def bits(names: tuple[str, ...], attr: str) -> Callable[[], dict[LabelValues, float]]:
+            return lambda: {(n,): float(n in getattr(self.status(), attr)) for n in names}
+
+        status_bits = bits(STATUS_BITS, "status_bits")
+        m.add(GaugeMetric("gangue_status_bit", "appliance_status bits written to the PLC", status_bits, ["bit"]))
+        m.add(GaugeMetric("gangue_fault_bit", "Latched appliance_faults bits", bits(FAULT_BITS, "fault_bits"), ["bit"]))
+        m.add(
+            GaugeMetric(
+                "gangue_pipeline_thread_age_seconds",
+                "Seconds since each pipeline thread last came round its loop (watchdog input)",
+                lambda: {(k,): v for k, v in self.progress().items()},
+                ["thread"],
+            )
+        )
+
+    def _count_metrics(self, kind: str, data: dict[str, Any]) -> None:
+        self._m_events.inc(kind)
+        if kind == "not_found":
+            self._m_not_found.inc(str(data.get("reason") or "unknown"))
+        elif kind == "failed":
+            self._m_failed.inc(failure_kind(str(data.get("reason", ""))))
+        elif kind == "dropped":
+            self._m_dropped.inc(str(data.get("reason") or "unknown"))
+        elif kind == "located":
+            self._m_inliers.observe(float(data.get("inliers", 0)))
