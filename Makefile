@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator).
 APT_PACKAGES ?= opencv-doc mbpoll
 
-.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table
+.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table install
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ lint: $(STAMP)
 
 test: $(STAMP) system-packages lint
 	$(PY) -m pytest -q -m "not export"; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 1; fi; exit $$rc
+
+# The unit, sysusers/tmpfiles entries, configuration, PLC contract files and models, as a package would
+# place them (systemd/install.sh; DESTDIR=... stages a tree, PREFIX=/opt/gangue is the app's venv).
+install:
+	DESTDIR="$(DESTDIR)" PREFIX="$(or $(PREFIX),/opt/gangue)" PYTHON="$(PYTHON)" sh systemd/install.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,69 @@
+#!/bin/sh
+# Install the gangue appliance as a package would (run as root, or with DESTDIR to stage a package).
+#
+#   sudo make install                      # or: sudo systemd/install.sh
+#   make install DESTDIR=/tmp/stage        # staged tree only (no venv, no systemctl), for packaging
+#   sudo systemctl enable --now gangue
+#
+# Places:
+#   /opt/gangue/                       the application in its own venv (skipped with DESTDIR or NO_VENV=1)
+#   /usr/lib/systemd/system/gangue.service
+#   /usr/lib/sysusers.d/gangue.conf    the gangue user (member of video)
+#   /usr/lib/tmpfiles.d/gangue.conf    /var/lib/gangue/{state,spool}, /etc/gangue
+#   /etc/gangue/appliance.yaml         from config/appliance.example.yaml (an existing one is kept; the
+#                                      new default goes next to it as appliance.yaml.new)
+#   /etc/gangue/modbus_map.yaml, gangue.dbc   the PLC contract files the configuration refers to
+#   /usr/share/gangue/models/          ONNX models, manifest and licence (checked at every start)
+#   /usr/share/doc/gangue/README.md
+set -eu
+SRC=$(cd "$(dirname "$0")/.." && pwd)
+DESTDIR=${DESTDIR:-}
+PREFIX=${PREFIX:-/opt/gangue}
+PYTHON=${PYTHON:-python3}
+NO_VENV=${NO_VENV:-}
+UNITDIR=/usr/lib/systemd/system
+ETC=/etc/gangue
+SHARE=/usr/share/gangue
+
+inst() { # mode src dest
+    install -D -m "$1" "$2" "$DESTDIR$3"
+    echo "installed $DESTDIR$3"
+}
+
+unit_tmp=$(mktemp)
+trap 'rm -f "$unit_tmp"' EXIT
+sed "s#^ExecStart=/opt/gangue/bin/gangue#ExecStart=$PREFIX/bin/gangue#" "$SRC/systemd/gangue.service" >"$unit_tmp"
+inst 0644 "$unit_tmp" "$UNITDIR/gangue.service"
+inst 0644 "$SRC/systemd/gangue.sysusers" /usr/lib/sysusers.d/gangue.conf
+inst 0644 "$SRC/systemd/gangue.tmpfiles" /usr/lib/tmpfiles.d/gangue.conf
+inst 0644 "$SRC/config/modbus_map.yaml" "$ETC/modbus_map.yaml"
+inst 0644 "$SRC/config/gangue.dbc" "$ETC/gangue.dbc"
+for f in "$SRC"/models/manifest.json "$SRC"/models/*.onnx "$SRC"/models/LICENSE* "$SRC"/models/README.md; do
+    [ -e "$f" ] && inst 0644 "$f" "$SHARE/models/$(basename "$f")"
+done
+inst 0644 "$SRC/README.md" /usr/share/doc/gangue/README.md
+
+conf_tmp=$(mktemp)
+sed "s#^\( *models_dir:\) \.\./models#\1 $SHARE/models#" "$SRC/config/appliance.example.yaml" >"$conf_tmp"
+if [ -e "$DESTDIR$ETC/appliance.yaml" ]; then
+    inst 0644 "$conf_tmp" "$ETC/appliance.yaml.new"
+    echo "kept the existing $DESTDIR$ETC/appliance.yaml; compare it with appliance.yaml.new"
+else
+    inst 0644 "$conf_tmp" "$ETC/appliance.yaml"
+fi
+rm -f "$conf_tmp"
+
+if [ -n "$DESTDIR" ] || [ -n "$NO_VENV" ]; then
+    echo "staged only: install the application on the target with"
+    echo "  $PYTHON -m venv $PREFIX && $PREFIX/bin/pip install gangue-appliance (wheel of this tree: pip wheel $SRC)"
+    exit 0
+fi
+test -x "$PREFIX/bin/python" || "$PYTHON" -m venv "$PREFIX"
+"$PREFIX/bin/pip" install -q --upgrade pip
+"$PREFIX/bin/pip" install -q "$SRC"
+echo "installed the application into $PREFIX"
+if command -v systemd-sysusers >/dev/null 2>&1; then systemd-sysusers /usr/lib/sysusers.d/gangue.conf; fi
+if command -v systemd-tmpfiles >/dev/null 2>&1; then systemd-tmpfiles --create /usr/lib/tmpfiles.d/gangue.conf; fi
+if [ -d /run/systemd/system ]; then systemctl daemon-reload; fi
+echo "next: edit $ETC/appliance.yaml (PLC address, camera, calibration.file), set the PLC network in"
+echo "      'systemctl edit gangue' (IPAddressAllow=), then: systemctl enable --now gangue"
