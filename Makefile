@@ -5,14 +5,18 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator).
-APT_PACKAGES ?= opencv-doc mbpoll
+# aravis-tools: the GigE Vision simulator arv-fake-gv-camera-0.8; gir1.2-aravis-0.8: the GenICam
+# camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv.
+APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config
 
 .PHONY: demo test test-export lint typecheck venv system-packages clean readme-table install
 
-$(STAMP): pyproject.toml
+# Order-only on system-packages: PyGObject (the aravis extra) builds against Debian's headers. Without
+# them (not root, no apt) the rest installs and the Aravis tests skip, or fail under CI.
+$(STAMP): pyproject.toml | system-packages
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,aravis]' || { echo "note: the aravis extra (PyGObject) did not install; GenICam cameras unavailable"; $(PY) -m pip install -q -e '.[dev]'; }
 	touch $(STAMP)
 
 venv: $(STAMP)
