@@ -241,11 +241,23 @@ class Service:
         journal; the next start takes both over.
         """
         self.stop_claiming()
-        deadline = time.monotonic() + drain_timeout_s
+        t0 = time.monotonic()
+        deadline = t0 + drain_timeout_s
+        if drain_timeout_s > 0:
+            log.info("stopping: claims stopped; draining %s", self._pending_summary())
         while time.monotonic() < deadline and not self.idle():
             time.sleep(0.02)
-        if self._plc is not None:
-            self._plc.wait_idle(max(0.0, deadline - time.monotonic()))
+        drained = self._plc is None or self._plc.wait_idle(max(0.0, deadline - time.monotonic()))
+        if drain_timeout_s > 0:
+            if drained and self.idle():
+                took = time.monotonic() - t0
+                log.info("drained in %.2f s: every target in flight finished, PLC outbox flushed", took)
+            else:
+                log.warning(
+                    "drain timed out after %.1f s; left for the next start (spool claimed/, journal): %s",
+                    drain_timeout_s,
+                    self._pending_summary(),
+                )
         self._stop.set()
         self._jobs.put((9, next(self._job_seq), None))
         self._prepare_jobs.put(None)
@@ -255,6 +267,18 @@ class Service:
             if dev is not None:
                 dev.shutdown()
         log.info("service stopped: %s", dict(self.counters))
+
+    def _pending_summary(self) -> str:
+        with self._lock:
+            waiting, in_flight = len(self._waiting), self._in_flight
+        parts = [
+            f"{len(self.tracker.pending()) + waiting} claimed on their way to the camera",
+            f"{in_flight} being located",
+        ]
+        if self._plc is not None:
+            st = self._plc.stats()
+            parts.append(f"PLC outbox {st.queued} queued, {st.in_flight} written and not acknowledged")
+        return ", ".join(parts)
 
     # -- events -------------------------------------------------------------------------------
     def _emit(self, kind: str, target_id: str, **data: Any) -> None:
