@@ -317,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_calibrate_parser(sub)
     # --- calibrate (end) ---
+    # --- camera: list, grab (drivers/camera/cli.py) (begin) ---
+    from drivers.camera.cli import add_camera_parser
+
+    add_camera_parser(sub)
+    # --- camera (end) ---
     # --- bench (begin) ---
     bench = sub.add_parser(
         "bench", help="benchmark the matching methods on the simulated GD-OT/ST/RT/CX datasets (the seed's tables)"

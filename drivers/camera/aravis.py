@@ -75,6 +75,7 @@ class DeviceInfo:
     serial: str
     protocol: str
     address: str
+    physical_id: str  # GigE Vision: the MAC address
 
 
 def list_devices() -> list[DeviceInfo]:
@@ -89,9 +90,39 @@ def list_devices() -> list[DeviceInfo]:
                 serial=Aravis.get_device_serial_nbr(i) or "",
                 protocol=Aravis.get_device_protocol(i) or "",
                 address=Aravis.get_device_address(i) or "",
+                physical_id=Aravis.get_device_physical_id(i) or "",
             )
             for i in range(Aravis.get_n_devices())
         ]
+
+
+def resolve_device(wanted: str) -> str:
+    """What to hand ``Aravis.Camera.new`` for ``camera.aravis.device``.
+
+    GigE Vision cameras are opened by IP address: Aravis then picks the host interface by routing.
+    Opened by discovery id, a camera that answered the broadcast on several interfaces (the
+    simulator on 127.0.0.1 does) may be bound to one its stream cannot reach, and never delivers.
+    """
+    if _is_ipv4(wanted):
+        return wanted
+    devices = list_devices()
+    if wanted:
+        matches = [d for d in devices if wanted in (d.device_id, d.serial, d.address, d.physical_id.lower())]
+    else:
+        matches = devices
+    if not matches:
+        seen = ", ".join(d.device_id for d in devices) or "none"
+        where = f"{wanted!r}" if wanted else "on any interface"
+        raise CameraNotFoundError(
+            f"no GenICam camera {where} (camera.aravis.device); cameras found: {seen}", backend=BACKEND
+        )
+    d = matches[0]
+    return d.address if d.protocol == "GigEVision" and d.address else d.device_id
+
+
+def _is_ipv4(text: str) -> bool:
+    parts = text.split(".")
+    return len(parts) == 4 and all(p.isdigit() and int(p) < 256 for p in parts)
 
 
 def _is_gone(exc: Any) -> bool:
@@ -143,13 +174,14 @@ class AravisCamera(Camera):
             self._control_lost.clear()
             self._pending.clear()
             wanted = self.settings.aravis.device
+            target = resolve_device(wanted)
             try:
                 with _DISCOVERY:
-                    self._cam = Aravis.Camera.new(wanted or None)
+                    self._cam = Aravis.Camera.new(target)
             except GLib.Error as exc:
-                where = f"{wanted!r}" if wanted else "on any interface"
+                shown = f"{wanted!r} at {target}" if wanted != target else f"{wanted!r}"
                 raise CameraNotFoundError(
-                    f"no GenICam camera {where} (camera.aravis.device): {exc.message}", backend=BACKEND
+                    f"no GenICam camera {shown} (camera.aravis.device): {exc.message}", backend=BACKEND
                 ) from None
             failure: CameraError | None = None
             try:

@@ -1,13 +1,17 @@
-"""File-backed camera: serves a glob of images in sorted order, deterministic."""
+"""File-backed camera: serves a folder or a glob of images in sorted order, one per trigger, deterministic."""
 
 from __future__ import annotations
 
 import glob
+import os
 
 import cv2
 
 from appliance.errors import CameraError, CameraNotFoundError
 from drivers.camera.base import Camera, Frame, SoftwareTriggers
+
+# What a folder pattern serves (a glob picks its own files).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
 
 class FileCamera(Camera):
@@ -17,7 +21,11 @@ class FileCamera(Camera):
         pattern = self.settings.files.pattern
         if not pattern:
             raise CameraNotFoundError("camera.files.pattern is empty", backend=self.backend_name)
-        self._paths = sorted(glob.glob(pattern))
+        if os.path.isdir(pattern):
+            names = sorted(os.listdir(pattern))
+            self._paths = [os.path.join(pattern, n) for n in names if n.lower().endswith(IMAGE_SUFFIXES)]
+        else:
+            self._paths = sorted(glob.glob(pattern))
         if not self._paths:
             raise CameraNotFoundError(f"no image matches {pattern!r}", backend=self.backend_name)
         self._index = 0
