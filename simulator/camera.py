@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from appliance.config import CameraSettings
+from appliance.errors import CameraTimeoutError
 from drivers.camera.base import Camera, Frame, SoftwareTriggers
 from simulator.scene import CameraModel, Lighting, SceneRenderer
 from simulator.world import SimWorld
@@ -36,6 +39,13 @@ class SimCamera(Camera):
         self._base_lighting = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_deg=30.0, noise_sigma=3.0)
         self._triggers = SoftwareTriggers(self.backend_name)
         self._frame_id = 0
+        self._drop_until = 0.0
+        self.dropped_frames = 0
+
+    def drop_frames(self, duration_s: float) -> None:
+        """Fault (``gangue demo --faults camera-drop``): for ``duration_s`` every triggered frame is lost
+        (the grab times out after a short wait), as with a loose cable or a saturated GigE link."""
+        self._drop_until = time.monotonic() + duration_s
 
     def _open(self) -> None:
         pass
@@ -45,6 +55,10 @@ class SimCamera(Camera):
 
     def _grab(self, timeout_s: float) -> Frame:
         t_trigger = self._triggers.take(timeout_s)
+        if time.monotonic() < self._drop_until:
+            self.dropped_frames += 1
+            time.sleep(min(timeout_s, 0.02))
+            raise CameraTimeoutError("simulated frame drop: no frame after the trigger", backend=self.backend_name)
         t_exp = t_trigger + self.exposure_s / 2  # mid-exposure is the instant the image shows
         travel = self.world.belt.position_mm(t_exp)
         rocks = self.world.visible(self.model, travel)

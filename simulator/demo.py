@@ -20,7 +20,14 @@ acknowledging the alarm), and once more at the end. The names (``FAULTS``):
 - ``appliance-restart``: the appliance is stopped without draining (its PLC link shuts down with
   targets queued and unacknowledged, as in a crash), a torn half line is appended to its journal (a
   crash in the middle of a write) and a new service starts on the same state directory: it replays
-  the journal.
+  the journal;
+- ``camera-drop``: the sorting camera loses every frame for 1 s (the grab times out): the targets
+  triggered meanwhile fail with a ``camera:`` reason (counted, in ``failed/``), none is located;
+- ``corrupt-recognition``: the recognition system writes malformed pairs into the spool (JSON that
+  does not parse, a truncated PNG, an unknown class, a JSON without its image): the spool moves each
+  aside to ``failed/`` with a ``.reason`` (``corrupt_injected`` / ``corrupt_moved_aside``);
+- ``slow-match``: matching takes 0.15 s longer per target for 3 s (the ``delayed`` locator backend,
+  selected by the demo's configuration when this fault is asked for, around the chosen backend).
 
 The summary then still has to show lost = 0 and duplicated = 0. It also reports ``faults_injected``,
 the status and fault bits the PLC saw during the run and the fault bits left after the last reset.
@@ -29,6 +36,7 @@ the status and fault bits the PLC saw during the run and the fault bits left aft
 from __future__ import annotations
 
 import itertools
+import json
 import logging
 import statistics
 import tempfile
@@ -40,17 +48,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from appliance.config import REPO_ROOT, ApplianceConfig, load_config
+from appliance.delayed_locator import DelayedLocator
 from appliance.errors import GangueError
 from appliance.service import Service, TargetEvent
 from calibration.model import SortingCalibration, save_calibration
 from simulator.belt import BeltProfile, SimBelt
 from simulator.camera import SimCamera
 from simulator.plc import SimulatedPlc
-from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem
+from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem, write_atomic
 from simulator.scene import BeltTexture, CameraModel, SceneRenderer
 from simulator.world import SimWorld
 
@@ -60,7 +70,21 @@ SORTING_MM_PER_PX = 0.5
 RECOGNITION_OFFSET_MM = 1500.0
 GROUP_SPACING_MM = 330.0
 TERMINAL = {"acked", "failed", "not_found", "dropped"}
-FAULTS = ("plc-restart", "plc-drop", "plc-refuse", "slow-ack", "no-ack-burst", "appliance-restart")
+FAULTS = (
+    "plc-restart",
+    "plc-drop",
+    "plc-refuse",
+    "slow-ack",
+    "no-ack-burst",
+    "appliance-restart",
+    "camera-drop",
+    "corrupt-recognition",
+    "slow-match",
+)
+SLOW_MATCH_DELAY_S = 0.15
+SLOW_MATCH_FOR_S = 3.0
+CAMERA_DROP_S = 1.0
+CORRUPT_KINDS = ("badjson", "badpng", "badclass", "noimage")
 RESET_PULSE_S = 0.7  # longer than the link's heartbeat period (0.5 s), so the appliance sees the edge
 
 log = logging.getLogger("simulator.demo")
@@ -116,7 +140,9 @@ class SimulatedSorter:
         return cls(belt, world, renderer, cam, plc, calibration)
 
 
-def demo_config(state_dir: Path, plc_port: int, log_level: str, locator: str | None = None) -> ApplianceConfig:
+def demo_config(
+    state_dir: Path, plc_port: int, log_level: str, locator: str | None = None, slow_match: bool = False
+) -> ApplianceConfig:
     overrides: dict[str, Any] = {
         "spool": {"directory": str(state_dir / "spool")},
         "calibration": {"file": str(state_dir / "calibration.yaml")},
@@ -127,7 +153,48 @@ def demo_config(state_dir: Path, plc_port: int, log_level: str, locator: str | N
     }
     if locator is not None:
         overrides["locator"] = {"backend": locator}
+    if slow_match:  # the delayed backend around the chosen one; the fault turns its delay up and down
+        inner = locator or load_config(DEMO_CONFIG, overrides=overrides).locator.backend
+        overrides["locator"] = {"backend": "delayed", "delayed": {"inner": inner, "delay_s": 0.0}}
     return load_config(DEMO_CONFIG, overrides=overrides)
+
+
+class CorruptRecognition:
+    """Malformed recognition pairs dropped into the spool (the ``corrupt-recognition`` fault)."""
+
+    def __init__(self, spool: Path) -> None:
+        self.spool = spool
+        self.ids: list[str] = []
+        self._n = itertools.count()
+
+    def inject(self) -> None:
+        ok, png = cv2.imencode(".png", np.full((360, 455, 3), 90, np.uint8))
+        assert ok
+        good = png.tobytes()
+        n = next(self._n)
+        for kind in CORRUPT_KINDS:
+            tid = f"corrupt{n:04d}-{kind}"
+            doc = {"id": tid, "class": "gangue", "encoder_count": 1000, "belt_position_mm": {"x": 0, "y": 0},
+                   "target": {"box": [10, 10, 200, 200]}}  # fmt: skip
+            image: bytes | None = good
+            data = json.dumps(doc).encode()
+            if kind == "badjson":
+                data = b'{"id": "' + tid.encode() + b'", "class": gan'
+            elif kind == "badpng":
+                image = good[: len(good) // 3]
+            elif kind == "badclass":
+                data = json.dumps(dict(doc, **{"class": "granite"})).encode()
+            elif kind == "noimage":
+                image = None
+            if image is not None:
+                write_atomic(self.spool / f"{tid}.png", image)
+            write_atomic(self.spool / f"{tid}.json", data)
+            self.ids.append(tid)
+
+    def moved_aside(self) -> int:
+        """Corrupt pairs the spool moved to failed/ with a reason file."""
+        failed = self.spool / "failed"
+        return sum(1 for tid in self.ids if (failed / f"{tid}.reason").exists())
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -143,11 +210,14 @@ class FaultInjector:
         plc: SimulatedPlc,
         restart_appliance: Callable[[], None],
         interval_s: float,
+        hooks: dict[str, Callable[[], None]] | None = None,
     ) -> None:
         self.faults = list(faults)
         self.plc = plc
         self.restart_appliance = restart_appliance
         self.interval_s = interval_s
+        # Faults on the appliance's side of the cables: camera-drop, corrupt-recognition, slow-match.
+        self.hooks = dict(hooks or {})
         self.injected: Counter[str] = Counter()
         self.status_seen: set[str] = set()
         self.faults_seen: set[str] = set()
@@ -199,6 +269,8 @@ class FaultInjector:
             plc.ack_enabled = True
         elif name == "appliance-restart":
             self.restart_appliance()
+        elif name in self.hooks:
+            self.hooks[name]()
         else:  # parse_faults refuses unknown names earlier
             raise ValueError(name)
 
@@ -257,7 +329,7 @@ def run_demo(
     sorter.belt.t0 = time.monotonic() + 1.5
     sorter.plc.start()
     save_calibration(sorter.calibration, state_dir / "calibration.yaml")
-    config = demo_config(state_dir, sorter.plc.port, log_level, locator)
+    config = demo_config(state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names)
     camera = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed)
     recognition = SimRecognitionSystem(sorter.world, sorter.renderer, config.spool.directory, sim_targets, seed)
 
@@ -295,7 +367,24 @@ def run_demo(
             service = new_service(cam)
             service.start()
 
-    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s)
+    corrupt = CorruptRecognition(config.spool.directory)
+    dropped_frames = [0]
+
+    def camera_drop() -> None:
+        with service_lock:
+            cam = service.camera
+        assert isinstance(cam, SimCamera)
+        before = cam.dropped_frames
+        cam.drop_frames(CAMERA_DROP_S)
+        time.sleep(CAMERA_DROP_S)
+        dropped_frames[0] += cam.dropped_frames - before
+
+    hooks: dict[str, Callable[[], None]] = {
+        "camera-drop": camera_drop,
+        "corrupt-recognition": corrupt.inject,
+        "slow-match": lambda: slow_match(service),
+    }
+    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s, hooks)
     t_start = time.monotonic()
     service.start()
     recognition.start()
@@ -317,6 +406,11 @@ def run_demo(
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
     if fault_names:
+        if "corrupt-recognition" in fault_names:
+            summary["corrupt_injected"] = len(corrupt.ids)
+            summary["corrupt_moved_aside"] = corrupt.moved_aside()
+        if "camera-drop" in fault_names:
+            summary["camera_frames_dropped"] = dropped_frames[0]
         summary["faults_injected"] = dict(injector.injected)
         summary["status_bits_seen"] = sorted(injector.status_seen)
         summary["fault_bits_seen"] = sorted(injector.faults_seen)
@@ -324,6 +418,16 @@ def run_demo(
     if tmp is not None:
         tmp.cleanup()
     return summary
+
+
+def slow_match(service: Service) -> None:
+    """The slow-match fault: the delayed locator backend turned up for a while, then back to 0."""
+    locator = service.locator
+    if not isinstance(locator, DelayedLocator):
+        raise GangueError("slow-match needs the delayed locator backend (demo_config(slow_match=True))")
+    locator.set_delay(SLOW_MATCH_DELAY_S)
+    time.sleep(SLOW_MATCH_FOR_S)
+    locator.set_delay(0.0)
 
 
 def _final_reset(injector: FaultInjector) -> set[str] | None:

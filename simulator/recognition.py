@@ -35,13 +35,17 @@ class SimRecognitionSystem:
         targets: list[SimRock],
         seed: int = 0,
         position_noise_mm: float = 3.0,
+        endless: bool = False,
     ) -> None:
         self.world = world
         self.renderer = renderer
         self.spool_dir = spool_dir
         self.queue = sorted(targets, key=lambda r: -r.pre.x_mm)  # most downstream first
+        self.recognised: list[str] = []  # target ids written into the spool, in order
+        self._queue_lock = threading.Lock()
         self.rng = np.random.default_rng(seed + 7)
         self.position_noise_mm = position_noise_mm
+        self.endless = endless  # keep waiting for targets added later (soak) instead of ending
         self.dropped: list[str] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-recognition", daemon=True)
@@ -58,15 +62,29 @@ class SimRecognitionSystem:
     def done(self) -> bool:
         return not self.queue
 
+    def add(self, targets: list[SimRock]) -> None:
+        """More targets (upstream of those queued), for an endless belt: the thread keeps running."""
+        with self._queue_lock:
+            self.queue.extend(sorted(targets, key=lambda r: -r.pre.x_mm))
+
     def _run(self) -> None:
         line = -self.world.recognition_offset_mm
-        while self.queue and not self._stop.is_set():
-            nxt = self.queue[0]
+        while not self._stop.is_set():
+            with self._queue_lock:
+                nxt = self.queue[0] if self.queue else None
+            if nxt is None:
+                if not self.endless:
+                    return
+                self._stop.wait(0.005)
+                continue
             t = time.monotonic()
             travel = self.world.belt.position_mm(t)
             if nxt.pre.x_mm + travel >= line:
-                self.queue.pop(0)
+                with self._queue_lock:
+                    self.queue.pop(0)
                 self._recognise(nxt, t)
+                assert nxt.target_id is not None
+                self.recognised.append(nxt.target_id)
             else:
                 self._stop.wait(0.002)
 

@@ -47,7 +47,10 @@ class SimWorld:
         seed: int,
         recognition_offset_mm: float = 1500.0,
         disturbance: Disturbance | None = None,
+        rock_pool: int = 0,
     ) -> None:
+        """``rock_pool`` > 0 (soaks): make that many rocks of each kind once and reuse them in turn, so an
+        endless belt load costs no rock generation (their poses still differ)."""
         self.belt = belt
         self.recognition_offset_mm = recognition_offset_mm
         self.disturbance = disturbance or Disturbance()
@@ -57,6 +60,8 @@ class SimWorld:
         self.targets: dict[str, SimRock] = {}
         self._lock = threading.Lock()
         self._next_id = 0
+        self.rock_pool = rock_pool
+        self._pool: dict[str, list[Rock]] = {}
 
     # -- building the belt load -----------------------------------------------------------------
     def _disturb(self, pre: Pose2D) -> Pose2D:
@@ -66,7 +71,23 @@ class SimWorld:
 
     def _rock(self, kind: str, size: float) -> Rock:
         self._next_id += 1
+        if self.rock_pool > 0:
+            pool = self._pool.setdefault(kind, [])
+            if len(pool) >= self.rock_pool:
+                return pool[self._next_id % self.rock_pool]
+            rock = self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
+            pool.append(rock)
+            return rock
         return self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
+
+    def forget_passed(self, travel_mm: float, beyond_x_mm: float) -> int:
+        """Remove the rocks that lie beyond world x ``beyond_x_mm`` (they left the belt); targets keep
+        their ground truth. Returns how many were removed."""
+        with self._lock:
+            keep = [r for r in self.rocks if r.pre.x_mm + travel_mm <= beyond_x_mm]
+            removed = len(self.rocks) - len(keep)
+            self.rocks = keep
+        return removed
 
     def add_group(self, u_mm: float, target_id: str) -> SimRock:
         """A gangue target at belt position ``u_mm`` with clutter around it, some of it touching."""
