@@ -193,13 +193,24 @@ class AravisCamera(Camera):
             except CameraError as exc:
                 failure = _detached(exc)
             if failure is not None:
-                # Outside the handlers: their tracebacks (holding the camera) are gone by now.
-                self._abandon()
+                # Outside the handlers: their tracebacks (holding the camera) are gone by now. A
+                # camera that answers (it refused a setting) is released at once, before the caller
+                # can open it again; one that does not goes to the release thread.
+                if isinstance(failure, CameraDisconnectedError):
+                    self._abandon()
+                else:
+                    self._forget()
                 raise failure
 
     def _configure(self, cam: Any) -> None:
         s = self.settings
         if s.pixel_format:
+            if s.pixel_format not in SUPPORTED_PIXEL_FORMATS:  # refused before the camera is touched
+                raise CameraError(
+                    f"camera.pixel_format: {s.pixel_format} is not supported; use one of "
+                    f"{', '.join(SUPPORTED_PIXEL_FORMATS)}",
+                    backend=BACKEND,
+                )
             offered = list(cam.dup_available_pixel_formats_as_strings() or [])
             if s.pixel_format not in offered:
                 raise CameraError(
@@ -379,19 +390,19 @@ class AravisCamera(Camera):
         with self._arv:
             if self._cam is None:
                 return
-            try:
-                if not self._control_lost.is_set():
+            if self._control_lost.is_set():
+                failure = CameraDisconnectedError("camera stopped answering (heartbeat lost)", backend=BACKEND)
+            else:
+                try:
                     self._cam.stop_acquisition()
-            except GLib.Error as exc:
-                failure = self._error("stopping acquisition", exc)
+                except GLib.Error as exc:
+                    failure = self._error("stopping acquisition", exc)
             if failure is None:
-                # It answers: releasing it here takes milliseconds.
-                self._stream = None
-                self._cam = None
-                self._pending.clear()
+                self._forget()
                 return
         self._abandon()
-        raise failure
+        if not isinstance(failure, CameraDisconnectedError):
+            raise failure  # a camera that is gone is no error at shutdown
 
     def _abandon(self) -> None:
         # The camera is gone. Its finalizers would tell it to stop streaming and release control,
@@ -406,6 +417,13 @@ class AravisCamera(Camera):
         self._reaper = threading.Thread(target=_release, args=(doomed,), name="gangue-aravis-release", daemon=True)
         del doomed
         self._reaper.start()
+
+    def _forget(self) -> None:
+        # The camera answers: its finalizers (stop streaming, release control) take milliseconds.
+        with self._arv:
+            self._stream = None
+            self._cam = None
+            self._pending.clear()
 
     def wait_released(self, timeout_s: float) -> bool:
         """Wait for a lost camera's handles to be released (tests, orderly exit); True when done."""
