@@ -125,7 +125,7 @@ class AravisCameraSettings:
 @dataclass(frozen=True)
 class V4l2CameraSettings:
     device: str = setting("/dev/video0", doc="V4L2 device path (a /dev/v4l/by-id/ path survives re-plugging)")
-    fourcc: str = setting("MJPG", doc="Pixel format fourcc requested from the driver (MJPG, YUYV, ...); empty = default")
+    fourcc: str = setting("MJPG", doc="Pixel format fourcc asked of the driver (MJPG, YUYV, ...); empty = default")
     fps: float = setting(0.0, doc="Frame rate requested from the driver; 0 = leave the driver's", min=0, max=1000)
 
 
@@ -193,6 +193,17 @@ class GeometrySettings:
 
 
 @dataclass(frozen=True)
+class MatchRefineSettings:
+    # The network sees the sorting crop resampled to the recognition scale (about 2 sorting pixels per
+    # pixel), so its keypoints are whole pixels there; refining the inliers at full resolution recovers
+    # the sorting camera's precision before the final fit.
+    enabled: bool = setting(True, doc="Sub-pixel refinement of the inliers by normalised cross-correlation")
+    patch_px: int = setting(15, doc="Side of the patch searched for, in sorting pixels (odd)", min=5, max=63)
+    search_px: int = setting(4, doc="Search radius around the fitted position, in sorting pixels", min=1, max=16)
+    min_ncc: float = setting(0.6, doc="Weaker correlation peaks keep the match unrefined", min=-1, max=1)
+
+
+@dataclass(frozen=True)
 class ImsspSettings:
     # Defaults chosen with `gangue bench` (see docs/bench-results.md).
     enhance: bool = setting(True, doc="Improved MSRCR on both images before feature extraction (the seed's step 1)")
@@ -210,6 +221,7 @@ class ImsspSettings:
     )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
+    refine: MatchRefineSettings = field(default_factory=MatchRefineSettings)
 
 
 @dataclass(frozen=True)
