@@ -107,7 +107,8 @@ def resolve_device(wanted: str) -> str:
         return wanted
     devices = list_devices()
     if wanted:
-        matches = [d for d in devices if wanted in (d.device_id, d.serial, d.address, d.physical_id.lower())]
+        mac = wanted.lower()
+        matches = [d for d in devices if wanted in (d.device_id, d.serial, d.address) or mac == d.physical_id.lower()]
     else:
         matches = devices
     if not matches:
@@ -204,6 +205,15 @@ class AravisCamera(Camera):
 
     def _configure(self, cam: Any) -> None:
         s = self.settings
+        device = cam.get_device()
+        if cam.is_gv_device() and not device.is_controller():
+            # GigE Vision grants control to one application; the others' writes go unanswered, which
+            # would otherwise read as a camera that is not there.
+            raise CameraError(
+                f"camera {self.device_id} is controlled by another application (a second gangue, arv-viewer): "
+                "close it and retry",
+                backend=BACKEND,
+            )
         if s.pixel_format:
             if s.pixel_format not in SUPPORTED_PIXEL_FORMATS:  # refused before the camera is touched
                 raise CameraError(
