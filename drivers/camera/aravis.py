@@ -343,6 +343,9 @@ class AravisCamera(Camera):
 
     def _grab_locked(self, timeout_s: float) -> Frame:
         deadline = time.monotonic() + timeout_s
+        # The lock is held while waiting for the frame, so a reconnect or shutdown cannot free the
+        # stream under the wait; a trigger from another thread waits too (the service triggers and
+        # grabs on its one control thread, trigger first).
         with self._arv:
             self._live()
             since = self._pending[0] if self._pending else None
