@@ -156,7 +156,7 @@ locator:
       # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
       top_k_recognition: 512
       # Keypoint budget of the sorting crop (on the time-critical path).
-      top_k_sorting: 384
+      top_k_sorting: 512
       # Matches with a lower confidence are dropped.
       match_threshold: 0.1
     msrcr:
@@ -184,6 +184,17 @@ locator:
       blur: reduced
       # Largest blur sigma applied at the reduced size.
       max_blur_sigma: 5.0
+    refine:
+      # Sub-pixel refinement of the inliers at the sorting camera's full resolution (normalised
+      # cross-correlation), then a least-squares refit: the network's keypoints are whole pixels of
+      # the crop resampled to the recognition scale (~2 sorting pixels each).
+      enabled: true
+      # Side of the patch searched for, in sorting pixels (odd).
+      patch_px: 15
+      # Search radius around the fitted position, in sorting pixels.
+      search_px: 4
+      # Weaker correlation peaks keep the match unrefined.
+      min_ncc: 0.6
   classical:
     # Keypoint detector/descriptor: orb, akaze or sift.
     detector: orb

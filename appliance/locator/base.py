@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 
 from appliance.belt import GraspPose, rect_pose
-from appliance.config import LocatorSettings
-from appliance.locator.geometry import fit_homography, project
+from appliance.config import LocatorSettings, MatchRefineSettings
+from appliance.locator.geometry import HomographyFit, fit_homography, project, refine_matches_ncc, refit_homography
 from drivers.registry import BackendRegistry
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
@@ -151,8 +151,16 @@ class Locator(ABC):
         ms = self._match(prepared, crop, timings, scale_hint)
         dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
         t1 = time.perf_counter()
-        fit = fit_homography(ms.src, dst, self.settings.geometry, polygon)
+        src = ms.src
+        fit = fit_homography(src, dst, self.settings.geometry, polygon)
         timings["geometry"] = _ms(t1)
+        refine = self._refine_settings()
+        if refine is not None and refine.enabled and fit.reason is None and fit.homography is not None:
+            t2 = time.perf_counter()
+            # The result keeps the matcher's keypoint pairs (what the benchmark's P/R are defined on); only the
+            # fit, hence the outline and the grasp pose, comes from the refined coordinates.
+            _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine)
+            timings["refine"] = _ms(t2)
         timings["total"] = _ms(t0)
         offset = np.array([x0, y0], dtype=np.float64)
         all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
@@ -168,7 +176,7 @@ class Locator(ABC):
                 inliers=fit.inliers,
                 keypoints=(ms.keypoints_src, ms.keypoints_dst),
                 timings_ms=timings,
-                src=ms.src,
+                src=src,
                 dst=dst,
                 inlier_mask=fit.inlier_mask,
                 scores=ms.scores,
@@ -184,6 +192,47 @@ class Locator(ABC):
             return result(False, "outside_view", outline)
         return result(True, None, outline)
 
+    def _refine_fit(
+        self,
+        prepared: PreparedTarget,
+        sorting: np.ndarray,
+        box: Box,
+        src: np.ndarray,
+        dst: np.ndarray,
+        fit: HomographyFit,
+        refine: MatchRefineSettings,
+    ) -> tuple[np.ndarray, np.ndarray, HomographyFit]:
+        """Sub-pixel refinement of the inliers at full sorting resolution, then a least-squares refit. The
+        refit replaces the fit only when it passes every check and keeps at least as many inliers."""
+        assert fit.homography is not None
+        x0, y0, x1, y1 = box
+        pad = refine.patch_px // 2 + refine.search_px + 2
+        # Only the search region (plus what the patches reach) is converted: the full frame is 1.5 Mpx.
+        bx0, by0 = max(0, x0 - pad), max(0, y0 - pad)
+        region = sorting[by0 : min(sorting.shape[0], y1 + pad), bx0 : min(sorting.shape[1], x1 + pad)]
+        offset = np.array([bx0, by0], np.float64)
+        shift = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64)
+        got = refine_matches_ncc(
+            _grey32(prepared.image),
+            _grey32(region),
+            shift @ fit.homography,
+            src,
+            dst - offset,
+            fit.inlier_mask,
+            refine.patch_px,
+            refine.search_px,
+            refine.min_ncc,
+        )
+        src2, dst2 = got.src, got.dst + offset
+        again = refit_homography(src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon)
+        if again is None or again.reason is not None or again.inliers < fit.inliers:
+            return src, dst, fit
+        return src2, dst2, again
+
+    def _refine_settings(self) -> MatchRefineSettings | None:
+        """Backend hook: sub-pixel match refinement settings (default: none)."""
+        return None
+
     @staticmethod
     def _miss(reason: str, matches: int, inliers: int, kp: tuple[int, int], t: dict[str, float]) -> LocateResult:
         return LocateResult(False, reason, None, None, None, matches, inliers, kp, t)
@@ -197,6 +246,11 @@ class Locator(ABC):
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
         """Matched points best-first (``dst`` in crop pixels); record stage timings (ms) in ``timings``."""
+
+
+def _grey32(image: np.ndarray) -> np.ndarray:
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    return np.ascontiguousarray(grey, np.float32)
 
 
 def _ms(t0: float) -> float:

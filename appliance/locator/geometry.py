@@ -54,6 +54,28 @@ def fit_homography(
     return HomographyFit(h, inliers, check_homography(h, settings, target_polygon))
 
 
+def refit_homography(
+    src: np.ndarray,
+    dst: np.ndarray,
+    inliers: np.ndarray,
+    settings: GeometrySettings,
+    target_polygon: np.ndarray,
+) -> HomographyFit | None:
+    """Least-squares fit on ``inliers`` of (refined) matches, inliers re-selected and the checks run again;
+    None when the refit is degenerate (the caller keeps the earlier fit)."""
+    if inliers.sum() < max(8, settings.min_inliers):
+        return None
+    h, _ = cv2.findHomography(src[inliers].astype(np.float32), dst[inliers].astype(np.float32), 0)
+    if h is None or not np.all(np.isfinite(h)):
+        return None
+    again = np.linalg.norm(project(h, src) - dst, axis=1) < settings.reproj_threshold_px
+    if again.sum() < settings.min_inliers:
+        return HomographyFit(h, again, "few_inliers")
+    if again.sum() / len(src) < settings.min_inlier_ratio:
+        return HomographyFit(h, again, "low_inlier_ratio")
+    return HomographyFit(h, again, check_homography(h, settings, target_polygon))
+
+
 def _refine(
     src: np.ndarray, dst: np.ndarray, h: np.ndarray, inliers: np.ndarray, threshold: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -103,3 +125,88 @@ def check_homography(h: np.ndarray, settings: GeometrySettings, target_polygon: 
 
 def project(h: np.ndarray, points: np.ndarray) -> np.ndarray:
     return cv2.perspectiveTransform(np.asarray(points, np.float64).reshape(-1, 1, 2), h).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class RefinedMatches:
+    src: np.ndarray  # recognition pixels (the exact points whose images were searched for)
+    dst: np.ndarray  # sorting pixels, sub-pixel
+    refined: np.ndarray  # bool per match: False where the original match was kept
+
+
+def refine_matches_ncc(
+    recognition_grey: np.ndarray,
+    sorting_grey: np.ndarray,
+    h: np.ndarray,
+    src: np.ndarray,
+    dst: np.ndarray,
+    which: np.ndarray,
+    patch_px: int,
+    search_px: int,
+    min_ncc: float,
+) -> RefinedMatches:
+    """Sub-pixel refinement of matches at the sorting camera's full resolution.
+
+    The learned keypoints sit on whole pixels of images resampled to the recognition scale, so one pixel
+    there is ``scale`` sorting pixels. For each selected match the recognition image around it is warped
+    into sorting pixels by the fitted ``h`` (a patch centred on the whole sorting pixel ``c`` nearest to
+    H(src)), then zero-mean normalised cross-correlation finds it within +-``search_px`` in the sorting
+    image and a parabola through the peak gives the sub-pixel offset ``d``. The refined match is
+    (H^-1(c), c + d): the exact recognition point whose patch was searched for, and where it was found.
+    Matches whose peak is weak (< ``min_ncc``), on the window border, or near the image edge keep their
+    original coordinates. ``sorting_grey`` and ``recognition_grey`` are float32 single-channel images.
+    """
+    src = np.asarray(src, np.float64).reshape(-1, 2)
+    dst = np.asarray(dst, np.float64).reshape(-1, 2)
+    out_src, out_dst = src.copy(), dst.copy()
+    refined = np.zeros(len(src), dtype=bool)
+    idx = np.flatnonzero(which)
+    if len(idx) == 0:
+        return RefinedMatches(out_src, out_dst, refined)
+    r, s = patch_px // 2, search_px
+    hs, ws = sorting_grey.shape[:2]
+    centres = np.rint(project(h, src[idx]))
+    inside = (
+        (centres[:, 0] - r - s - 1 >= 0)
+        & (centres[:, 1] - r - s - 1 >= 0)
+        & (centres[:, 0] + r + s + 1 < ws)
+        & (centres[:, 1] + r + s + 1 < hs)
+    )
+    idx, centres = idx[inside], centres[inside]
+    if len(idx) == 0:
+        return RefinedMatches(out_src, out_dst, refined)
+    # One remap for every template: sorting-pixel grids around each centre, taken back to recognition pixels.
+    g = np.arange(-r, r + 1, dtype=np.float64)
+    gx, gy = np.meshgrid(g, g)
+    grid = (centres[:, None, None, :] + np.stack([gx, gy], axis=-1)[None]).reshape(-1, 2)
+    back = project(np.linalg.inv(h), grid).astype(np.float32)
+    size = 2 * r + 1
+    maps = back.reshape(len(idx) * size, size, 2)
+    templates = cv2.remap(
+        recognition_grey, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    ).reshape(len(idx), size, size)
+    inv = np.linalg.inv(h)
+    for k, (i, c) in enumerate(zip(idx, centres, strict=True)):
+        t = templates[k]
+        if float(t.std()) < 1.0:  # featureless: NCC is noise
+            continue
+        cx, cy = int(c[0]), int(c[1])
+        window = sorting_grey[cy - r - s : cy + r + s + 1, cx - r - s : cx + r + s + 1]
+        score = cv2.matchTemplate(window, t, cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (px, py) = cv2.minMaxLoc(score)
+        if peak < min_ncc or not (0 < px < 2 * s and 0 < py < 2 * s):
+            continue
+        ox = px + _parabola(score[py, px - 1], score[py, px], score[py, px + 1]) - s
+        oy = py + _parabola(score[py - 1, px], score[py, px], score[py + 1, px]) - s
+        out_dst[i] = (c[0] + ox, c[1] + oy)
+        out_src[i] = project(inv, c.reshape(1, 2))[0]
+        refined[i] = True
+    return RefinedMatches(out_src, out_dst, refined)
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    """Offset of the vertex of the parabola through (-1, a), (0, b), (1, c), within (-0.5, 0.5)."""
+    den = a - 2.0 * b + c
+    if den >= 0:  # not a maximum
+        return 0.0
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))

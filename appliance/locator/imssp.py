@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.config import LocatorSettings
+from appliance.config import LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.models.runtime import Features, load_models
@@ -77,6 +77,9 @@ class ImsspLocator(Locator):
         self.models.warm_up()
         super().warm_up()
 
+    def _refine_settings(self) -> MatchRefineSettings:
+        return self.imssp.refine
+
     def _enhance(self, image: np.ndarray) -> np.ndarray:
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
 
@@ -120,7 +123,8 @@ class ImsspLocator(Locator):
         timings["enhance"] = (t2 - t1) * 1e3
         timings["features"] = (t3 - t2) * 1e3
         empty = np.zeros((0, 2), np.float64)
-        all_dst = fs.keypoints.astype(np.float64) / np.array([fx, fy])
+        # Pixel centres, not corners, scale: (x + 0.5) / f - 0.5 (half a sorting pixel off otherwise).
+        all_dst = (fs.keypoints.astype(np.float64) + 0.5) / np.array([fx, fy]) - 0.5
         all_src = turned[0].keypoints_original if turned else empty
         if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
             timings["match"] = 0.0

@@ -62,7 +62,7 @@ class OnnxSettings:
     top_k_recognition: int = setting(
         512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
     )
-    top_k_sorting: int = setting(384, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
+    top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
         0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
     )
@@ -278,7 +278,7 @@ class Matcher:
 
     __call__ = match
 
-    def warm_up(self, count: int = 384) -> None:
+    def warm_up(self, count: int = 512) -> None:
         """One run on random points, so the first real pair pays no start-up cost."""
         rng = np.random.default_rng(0)
         k = rng.uniform(0, 400, (count, 2)).astype(np.float32)
