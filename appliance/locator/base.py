@@ -202,8 +202,9 @@ class Locator(ABC):
         fit: HomographyFit,
         refine: MatchRefineSettings,
     ) -> tuple[np.ndarray, np.ndarray, HomographyFit]:
-        """Sub-pixel refinement of the inliers at full sorting resolution, then a least-squares refit. The
-        refit replaces the fit only when it passes every check and keeps at least as many inliers."""
+        """Sub-pixel refinement of the inliers at full sorting resolution, then a least-squares refit on the
+        refined points; the inliers are the matched keypoint pairs that the refit homography agrees with.
+        The refit replaces the fit only when it passes every check."""
         assert fit.homography is not None
         x0, y0, x1, y1 = box
         pad = refine.patch_px // 2 + refine.search_px + 2
@@ -224,8 +225,10 @@ class Locator(ABC):
             refine.min_ncc,
         )
         src2, dst2 = got.src, got.dst + offset
-        again = refit_homography(src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon)
-        if again is None or again.reason is not None or again.inliers < fit.inliers:
+        again = refit_homography(
+            src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon, select=(src, dst)
+        )
+        if again is None or again.reason is not None:
             return src, dst, fit
         return src2, dst2, again
 

@@ -60,15 +60,19 @@ def refit_homography(
     inliers: np.ndarray,
     settings: GeometrySettings,
     target_polygon: np.ndarray,
+    select: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> HomographyFit | None:
-    """Least-squares fit on ``inliers`` of (refined) matches, inliers re-selected and the checks run again;
-    None when the refit is degenerate (the caller keeps the earlier fit)."""
+    """Least-squares fit on ``inliers`` of (refined) matches, the checks run again; None when the refit is
+    degenerate (the caller keeps the earlier fit). The inliers are re-selected among ``select`` (the
+    matches as matched, before refinement; default ``src``/``dst``): a match is an inlier when the refit
+    homography takes its recognition point within the threshold of its sorting point."""
     if inliers.sum() < max(8, settings.min_inliers):
         return None
     h, _ = cv2.findHomography(src[inliers].astype(np.float32), dst[inliers].astype(np.float32), 0)
     if h is None or not np.all(np.isfinite(h)):
         return None
-    again = np.linalg.norm(project(h, src) - dst, axis=1) < settings.reproj_threshold_px
+    sel_src, sel_dst = (src, dst) if select is None else select
+    again = np.linalg.norm(project(h, sel_src) - sel_dst, axis=1) < settings.reproj_threshold_px
     if again.sum() < settings.min_inliers:
         return HomographyFit(h, again, "few_inliers")
     if again.sum() / len(src) < settings.min_inlier_ratio:
