@@ -67,7 +67,25 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from simulator.demo import run_demo
+    if args.soak is not None:
+        from simulator.demo import parse_settings
+        from simulator.soak import parse_duration, run_soak
+
+        soak = run_soak(
+            parse_duration(args.soak),
+            rate=args.rate,
+            seed=args.seed,
+            state_dir=args.state_dir,
+            quiet=args.quiet,
+            log_level=args.log_level,
+            locator=args.locator,
+            faults=args.faults,
+            fault_interval_s=args.fault_interval,
+            settings=parse_settings(args.set),
+        )
+        print(json.dumps(soak, sort_keys=False))
+        return 0 if soak["pass"] else 1
+    from simulator.demo import parse_settings, run_demo
 
     summary = run_demo(
         targets=args.targets,
@@ -78,6 +96,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         locator=args.locator,
         faults=args.faults,
         fault_interval_s=args.fault_interval,
+        settings=parse_settings(args.set),
     )
     summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
     print(json.dumps(summary, sort_keys=False))
@@ -265,12 +284,31 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="LIST",
         help="inject faults during the run, comma-separated: plc-restart, plc-drop, plc-refuse, slow-ack, "
-        "no-ack-burst, appliance-restart, or all",
+        "no-ack-burst, appliance-restart, camera-drop, corrupt-recognition, slow-match, or all",
     )
     demo.add_argument(
         "--fault-interval", type=float, default=4.0, metavar="S", help="seconds between injected faults (default 4)"
     )
     # --- demo faults (end) ---
+    # --- demo soak (begin) ---
+    demo.add_argument(
+        "--soak",
+        default=None,
+        metavar="DURATION",
+        help="endless belt for DURATION (600, 90s, 10m, 1h) instead of --targets; reports lost, duplicated, "
+        "throughput, p99 latency and RSS growth (exit 1 unless all pass)",
+    )
+    demo.add_argument(
+        "--rate", type=float, default=11.0, help="soak: recognised targets per second (belt speed; default 11)"
+    )
+    demo.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a key of the embedded demo configuration (dotted, value as YAML), e.g. "
+        "locator.classical.max_features=1000; repeatable",
+    )
+    # --- demo soak (end) ---
     demo.set_defaults(func=cmd_demo)
 
     match = sub.add_parser("match", help="locate the target of one recognition image in one sorting image")

@@ -643,6 +643,7 @@ class Service:
         self.spool.finish(target.target_id, ok=True)
 
     def _fail(self, target_id: str, reason: str, emit: bool = True) -> None:
+        self._trigger_times.pop(target_id, None)  # never delivered: no latency to measure
         self.spool.finish(target_id, ok=False, reason=reason)
         if emit:
             self._emit("failed", target_id, reason=reason)

@@ -50,9 +50,10 @@ from typing import Any
 
 import cv2
 import numpy as np
+import yaml
 from tqdm import tqdm
 
-from appliance.config import REPO_ROOT, ApplianceConfig, load_config
+from appliance.config import REPO_ROOT, ApplianceConfig, deep_merge, load_config
 from appliance.delayed_locator import DelayedLocator
 from appliance.errors import GangueError
 from appliance.service import Service, TargetEvent
@@ -120,9 +121,11 @@ class SimulatedSorter:
     calibration: SortingCalibration
 
     @classmethod
-    def build(cls, seed: int, t0: float, profile: BeltProfile | None = None) -> SimulatedSorter:
+    def build(
+        cls, seed: int, t0: float, profile: BeltProfile | None = None, rock_pool: int = 0
+    ) -> SimulatedSorter:
         belt = SimBelt(profile or BeltProfile(), t0)
-        world = SimWorld(belt, seed, RECOGNITION_OFFSET_MM)
+        world = SimWorld(belt, seed, RECOGNITION_OFFSET_MM, rock_pool=rock_pool)
         renderer = SceneRenderer(BeltTexture(seed))
         cam = CameraModel.looking_down(SORTING_SIZE, (0.0, 0.0), SORTING_MM_PER_PX, tilt_deg=(3.0, 2.0))
         h = np.linalg.inv(cam.homography_img_from_world)
@@ -141,8 +144,15 @@ class SimulatedSorter:
 
 
 def demo_config(
-    state_dir: Path, plc_port: int, log_level: str, locator: str | None = None, slow_match: bool = False
+    state_dir: Path,
+    plc_port: int,
+    log_level: str,
+    locator: str | None = None,
+    slow_match: bool = False,
+    settings: dict[str, Any] | None = None,
 ) -> ApplianceConfig:
+    """The embedded configuration with the demo's paths and ports; ``settings`` (``gangue demo --set``) is
+    merged over it."""
     overrides: dict[str, Any] = {
         "spool": {"directory": str(state_dir / "spool")},
         "calibration": {"file": str(state_dir / "calibration.yaml")},
@@ -153,10 +163,28 @@ def demo_config(
     }
     if locator is not None:
         overrides["locator"] = {"backend": locator}
+    if settings:
+        overrides = deep_merge(overrides, settings)
     if slow_match:  # the delayed backend around the chosen one; the fault turns its delay up and down
-        inner = locator or load_config(DEMO_CONFIG, overrides=overrides).locator.backend
-        overrides["locator"] = {"backend": "delayed", "delayed": {"inner": inner, "delay_s": 0.0}}
+        inner = load_config(DEMO_CONFIG, overrides=overrides).locator.backend
+        delayed = {"backend": "delayed", "delayed": {"inner": inner, "delay_s": 0.0}}
+        overrides = deep_merge(overrides, {"locator": delayed})
     return load_config(DEMO_CONFIG, overrides=overrides)
+
+
+def parse_settings(items: Sequence[str] | None) -> dict[str, Any]:
+    """``["locator.classical.max_features=1000", ...]`` -> nested overrides (values parsed as YAML)."""
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise GangueError(f"--set: expected KEY=VALUE (dotted key), got {item!r}")
+        node = out
+        *parents, leaf = key.strip().split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(raw)
+    return out
 
 
 class CorruptRecognition:
@@ -313,6 +341,7 @@ def run_demo(
     locator: str | None = None,
     faults: str | Sequence[str] | None = None,
     fault_interval_s: float = 4.0,
+    settings: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     fault_names = parse_faults(faults)
     logging.getLogger().setLevel(log_level)
@@ -329,7 +358,9 @@ def run_demo(
     sorter.belt.t0 = time.monotonic() + 1.5
     sorter.plc.start()
     save_calibration(sorter.calibration, state_dir / "calibration.yaml")
-    config = demo_config(state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names)
+    config = demo_config(
+        state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
+    )
     camera = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed)
     recognition = SimRecognitionSystem(sorter.world, sorter.renderer, config.spool.directory, sim_targets, seed)
 

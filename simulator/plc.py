@@ -182,6 +182,13 @@ class SimulatedPlc:
         with self._lock:
             return list(self._receipts)
 
+    def take_receipts(self) -> list[Receipt]:
+        """The targets received since the last call, handed over and forgotten (long soaks: the list
+        would otherwise grow for ever)."""
+        with self._lock:
+            out, self._receipts = self._receipts, []
+        return out
+
     @property
     def redelivered(self) -> int:
         """Times a slot showed a seq already consumed (re-acknowledged, not received again)."""

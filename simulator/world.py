@@ -61,6 +61,7 @@ class SimWorld:
         self._lock = threading.Lock()
         self._next_id = 0
         self.rock_pool = rock_pool
+        self.last_group: list[SimRock] = []  # the rocks add_group placed last (target first)
         self._pool: dict[str, list[Rock]] = {}
 
     # -- building the belt load -----------------------------------------------------------------
@@ -89,14 +90,27 @@ class SimWorld:
             self.rocks = keep
         return removed
 
-    def add_group(self, u_mm: float, target_id: str) -> SimRock:
-        """A gangue target at belt position ``u_mm`` with clutter around it, some of it touching."""
+    def add_group(
+        self, u_mm: float, target_id: str, v_mm: float | None = None, beside: list[SimRock] | None = None
+    ) -> SimRock:
+        """A gangue target at belt position ``u_mm`` with clutter around it, some of it touching.
+
+        ``v_mm``: across the belt (default: random within +-110 mm). ``beside``: the rocks of a group
+        next to this one (several targets side by side): clutter keeps clear of them, and their clutter
+        that would lie under this target is taken away."""
         rng = self.rng
         target_rock = self._rock("gangue", float(rng.uniform(110, 190)))
-        v = float(rng.uniform(-110, 110))
+        v = float(rng.uniform(-110, 110)) if v_mm is None else v_mm
         pre = Pose2D(u_mm, v, float(rng.uniform(-180, 180)))
         target = SimRock(target_rock, pre, self._disturb(pre), target_id)
         placed = [target]
+        others = list(beside or [])
+        if others:
+            under = [o for o in others if o.target_id is None and math.hypot(o.pre.x_mm - u_mm, o.pre.y_mm - v)
+                     < 1.1 * (o.radius_mm + target.radius_mm)]  # fmt: skip
+            with self._lock:
+                self.rocks = [r for r in self.rocks if all(r is not o for o in under)]
+            others = [o for o in others if all(o is not x for x in under)]
         for _ in range(int(rng.integers(2, 5))):
             kind = "coal" if rng.random() < 0.6 else "gangue"
             rock = self._rock(kind, float(rng.uniform(60, 140)))
@@ -110,13 +124,14 @@ class SimWorld:
                 # Clutter may touch the target but not cover it: keep centres apart by the radii.
                 if all(
                     math.hypot(c_pre.x_mm - o.pre.x_mm, c_pre.y_mm - o.pre.y_mm) > 0.9 * (r_c + o.radius_mm)
-                    for o in placed
+                    for o in placed + others
                 ):
                     placed.append(SimRock(rock, c_pre, self._disturb(c_pre)))
                     break
         with self._lock:
             self.rocks.extend(placed)
             self.targets[target_id] = target
+        self.last_group = placed
         return target
 
     # -- state at a time ----------------------------------------------------------------------------

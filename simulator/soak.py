@@ -1,0 +1,372 @@
+"""``gangue demo --soak DURATION``: the real service against an endless simulated belt, under faults.
+
+Rows of two targets side by side (across the belt, 300 mm apart, each with its clutter) follow
+each other every 330 mm; the belt runs at ``rate`` / 2 x 330 mm/s, so ``rate`` recognised targets
+per second pass both cameras for ``duration_s``; new rocks are placed upstream as the belt moves (reused from a
+pool, so generating them costs nothing) and rocks that left the belt are forgotten. Faults are
+injected as in ``gangue demo --faults`` (``FaultInjector``). At the end the feed stops, the
+pipeline drains, and the summary reports:
+
+- ``lost``: located targets the PLC never received; ``duplicated``: targets it received twice
+  (both must be 0). Corrupt recognition files are not targets: ``corrupt_injected`` /
+  ``corrupt_moved_aside`` count them, and they are in the spool's ``failed/`` with a reason;
+- ``acked_per_s``: targets acknowledged by the simulated robot per second of feed;
+- ``p50_latency_ms`` / ``p99_latency_ms``: camera trigger -> data-valid written to the PLC;
+- ``rss_mb_warm`` / ``rss_mb_end`` / ``rss_growth_pct``: resident memory of the whole process
+  (appliance and simulator) after the warm-up and at the end of the feed (means of 5 samples);
+- ``pass``: lost = 0, duplicated = 0, acked_per_s >= ``min_rate`` and RSS growth <= 5 %.
+
+Only the per-target outcome is kept (a bit mask, not every event), so the soak's own bookkeeping
+does not grow like a leak would.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import statistics
+import tempfile
+import threading
+import time
+from array import array
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from appliance.errors import GangueError
+from appliance.service import Service, TargetEvent, failure_kind
+from calibration.model import save_calibration
+from simulator.belt import BeltProfile
+from simulator.camera import SimCamera
+from simulator.demo import (
+    CAMERA_DROP_S,
+    GROUP_SPACING_MM,
+    RECOGNITION_OFFSET_MM,
+    CorruptRecognition,
+    FaultInjector,
+    SimulatedSorter,
+    _final_reset,
+    demo_config,
+    parse_faults,
+    slow_match,
+)
+from simulator.plc import Receipt
+from simulator.recognition import SimRecognitionSystem
+from simulator.world import SimRock
+
+log = logging.getLogger("simulator.soak")
+
+KIND_BITS = {k: 1 << i for i, k in enumerate(("claimed", "located", "not_found", "failed", "written", "acked",
+                                                "dropped"))}  # fmt: skip
+TERMINAL_MASK = KIND_BITS["acked"] | KIND_BITS["failed"] | KIND_BITS["not_found"] | KIND_BITS["dropped"]
+ROCK_POOL = 40
+ROW_V_MM = (-150.0, 150.0)  # each row: two targets side by side across the belt
+LEAD_MM = 2500.0  # rocks are placed this far upstream of the recognition line
+FORGET_BEYOND_MM = 1500.0  # rocks past this world x (downstream of the sorting camera) are forgotten
+MAX_RSS_GROWTH_PCT = 5.0
+
+
+def parse_duration(text: str) -> float:
+    """``600``, ``90s``, ``10m``, ``1h`` -> seconds."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([smh]?)\s*", text)
+    if not m:
+        raise GangueError(f"--soak: expected a duration like 600, 90s, 10m or 1h, got {text!r}")
+    return float(m.group(1)) * {"": 1, "s": 1, "m": 60, "h": 3600}[m.group(2)]
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status", encoding="ascii") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class Tally:
+    """Per-target outcome as a bit mask, plus the few numbers the summary needs."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.mask: dict[str, int] = {}
+        self.seq_to_id: dict[int, str] = {}
+        self.latency_ms = array("f")
+        self.match_ms = array("f")
+        self.reasons: Counter[str] = Counter()
+        self.acked_twice = 0
+        self.replayed = 0
+
+    def __call__(self, ev: TargetEvent) -> None:
+        with self.lock:
+            bit = KIND_BITS.get(ev.kind)
+            if bit is None:
+                return
+            old = self.mask.get(ev.target_id, 0)
+            if ev.kind == "acked" and old & bit:
+                self.acked_twice += 1
+            self.mask[ev.target_id] = old | bit
+            if ev.kind == "written":
+                self.seq_to_id[int(ev.data["seq"])] = ev.target_id
+                if "latency_ms" in ev.data:
+                    self.latency_ms.append(float(ev.data["latency_ms"]))
+                if ev.data.get("replayed"):
+                    self.replayed += 1
+            elif ev.kind == "located":
+                self.match_ms.append(float(ev.data.get("timings_ms", {}).get("total", 0.0)))
+            elif ev.kind in ("failed", "not_found"):
+                reason = str(ev.data.get("reason", ""))
+                self.reasons[failure_kind(reason) if ev.kind == "failed" else f"not_found:{reason}"] += 1
+
+    def count(self, kind: str, ids: set[str]) -> int:
+        bit = KIND_BITS[kind]
+        with self.lock:
+            return sum(1 for tid in ids if self.mask.get(tid, 0) & bit)
+
+    def terminal(self, ids: list[str]) -> int:
+        with self.lock:
+            return sum(1 for tid in ids if self.mask.get(tid, 0) & TERMINAL_MASK)
+
+
+def _pct(values: array[float], q: float) -> float | None:
+    return round(float(np.percentile(np.asarray(values), q)), 2) if len(values) else None
+
+
+def run_soak(
+    duration_s: float,
+    rate: float = 11.0,
+    seed: int = 1,
+    state_dir: Path | None = None,
+    quiet: bool = False,
+    log_level: str = "WARNING",
+    locator: str | None = None,
+    faults: str | None = None,
+    fault_interval_s: float = 4.0,
+    warmup_s: float | None = None,
+    min_rate: float = 10.0,
+    settings: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    fault_names = parse_faults(faults)
+    logging.getLogger().setLevel(log_level)
+    tmp = None
+    if state_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="gangue-soak-")
+        state_dir = Path(tmp.name)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    warmup_s = min(60.0, duration_s / 5) if warmup_s is None else warmup_s
+    profile = BeltProfile(speed_mm_s=rate / len(ROW_V_MM) * GROUP_SPACING_MM)
+    sorter = SimulatedSorter.build(seed, t0=time.monotonic() + 1.5, profile=profile, rock_pool=ROCK_POOL)
+    world = sorter.world
+    sorter.plc.start()
+    save_calibration(sorter.calibration, state_dir / "calibration.yaml")
+    config = demo_config(
+        state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
+    )
+    recognition = SimRecognitionSystem(world, sorter.renderer, config.spool.directory, [], seed, endless=True)
+    tally = Tally()
+    service_lock = threading.Lock()
+
+    def new_service(cam_seed: int) -> Service:
+        cam = SimCamera(config.camera, world, sorter.sorting_camera, sorter.renderer, seed=cam_seed)
+        svc = Service(config, calibration=sorter.calibration, camera=cam)
+        svc.add_listener(tally)
+        return svc
+
+    service = new_service(seed)
+    restarts = [0]
+
+    def restart_appliance() -> None:
+        nonlocal service
+        with service_lock:
+            old = service
+            old.stop(drain_timeout_s=0.0)
+            journal = old.journal_path()
+            if journal is not None and journal.exists():
+                with open(journal, "a", encoding="utf-8") as f:
+                    f.write('{"op":"ack","id":"t0')  # torn by the "crash"
+            restarts[0] += 1
+            service = new_service(seed + restarts[0])
+            service.start()
+
+    corrupt = CorruptRecognition(config.spool.directory)
+    dropped_frames = [0]
+
+    def camera_drop() -> None:
+        with service_lock:
+            cam = service.camera
+        assert isinstance(cam, SimCamera)
+        before = cam.dropped_frames
+        cam.drop_frames(CAMERA_DROP_S)
+        time.sleep(CAMERA_DROP_S)
+        dropped_frames[0] += cam.dropped_frames - before
+
+    hooks: dict[str, Callable[[], None]] = {
+        "camera-drop": camera_drop,
+        "corrupt-recognition": corrupt.inject,
+        "slow-match": lambda: slow_match(service),
+    }
+    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s, hooks)
+
+    # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
+    stop_feed = threading.Event()
+    next_u = [-RECOGNITION_OFFSET_MM - 150.0]
+    n_targets = [0]
+
+    def feed() -> None:
+        while not stop_feed.is_set():
+            travel = world.belt.position_mm(time.monotonic())
+            new = []
+            while next_u[0] + travel > -RECOGNITION_OFFSET_MM - LEAD_MM:
+                row: list[SimRock] = []
+                for v in ROW_V_MM:  # targets side by side across the belt
+                    jitter = float(world.rng.uniform(-20, 20))
+                    new.append(world.add_group(next_u[0], f"s{n_targets[0]:06d}", v + jitter, beside=row))
+                    row += world.last_group
+                    n_targets[0] += 1
+                next_u[0] -= GROUP_SPACING_MM
+            if new:
+                recognition.add(new)
+            world.forget_passed(travel, FORGET_BEYOND_MM)
+            stop_feed.wait(0.05)
+
+    rss: list[tuple[float, float]] = []
+    stop_rss = threading.Event()
+    received: Counter[str] = Counter()
+    errors = array("f")
+    unknown = [0]
+
+    waiting: list[tuple[int, Receipt]] = []  # receipts whose "written" event was not seen yet
+
+    def consume_receipts(final: bool = False) -> None:
+        """What the robot received, checked against the truth and then forgotten (no growth). The robot
+        can latch a target before the appliance's "written" event is delivered: such a receipt waits
+        for up to 3 rounds before it counts as unknown (a duplicate)."""
+        batch = waiting[:] + [(0, r) for r in sorter.plc.take_receipts()]
+        waiting.clear()
+        for tries, r in batch:
+            with tally.lock:
+                tid = tally.seq_to_id.pop(r.seq, None)
+            if tid is None:  # not written yet, received before (twice), or never written
+                if tries < 3 and not final:
+                    waiting.append((tries + 1, r))
+                else:
+                    unknown[0] += 1
+                continue
+            received[tid] += 1
+            if tid in world.targets:
+                truth = world.truth(tid, r.target.encoder_count, r.host_time)
+                del world.targets[tid]
+                errors.append(float(np.hypot(r.target.x_mm - truth.x_mm, r.target.y_mm - truth.y_mm)))
+
+    def sample_rss() -> None:
+        while not stop_rss.wait(2.0):
+            consume_receipts()
+            rss.append((time.monotonic() - t_start, rss_mb()))
+
+    feeder = threading.Thread(target=feed, name="soak-feed", daemon=True)
+    sampler = threading.Thread(target=sample_rss, name="soak-rss", daemon=True)
+    bar = tqdm(total=int(duration_s), desc="soak", unit="s", disable=quiet, leave=False)
+    t_start = time.monotonic()
+    service.start()
+    feeder.start()
+    recognition.start()
+    sampler.start()
+    injector.start()
+    try:
+        while time.monotonic() - t_start < duration_s:
+            time.sleep(1.0)
+            bar.n = min(int(time.monotonic() - t_start), int(duration_s))
+            bar.set_postfix(acked=sum(1 for m in list(tally.mask.values()) if m & KIND_BITS["acked"]), refresh=True)
+        t_feed_end = time.monotonic()
+        feed_s = t_feed_end - t_start
+        stop_feed.set()
+        injector.stop()
+        recognition.endless = False  # it writes what is queued, then ends
+        recognition.stop()
+        recognised = list(recognition.recognised)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (
+            tally.terminal(recognised) < len(recognised) or corrupt.moved_aside() < len(corrupt.ids)
+        ):
+            time.sleep(0.1)
+        stop_rss.set()
+        faults_left = _final_reset(injector) if fault_names else None
+        with service_lock:
+            service.stop(drain_timeout_s=5.0)
+            final_counters = dict(service.counters)
+    finally:
+        stop_feed.set()
+        stop_rss.set()
+        injector.stop()
+        recognition.stop()
+        sorter.plc.stop()
+        bar.close()
+
+    consume_receipts()
+    consume_receipts(final=True)
+    ids = set(recognised)
+    located = {tid for tid in ids if tally.mask.get(tid, 0) & KIND_BITS["located"]}
+    acked = tally.count("acked", ids)
+    warm = [mb for t, mb in rss if t >= warmup_s and t < feed_s][:5]
+    end = [mb for t, mb in rss if t < feed_s][-5:]
+    rss_warm = statistics.mean(warm) if warm else float("nan")
+    rss_end = statistics.mean(end) if end else float("nan")
+    growth = (rss_end - rss_warm) / rss_warm * 100.0 if warm and end else float("nan")
+    summary: dict[str, Any] = {
+        "mode": "soak",
+        "locator": service.locator.backend_name,
+        "settings": settings or {},
+        "duration_s": round(feed_s, 1),
+        "rate_target_per_s": rate,
+        "belt_speed_mm_s": round(profile.speed_mm_s, 1),
+        "targets": len(ids),
+        "claimed": tally.count("claimed", ids),
+        "located": len(located),
+        "not_found": tally.count("not_found", ids),
+        "failed": tally.count("failed", ids),
+        "failed_reasons": dict(tally.reasons),
+        "written": tally.count("written", ids),
+        "acked": acked,
+        "received_by_plc": len(received),
+        "lost": len([tid for tid in located if received[tid] == 0]),
+        "duplicated": sum(1 for n in received.values() if n > 1) + unknown[0],
+        "acked_twice": tally.acked_twice,
+        "dropped": tally.count("dropped", ids),
+        "replayed_from_journal": tally.replayed,
+        "acked_per_s": round(acked / feed_s, 2),
+        "recognised_per_s": round(len(ids) / feed_s, 2),
+        "p50_latency_ms": _pct(tally.latency_ms, 50),
+        "p99_latency_ms": _pct(tally.latency_ms, 99),
+        "p50_match_ms": _pct(tally.match_ms, 50),
+        "p99_match_ms": _pct(tally.match_ms, 99),
+        "median_error_mm": _pct(errors, 50),
+        "p95_error_mm": _pct(errors, 95),
+        "warmup_s": warmup_s,
+        "rss_mb_warm": round(rss_warm, 1),
+        "rss_mb_end": round(rss_end, 1),
+        "rss_mb_max": round(max((mb for t, mb in rss if t >= warmup_s), default=float("nan")), 1),
+        "rss_growth_pct": round(growth, 2),
+        # (seconds, MB) about every duration/10, to tell a trend from a step
+        "rss_timeline": [[round(t), round(mb, 1)] for t, mb in rss[:: max(1, len(rss) // 10)]],
+        "service_counters_last_run": final_counters,
+    }
+    if fault_names:
+        summary["faults_injected"] = dict(injector.injected)
+        summary["appliance_restarts"] = restarts[0]
+        summary["corrupt_injected"] = len(corrupt.ids)
+        summary["corrupt_moved_aside"] = corrupt.moved_aside()
+        summary["camera_frames_dropped"] = dropped_frames[0]
+        summary["fault_bits_seen"] = sorted(injector.faults_seen)
+        summary["fault_bits_after_reset"] = sorted(faults_left) if faults_left is not None else None
+    summary["pass"] = bool(
+        summary["lost"] == 0
+        and summary["duplicated"] == 0
+        and summary["acked_per_s"] >= min_rate
+        and growth <= MAX_RSS_GROWTH_PCT
+        and (not corrupt.ids or summary["corrupt_moved_aside"] == len(corrupt.ids))
+    )
+    if tmp is not None:
+        tmp.cleanup()
+    return summary
