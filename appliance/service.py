@@ -266,6 +266,15 @@ class Service:
         for dev in (self._plc, self._camera, self._encoder):
             if dev is not None:
                 dev.shutdown()
+        # Captures and targets left undone stay claimed in the spool (the next start takes them over);
+        # let go of their frames and images now rather than whenever this object is collected.
+        for q in (self._jobs, self._prepare_jobs):
+            while True:
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    break
+        self.tracker.take_expired(float("inf"))
         log.info("service stopped: %s", dict(self.counters))
 
     def _pending_summary(self) -> str:

@@ -35,6 +35,7 @@ the status and fault bits the PLC saw during the run and the fault bits left aft
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import logging
@@ -395,6 +396,8 @@ def run_demo(
                 with open(journal, "a", encoding="utf-8") as f:
                     f.write('{"op":"ack","id":"t0')  # torn by the "crash": no newline, half a record
             cam = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + 1)
+            del old
+            gc.collect()  # in-process "crash": free the old service's frames before the new one runs
             service = new_service(cam)
             service.start()
 

@@ -22,6 +22,7 @@ does not grow like a leak would.
 
 from __future__ import annotations
 
+import gc
 import logging
 import re
 import statistics
@@ -181,12 +182,14 @@ def run_soak(
         nonlocal service
         with service_lock:
             old = service
-            old.stop(drain_timeout_s=0.0)
+            old.stop(drain_timeout_s=0.0)  # no drain: what the link holds stays in the journal
             journal = old.journal_path()
             if journal is not None and journal.exists():
                 with open(journal, "a", encoding="utf-8") as f:
                     f.write('{"op":"ack","id":"t0')  # torn by the "crash"
             restarts[0] += 1
+            del old
+            gc.collect()  # in-process "crash": free the old service's frames before the new one runs
             service = new_service(seed + restarts[0])
             service.start()
 
