@@ -219,6 +219,17 @@ class ImsspSettings:
     max_crop_side_px: int = setting(
         960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
     )
+    pad: bool = setting(
+        False,
+        doc="Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them "
+        "(a scale change of up to 31 px per side)",
+    )
+    recognition_context_px: int = setting(
+        0,
+        doc="Recognition features are extracted on the target's bounding box grown by this much (px); "
+        "0 = the whole recognition image",
+        min=0,
+    )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
     refine: MatchRefineSettings = field(default_factory=MatchRefineSettings)

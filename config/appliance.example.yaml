@@ -146,6 +146,12 @@ locator:
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.
     max_crop_side_px: 960
+    # Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them (a scale
+    # change of up to 31 px per side).
+    pad: false
+    # Recognition features are extracted on the target's bounding box grown by this much (px), not on
+    # the whole frame (eight turned copies of it cost 3x more); 0 = the whole recognition image.
+    recognition_context_px: 0
     onnx:
       # Folder with manifest.json, xfeat.onnx, lighterglue.onnx (default: models/ of this release).
       models_dir: ../models

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -167,3 +168,26 @@ def test_readme_summary_matches_the_results_file() -> None:
     per_level = data["meta"]["pairs_per_level"]
     assert f"{per_level} pairs per level" in readme
     assert [row["method"] for row in data["summary"]] == [line.split("|")[1].strip() for line in table.splitlines()[2:]]
+
+
+def test_methods_differing_only_in_the_estimator_share_one_match_stage() -> None:
+    from appliance.bench.runner import open_methods, share_key
+
+    methods = [get_method(n) for n in ("orb-ransac", "orb-prosac", "akaze-prosac", "imssp", "imssp-ransac")]
+    opened, _ = open_methods(methods, strict=True)
+    keys = {m.name: share_key(m, loc) for m, loc in opened}
+    assert keys["orb-ransac"] == keys["orb-prosac"] != keys["akaze-prosac"]
+    assert keys["imssp"] == keys["imssp-ransac"] != keys["orb-prosac"]
+    assert share_key(get_method("imssp-nomsrcr"), opened[3][1]) != keys["imssp"]  # other settings: own stage
+    # Shared or not, every method's accuracy is the same (only the timings differ).
+    orb = methods[:2]
+    shared = run_bench(orb, ["GD-OT"], 1, progress=False)
+    alone = run_bench(orb, ["GD-OT"], 1, progress=False, share_matching=False)
+
+    def accuracy(run: Any) -> list[Any]:
+        return sorted(
+            (r.method, r.level, r.metrics.found, r.metrics.final, r.metrics.tp, r.metrics.centre_error_mm)
+            for r in run.records
+        )
+
+    assert accuracy(shared) == accuracy(alone) and len(shared.records) == 8

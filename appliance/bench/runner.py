@@ -4,15 +4,19 @@ Each pair is generated once and handed to every method. Per method and pair, as 
 prepared (``Locator.prepare``: what needs only the recognition image, done when the target arrives), then
 located in the sorting image within the tracker's search box with the calibrations' scale hint
 (``locate_prepared``). The matching time is the result's ``timings_ms["total"]``: the sorting-time path.
-The order of the methods rotates from pair to pair so that none always runs first on a fresh pair.
+Methods that differ only in the robust estimator (orb-ransac / orb-prosac, imssp / imssp-ransac) share one
+prepare and match stage per pair and each fit on their own (``share_key``): the same numbers as separate
+runs, in less time. The order of the method groups rotates from pair to pair so that none always runs
+first on a fresh pair.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from tqdm import tqdm
@@ -83,10 +87,31 @@ def open_methods(methods: Sequence[Method], strict: bool) -> tuple[list[tuple[Me
     return opened, skipped
 
 
-def _locate(loc: Locator, pair: Pair) -> tuple[LocateResult, float]:
-    prepared = loc.prepare(pair.recognition, pair.recognition_outline)
-    result = loc.locate_prepared(prepared, pair.sorting, pair.search_box, pair.scale_hint)
-    return result, prepared.prepare_ms
+def share_key(method: Method, loc: Locator) -> str:
+    """Methods with equal keys differ only in the robust estimator (RANSAC vs PROSAC): they see the same
+    prepared target and match set, so the benchmark matches once and fits once per method. A backend that
+    overrides ``locate_prepared`` gets a group of its own."""
+    if type(loc).locate_prepared is not Locator.locate_prepared:
+        return f"own:{method.name}"
+    overrides = {k: dict(v) if isinstance(v, Mapping) else v for k, v in method.overrides.items()}
+    geometry = overrides.pop("geometry", {})
+    rest = {k: v for k, v in geometry.items() if k != "method"} if isinstance(geometry, dict) else geometry
+    if rest:
+        overrides["geometry"] = rest
+    return json.dumps([method.backend, overrides], sort_keys=True, default=str)
+
+
+def _locate_group(group: Sequence[tuple[Method, Locator]], pair: Pair) -> list[tuple[LocateResult, float]]:
+    """Prepare and match with the group's first locator, then fit with each; as in the service, the
+    matching time of each method is the shared match stage plus its own fit."""
+    lead = group[0][1]
+    prepared = lead.prepare(pair.recognition, pair.recognition_outline)
+    stage = lead.match_stage(prepared, pair.sorting, pair.search_box, pair.scale_hint)
+    out = []
+    for _, loc in group:
+        result = stage if isinstance(stage, LocateResult) else loc.fit_stage(prepared, pair.sorting, stage)
+        out.append((result, prepared.prepare_ms))
+    return out
 
 
 def run_bench(
@@ -101,11 +126,13 @@ def run_bench(
     resume: BenchRun | None = None,
     checkpoint: Checkpoint | None = None,
     checkpoint_every: int = 25,
+    share_matching: bool = True,
 ) -> BenchRun:
     """Every (dataset, index, level) pair once, every method on it.
 
     resume: a partial run of the same methods and pairs (a checkpoint); its pairs are not run again.
     checkpoint: called with the run so far every checkpoint_every pairs (a long run survives being killed).
+    share_matching: methods that differ only in the robust estimator share one match stage (see share_key).
     """
     if pairs_per_level < 1:
         raise GangueError(f"pairs per level must be >= 1, got {pairs_per_level}")
@@ -128,6 +155,11 @@ def run_bench(
         run.load_samples = list(getattr(resume, "load_samples", []))
         base_elapsed = resume.elapsed_s
         done = {(r.dataset, r.level, r.index) for r in resume.records}
+    grouped: dict[str, list[tuple[Method, Locator]]] = {}
+    for method, loc in opened:
+        key = share_key(method, loc) if share_matching else f"own:{method.name}"
+        grouped.setdefault(key, []).append((method, loc))
+    groups = list(grouped.values())
     total = sum(len(d.levels) for d in ds_list) * pairs_per_level
     bar = tqdm(total=total, initial=len(done), unit="pair", desc="bench", disable=not progress, dynamic_ncols=True)
     turn = len(done)
@@ -142,22 +174,25 @@ def run_bench(
                     t0 = time.perf_counter()
                     pair = make_pair(ds.name, level, index, seed)
                     run.generation_s += time.perf_counter() - t0
-                    order = opened[turn % len(opened) :] + opened[: turn % len(opened)] if opened else []
+                    order = groups[turn % len(groups) :] + groups[: turn % len(groups)] if groups else []
                     turn += 1
-                    for method, loc in order:
+                    for group in order:
                         try:
-                            result, prepare_ms = _locate(loc, pair)
+                            located = _locate_group(group, pair)
                         except Exception as exc:  # a backend bug on one pair must not end a long run
-                            log.exception("%s failed on %s", method.name, pair.key)
-                            run.errors += 1
-                            result = LocateResult(False, f"error: {type(exc).__name__}", None, None, None, 0, 0, (0, 0))
-                            prepare_ms = 0.0
-                        metrics, scored = score_pair(
-                            result, pair.homography, pair.recognition_outline, pair.truth, pair.geometry
-                        )
-                        run.records.append(PairRecord(method.name, ds.name, level, index, metrics, scored, prepare_ms))
-                        if on_pair is not None:
-                            on_pair(pair, method, result, metrics)
+                            log.exception("%s failed on %s", "/".join(m.name for m, _ in group), pair.key)
+                            run.errors += len(group)
+                            miss = LocateResult(False, f"error: {type(exc).__name__}", None, None, None, 0, 0, (0, 0))
+                            located = [(miss, 0.0)] * len(group)
+                        for (method, _), (result, prepare_ms) in zip(group, located, strict=True):
+                            metrics, scored = score_pair(
+                                result, pair.homography, pair.recognition_outline, pair.truth, pair.geometry
+                            )
+                            run.records.append(
+                                PairRecord(method.name, ds.name, level, index, metrics, scored, prepare_ms)
+                            )
+                            if on_pair is not None:
+                                on_pair(pair, method, result, metrics)
                     bar.update(1)
                     run.load_samples.append(os.getloadavg()[0])
                     since_checkpoint += 1

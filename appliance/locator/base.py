@@ -78,6 +78,17 @@ class LocateResult:
         return out
 
 
+@dataclass(frozen=True)
+class MatchStage:
+    """What :meth:`Locator.match_stage` found: the search box used, the matches (``dst`` in crop pixels),
+    the stage timings (ms) and the time the stage took."""
+
+    box: Box
+    matches: MatchSet
+    timings: dict[str, float]
+    ms: float
+
+
 @dataclass
 class PreparedTarget:
     """A recognition target made ready for matching once, when it arrives (not on the sorting-time path).
@@ -139,8 +150,22 @@ class Locator(ABC):
     ) -> LocateResult:
         """Find a prepared target in ``sorting`` within ``search_box``. ``scale_hint``: expected sorting
         pixels per recognition pixel (from the calibrations), None when unknown."""
+        stage = self.match_stage(prepared, sorting, search_box, scale_hint)
+        if isinstance(stage, LocateResult):
+            return stage
+        return self.fit_stage(prepared, sorting, stage)
+
+    def match_stage(
+        self,
+        prepared: PreparedTarget,
+        sorting: np.ndarray,
+        search_box: Box | None = None,
+        scale_hint: float | None = None,
+    ) -> MatchStage | LocateResult:
+        """The backend's part: crop the search box and match (a LocateResult when there is nothing to match).
+        Split from :meth:`fit_stage` so that the benchmark can give one match set to methods that differ only
+        in their geometry settings (RANSAC vs PROSAC) instead of matching twice."""
         t0 = time.perf_counter()
-        polygon = prepared.polygon
         h, w = sorting.shape[:2]
         x0, y0, x1, y1 = search_box if search_box is not None else (0, 0, w, h)
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
@@ -149,8 +174,17 @@ class Locator(ABC):
         crop = sorting[y0:y1, x0:x1]
         timings: dict[str, float] = {}
         ms = self._match(prepared, crop, timings, scale_hint)
-        dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
+        return MatchStage((x0, y0, x1, y1), ms, timings, _ms(t0))
+
+    def fit_stage(self, prepared: PreparedTarget, sorting: np.ndarray, stage: MatchStage) -> LocateResult:
+        """Robust fit, refinement, verification and the outline, with this locator's geometry settings."""
         t1 = time.perf_counter()
+        polygon = prepared.polygon
+        h, w = sorting.shape[:2]
+        x0, y0, x1, y1 = stage.box
+        ms = stage.matches
+        timings = dict(stage.timings)
+        dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
         src = ms.src
         fit = fit_homography(src, dst, self.settings.geometry, polygon)
         timings["geometry"] = _ms(t1)
@@ -161,7 +195,7 @@ class Locator(ABC):
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
             _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine)
             timings["refine"] = _ms(t2)
-        timings["total"] = _ms(t0)
+        timings["total"] = stage.ms + _ms(t1)
         offset = np.array([x0, y0], dtype=np.float64)
         all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
 

@@ -84,16 +84,21 @@ class ImsspLocator(Locator):
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
 
     def _prepare_features(self, prepared: PreparedTarget) -> list[TurnedFeatures]:
-        image = self._enhance(prepared.image)
+        # Enhance the whole image (the MSRCR normalisation is global), then extract only around the target:
+        # keypoints off the mask are dropped anyway, and eight turned copies of the full frame cost 3x more.
+        enhanced = self._enhance(prepared.image)
+        x0, y0, x1, y1 = _context_box(prepared.mask, self.imssp.recognition_context_px)
+        image, target_mask = enhanced[y0:y1, x0:x1], prepared.mask[y0:y1, x0:x1]
         h, w = image.shape[:2]
+        origin = np.array([x0, y0], np.float64)
         k = self.imssp.onnx.top_k_recognition
         out = []
         for angle in self.imssp.rotations_deg:
             img = turn_image(image, angle)
-            # Erode the turned mask a little: keypoints on the canvas edge see the black border.
-            mask = turn_image(prepared.mask, angle, cv2.INTER_NEAREST)
-            f = self.models.extractor.extract(img, top_k=k, mask=mask)
-            out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h)))
+            # Outside the turned image the canvas is black: the turned mask keeps keypoints off it.
+            mask = turn_image(target_mask, angle, cv2.INTER_NEAREST)
+            f = self.models.extractor.extract(img, top_k=k, mask=mask, pad=self.imssp.pad)
+            out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h) + origin))
         return out
 
     def _match(
@@ -117,7 +122,7 @@ class ImsspLocator(Locator):
         t1 = time.perf_counter()
         crop = self._enhance(crop)
         t2 = time.perf_counter()
-        fs = self.models.extractor.extract(crop, top_k=self.imssp.onnx.top_k_sorting)
+        fs = self.models.extractor.extract(crop, top_k=self.imssp.onnx.top_k_sorting, pad=self.imssp.pad)
         t3 = time.perf_counter()
         timings["resample"] = (t1 - t0) * 1e3
         timings["enhance"] = (t2 - t1) * 1e3
@@ -149,6 +154,22 @@ class ImsspLocator(Locator):
         src = t.keypoints_original[pairs[:, 0]]
         dst = all_dst[pairs[:, 1]]
         return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+
+
+def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]:
+    """Bounding box (x0, y0, x1, y1) of the mask grown by ``context_px`` (the network's view of the
+    surroundings), at least 32 px a side; the whole image when ``context_px`` is 0 or the mask empty."""
+    h, w = mask.shape[:2]
+    ys, xs = np.nonzero(mask)
+    if context_px <= 0 or len(xs) == 0:
+        return 0, 0, w, h
+    x0, x1 = max(0, int(xs.min()) - context_px), min(w, int(xs.max()) + 1 + context_px)
+    y0, y1 = max(0, int(ys.min()) - context_px), min(h, int(ys.max()) + 1 + context_px)
+    if x1 - x0 < 32:
+        x0, x1 = max(0, min(x0, w - 32)), min(w, max(x1, 32))
+    if y1 - y0 < 32:
+        y0, y1 = max(0, min(y0, h - 32)), min(h, max(y1, 32))
+    return x0, y0, x1, y1
 
 
 def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:

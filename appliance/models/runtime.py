@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from appliance.errors import LocatorError
@@ -183,9 +184,13 @@ class Extractor:
         if tuple(names[0]) != EXTRACTOR_INPUTS or tuple(names[1]) != EXTRACTOR_OUTPUTS:
             raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
 
-    def extract(self, image: np.ndarray, top_k: int | None = None, mask: np.ndarray | None = None) -> Features:
+    def extract(
+        self, image: np.ndarray, top_k: int | None = None, mask: np.ndarray | None = None, pad: bool = False
+    ) -> Features:
         """``image``: (H, W) grey or (H, W, C) colour (any channel order), uint8, uint16 or float in [0, 1];
         H, W >= 32. ``mask``: optional (H, W) array, keypoints where it is 0 are dropped (before the budget).
+        ``pad``: mirror-pad to multiples of 32 instead of letting the graph shrink the image to them (which
+        changes the scale by up to 31 px per side: 12 % on a 256 px crop); keypoints on the padding are dropped.
         Returns at most ``top_k`` (default: the constructor's) keypoints, best first."""
         k = self.default_top_k if top_k is None else int(top_k)
         if not 1 <= k <= self.top_k_max:
@@ -195,13 +200,20 @@ class Extractor:
             raise ValueError(f"image {w}x{h} is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
         if mask is not None and mask.shape[:2] != (h, w):
             raise ValueError(f"mask shape {mask.shape[:2]} differs from the image's {(h, w)}")
+        if pad and (h % 32 or w % 32):
+            ph, pw = -h % 32, -w % 32
+            image = cv2.copyMakeBorder(image, 0, ph, 0, pw, cv2.BORDER_REFLECT_101)
+            inner = np.zeros(image.shape[:2], np.uint8)
+            inner[:h, :w] = 255 if mask is None else mask
+            mask = inner
         x = _grey(image)
         kpts, scores, desc = self._session.run(None, {EXTRACTOR_INPUTS[0]: x})
         kpts, scores, desc = kpts[0], scores[0], desc[0]
         keep = scores > 0
         if mask is not None:
-            xi = np.clip(np.rint(kpts[:, 0]).astype(np.intp), 0, w - 1)
-            yi = np.clip(np.rint(kpts[:, 1]).astype(np.intp), 0, h - 1)
+            mh, mw = mask.shape[:2]
+            xi = np.clip(np.rint(kpts[:, 0]).astype(np.intp), 0, mw - 1)
+            yi = np.clip(np.rint(kpts[:, 1]).astype(np.intp), 0, mh - 1)
             keep &= mask[yi, xi] != 0
         idx = np.flatnonzero(keep)[:k]
         return Features(
