@@ -2,7 +2,9 @@
 
 Threads, one job each:
 - encoder: polls the encoder source and feeds the track;
-- control: claims spool pairs, releases targets at the trigger line, triggers and grabs frames;
+- control: claims spool pairs, releases targets at the trigger line and triggers the camera;
+- grab: takes the triggered frames in trigger order (so waiting for a frame's exposure and transfer
+  never delays the next trigger);
 - locate: matches each captured target, converts to belt mm, hands the grasp to the PLC link;
 - status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
   link (``appliance/status.py``), the belt state (no_data / stale / stopped / running) logged on change,
@@ -62,7 +64,7 @@ log = logging.getLogger("appliance.service")
 
 STATUS_PERIOD_S = 0.1
 IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
-PIPELINE_THREADS = ("encoder", "control", "locate", "prepare", "status")
+PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status")
 EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
 STAGES = ("capture", "queue", "match", "write", "ack")
 
@@ -146,6 +148,8 @@ class Service:
         # Preparing recognition features (enhancement, turned copies) runs in its own thread, so a capture
         # never waits behind the preparation of a target that is still on its way.
         self._prepare_jobs: queue.Queue[TrackedTarget | None] = queue.Queue()
+        # Triggered, not yet grabbed: (targets, trigger time), in trigger order.
+        self._grabs: queue.Queue[tuple[list[TrackedTarget], float] | None] = queue.Queue()
         self._threads: list[threading.Thread] = []
         self._waiting: list[RecognitionTarget] = []  # claimed before the first encoder sample
         self._trigger_times: dict[str, float] = {}
@@ -214,6 +218,7 @@ class Service:
         for name, fn in (
             ("encoder", self._encoder_loop),
             ("control", self._control_loop),
+            ("grab", self._grab_loop),
             ("locate", self._locate_loop),
             ("prepare", self._prepare_loop),
             ("status", self._status_loop),
@@ -261,6 +266,7 @@ class Service:
         self._stop.set()
         self._jobs.put((9, next(self._job_seq), None))
         self._prepare_jobs.put(None)
+        self._grabs.put(None)
         for th in self._threads:
             th.join(timeout=5.0)
         for dev in (self._plc, self._camera, self._encoder):
@@ -268,7 +274,7 @@ class Service:
                 dev.shutdown()
         # Captures and targets left undone stay claimed in the spool (the next start takes them over);
         # let go of their frames and images now rather than whenever this object is collected.
-        for q in (self._jobs, self._prepare_jobs):
+        for q in (self._jobs, self._prepare_jobs, self._grabs):
             while True:
                 try:
                     q.get_nowait()
@@ -495,29 +501,52 @@ class Service:
             self._prepare_jobs.put(tracked)
 
     def _capture(self, due: list[TrackedTarget]) -> None:
+        """Trigger now (control thread); the grab thread takes the frame."""
         with self._lock:
             self._in_flight += len(due)
         try:
             trigger_time = self.camera.trigger()
-            frame = self.camera.grab()
         except CameraError as exc:
-            if self._camera_ok:
-                log.error("sorting camera failing: %s", exc)
-            self._camera_ok = False
-            for t in due:
-                self._fail(t.target.target_id, f"camera: {exc}")
-            with self._lock:
-                self._in_flight -= len(due)
+            self._camera_failed(due, exc)
             return
-        if not self._camera_ok:
-            log.info("sorting camera answers again")
-        self._camera_ok = True
-        grabbed = time.monotonic()
-        self._m_stage.observe(max(0.0, grabbed - trigger_time), "capture")
+        self._grabs.put((due, trigger_time))
+
+    def _camera_failed(self, due: list[TrackedTarget], exc: CameraError) -> None:
+        if self._camera_ok:
+            log.error("sorting camera failing: %s", exc)
+        self._camera_ok = False
         for t in due:
-            self._trigger_times[t.target.target_id] = trigger_time
-            self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
-        self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time, grabbed)))
+            self._fail(t.target.target_id, f"camera: {exc}")
+        with self._lock:
+            self._in_flight -= len(due)
+
+    def _grab_loop(self) -> None:
+        while True:
+            self._beat("grab")
+            try:
+                item = self._grabs.get(timeout=IDLE_BEAT_S)
+            except queue.Empty:
+                continue
+            if item is None or self._stop.is_set():
+                return  # stopped: what was not grabbed stays claimed in the spool for the next start
+            due, trigger_time = item
+            self._busy["grab"] = ",".join(t.target.target_id for t in due)
+            try:
+                frame = self.camera.grab()
+            except CameraError as exc:
+                self._camera_failed(due, exc)
+                continue
+            finally:
+                self._busy.pop("grab", None)
+            if not self._camera_ok:
+                log.info("sorting camera answers again")
+            self._camera_ok = True
+            grabbed = time.monotonic()
+            self._m_stage.observe(max(0.0, grabbed - trigger_time), "capture")
+            for t in due:
+                self._trigger_times[t.target.target_id] = trigger_time
+                self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
+            self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time, grabbed)))
 
     def _prepare_loop(self) -> None:
         while True:

@@ -168,7 +168,7 @@ def test_demo_with_every_fault_loses_and_duplicates_nothing(tmp_path: Path) -> N
     assert summary["duplicated"] == 0, summary
     assert summary["located"] >= 8, summary  # restarts cost targets that passed the camera meanwhile
     assert summary["acked"] == summary["located"] == summary["received_by_plc"]
-    assert set(summary["faults_injected"]) == set(FAULTS), summary["faults_injected"]
+    assert set(summary["faults_injected"]) == set(order.split(",")), summary["faults_injected"]
     assert {"running", "ready", "encoder_ok", "camera_ok", "belt_moving", "fault"} <= set(summary["status_bits_seen"])
     assert {"encoder", "journal"} <= set(summary["fault_bits_seen"])  # encoder: plc-refuse; journal: torn line
     assert summary["fault_bits_after_reset"] == []
