@@ -215,6 +215,12 @@ class ImsspSettings:
     rotation_candidates: int = setting(
         2, doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first", min=1, max=4
     )
+    sorting_preselect: int = setting(
+        0,
+        doc="Give the matcher only this many sorting keypoints, those most similar to a recognition "
+        "descriptor (0: all of them)",
+        min=0,
+    )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
     max_crop_side_px: int = setting(
         960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096

@@ -142,6 +142,9 @@ locator:
     rotations_deg: [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]
     # Turned copies tried with the matcher, the best pre-selected by descriptor agreement first.
     rotation_candidates: 2
+    # Give the matcher only this many sorting keypoints, those most similar to a recognition descriptor
+    # (0: all of them). 256 measured P 98.1 / R 92.0 against 98.3 / 92.6 with all 512 (54 bench pairs).
+    sorting_preselect: 0
     # Resample the sorting crop to the recognition image's scale before matching.
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.

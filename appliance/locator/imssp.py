@@ -139,10 +139,13 @@ class ImsspLocator(Locator):
         order = sorted(range(len(turned)), key=lambda i: -_mutual_agreement(turned[i].features, fs))
         best: tuple[int, np.ndarray, np.ndarray] | None = None
         need = self.settings.geometry.min_inliers
+        keep_n = self.imssp.sorting_preselect
         for i in order[: self.imssp.rotation_candidates]:
-            m = self.models.matcher.match_features(turned[i].features, fs)
+            sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
+            m = self.models.matcher.match_features(turned[i].features, sub)
+            pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
             if best is None or len(m) > len(best[1]):
-                best = (i, m.matches, m.confidences)
+                best = (i, pairs, m.confidences)
             if len(m) >= 2 * need:  # plenty for a verified fit: don't spend another matcher run
                 break
         timings["match"] = (time.perf_counter() - t3) * 1e3
@@ -154,6 +157,15 @@ class ImsspLocator(Locator):
         src = t.keypoints_original[pairs[:, 0]]
         dst = all_dst[pairs[:, 1]]
         return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+
+
+def _preselect(rec: Features, sort: Features, n: int) -> tuple[Features, np.ndarray]:
+    """The ``n`` sorting keypoints most similar to any recognition descriptor (the rest are mostly
+    clutter around the target), in their original best-first order, and their indices."""
+    sim = (rec.descriptors @ sort.descriptors.T).max(axis=0) if len(rec) else np.zeros(len(sort))
+    idx = np.sort(np.argpartition(-sim, n - 1)[:n])
+    sub = Features(sort.keypoints[idx], sort.scores[idx], sort.descriptors[idx], sort.image_size)
+    return sub, idx
 
 
 def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]:
