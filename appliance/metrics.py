@@ -134,6 +134,11 @@ class HistogramMetric(_Metric):
             s[-2] += 1
             s[-1] += value
 
+    def means(self) -> dict[LabelValues, tuple[float, float]]:
+        """(count, mean) per label values."""
+        with self._lock:
+            return {k: (v[-2], v[-1] / v[-2] if v[-2] else 0.0) for k, v in self._series.items()}
+
     def count(self, *labels: str) -> float:
         with self._lock:
             s = self._series.get(labels)

@@ -759,6 +759,10 @@ class Service:
             }
         return not stalled and not degraded, doc
 
+    def stage_means_ms(self) -> dict[str, float]:
+        """Mean latency per stage since start, milliseconds (soak summary)."""
+        return {k[0]: round(mean * 1000.0, 1) for k, (n, mean) in self._m_stage.means().items() if n}
+
     def _speed_mm_s(self) -> float:
         if self.track.latest() is None:
             return 0.0

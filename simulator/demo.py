@@ -123,15 +123,21 @@ class SimulatedSorter:
 
     @classmethod
     def build(
-        cls, seed: int, t0: float, profile: BeltProfile | None = None, rock_pool: int = 0
+        cls,
+        seed: int,
+        t0: float,
+        profile: BeltProfile | None = None,
+        rock_pool: int = 0,
+        sorting_size: tuple[int, int] = SORTING_SIZE,
+        sorting_mm_per_px: float = SORTING_MM_PER_PX,
     ) -> SimulatedSorter:
         belt = SimBelt(profile or BeltProfile(), t0)
         world = SimWorld(belt, seed, RECOGNITION_OFFSET_MM, rock_pool=rock_pool)
         renderer = SceneRenderer(BeltTexture(seed))
-        cam = CameraModel.looking_down(SORTING_SIZE, (0.0, 0.0), SORTING_MM_PER_PX, tilt_deg=(3.0, 2.0))
+        cam = CameraModel.looking_down(sorting_size, (0.0, 0.0), sorting_mm_per_px, tilt_deg=(3.0, 2.0))
         h = np.linalg.inv(cam.homography_img_from_world)
         calibration = SortingCalibration(
-            image_size=SORTING_SIZE,
+            image_size=sorting_size,
             homography=h / h[2, 2],
             counts_per_mm=belt.profile.counts_per_mm,
             recognition_offset_mm=RECOGNITION_OFFSET_MM,

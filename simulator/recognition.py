@@ -42,6 +42,7 @@ class SimRecognitionSystem:
         self.spool_dir = spool_dir
         self.queue = sorted(targets, key=lambda r: -r.pre.x_mm)  # most downstream first
         self.recognised: list[str] = []  # target ids written into the spool, in order
+        self.first_at: float | None = None  # host time of the first recognition
         self._queue_lock = threading.Lock()
         self.rng = np.random.default_rng(seed + 7)
         self.position_noise_mm = position_noise_mm
@@ -84,6 +85,8 @@ class SimRecognitionSystem:
                     self.queue.pop(0)
                 self._recognise(nxt, t)
                 assert nxt.target_id is not None
+                if not self.recognised:
+                    self.first_at = t
                 self.recognised.append(nxt.target_id)
             else:
                 self._stop.wait(0.002)

@@ -65,10 +65,16 @@ KIND_BITS = {k: 1 << i for i, k in enumerate(("claimed", "located", "not_found",
                                                 "dropped"))}  # fmt: skip
 TERMINAL_MASK = KIND_BITS["acked"] | KIND_BITS["failed"] | KIND_BITS["not_found"] | KIND_BITS["dropped"]
 ROCK_POOL = 40
+# The simulated sorting camera renders every frame on this machine's CPU (a real camera does that in
+# its own hardware): 960 x 720 at 0.75 mm/px, the same field of view as the demo's 1440 x 1080 at
+# 0.5 mm/px, at less than half the rendering cost.
+SOAK_SORTING_SIZE = (960, 720)
+SOAK_SORTING_MM_PER_PX = 0.75
 ROW_V_MM = (-150.0, 150.0)  # each row: two targets side by side across the belt
 LEAD_MM = 2500.0  # rocks are placed this far upstream of the recognition line
-FORGET_BEYOND_MM = 1500.0  # rocks past this world x (downstream of the sorting camera) are forgotten
+FORGET_BEYOND_MM = 8000.0  # rocks past this world x are forgotten (far enough for a frame rendered late)
 MAX_RSS_GROWTH_PCT = 5.0
+START_S = 2.0
 
 
 def parse_duration(text: str) -> float:
@@ -158,7 +164,14 @@ def run_soak(
     state_dir.mkdir(parents=True, exist_ok=True)
     warmup_s = min(60.0, duration_s / 5) if warmup_s is None else warmup_s
     profile = BeltProfile(speed_mm_s=rate / len(ROW_V_MM) * GROUP_SPACING_MM)
-    sorter = SimulatedSorter.build(seed, t0=time.monotonic() + 1.5, profile=profile, rock_pool=ROCK_POOL)
+    sorter = SimulatedSorter.build(
+        seed,
+        t0=time.monotonic() + 1.5,
+        profile=profile,
+        rock_pool=ROCK_POOL,
+        sorting_size=SOAK_SORTING_SIZE,
+        sorting_mm_per_px=SOAK_SORTING_MM_PER_PX,
+    )
     world = sorter.world
     sorter.plc.start()
     save_calibration(sorter.calibration, state_dir / "calibration.yaml")
@@ -214,7 +227,8 @@ def run_soak(
 
     # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
     stop_feed = threading.Event()
-    next_u = [-RECOGNITION_OFFSET_MM - 150.0]
+    # The first row reaches the recognition line START_S after the belt's t0: the service is warm by then.
+    next_u = [-RECOGNITION_OFFSET_MM - 150.0 - START_S * profile.speed_mm_s]
     n_targets = [0]
 
     def feed() -> None:
@@ -284,6 +298,8 @@ def run_soak(
             bar.set_postfix(acked=sum(1 for m in list(tally.mask.values()) if m & KIND_BITS["acked"]), refresh=True)
         t_feed_end = time.monotonic()
         feed_s = t_feed_end - t_start
+        # Rates over the time targets actually arrived (from the first recognition to the end of the feed).
+        rate_s = t_feed_end - (recognition.first_at or t_start)
         stop_feed.set()
         injector.stop()
         recognition.endless = False  # it writes what is queued, then ends
@@ -299,6 +315,7 @@ def run_soak(
         with service_lock:
             service.stop(drain_timeout_s=5.0)
             final_counters = dict(service.counters)
+            stage_ms = service.stage_means_ms()
     finally:
         stop_feed.set()
         stop_rss.set()
@@ -324,6 +341,7 @@ def run_soak(
         "duration_s": round(feed_s, 1),
         "rate_target_per_s": rate,
         "belt_speed_mm_s": round(profile.speed_mm_s, 1),
+        "sorting_camera": f"{SOAK_SORTING_SIZE[0]}x{SOAK_SORTING_SIZE[1]} at {SOAK_SORTING_MM_PER_PX} mm/px",
         "targets": len(ids),
         "claimed": tally.count("claimed", ids),
         "located": len(located),
@@ -338,8 +356,8 @@ def run_soak(
         "acked_twice": tally.acked_twice,
         "dropped": tally.count("dropped", ids),
         "replayed_from_journal": tally.replayed,
-        "acked_per_s": round(acked / feed_s, 2),
-        "recognised_per_s": round(len(ids) / feed_s, 2),
+        "acked_per_s": round(acked / rate_s, 2),
+        "recognised_per_s": round(len(ids) / rate_s, 2),
         "p50_latency_ms": _pct(tally.latency_ms, 50),
         "p99_latency_ms": _pct(tally.latency_ms, 99),
         "p50_match_ms": _pct(tally.match_ms, 50),
@@ -354,6 +372,7 @@ def run_soak(
         # (seconds, MB) about every duration/10, to tell a trend from a step
         "rss_timeline": [[round(t), round(mb, 1)] for t, mb in rss[:: max(1, len(rss) // 10)]],
         "service_counters_last_run": final_counters,
+        "stage_mean_ms_last_run": stage_ms,
     }
     if fault_names:
         summary["faults_injected"] = dict(injector.injected)
