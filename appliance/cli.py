@@ -13,6 +13,7 @@ from types import FrameType
 
 from appliance import __version__
 from appliance.errors import GangueError
+from appliance.memory import tune_malloc
 
 log = logging.getLogger("appliance.cli")
 
@@ -46,6 +47,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     _setup_logging(config.log_level)
+    tune_malloc()  # frames from mmap, two arenas: RSS does not creep over months (appliance/memory.py)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -67,6 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    tune_malloc()  # as gangue run does (appliance/memory.py)
     if args.soak is not None:
         from simulator.demo import parse_settings
         from simulator.soak import parse_duration, run_soak

@@ -704,6 +704,12 @@ class Service:
         out += [th.name.removeprefix("gangue-") for th in self._threads if not th.is_alive()]
         return sorted(set(out))
 
+    def links_up(self) -> bool:
+        """PLC link connected and a fresh encoder sample (the readiness condition besides the models)."""
+        last = self.track.latest()
+        fresh = last is not None and time.monotonic() - last[0] < self.config.tracking.encoder_stale_s
+        return self._plc is not None and self._plc.stats().connected and fresh
+
     def degraded(self) -> list[str]:
         """What works less than it should, in words (STATUS line, /health); empty when all is well."""
         out: list[str] = []

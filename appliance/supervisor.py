@@ -2,8 +2,8 @@
 
 - ``start``: the health/metrics endpoint comes up first (it answers "starting"), then the service
   (calibration, models and devices are loaded and the locator warmed up in ``Service.start``). Once
-  the PLC link is connected, or after ``service.ready_timeout_s``, ``READY=1`` goes out with a
-  ``STATUS=`` line that names what is degraded (PLC link down, encoder, camera, ...).
+  the PLC link is connected and the encoder delivers samples, or after ``service.ready_timeout_s``,
+  ``READY=1`` goes out with a ``STATUS=`` line that names what is degraded (PLC link down, encoder, ...).
 - The watchdog thread sends ``WATCHDOG=1`` every half ``WATCHDOG_USEC``, but only while every
   pipeline thread makes progress (``Service.stalled``): a hung locate or control thread stops the
   pings and systemd restarts the service (``WatchdogSec=``, ``Restart=on-failure``). The STATUS line
@@ -47,7 +47,7 @@ class Supervisor:
         self.notifier.status("starting: loading calibration and models")
         self.service.start()
         deadline = time.monotonic() + cfg.ready_timeout_s
-        while not self.service.plc.stats().connected and time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.service.links_up():
             time.sleep(0.05)
         degraded = self.service.degraded()
         status = self.status_line()
