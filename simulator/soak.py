@@ -13,7 +13,8 @@ pipeline drains, and the summary reports:
 - ``acked_per_s``: targets acknowledged by the simulated robot per second of feed;
 - ``p50_latency_ms`` / ``p99_latency_ms``: camera trigger -> data-valid written to the PLC;
 - ``rss_mb_warm`` / ``rss_mb_end`` / ``rss_growth_pct``: resident memory of the whole process
-  (appliance and simulator) after the warm-up and at the end of the feed (means of 5 samples);
+  (appliance and simulator, sampled every 2 s): the median over the minute after the warm-up against
+  the median over the last minute of the feed (a fifth of the run when shorter); ``rss_mb_max`` too;
 - ``pass``: lost = 0, duplicated = 0, acked_per_s >= ``min_rate`` and RSS growth <= 5 %.
 
 Only the per-target outcome is kept (a bit mask, not every event), so the soak's own bookkeeping
@@ -329,10 +330,13 @@ def run_soak(
     ids = set(recognised)
     located = {tid for tid in ids if tally.mask.get(tid, 0) & KIND_BITS["located"]}
     acked = tally.count("acked", ids)
-    warm = [mb for t, mb in rss if t >= warmup_s and t < feed_s][:5]
-    end = [mb for t, mb in rss if t < feed_s][-5:]
-    rss_warm = statistics.mean(warm) if warm else float("nan")
-    rss_end = statistics.mean(end) if end else float("nan")
+    # Medians over a window (a minute, or a fifth of a short run): a burst of queued frames during a fault
+    # is not growth, a creep is.
+    win = min(60.0, max(4.0, feed_s / 5))
+    warm = [mb for t, mb in rss if warmup_s <= t < warmup_s + win]
+    end = [mb for t, mb in rss if feed_s - win <= t < feed_s]
+    rss_warm = statistics.median(warm) if warm else float("nan")
+    rss_end = statistics.median(end) if end else float("nan")
     growth = (rss_end - rss_warm) / rss_warm * 100.0 if warm and end else float("nan")
     summary: dict[str, Any] = {
         "mode": "soak",
