@@ -19,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -221,6 +222,20 @@ def test_grab_without_trigger_times_out_then_works(opened: Any) -> None:
     assert 0.15 < time.monotonic() - t0 < 1.5
     opened.trigger()
     assert opened.grab().image.shape == (240, 320, 3)
+
+
+def test_trigger_is_not_held_up_by_a_grab_waiting_on_another_thread(opened: Any) -> None:
+    # The service's grab thread waits for frames while the control thread triggers on encoder ticks.
+    got: list[Any] = []
+    waiter = threading.Thread(target=lambda: got.append(opened.grab(2.0)))
+    waiter.start()
+    time.sleep(0.3)  # the grab is waiting now
+    t0 = time.monotonic()
+    opened.trigger()
+    trigger_s = time.monotonic() - t0
+    waiter.join(3.0)
+    assert trigger_s < 0.2, f"trigger waited {trigger_s:.3f} s for the grab"
+    assert got and got[0].image.shape == (240, 320, 3)
 
 
 @pytest.mark.parametrize("opened", [settings(trigger="hardware")], indirect=True)

@@ -61,6 +61,9 @@ _TO_BGR: dict[int, int | None] = {
 _CHANNELS = {int(Aravis.PIXEL_FORMAT_RGB_8_PACKED): 3, int(Aravis.PIXEL_FORMAT_BGR_8_PACKED): 3}
 SUPPORTED_PIXEL_FORMATS = ("Mono8", "RGB8", "BGR8", "BayerRG8", "BayerGR8", "BayerGB8", "BayerBG8")
 
+# Longest single wait in timeout_pop_buffer: a closed stream is noticed within this.
+_POP_SLICE_S = 0.05
+
 # One process-wide lock for Aravis's global device list (discovery), separate from each camera's.
 _DISCOVERY = threading.Lock()
 
@@ -343,45 +346,55 @@ class AravisCamera(Camera):
 
     def _grab_locked(self, timeout_s: float) -> Frame:
         deadline = time.monotonic() + timeout_s
-        # The lock is held while waiting for the frame, so a reconnect or shutdown cannot free the
-        # stream under the wait; a trigger from another thread waits too (the service triggers and
-        # grabs on its one control thread, trigger first).
+        # The wait for the frame runs outside the lock (Aravis's buffer pop/push are thread-safe), so
+        # the next encoder tick's trigger from the control thread is never held up by this wait. It
+        # waits in short slices and checks between them that the stream it holds is still the
+        # camera's: a reconnect or shutdown replaces or drops it.
         with self._arv:
             self._live()
+            stream = self._stream
             since = self._pending[0] if self._pending else None
-            while True:
-                left = deadline - time.monotonic()
-                buf = self._stream.timeout_pop_buffer(max(1, int(left * 1e6))) if left > 0 else None
-                if buf is None:
+        while True:
+            left = deadline - time.monotonic()
+            buf = stream.timeout_pop_buffer(max(1, int(min(left, _POP_SLICE_S) * 1e6))) if left > 0 else None
+            if buf is None:
+                with self._arv:
                     if self._control_lost.is_set():
                         raise CameraDisconnectedError("camera stopped answering (heartbeat lost)", backend=BACKEND)
+                    if self._stream is not stream:
+                        raise CameraDisconnectedError("camera closed while waiting for a frame", backend=BACKEND)
+                    if left > 0:
+                        continue
                     if self._pending:
                         # This trigger's frame is given up: when it comes late, it arrives before the
                         # next trigger and is dropped as stale instead of being served for it.
                         self._pending.popleft()
-                    raise CameraTimeoutError(f"no frame within {timeout_s:.3f} s", backend=BACKEND)
-                try:
-                    arrived = _host_time(buf.get_system_timestamp())
-                    if since is not None and arrived < since:
-                        continue  # stale: exposed before the trigger this grab serves
-                    status = buf.get_status()
-                    if status != Aravis.BufferStatus.SUCCESS:
+                raise CameraTimeoutError(f"no frame within {timeout_s:.3f} s", backend=BACKEND)
+            try:
+                arrived = _host_time(buf.get_system_timestamp())
+                if since is not None and arrived < since:
+                    continue  # stale: exposed before the trigger this grab serves
+                status = buf.get_status()
+                if status != Aravis.BufferStatus.SUCCESS:
+                    with self._arv:
                         if self._pending:
                             self._pending.popleft()
-                        raise CameraError(f"incomplete frame ({status.value_nick})", backend=BACKEND)
-                    image = self._to_bgr(buf)
-                    camera_ns = buf.get_timestamp()
-                finally:
-                    self._stream.push_buffer(buf)  # the image was copied out
+                    raise CameraError(f"incomplete frame ({status.value_nick})", backend=BACKEND)
+                image = self._to_bgr(buf)
+                camera_ns = buf.get_timestamp()
+            finally:
+                stream.push_buffer(buf)  # the image was copied out
+            with self._arv:
                 trigger_time = self._pending.popleft() if self._pending else None
-                host = trigger_time if self.settings.trigger == "software" and trigger_time is not None else arrived
                 self._frame_id += 1
-                return Frame(
-                    image=image,
-                    host_time=host,
-                    frame_id=self._frame_id,
-                    camera_time=camera_ns / 1e9 if camera_ns else None,
-                )
+                frame_id = self._frame_id
+            host = trigger_time if self.settings.trigger == "software" and trigger_time is not None else arrived
+            return Frame(
+                image=image,
+                host_time=host,
+                frame_id=frame_id,
+                camera_time=camera_ns / 1e9 if camera_ns else None,
+            )
 
     def _to_bgr(self, buf: Any) -> np.ndarray:
         w, h = buf.get_image_width(), buf.get_image_height()
