@@ -96,6 +96,8 @@ class V4l2Camera(Camera):
         self.request = request_from_settings(settings)  # a bad setting fails before opening
         self._cap: cv2.VideoCapture | None = None
         self._io = threading.Lock()  # one VideoCapture, one caller at a time
+        # Trigger times have their own lock: a trigger must not wait for a read in progress (up to a frame).
+        self._pending_lock = threading.Lock()
         self._pending: list[float] = []
         self._frame_id = 0
 
@@ -113,7 +115,7 @@ class V4l2Camera(Camera):
         except CameraError:
             cap.release()
             raise
-        with self._io:
+        with self._io, self._pending_lock:
             self._cap = cap
             self._pending.clear()
 
@@ -154,7 +156,7 @@ class V4l2Camera(Camera):
 
     def _trigger(self) -> float:
         t = time.monotonic()
-        with self._io:
+        with self._pending_lock:
             self._pending.append(t)
         return t
 
@@ -163,7 +165,8 @@ class V4l2Camera(Camera):
             cap = self._cap
             if cap is None:
                 raise CameraDisconnectedError("camera is not connected", backend=BACKEND)
-            since = self._pending.pop(0) if self._pending else None
+            with self._pending_lock:
+                since = self._pending.pop(0) if self._pending else None
             if since is not None:
                 cap.grab()  # the queued frame was exposed before the trigger
             ok, image = cap.read()
