@@ -191,3 +191,17 @@ def test_methods_differing_only_in_the_estimator_share_one_match_stage() -> None
         )
 
     assert accuracy(shared) == accuracy(alone) and len(shared.records) == 8
+
+
+def test_saved_run_gz_is_compressed_and_loads_back(tmp_path: Path) -> None:
+    import gzip
+
+    saved = tmp_path / "run.pkl.gz"
+    out = gangue(
+        "bench", "--pairs", "1", "--methods", "orb-prosac", "--datasets", "GD-OT", "--quiet", "--save-run", str(saved)
+    )
+    assert out.returncode == 0, out.stderr
+    assert len(gzip.decompress(saved.read_bytes())) > len(saved.read_bytes())  # really gzip
+    again = gangue("bench", "--load-run", str(saved))
+    assert again.returncode == 0, again.stderr
+    assert "orb-prosac" in again.stdout and "### Summary" in again.stdout

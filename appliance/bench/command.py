@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
+import gzip
 import pickle
 import sys
 from collections.abc import Sequence
@@ -66,7 +67,7 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
     runs: list[tuple[BenchRun, dict[str, Any]]] = []
     for path in paths:
         try:
-            saved = pickle.loads(Path(path).read_bytes())  # our own file, written by --save-run
+            saved = pickle.loads(_read_run(Path(path)))  # our own file, written by --save-run
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
             raise GangueError(f"{path}: cannot read a saved bench run: {exc}") from exc
         runs.append((saved["run"], dict(saved["meta"])))
@@ -138,7 +139,7 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         if options.save_run is None or not options.save_run.is_file():
             raise GangueError("--resume needs --save-run FILE naming the checkpoint of the interrupted run")
         try:
-            saved = pickle.loads(options.save_run.read_bytes())  # our own file, written by --save-run
+            saved = pickle.loads(_read_run(options.save_run))  # our own file, written by --save-run
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
             raise GangueError(f"{options.save_run}: cannot read a saved bench run: {exc}") from exc
         if not saved.get("partial", False):
@@ -157,7 +158,8 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
             meta["resumed_by"] = resumed_by
         options.save_run.parent.mkdir(parents=True, exist_ok=True)
         tmp = options.save_run.with_name(options.save_run.name + ".tmp")
-        tmp.write_bytes(pickle.dumps({"run": run_so_far, "meta": meta, "partial": partial}))
+        data = pickle.dumps({"run": run_so_far, "meta": meta, "partial": partial})
+        tmp.write_bytes(gzip.compress(data, 6) if options.save_run.suffix == ".gz" else data)
         tmp.replace(options.save_run)  # a kill mid-write leaves the previous checkpoint intact
 
     # Explicitly named methods must run; of the default (every registered one) those that cannot start are
@@ -204,3 +206,10 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
         for path in report.write_pr_plots(result, options.plots_dir):
             print(f"wrote {path}")
     return 0
+
+
+def _read_run(path: Path) -> bytes:
+    """A saved run's bytes; ``.gz`` files (small enough to commit: ~0.6 KB per pair and method) are
+    decompressed."""
+    data = path.read_bytes()
+    return gzip.decompress(data) if path.suffix == ".gz" else data
