@@ -213,7 +213,8 @@ def test_garbage_frames_are_counted_logged_and_survived(
     assert wait_until(lambda: enc.counters()["malformed"] == sent["encoder_malformed"])
     assert wait_until(lambda: link.stats().bus_errors == sent["error_frames"])
     assert enc.counters()["bus_errors"] == sent["error_frames"]
-    assert "malformed CAN frame ignored" in caplog.text and "CAN error frame" in caplog.text
+    # The counters move before the (rate-limited) log call in the link's thread: wait for the text.
+    assert wait_until(lambda: "malformed CAN frame ignored" in caplog.text and "CAN error frame" in caplog.text)
     targets = [make_target(i) for i in range(5)]  # and it still works
     for t in targets:
         link.submit(t)
