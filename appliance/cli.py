@@ -201,6 +201,39 @@ def cmd_models_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _models_progress(msg: str) -> None:
+    print(f"gangue models: {msg}", file=sys.stderr)
+
+
+def cmd_models_export_spsg(args: argparse.Namespace) -> int:
+    from appliance.models.export_spsg import export_spsg
+
+    manifest = export_spsg(
+        args.superpoint,
+        args.superglue,
+        args.out,
+        top_k=args.top_k,
+        sinkhorn_iterations=args.sinkhorn_iterations,
+        progress=_models_progress,
+    )
+    _print_models(args.out, manifest)
+    return 0
+
+
+def cmd_models_convert(args: argparse.Namespace) -> int:
+    from appliance.models.convert import convert_checkpoints
+    from appliance.models.export_spsg import export_spsg
+
+    sp, sg = convert_checkpoints(args.superpoint, args.superglue, args.out / "checkpoints")
+    _models_progress(f"checked the reference layout; wrote {sp} and {sg}")
+    manifest = export_spsg(
+        sp, sg, args.out, top_k=args.top_k, sinkhorn_iterations=args.sinkhorn_iterations, progress=_models_progress
+    )
+    _print_models(args.out, manifest)
+    print(f"use it: locator.backend: superpoint+superglue, locator.superpoint_superglue.onnx.models_dir: {args.out}")
+    return 0
+
+
 def cmd_models_list(args: argparse.Namespace) -> int:
     from appliance.models.runtime import read_manifest
 
@@ -228,11 +261,18 @@ def _print_models(models_dir: Path, manifest: dict[str, object]) -> bool:
         src, exp = entry.get("source", {}), entry.get("export", {})
         print(f"{name} ({entry.get('role', '?')}): {models_dir / entry.get('file', '?')}  {status}")
         print(f"  size {entry.get('size_bytes', 0) / 1e6:.2f} MB, sha256 {entry.get('sha256', '?')}")
-        print(
-            f"  from {src.get('package', '?')} {src.get('version', '?')} {src.get('weights_file', '?')} "
-            f"(sha256 {str(src.get('weights_sha256', '?'))[:16]}...), licence {src.get('licence', '?')} "
-            f"({src.get('licence_file', '?')}; copy: {src.get('licence_copy', '?')})"
-        )
+        if "checkpoint" in src:  # trained here (gangue train) or converted (gangue models convert)
+            recipe = src.get("recipe", {})
+            origin = f"converted from {recipe['converted_from']}" if "converted_from" in recipe else "trained here"
+            print(
+                f"  from checkpoint {src['checkpoint']} (sha256 {str(src.get('checkpoint_sha256'))[:16]}...), {origin}"
+            )
+        else:
+            print(
+                f"  from {src.get('package', '?')} {src.get('version', '?')} {src.get('weights_file', '?')} "
+                f"(sha256 {str(src.get('weights_sha256', '?'))[:16]}...), licence {src.get('licence', '?')} "
+                f"({src.get('licence_file', '?')}; copy: {src.get('licence_copy', '?')})"
+            )
         detail = f"top-K {exp['top_k']}" if "top_k" in exp else str(exp.get("keypoint_count", ""))
         print(f"  opset {exp.get('opset', '?')}, torch {exp.get('torch', '?')}, {detail}")
     return ok
@@ -348,6 +388,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     m_export.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     m_export.set_defaults(func=cmd_models_export)
+    from appliance.models.runtime import SPSG_MODELS_DIR
+
+    m_spsg = models_sub.add_parser(
+        "export-spsg",
+        help="export SuperPoint + SuperGlue checkpoints of this project (gangue train) to ONNX (needs [export])",
+    )
+    m_conv = models_sub.add_parser(
+        "convert",
+        help="check licensed reference SuperPoint/SuperGlue checkpoints (superpoint_v1.pth, superglue_*.pth) "
+        "and export them to ONNX (needs [export]); the weights stay yours",
+    )
+    for mp, default_out in ((m_spsg, SPSG_MODELS_DIR), (m_conv, None)):
+        mp.add_argument("--superpoint", type=Path, required=True, help="SuperPoint checkpoint")
+        mp.add_argument("--superglue", type=Path, required=True, help="SuperGlue checkpoint")
+        if default_out is None:
+            mp.add_argument("--out", type=Path, required=True, help="output models folder (kept off the repository)")
+        else:
+            mp.add_argument("--out", type=Path, default=default_out, help=f"output folder (default {default_out})")
+        mp.add_argument("--top-k", type=int, default=1024, help="keypoints per image in the SuperPoint graph")
+        mp.add_argument(
+            "--sinkhorn-iterations", type=int, default=None, help="unrolled in the graph (default: the checkpoint's)"
+        )
+    m_spsg.set_defaults(func=cmd_models_export_spsg)
+    m_conv.set_defaults(func=cmd_models_convert)
     m_list = models_sub.add_parser("list", help="show the model manifest and check each file's sha256")
     m_list.add_argument("--dir", type=Path, default=MODELS_DIR, help=f"models folder (default {MODELS_DIR})")
     m_list.add_argument("--json", action="store_true", help="print the manifest as JSON")

@@ -14,7 +14,7 @@ import yaml
 
 from appliance.enhance import MsrcrSettings
 from appliance.errors import ConfigError
-from appliance.models.runtime import OnnxSettings
+from appliance.models.runtime import OnnxSettings, SpsgOnnxSettings
 from appliance.settings import build, setting
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -242,6 +242,13 @@ class ImsspSettings:
 
 
 @dataclass(frozen=True)
+class SuperPointSuperGlueSettings:
+    # The superpoint+superglue backend runs the imssp pipeline (locator.imssp: MSRCR, turns, crop,
+    # refinement) with these models instead of XFeat + LighterGlue.
+    onnx: SpsgOnnxSettings = field(default_factory=SpsgOnnxSettings)
+
+
+@dataclass(frozen=True)
 class DelayedLocatorSettings:
     # The 'delayed' backend: another backend plus a fixed extra time per target (soak tests, a hung matcher).
     inner: str = setting("classical", doc="Backend that does the matching behind the delay: classical or imssp")
@@ -252,10 +259,13 @@ class DelayedLocatorSettings:
 @dataclass(frozen=True)
 class LocatorSettings:
     backend: str = setting(
-        "imssp", doc="Matching backend: imssp (learned, default), classical, or delayed (tests: slow matching)"
+        "imssp",
+        doc="Matching backend: imssp (learned, default), superpoint+superglue (the seed's networks, weights "
+        "trained here), classical, or delayed (tests: slow matching)",
     )
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
     imssp: ImsspSettings = field(default_factory=ImsspSettings)
+    superpoint_superglue: SuperPointSuperGlueSettings = field(default_factory=SuperPointSuperGlueSettings)
     delayed: DelayedLocatorSettings = field(default_factory=DelayedLocatorSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)
 
@@ -289,9 +299,7 @@ class PlcSettings:
         "targets_dropped fault bit and a counter",
         min=0.05,
     )
-    journal: bool = setting(
-        True, doc="Journal unacknowledged targets under state_dir and replay them after a restart"
-    )
+    journal: bool = setting(True, doc="Journal unacknowledged targets under state_dir and replay them after a restart")
     modbus: ModbusPlcSettings = field(default_factory=ModbusPlcSettings)
     can: CanPlcSettings = field(default_factory=CanPlcSettings)
 
@@ -313,7 +321,8 @@ class ServiceSettings:
         min=0.1,
     )
     ready_timeout_s: float = setting(
-        10.0, doc="At start, wait up to this long for the PLC link before READY=1 (STATUS then says what is degraded)",
+        10.0,
+        doc="At start, wait up to this long for the PLC link before READY=1 (STATUS then says what is degraded)",
         min=0,
     )
     drain_timeout_s: float = setting(

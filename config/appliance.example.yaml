@@ -131,7 +131,8 @@ camera:
 
 # --- Locator (matching) ----------------------------------------------------------------------------
 locator:
-  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime) or classical (ORB/AKAZE/SIFT);
+  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime), superpoint+superglue (the
+  # same pipeline with the seed's networks) or classical (ORB/AKAZE/SIFT);
   # delayed (tests and soaks only): the `inner` backend plus a fixed extra time per target.
   backend: imssp
   imssp:
@@ -215,6 +216,19 @@ locator:
     fast_threshold: 10
     # AKAZE: detector response threshold.
     akaze_threshold: 0.0008
+  superpoint_superglue:
+    # The superpoint+superglue backend (the seed's networks, weights trained in this project by
+    # gangue train) runs the imssp pipeline above (MSRCR, turns, crop, refinement) with these models.
+    onnx:
+      # Folder with manifest.json, superpoint.onnx, superglue.onnx (gangue models convert writes one
+      # for licensed reference weights).
+      models_dir: ../models/superpoint-superglue
+      threads: 2
+      providers: [cpu]
+      top_k_recognition: 512
+      top_k_sorting: 512
+      # SuperGlue matches with a lower probability are dropped (the paper's 0.2).
+      match_threshold: 0.2
   delayed:
     # Backend that does the matching behind the delay: classical or imssp.
     inner: classical

@@ -51,6 +51,12 @@ PRESETS: dict[str, Method] = {
         _preset("imssp-nomsrcr", "imssp", "IMSSP without the improved MSRCR", imssp={"enhance": False}),
         _preset("imssp-ransac", "imssp", "IMSSP with RANSAC instead of PROSAC", geometry={"method": "ransac"}),
         _preset("imssp-eq4", "imssp", "IMSSP, Eq. 4 as written (beta_floor 0)", imssp={"msrcr": {"beta_floor": 0.0}}),
+        # The seed's own networks, with weights trained in this project (gangue train).
+        _preset(
+            "superpoint+superglue",
+            "superpoint+superglue",
+            "improved MSRCR + SuperPoint + SuperGlue (trained here) + PROSAC",
+        ),
     )
 }
 

@@ -296,7 +296,11 @@ def _ms(t0: float) -> float:
 
 registry: BackendRegistry[Locator] = BackendRegistry(
     "locator",
-    {"classical": "appliance.locator.classical:ClassicalLocator", "imssp": "appliance.locator.imssp:ImsspLocator"},
+    {
+        "classical": "appliance.locator.classical:ClassicalLocator",
+        "imssp": "appliance.locator.imssp:ImsspLocator",
+        "superpoint+superglue": "appliance.locator.imssp:SuperPointSuperGlueLocator",
+    },
 )
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from appliance.config import LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
-from appliance.models.runtime import Features, load_models
+from appliance.models.runtime import Features, OnnxSettings, load_models
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,12 @@ class ImsspLocator(Locator):
         bad = [a for a in self.imssp.rotations_deg if not 0 <= a < 360]
         if bad or not self.imssp.rotations_deg:
             raise ValueError(f"locator.imssp.rotations_deg: angles in [0, 360), at least one; got {bad}")
-        self.models = load_models(settings=self.imssp.onnx)  # verifies sha256 of every model file
+        self.onnx = self._onnx_settings(settings)
+        self.models = load_models(settings=self.onnx)  # verifies sha256 of every model file
+
+    def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
+        """The models this backend runs (XFeat + LighterGlue here)."""
+        return settings.imssp.onnx
 
     def warm_up(self) -> None:
         self.models.warm_up()
@@ -91,7 +96,7 @@ class ImsspLocator(Locator):
         image, target_mask = enhanced[y0:y1, x0:x1], prepared.mask[y0:y1, x0:x1]
         h, w = image.shape[:2]
         origin = np.array([x0, y0], np.float64)
-        k = self.imssp.onnx.top_k_recognition
+        k = self.onnx.top_k_recognition
         out = []
         for angle in self.imssp.rotations_deg:
             img = turn_image(image, angle)
@@ -122,7 +127,7 @@ class ImsspLocator(Locator):
         t1 = time.perf_counter()
         crop = self._enhance(crop)
         t2 = time.perf_counter()
-        fs = self.models.extractor.extract(crop, top_k=self.imssp.onnx.top_k_sorting, pad=self.imssp.pad)
+        fs = self.models.extractor.extract(crop, top_k=self.onnx.top_k_sorting, pad=self.imssp.pad)
         t3 = time.perf_counter()
         timings["resample"] = (t1 - t0) * 1e3
         timings["enhance"] = (t2 - t1) * 1e3
@@ -192,3 +197,14 @@ def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:
     ba = sim.argmax(axis=0)
     mutual = ba[ab] == np.arange(len(a))
     return int(np.count_nonzero(mutual & (sim[np.arange(len(a)), ab] > min_sim)))
+
+
+class SuperPointSuperGlueLocator(ImsspLocator):
+    """The seed's networks in the same pipeline: improved MSRCR -> SuperPoint -> SuperGlue -> PROSAC. The
+    pipeline settings (enhancement, turns, crop, refinement) are ``locator.imssp``'s; the models and their
+    budgets are ``locator.superpoint_superglue.onnx`` (default: the weights trained in this project)."""
+
+    backend_name = "superpoint+superglue"
+
+    def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
+        return settings.superpoint_superglue.onnx

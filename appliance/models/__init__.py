@@ -1,4 +1,5 @@
-"""The appliance's learned models: XFeat keypoints/descriptors and the LighterGlue matcher, as ONNX files.
+"""The appliance's learned models as ONNX files: XFeat + LighterGlue (default, ``models/``) and SuperPoint +
+SuperGlue (the seed's networks, weights trained here, ``models/superpoint-superglue/``).
 
 - ``appliance.models.runtime``: run the shipped ONNX files with ONNX Runtime (numpy only; what the service uses);
 - ``appliance.models.export``: ``gangue models export`` (torch, export environment only);
@@ -23,6 +24,7 @@ EXTRACTOR_INPUTS = ("image",)
 EXTRACTOR_OUTPUTS = ("keypoints", "scores", "descriptors")
 MATCHER_INPUTS = ("kpts0", "kpts1", "desc0", "desc1", "size0", "size1")
 MATCHER_OUTPUTS = ("matches0", "mscores0")
+MATCHER_SCORE_INPUTS = ("scores0", "scores1")  # SuperGlue's graph takes the keypoint scores after MATCHER_INPUTS
 
 __all__ = [
     "DESCRIPTOR_DIM",
@@ -34,5 +36,6 @@ __all__ = [
     "MATCHER_INPUTS",
     "MATCHER_NAME",
     "MATCHER_OUTPUTS",
+    "MATCHER_SCORE_INPUTS",
     "MODELS_DIR",
 ]

@@ -1,4 +1,5 @@
-"""Run the shipped XFeat + LighterGlue ONNX files with ONNX Runtime (numpy only; no torch at run time).
+"""Run the shipped ONNX models with ONNX Runtime (numpy only; no torch at run time): an extractor (XFeat or
+SuperPoint) and a matcher (LighterGlue or SuperGlue), found by their role in a models folder's manifest.
 
 Coordinates are pixels of the image given to :meth:`Extractor.extract`: x to the right, y down, the centre
 of the top-left pixel at (0, 0). Image sizes are (width, height).
@@ -34,6 +35,7 @@ from appliance.models import (
     MATCHER_INPUTS,
     MATCHER_NAME,
     MATCHER_OUTPUTS,
+    MATCHER_SCORE_INPUTS,
     MODELS_DIR,
 )
 from appliance.settings import setting
@@ -66,6 +68,19 @@ class OnnxSettings:
     top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
         0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
+    )
+
+
+SPSG_MODELS_DIR = MODELS_DIR / "superpoint-superglue"
+
+
+@dataclass(frozen=True)
+class SpsgOnnxSettings(OnnxSettings):
+    """The same settings for the ``superpoint+superglue`` backend; only the defaults differ."""
+
+    models_dir: Path = setting(SPSG_MODELS_DIR, doc="Folder holding manifest.json, superpoint.onnx and superglue.onnx")
+    match_threshold: float = setting(
+        0.2, doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2)", min=0, max=1
     )
 
 
@@ -235,7 +250,8 @@ class Extractor:
 
 
 class Matcher:
-    """LighterGlue: two keypoint sets -> :class:`Matches` (mutual matches above ``threshold``, best first)."""
+    """LighterGlue or SuperGlue: two keypoint sets -> :class:`Matches` (mutual matches above ``threshold``, best
+    first). The descriptor size and whether the graph takes keypoint scores are read from the graph."""
 
     def __init__(
         self,
@@ -249,9 +265,13 @@ class Matcher:
         self.threshold = float(threshold)
         self.providers = resolve_providers(tuple(providers))
         self._session = _session(self.model_path, threads, self.providers)
-        names = [i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()]
-        if tuple(names[0]) != MATCHER_INPUTS or tuple(names[1]) != MATCHER_OUTPUTS:
+        inputs = self._session.get_inputs()
+        names = [i.name for i in inputs], [o.name for o in self._session.get_outputs()]
+        self.takes_scores = tuple(names[0]) == (*MATCHER_INPUTS, *MATCHER_SCORE_INPUTS)
+        if (tuple(names[0]) != MATCHER_INPUTS and not self.takes_scores) or tuple(names[1]) != MATCHER_OUTPUTS:
             raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
+        dim = inputs[MATCHER_INPUTS.index("desc0")].shape[-1]
+        self.descriptor_dim = int(dim) if isinstance(dim, int) else DESCRIPTOR_DIM
 
     def match(
         self,
@@ -262,13 +282,18 @@ class Matcher:
         size0: tuple[int, int],
         size1: tuple[int, int],
         threshold: float | None = None,
+        scores0: np.ndarray | None = None,
+        scores1: np.ndarray | None = None,
     ) -> Matches:
-        """``kpts*`` (N, 2) (x, y) pixels inside their image, ``desc*`` (N, 64), ``size*`` (width, height).
+        """``kpts*`` (N, 2) (x, y) pixels inside their image, ``desc*`` (N, D), ``size*`` (width, height),
+        ``scores*`` (N,) detector scores (SuperGlue's keypoint encoder reads them; 1 when not given).
         Returns the mutual matches with confidence > ``threshold`` (default: the constructor's), best first."""
         th = self.threshold if threshold is None else float(threshold)
         k0, k1 = _points(kpts0, "kpts0"), _points(kpts1, "kpts1")
-        d0, d1 = _descriptors(desc0, len(k0), "desc0"), _descriptors(desc1, len(k1), "desc1")
-        if len(k0) == 0 or len(k1) == 0:
+        d0 = _descriptors(desc0, len(k0), self.descriptor_dim, "desc0")
+        d1 = _descriptors(desc1, len(k1), self.descriptor_dim, "desc1")
+        # SuperGlue's graph needs two keypoints a side (its Sinkhorn normalisation); fewer cannot make a fit.
+        if len(k0) < 2 or len(k1) < 2:
             return Matches(np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
         feed = {
             "kpts0": k0[None],
@@ -278,6 +303,9 @@ class Matcher:
             "size0": np.array([size0], np.float32),
             "size1": np.array([size1], np.float32),
         }
+        if self.takes_scores:
+            feed["scores0"] = _scores(scores0, len(k0), "scores0")[None]
+            feed["scores1"] = _scores(scores1, len(k1), "scores1")[None]
         matches0, mscores0 = self._session.run(None, feed)
         m0, s0 = matches0[0], mscores0[0]
         i0 = np.flatnonzero((m0 >= 0) & (s0 > th))
@@ -288,7 +316,15 @@ class Matcher:
 
     def match_features(self, f0: Features, f1: Features, threshold: float | None = None) -> Matches:
         return self.match(
-            f0.keypoints, f0.descriptors, f1.keypoints, f1.descriptors, f0.image_size, f1.image_size, threshold
+            f0.keypoints,
+            f0.descriptors,
+            f1.keypoints,
+            f1.descriptors,
+            f0.image_size,
+            f1.image_size,
+            threshold,
+            f0.scores,
+            f1.scores,
         )
 
     __call__ = match
@@ -297,7 +333,7 @@ class Matcher:
         """One run on random points, so the first real pair pays no start-up cost."""
         rng = np.random.default_rng(0)
         k = rng.uniform(0, 400, (count, 2)).astype(np.float32)
-        d = rng.standard_normal((count, DESCRIPTOR_DIM)).astype(np.float32)
+        d = rng.standard_normal((count, self.descriptor_dim)).astype(np.float32)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self.match(k, d, k, d, (400, 400), (400, 400))
 
@@ -309,10 +345,19 @@ def _points(k: np.ndarray, name: str) -> np.ndarray:
     return a
 
 
-def _descriptors(d: np.ndarray, n: int, name: str) -> np.ndarray:
+def _descriptors(d: np.ndarray, n: int, dim: int, name: str) -> np.ndarray:
     a = np.ascontiguousarray(d, np.float32)
-    if a.shape != (n, DESCRIPTOR_DIM):
-        raise ValueError(f"{name} must be ({n}, {DESCRIPTOR_DIM}), got {d.shape}")
+    if a.shape != (n, dim):
+        raise ValueError(f"{name} must be ({n}, {dim}), got {d.shape}")
+    return a
+
+
+def _scores(s: np.ndarray | None, n: int, name: str) -> np.ndarray:
+    if s is None:
+        return np.ones(n, np.float32)
+    a = np.ascontiguousarray(s, np.float32)
+    if a.shape != (n,):
+        raise ValueError(f"{name} must be ({n},), got {s.shape}")
     return a
 
 
@@ -359,6 +404,14 @@ def verify_model(models_dir: Path, manifest: dict[str, Any], name: str) -> tuple
     return path, entry
 
 
+def model_for_role(models_dir: Path, manifest: dict[str, Any], role: str, default: str) -> str:
+    """Name of the manifest's model with ``role`` (extractor/matcher); ``default`` in an old manifest."""
+    names = [n for n, e in manifest["models"].items() if isinstance(e, dict) and e.get("role") == role]
+    if len(names) > 1:
+        raise LocatorError(f"{Path(models_dir) / MANIFEST_NAME}: {len(names)} models with role {role!r}: {names}")
+    return names[0] if names else default
+
+
 def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | None = None) -> Models:
     """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
     the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
@@ -366,12 +419,13 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
     settings = settings or OnnxSettings()
     root = Path(models_dir) if models_dir is not None else settings.models_dir
     manifest = read_manifest(root)
-    xpath, xentry = verify_model(root, manifest, EXTRACTOR_NAME)
-    mpath, _ = verify_model(root, manifest, MATCHER_NAME)
+    xname = model_for_role(root, manifest, "extractor", EXTRACTOR_NAME)
+    xpath, xentry = verify_model(root, manifest, xname)
+    mpath, _ = verify_model(root, manifest, model_for_role(root, manifest, "matcher", MATCHER_NAME))
     try:
         top_k_max = int(xentry["export"]["top_k"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise LocatorError(f"{root / MANIFEST_NAME}: {EXTRACTOR_NAME}.export.top_k is missing") from exc
+        raise LocatorError(f"{root / MANIFEST_NAME}: {xname}.export.top_k is missing") from exc
     for key in ("top_k_recognition", "top_k_sorting"):
         if getattr(settings, key) > top_k_max:
             raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
