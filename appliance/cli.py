@@ -417,6 +417,10 @@ def build_parser() -> argparse.ArgumentParser:
     m_list.add_argument("--json", action="store_true", help="print the manifest as JSON")
     m_list.set_defaults(func=cmd_models_list)
     # --- models (end) ---
+    # --- train: SuperPoint + SuperGlue by the papers' self-supervised recipe (export extra) ---
+    from appliance.models.training.command import add_train_parser
+
+    add_train_parser(sub)
     # --- calibrate: intrinsics, belt, encoder, check, set (calibration/cli.py) (begin) ---
     from calibration.cli import add_calibrate_parser
 

@@ -54,7 +54,7 @@ def _limit(img: FloatArray, max_side: int = MAX_SIDE) -> FloatArray:
     h, w = img.shape
     s = max_side / max(h, w)
     if s < 1:
-        img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)  # type: ignore[assignment]  # cv2/numpy stubs
     return img
 
 

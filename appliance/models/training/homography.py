@@ -122,7 +122,7 @@ def inside(points: NDArray[np.floating], shape: tuple[int, int], border: float =
 
 def warp_image(image: FloatArray, homography: F64, out_shape: tuple[int, int] | None = None) -> FloatArray:
     h, w = out_shape or image.shape[:2]
-    return cv2.warpPerspective(image, homography, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+    return cv2.warpPerspective(image, homography, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)  # type: ignore[return-value]  # cv2/numpy stubs
 
 
 @dataclass(frozen=True)
@@ -168,18 +168,18 @@ def photometric(rng: np.random.Generator, image: FloatArray, config: Photometric
                 )
                 cv2.ellipse(mask, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
             ks = float(rng.uniform(5, max(6, min(h, w) / 6)))
-            mask = cv2.GaussianBlur(mask, (0, 0), ks)
+            mask = cv2.GaussianBlur(mask, (0, 0), ks)  # type: ignore[assignment]  # cv2/numpy stubs
             img = img * (1 - np.float32(rng.uniform(-c.shading, c.shading)) * mask)
         elif op == 4:
             if rng.random() < 0.5:
-                img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, c.blur)))
+                img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, c.blur)))  # type: ignore[assignment]  # cv2/numpy stubs
             else:  # motion blur along a random direction
                 k = 2 * int(rng.integers(1, max(2, int(c.blur * 2) + 1))) + 1
                 kernel = np.zeros((k, k), np.float32)
                 kernel[k // 2, :] = 1.0
                 rot = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
-                kernel = cv2.warpAffine(kernel, rot, (k, k))
-                img = cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))
+                kernel = cv2.warpAffine(kernel, rot, (k, k))  # type: ignore[assignment]  # cv2/numpy stubs
+                img = cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))  # type: ignore[assignment]  # cv2/numpy stubs
         elif op == 5:
             img = img + rng.normal(0, rng.uniform(0, c.noise), img.shape).astype(np.float32)
         else:

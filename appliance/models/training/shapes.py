@@ -158,12 +158,12 @@ def draw_checkerboard(rng: np.random.Generator, cv: _Canvas) -> None:
     size = rng.uniform(0.4, 0.8) * min(h, w)
     cell = size / max(rows, cols)
     grid = np.stack(np.meshgrid(np.arange(cols + 1) * cell, np.arange(rows + 1) * cell), -1).reshape(-1, 2)
-    src = np.float32([[0, 0], [cols * cell, 0], [cols * cell, rows * cell], [0, rows * cell]])
+    src = np.float32([[0, 0], [cols * cell, 0], [cols * cell, rows * cell], [0, rows * cell]])  # type: ignore[arg-type]  # cv2/numpy stubs
     cx, cy = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
     ang = rng.uniform(0, 2 * np.pi)
     rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
     dst = (src - src.mean(0)) @ rot.T + [cx, cy] + rng.uniform(-0.15, 0.15, (4, 2)) * size
-    hom = cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+    hom = cv2.getPerspectiveTransform(src, dst.astype(np.float32))  # type: ignore[call-overload]  # cv2/numpy stubs
     pts = cv2.perspectiveTransform(grid.reshape(-1, 1, 2).astype(np.float64), hom).reshape(rows + 1, cols + 1, 2)
     pts = np.round(pts)
     whole = _mask((h, w))
@@ -180,7 +180,7 @@ def draw_checkerboard(rng: np.random.Generator, cv: _Canvas) -> None:
     cv.img[m > 0] = c1
     for p in pts.reshape(-1, 2):
         if 0 <= p[0] <= w - 1 and 0 <= p[1] <= h - 1:
-            cv.corners.append(p)
+            cv.corners.append(p)  # type: ignore[arg-type]  # cv2/numpy stubs
 
 
 def draw_stripes(rng: np.random.Generator, cv: _Canvas) -> None:
@@ -274,7 +274,7 @@ def render_shapes(
         PRIMITIVES[name](rng, cv)
     img = cv.img.astype(np.float32) / 255.0
     if blur > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur)
+        img = cv2.GaussianBlur(img, (0, 0), blur)  # type: ignore[assignment]  # cv2/numpy stubs
     if noise > 0:
         img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
     img = np.clip(img, 0.0, 1.0).astype(np.float32)

@@ -124,7 +124,7 @@ def shapes_batch(
         if augment and rng.random() < 0.5:
             hom = sample_homography(rng, shape, PAIRS)
             img = warp_image(img, hom)
-            pts = warp_points(pts, hom)
+            pts = warp_points(pts, hom)  # type: ignore[assignment]  # cv2/numpy stubs
             pts = pts[inside(pts, shape)]
         if augment:
             img = photometric(rng, img)
