@@ -215,3 +215,21 @@ def test_shipped_onnx_files_match_their_checkpoints() -> None:
     # The trained networks find the shift: most matches are right to 3 px.
     err = np.linalg.norm(f0.keypoints[m.matches[:, 0]] - (f1.keypoints[m.matches[:, 1]] + [20, 10]), axis=1)
     assert np.mean(err < 3) > 0.8
+
+
+def test_batch_norm_folds_into_the_release_layout() -> None:
+    from appliance.models.definitions.superpoint import PRESETS
+
+    torch.manual_seed(0)
+    net = SuperPoint(PRESETS["small"], batch_norm=True).eval()
+    assert net.bn is not None
+    for bn in net.bn.values():  # statistics and affine parameters away from the identity
+        bn.running_mean.uniform_(-0.5, 0.5)
+        bn.running_var.uniform_(0.5, 2.0)
+        bn.weight.data.uniform_(0.5, 1.5)
+        bn.bias.data.uniform_(-0.2, 0.2)
+    folded = net.folded()
+    assert folded.bn is None and folded.state_dict().keys() == SuperPoint(PRESETS["small"]).state_dict().keys()
+    x = torch.rand(2, 1, 64, 80)
+    for a, b in zip(net(x), folded(x), strict=True):
+        assert torch.allclose(a, b, atol=1e-5)

@@ -206,7 +206,15 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
     for name in ("magicpoint.pt", "superpoint.pt", "superglue.pt"):
         a = torch.load(tmp_path / "a" / name, weights_only=True)
         b = torch.load(tmp_path / "b" / name, weights_only=True)
-        assert set(a) == {"model", "config", "state_dict", "recipe"}
+        # SuperPoint trains with batch norm: the release-layout weights plus the training form.
+        extra = set() if name == "superglue.pt" else {"training_state_dict"}
+        assert set(a) == {"model", "config", "state_dict", "recipe"} | extra
+        if extra:
+            from appliance.models.definitions.superpoint import SuperPoint
+
+            assert not any(k.startswith("bn.") for k in a["state_dict"])  # loads into the release layout
+            assert any(k.startswith("bn.") for k in a["training_state_dict"])
+            assert a["state_dict"].keys() == SuperPoint().state_dict().keys()
         assert a["model"] == ("superglue" if name == "superglue.pt" else "superpoint")
         assert a["recipe"]["seed"] == 3 and "torch" in a["recipe"] and "data_sources" in a["recipe"]
         assert a["state_dict"].keys() == b["state_dict"].keys()

@@ -145,6 +145,9 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         if not saved.get("partial", False):
             raise GangueError(f"{options.save_run}: that run is complete; re-render it with --load-run")
         resume, old = saved["run"], saved["meta"]
+        if not options.methods:
+            # The saved run's methods, not today's registry (a backend registered since would not resume).
+            methods = _methods([m.name for m in resume.methods])
         started = _dt.datetime.fromisoformat(old["date"])
         load_start = old["load_average_start"]
         resumed_by = [*old.get("resumed_by", []), command]
@@ -169,7 +172,7 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         datasets,
         pairs,
         options.seed,
-        strict=bool(options.methods),
+        strict=bool(options.methods) or resume is not None,
         progress=options.progress,
         on_pair=on_pair,
         resume=resume,

@@ -12,7 +12,9 @@ max-pool after each of the first three pairs: 1/8 resolution), then two heads on
 
 The module and parameter names are the reference release's (``conv1a`` ... ``convDb``), so a licensed
 ``superpoint_v1.pth`` loads after :func:`appliance.models.convert.superpoint_state_dict` has checked it.
-The reference has no batch normalisation; neither has this definition.
+The paper trains with batch normalisation after every 3x3 convolution; the released network has none (it
+is folded into the convolutions). ``SuperPoint(batch_norm=True)`` is the training form (conv -> BN ->
+ReLU); :meth:`SuperPoint.folded` turns it into the release form, which is what is saved and exported.
 
 Made for export (:class:`SuperPointExtractor`): the image is cropped to the multiple of 8 below its size
 (keypoints stay in input pixels), NMS is the reference's max-pool suppression, border keypoints are
@@ -65,7 +67,9 @@ class SuperPoint(nn.Module):
     """The dense network: (B, 1, H, W) grey in [0, 1], H and W multiples of 8 ->
     detector logits (B, 65, H/8, W/8) and raw descriptors (B, D, H/8, W/8)."""
 
-    def __init__(self, config: SuperPointConfig | None = None) -> None:
+    BN_CONVS = ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b", "convPa", "convDa")
+
+    def __init__(self, config: SuperPointConfig | None = None, batch_norm: bool = False) -> None:
         super().__init__()
         self.config = c = config or SuperPointConfig()
         c1, c2, c3, c4 = c.widths
@@ -84,19 +88,47 @@ class SuperPoint(nn.Module):
         self.convPb = nn.Conv2d(c5, 65, 1)
         self.convDa = nn.Conv2d(c4, c5, 3, padding=1)
         self.convDb = nn.Conv2d(c5, c.descriptor_dim, 1)
+        # Training form only: not in the release layout (see the module docstring).
+        self.bn = (
+            nn.ModuleDict({n: nn.BatchNorm2d(getattr(self, n).out_channels) for n in self.BN_CONVS})
+            if batch_norm
+            else None
+        )
+
+    def _block(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        y = getattr(self, name)(x)
+        if self.bn is not None:
+            y = self.bn[name](y)
+        return self.relu(y)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = self.relu(self.conv1a(image))
-        x = self.pool(self.relu(self.conv1b(x)))
-        x = self.relu(self.conv2a(x))
-        x = self.pool(self.relu(self.conv2b(x)))
-        x = self.relu(self.conv3a(x))
-        x = self.pool(self.relu(self.conv3b(x)))
-        x = self.relu(self.conv4a(x))
-        x = self.relu(self.conv4b(x))
-        logits = self.convPb(self.relu(self.convPa(x)))
-        desc = self.convDb(self.relu(self.convDa(x)))
+        x = self._block("conv1a", image)
+        x = self.pool(self._block("conv1b", x))
+        x = self._block("conv2a", x)
+        x = self.pool(self._block("conv2b", x))
+        x = self._block("conv3a", x)
+        x = self.pool(self._block("conv3b", x))
+        x = self._block("conv4a", x)
+        x = self._block("conv4b", x)
+        logits = self.convPb(self._block("convPa", x))
+        desc = self.convDb(self._block("convDa", x))
         return logits, desc
+
+    def folded(self) -> SuperPoint:
+        """A copy in the release form: each batch normalisation (its running statistics) folded into the
+        convolution before it. Equal to this network in eval mode; the copy itself is left in eval mode."""
+        out = SuperPoint(self.config).eval()
+        with torch.no_grad():
+            for name, param in self.state_dict().items():
+                if not name.startswith("bn."):
+                    out.state_dict()[name].copy_(param)
+            if self.bn is not None:
+                for name in self.BN_CONVS:
+                    bn, conv = self.bn[name], getattr(out, name)
+                    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                    conv.weight.mul_(scale.reshape(-1, 1, 1, 1))
+                    conv.bias.copy_((conv.bias - bn.running_mean) * scale + bn.bias)
+        return out
 
 
 def heatmap(logits: torch.Tensor) -> torch.Tensor:

@@ -46,7 +46,7 @@ STAGES = ("magicpoint", "adaptation", "joint", "superglue")
 # 256 keypoints, extraction included) 1.45 s per step. These defaults: ~15 + 5 + 15 + 12 min, plus ~2 min of
 # scene rendering and evaluation: about 50 minutes.
 DEFAULT_STEPS: dict[str, int] = {
-    "magicpoint_steps": 600,
+    "magicpoint_steps": 2500,
     "adaptation_images": 150,
     "joint_steps": 450,
     "superglue_steps": 500,
@@ -70,15 +70,28 @@ def sg_config_from_dict(d: dict[str, Any]) -> SuperGlueConfig:
 
 
 def save_checkpoint(path: Path, model: str, config: Any, net: torch.nn.Module, recipe: dict[str, Any]) -> None:
+    """``state_dict`` in the release layout (batch norm folded: what is exported); a SuperPoint trained with
+    batch norm also keeps ``training_state_dict`` (with it) so that training can go on from the file."""
+    extra: dict[str, Any] = {}
+    if isinstance(net, SuperPoint) and net.bn is not None:
+        extra["training_state_dict"] = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        was_training = net.training
+        folded = net.eval().folded()
+        net.train(was_training)
+        net = folded
     state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     recipe = json.loads(json.dumps(recipe, default=str))  # plain types only: loads with weights_only=True
-    torch.save({"model": model, "config": config.to_dict(), "state_dict": state, "recipe": recipe}, path)
+    torch.save({"model": model, "config": config.to_dict(), "state_dict": state, "recipe": recipe, **extra}, path)
 
 
 def load_superpoint(path: Path) -> SuperPoint:
     ck = torch.load(path, map_location="cpu", weights_only=True)
     if ck.get("model") != "superpoint":
         raise ValueError(f"{path} is not a SuperPoint checkpoint (model={ck.get('model')!r})")
+    if "training_state_dict" in ck:  # trained here with batch norm: go on in that form
+        net = SuperPoint(sp_config_from_dict(ck["config"]), batch_norm=True)
+        net.load_state_dict(ck["training_state_dict"])
+        return net
     net = SuperPoint(sp_config_from_dict(ck["config"]))
     net.load_state_dict(ck["state_dict"])
     return net
@@ -110,7 +123,7 @@ def train(
     shapes_size: tuple[int, int] = (128, 160),
     adaptation_images: int = DEFAULT_STEPS["adaptation_images"],
     adaptation_homographies: int = 32,
-    adaptation_threshold: float = 0.015,
+    adaptation_threshold: float = 0.005,
     adaptation_top_k: int = 300,
     crop_size: tuple[int, int] = (240, 320),
     joint_steps: int = DEFAULT_STEPS["joint_steps"],
@@ -210,7 +223,7 @@ def train(
         net = load_superpoint(init_dir / "superpoint.pt")
         sp_cfg = net.config
     if "magicpoint" in run:
-        net = SuperPoint(sp_cfg)
+        net = SuperPoint(sp_cfg, batch_norm=True)  # the paper trains with batch norm (folded when saved)
         res = tsp.train_magicpoint(
             net, _stage_rng(seed, "magicpoint"), steps=magicpoint_steps, batch=magicpoint_batch,
             shape=shapes_size, lr=magicpoint_lr, log=record,
