@@ -40,16 +40,16 @@ from appliance.models.training.homography import ADAPTATION, PAIRS, PhotometricC
 
 STAGES = ("magicpoint", "adaptation", "joint", "superglue")
 
-# Measured on the 2-core appliance CPU (preset "small", torch 2.13, niced beside a running benchmark; CPU
-# seconds / 2 threads, i.e. the idle-machine estimate): magicpoint (batch 16, 128x160) 1.55 s per step,
-# adaptation 2.0 s per image (32 views, 240x320), joint (2 pairs, 240x320) 2.0 s per step, superglue (1 pair,
-# 256 keypoints, extraction included) 1.45 s per step. These defaults: ~15 + 5 + 15 + 12 min, plus ~2 min of
-# scene rendering and evaluation: about 50 minutes.
+# Measured on the idle 2-core appliance CPU (preset "small", torch 2.13, 2 threads; 2026-12-13 run in
+# models/superpoint-superglue/training/train-log.jsonl): scene rendering 200 s, magicpoint (batch 16, 128x160)
+# 0.55 s per step, adaptation 1.96 s per image (32 views, 240x320), joint (2 pairs, 240x320) 0.74 s per step,
+# superglue (1 pair, 256 keypoints, extraction included) 0.30 s per step. These defaults: 3 + 23 + 5 + 18 + 10
+# min, about an hour. MagicPoint needs its 2500 steps: at 600 it had not left the all-dustbin plateau.
 DEFAULT_STEPS: dict[str, int] = {
     "magicpoint_steps": 2500,
     "adaptation_images": 150,
-    "joint_steps": 450,
-    "superglue_steps": 500,
+    "joint_steps": 1500,
+    "superglue_steps": 2000,
 }
 
 

@@ -1,0 +1,101 @@
+"""The superpoint+superglue backend with the shipped weights trained in this project (ONNX Runtime only, no torch):
+integrity, the graph contract, homography recovery on photos the training never saw (Debian's opencv-doc),
+and the locator on rendered rocks."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from photo_scenes import _corner_error, _scene, opencv_photo
+from test_locator_imssp import SCALE_HINT, box_around, render_pair
+
+from appliance.config import LocatorSettings
+from appliance.locator import Locator, open_locator
+from appliance.models.runtime import SPSG_MODELS_DIR, Models, SpsgOnnxSettings, load_models, read_manifest
+from simulator.scene import BeltTexture, SceneRenderer
+
+SETTINGS = SpsgOnnxSettings()
+# Held out: none of these photos is in the training data (skimage photos and simulator scenes).
+HELD_OUT = ["baboon.jpg", "building.jpg", "fruits.jpg", "home.jpg", "starry_night.jpg", "leuvenA.jpg"]
+
+
+@pytest.fixture(scope="module")
+def models() -> Models:
+    m = load_models(settings=SETTINGS)
+    m.warm_up()
+    return m
+
+
+def test_shipped_models_are_the_trained_ones_and_load_by_role(models: Models) -> None:
+    manifest = read_manifest(SPSG_MODELS_DIR)
+    roles = {name: e["role"] for name, e in manifest["models"].items()}
+    assert roles == {"superpoint": "extractor", "superglue": "matcher"}
+    assert models.extractor.model_path.name == "superpoint.onnx"
+    assert models.matcher.takes_scores and models.matcher.descriptor_dim == 128
+    for entry in manifest["models"].values():  # provenance: our own checkpoint and the recipe that made it
+        recipe = entry["source"]["recipe"]
+        assert recipe["seed"] == 0 and recipe["preset"] == "small" and "converted_from" not in recipe
+        assert (SPSG_MODELS_DIR / "training" / entry["source"]["checkpoint"]).is_file()
+    assert SETTINGS.match_threshold == pytest.approx(0.2)
+
+
+def _locate(models: Models, rec: np.ndarray, sort: np.ndarray) -> tuple[np.ndarray | None, int]:
+    f0 = models.extractor.extract(rec, top_k=SETTINGS.top_k_recognition)
+    f1 = models.extractor.extract(sort, top_k=SETTINGS.top_k_sorting)
+    m = models.matcher.match_features(f0, f1)
+    assert np.all(np.diff(m.confidences) <= 0), "matches must come best first (PROSAC)"
+    if len(m) < 4:
+        return None, len(m)
+    h_est, _ = cv2.findHomography(f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]], cv2.USAC_PROSAC, 3.0)
+    return h_est, len(m)
+
+
+@pytest.mark.parametrize("name", HELD_OUT)
+def test_homography_recovered_on_held_out_photos(models: Models, name: str) -> None:
+    photo = opencv_photo(name)
+    if photo is None:
+        if os.environ.get("CI"):
+            pytest.fail("opencv-doc is not installed (make test installs it)")
+        pytest.skip("opencv-doc is not installed (apt-get install opencv-doc)")
+    rng = np.random.default_rng(100)
+    errors = []
+    for _ in range(3):
+        rec, sort, h_true = _scene(photo, rng)
+        h_est, _ = _locate(models, rec, sort)
+        errors.append(_corner_error(h_true, h_est) if h_est is not None else np.inf)
+    assert max(errors) <= 3.0, f"{name}: mean corner errors {np.round(errors, 2)} px"
+
+
+@pytest.fixture(scope="module")
+def spsg() -> Locator:
+    loc = open_locator(LocatorSettings(backend="superpoint+superglue"))
+    assert loc.backend_name == "superpoint+superglue"
+    loc.warm_up()
+    return loc
+
+
+@pytest.mark.parametrize(("seed", "turn", "kind"), [(1, 0, "gangue"), (3, 90, "gangue"), (4, 180, "coal")])
+def test_locator_finds_a_rendered_rock(spsg: Locator, seed: int, turn: float, kind: str) -> None:
+    renderer = SceneRenderer(BeltTexture(11))
+    rec, polygon, sort, truth = render_pair(renderer, seed, turn, kind)
+    r = spsg.locate(rec, polygon, sort, box_around(truth), SCALE_HINT)
+    assert r.found, r.summary()
+    assert r.polygon is not None
+    err = np.linalg.norm(r.polygon.mean(axis=0) - truth.mean(axis=0))
+    assert err < 3.0, f"centre off by {err:.2f} px"
+
+
+def test_unrelated_pair_is_not_found(spsg: Locator) -> None:
+    renderer = SceneRenderer(BeltTexture(11))
+    rec, polygon, _, _ = render_pair(renderer, 7, 0)
+    _, _, other, truth = render_pair(renderer, 8, 0, "coal")
+    r = spsg.locate(rec, polygon, other, box_around(truth), SCALE_HINT)
+    assert not r.found and r.reason is not None
+
+
+def test_models_dir_is_the_shipped_one() -> None:
+    assert Path(SETTINGS.models_dir) == SPSG_MODELS_DIR and (SPSG_MODELS_DIR / "README.md").is_file()
