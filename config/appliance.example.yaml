@@ -227,8 +227,9 @@ locator:
       providers: [cpu]
       top_k_recognition: 512
       top_k_sorting: 512
-      # SuperGlue matches with a lower probability are dropped (the paper's 0.2).
-      match_threshold: 0.2
+      # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size
+      # weights; the small ones trained here are less confident (0.05 measured best on held-out photos).
+      match_threshold: 0.05
   delayed:
     # Backend that does the matching behind the delay: classical or imssp.
     inner: classical

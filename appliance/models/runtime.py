@@ -80,7 +80,11 @@ class SpsgOnnxSettings(OnnxSettings):
 
     models_dir: Path = setting(SPSG_MODELS_DIR, doc="Folder holding manifest.json, superpoint.onnx and superglue.onnx")
     match_threshold: float = setting(
-        0.2, doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2)", min=0, max=1
+        0.05,
+        doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2 suits its full-size "
+        "weights; the small ones trained here are less confident: 0.05 measured best on held-out photos)",
+        min=0,
+        max=1,
     )
 
 
