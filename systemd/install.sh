@@ -41,6 +41,11 @@ inst 0644 "$SRC/config/gangue.dbc" "$ETC/gangue.dbc"
 for f in "$SRC"/models/manifest.json "$SRC"/models/*.onnx "$SRC"/models/LICENSE* "$SRC"/models/README.md; do
     [ -e "$f" ] && inst 0644 "$f" "$SHARE/models/$(basename "$f")"
 done
+# The superpoint+superglue backend's models (the training checkpoints stay in the source tree).
+for f in "$SRC"/models/superpoint-superglue/manifest.json "$SRC"/models/superpoint-superglue/*.onnx \
+    "$SRC"/models/superpoint-superglue/README.md; do
+    [ -e "$f" ] && inst 0644 "$f" "$SHARE/models/superpoint-superglue/$(basename "$f")"
+done
 inst 0644 "$SRC/README.md" /usr/share/doc/gangue/README.md
 
 conf_tmp=$(mktemp)
