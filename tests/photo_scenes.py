@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 import skimage.data
@@ -58,3 +60,16 @@ def opencv_photo(name: str) -> np.ndarray | None:
     """A photo of Debian's opencv-doc (BGR), None when the package is not installed."""
     img = cv2.imread(f"{OPENCV_DATA}/{name}", cv2.IMREAD_COLOR)
     return None if img is None else np.ascontiguousarray(img)
+
+
+def locate_homography(models: Any, rec: np.ndarray, sort: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """Extract both images with the models' budgets, match, PROSAC: (homography or None, match count)."""
+    f0 = models.extractor.extract(rec, top_k=models.settings.top_k_recognition)
+    f1 = models.extractor.extract(sort, top_k=models.settings.top_k_sorting)
+    m = models.matcher.match_features(f0, f1)
+    assert np.all(np.diff(m.confidences) <= 0), "matches must come best first (PROSAC)"
+    if len(m) < 4:
+        return None, len(m)
+    src, dst = f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]]
+    h_est, _ = cv2.findHomography(src, dst, cv2.USAC_PROSAC, 3.0)
+    return h_est, len(m)

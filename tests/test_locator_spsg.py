@@ -7,10 +7,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from photo_scenes import _corner_error, _scene, opencv_photo
+from photo_scenes import locate_homography as _locate
 from test_locator_imssp import SCALE_HINT, box_around, render_pair
 
 from appliance.config import LocatorSettings
@@ -41,17 +41,6 @@ def test_shipped_models_are_the_trained_ones_and_load_by_role(models: Models) ->
         assert recipe["seed"] == 0 and recipe["preset"] == "small" and "converted_from" not in recipe
         assert (SPSG_MODELS_DIR / "training" / entry["source"]["checkpoint"]).is_file()
     assert SETTINGS.match_threshold == pytest.approx(0.05)
-
-
-def _locate(models: Models, rec: np.ndarray, sort: np.ndarray) -> tuple[np.ndarray | None, int]:
-    f0 = models.extractor.extract(rec, top_k=SETTINGS.top_k_recognition)
-    f1 = models.extractor.extract(sort, top_k=SETTINGS.top_k_sorting)
-    m = models.matcher.match_features(f0, f1)
-    assert np.all(np.diff(m.confidences) <= 0), "matches must come best first (PROSAC)"
-    if len(m) < 4:
-        return None, len(m)
-    h_est, _ = cv2.findHomography(f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]], cv2.USAC_PROSAC, 3.0)
-    return h_est, len(m)
 
 
 def test_homography_recovered_on_held_out_photos(models: Models) -> None:

@@ -11,7 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from photo_scenes import REC_H, REC_W, SORT_H, SORT_W, _corner_error, _photo, _scene  # noqa: F401
+from photo_scenes import SORT_H, SORT_W, _corner_error, _photo, _scene
+from photo_scenes import locate_homography as _locate
 
 from appliance.cli import main as gangue_main
 from appliance.errors import LocatorError
@@ -35,18 +36,6 @@ def models() -> Models:
     m = load_models(settings=SETTINGS)
     m.warm_up()
     return m
-
-
-def _locate(models: Models, rec: np.ndarray, sort: np.ndarray) -> tuple[np.ndarray | None, int]:
-    f0 = models.extractor.extract(rec, top_k=SETTINGS.top_k_recognition)
-    f1 = models.extractor.extract(sort, top_k=SETTINGS.top_k_sorting)
-    m = models.matcher.match_features(f0, f1)
-    assert np.all(np.diff(m.confidences) <= 0), "matches must come best first (PROSAC)"
-    if len(m) < 4:
-        return None, len(m)
-    src, dst = f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]]
-    h_est, _ = cv2.findHomography(src, dst, cv2.USAC_PROSAC, 3.0)
-    return h_est, len(m)
 
 
 # --- integrity ---------------------------------------------------------------------------------------------
