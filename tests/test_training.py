@@ -233,6 +233,53 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
     load_superpoint(tmp_path / "a" / "superpoint.pt")
     load_superglue(tmp_path / "a" / "superglue.pt")
 
+    # the reproduction check used for the shipped weights: identical runs pass, a changed tensor fails
+    from appliance.models.training.compare import compare_folders, main
+
+    assert all(d.within(0.0) and d.identical == d.tensors > 0 for d in compare_folders(tmp_path / "a", tmp_path / "b"))
+    assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    ck = torch.load(tmp_path / "b" / "superglue.pt", weights_only=True)
+    key = next(k for k, v in ck["state_dict"].items() if v.is_floating_point())
+    ck["state_dict"][key] = ck["state_dict"][key] + 1e-3
+    torch.save(ck, tmp_path / "b" / "superglue.pt")
+    diffs = {d.name: d for d in compare_folders(tmp_path / "a", tmp_path / "b")}
+    assert diffs["superpoint.pt"].within(0.0) and not diffs["superglue.pt"].within(0.0)
+    assert diffs["superglue.pt"].worst == f"state_dict.{key}" and abs(diffs["superglue.pt"].max_abs - 1e-3) < 1e-6
+    assert diffs["superglue.pt"].within(2e-3)
+    assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 1
+    (tmp_path / "b" / "magicpoint.pt").unlink()
+    assert compare_folders(tmp_path / "a", tmp_path / "b")[0].missing
+
+
+def test_fine_tune_from_init_skips_magicpoint_and_moves_the_weights(tmp_path: Path) -> None:
+    import torch
+
+    from appliance.models.training.compare import compare_folders
+    from appliance.models.training.recipe import load_superglue, load_superpoint, train
+
+    _tiny(tmp_path / "base")
+    images = tmp_path / "belt"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):  # a plant's own folder: any images, read recursively
+        (images / f"sub{i}").mkdir()
+        img = cv2.GaussianBlur(rng.integers(0, 255, (150, 200), dtype=np.uint8), (5, 5), 0)
+        cv2.imwrite(str(images / f"sub{i}" / "frame.png"), img)
+    s = train(
+        tmp_path / "tuned", seed=4, init=tmp_path / "base", images_dirs=[images], belt_scenes=0, photos=False,
+        adaptation_images=2, adaptation_homographies=3, crop_size=(96, 128), joint_steps=2, joint_batch=1,
+        superglue_steps=2, superglue_top_k=64, eval_pairs=1,
+    )  # fmt: skip
+    assert s["stages"] == ["adaptation", "joint", "superglue"]
+    assert not (tmp_path / "tuned" / "magicpoint.pt").exists()
+    ck = torch.load(tmp_path / "tuned" / "superpoint.pt", weights_only=True)
+    assert ck["recipe"]["init"] == str(tmp_path / "base") and ck["recipe"]["data_sources"]["folders"] == [str(images)]
+    # same architecture as the base, weights moved by the fine-tuning
+    for d in compare_folders(tmp_path / "base", tmp_path / "tuned", ("superpoint.pt", "superglue.pt")):
+        assert not d.missing and d.identical < d.tensors, d
+    load_superpoint(tmp_path / "tuned" / "superpoint.pt")
+    load_superglue(tmp_path / "tuned" / "superglue.pt")
+
 
 def test_command_parser() -> None:
     from appliance.models.training.command import _stages, add_train_parser, run_train
