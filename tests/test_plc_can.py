@@ -208,6 +208,8 @@ def test_garbage_frames_are_counted_logged_and_survived(
     enc = CanEncoder(EncoderSettings(backend="can", can=CanEncoderSettings(interface="virtual", channel=channel)))
     cleanup.append(enc)
     assert wait_until(lambda: link.stats().connected)
+    # The encoder opens its bus in its own thread; a virtual bus only hears frames sent after that.
+    assert wait_until(lambda: enc.counters()["frames"] > 0)
     sent = plc.send_garbage()
     assert wait_until(lambda: link.stats().malformed == sent["link_malformed"])
     assert wait_until(lambda: enc.counters()["malformed"] == sent["encoder_malformed"])

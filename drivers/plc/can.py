@@ -29,9 +29,7 @@ One thread owns the bus (receive and send), so no python-can object is shared be
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +38,8 @@ from typing import Any
 import can
 
 from appliance.config import CanBusSettings, PlcSettings
-from appliance.errors import BackendUnavailableError, PlcConnectionError
-from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
+from appliance.errors import BackendUnavailableError
+from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.dbc import (
     CAN_ERR_BUSOFF,
     GangueDbc,
@@ -50,8 +48,8 @@ from drivers.plc.dbc import (
     PlcHeartbeat,
     load_dbc,
 )
-from drivers.plc.modbus import next_seq
-from drivers.plc.outbox import Dropped, Outbox, OutboxEntry
+from drivers.plc.delivery import DeliveryLink, next_seq
+from drivers.plc.outbox import OutboxEntry
 
 log = logging.getLogger("drivers.plc.can")
 
@@ -131,7 +129,7 @@ def seq_ahead(a: int, b: int) -> bool:
     return 0 < d < 0x8000
 
 
-class CanPlcLink(PlcLink):
+class CanPlcLink(DeliveryLink):
     """``PlcLink`` over CAN. ``dbc`` overrides the DBC named in the settings; ``bus_factory`` the bus."""
 
     backend_name = "can"
@@ -152,26 +150,11 @@ class CanPlcLink(PlcLink):
         self._open_bus: BusFactory = bus_factory or open_bus
         cmd_bits = self._dbc.word_bits["plc_command"]
         self._enable_mask = 1 << cmd_bits["enable"] if "enable" in cmd_bits else 0
-        self._lock = threading.Lock()
-        self._changed = threading.Condition(self._lock)
-        self._stop_requested = False
-        self._thread: threading.Thread | None = None
-        # Guarded by _lock:
-        self._outbox = Outbox(
-            limit=settings.outbox_limit,
-            max_age_s=settings.max_target_age_s,
-            backend=self.backend_name,
-            journal_path=journal_path,
-        )
-        self._inflight: dict[int, _Pending] = {}
-        self._pending_events: deque[DeliveryEvent] = deque()
-        self._bus_open = False
-        self._written = self._acked = self._reconnects = 0
-        self._bus_errors = self._bus_off = self._malformed = self._resent = 0
         self._status = self._dbc.register_map.register("appliance_status").mask("running")
-        self._faults = 0
-        self._plc_heartbeat: int | None = None
-        self._plc_command: int | None = None
+        # Guarded by _lock:
+        self._inflight: dict[int, _Pending] = {}
+        self._bus_open = False
+        self._bus_errors = self._bus_off = self._malformed = self._resent = 0
         self._plc_last_seq: int | None = None
         self._plc_seen_at: float | None = None
         # Link thread only:
@@ -196,43 +179,20 @@ class CanPlcLink(PlcLink):
 
     # ---------------------------------------------------------------------------------------- API
 
-    def start(self) -> None:
-        if self._closed:
-            raise PlcConnectionError("link is shut down", backend=self.backend_name)
-        if self._thread is not None:
-            return
-        self._thread = threading.Thread(target=self._run, name="plc-can", daemon=True)
-        self._thread.start()
-
-    def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
-        """Queue ``target``. Raises ``FrameRangeError`` at once if a field does not fit its signal."""
+    def _check_target(self, target: GraspTarget) -> None:
+        """``FrameRangeError`` at once if a field does not fit its signal."""
         self._dbc.check_target(target)
-        with self._lock:
-            if self._closed:
-                raise PlcConnectionError("link is shut down", backend=self.backend_name)
-            accepted, dropped = self._outbox.put(target, recovered=recovered)
-            self._queue_drops(dropped)
-        return accepted
+
+    def _in_flight_locked(self) -> int:
+        return len(self._inflight)
+
+    def _stop_transport(self) -> None:
+        self._close_bus()
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
-            ob = self._outbox
-            return PlcLinkStats(
-                connected=self._bus_open and self._plc_alive,
-                queued=len(ob),
-                in_flight=len(self._inflight),
-                written=self._written,
-                acked=self._acked,
-                dropped=ob.dropped,
-                reconnects=self._reconnects,
-                expired=ob.expired,
-                held=self._held_locked(),
-                duplicates_ignored=ob.duplicates,
-                replayed=ob.replayed,
-                journal_ok=ob.journal_ok,
-                journal_errors=ob.journal_errors,
-                bus_errors=self._bus_errors,
-                malformed=self._malformed,
+            return self._stats_locked(
+                connected=self._bus_open and self._plc_alive, bus_errors=self._bus_errors, malformed=self._malformed
             )
 
     @property
@@ -245,49 +205,6 @@ class CanPlcLink(PlcLink):
         """Target sends beyond the first (ack timeout, INCOMPLETE, PLC back, bus re-opened)."""
         with self._lock:
             return self._resent
-
-    def wait_idle(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._changed:
-            while len(self._outbox) or self._inflight:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._changed.wait(remaining)
-            return True
-
-    def set_status(self, status: int, faults: int) -> None:
-        for name, value in (("status", status), ("faults", faults)):
-            if not 0 <= value <= 0xFFFF:
-                raise ValueError(f"{name} must fit 16 bits, got {value}")
-        with self._lock:
-            self._status, self._faults = status, faults
-
-    @property
-    def plc_command(self) -> int | None:
-        with self._lock:
-            return self._plc_command
-
-    @property
-    def plc_heartbeat(self) -> int | None:
-        with self._lock:
-            return self._plc_heartbeat
-
-    def _shutdown(self) -> None:
-        self._stop_requested = True
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            if self._thread.is_alive():
-                log.error("link thread did not stop")
-        self._close_bus()
-        with self._lock:
-            queued, in_flight = len(self._outbox), len(self._inflight)
-            journal_ok = self._outbox.journal_ok
-            self._outbox.close()
-            self._changed.notify_all()
-        if queued or in_flight:
-            kept = "kept in the journal" if self.journal_path is not None and journal_ok else "NOT journalled"
-            log.warning("shutdown with %d target(s) queued and %d in flight undelivered (%s)", queued, in_flight, kept)
 
     # --------------------------------------------------------------------------------- link thread
 
@@ -506,41 +423,3 @@ class CanPlcLink(PlcLink):
         else:
             log.info("acked target_id=%s seq=%d", p.target.target_id, p.seq)
         self._notify(DeliveryEvent("acked", p.target, p.seq, time.monotonic(), replayed=p.entry.replayed))
-
-    # -------------------------------------------------------------------------------- helpers
-
-    def _held_locked(self) -> bool:
-        cmd = self._plc_command
-        return bool(self._enable_mask) and cmd is not None and not cmd & self._enable_mask
-
-    def _held(self) -> bool:
-        with self._lock:
-            return self._held_locked()
-
-    def _queue_drops(self, dropped: list[Dropped]) -> None:
-        now = time.monotonic()
-        for d in dropped:
-            e = d.entry
-            self._pending_events.append(
-                DeliveryEvent("dropped", e.target, e.seq or 0, now, reason=d.reason, replayed=e.replayed)
-            )
-        if dropped:
-            self._changed.notify_all()
-
-    def _expire(self) -> None:
-        with self._lock:
-            self._queue_drops(self._outbox.expire())
-
-    def _flush_events(self) -> None:
-        while True:
-            with self._lock:
-                if not self._pending_events:
-                    return
-                event = self._pending_events.popleft()
-            self._notify(event)
-
-    def _notify(self, event: DeliveryEvent) -> None:
-        try:
-            self._emit(event)
-        except Exception:
-            log.exception("delivery listener failed on %s target_id=%s", event.kind, event.target.target_id)

@@ -26,7 +26,6 @@ import logging
 import socket
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,9 +33,10 @@ from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from appliance.config import PlcSettings
-from appliance.errors import PlcConnectionError, PlcProtocolError
-from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
-from drivers.plc.outbox import Dropped, Outbox, OutboxEntry
+from appliance.errors import PlcProtocolError
+from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
+from drivers.plc.delivery import DeliveryLink, next_seq
+from drivers.plc.outbox import OutboxEntry
 from drivers.plc.register_map import (
     MAX_READ_REGISTERS,
     RegisterDef,
@@ -47,13 +47,6 @@ from drivers.plc.register_map import (
 )
 
 log = logging.getLogger("drivers.plc.modbus")
-
-SEQ_MAX = 0xFFFF
-
-
-def next_seq(seq: int) -> int:
-    """1..65535, wrapping past 0 (0 means "slot never used" on the PLC)."""
-    return seq % SEQ_MAX + 1
 
 
 def connect_client(client: ModbusTcpClient, host: str, port: int, timeout_s: float) -> None:
@@ -90,7 +83,7 @@ def bit_mask(register: RegisterDef, name: str) -> int:
     return 0
 
 
-class ModbusPlcLink(PlcLink):
+class ModbusPlcLink(DeliveryLink):
     """``PlcLink`` over Modbus TCP. ``register_map`` overrides the map named in the settings."""
 
     backend_name = "modbus"
@@ -103,27 +96,12 @@ class ModbusPlcLink(PlcLink):
         self._map = register_map if register_map is not None else load_register_map(self._mb.register_map)
         self._box = self._map.mailbox
         self._wo = self._mb.word_order
-        self._lock = threading.Lock()
-        self._changed = threading.Condition(self._lock)
         self._wake = threading.Event()
-        self._stop_requested = False
-        self._thread: threading.Thread | None = None
         self._enable_mask = bit_mask(self._map.register("plc_command"), "enable")
-        # Guarded by _lock:
-        self._outbox = Outbox(
-            limit=settings.outbox_limit,
-            max_age_s=settings.max_target_age_s,
-            backend=self.backend_name,
-            journal_path=journal_path,
-        )
-        self._slots: list[_InFlight | None] = [None] * self._box.slots
-        self._pending_events: deque[DeliveryEvent] = deque()
-        self._connected = False
-        self._written = self._acked = self._reconnects = 0
         self._status = self._map.register("appliance_status").mask("running")
-        self._faults = 0
-        self._plc_heartbeat: int | None = None
-        self._plc_command: int | None = None
+        # Guarded by _lock:
+        self._slots: list[_InFlight | None] = [None] * self._box.slots
+        self._connected = False
         # Link thread only:
         self._client: ModbusTcpClient | None = None
         self._seq = 0  # last seq handed out
@@ -157,122 +135,32 @@ class ModbusPlcLink(PlcLink):
 
     # ---------------------------------------------------------------------------------------- API
 
-    def start(self) -> None:
-        if self._closed:
-            raise PlcConnectionError("link is shut down", backend=self.backend_name)
-        if self._thread is not None:
-            return
-        self._thread = threading.Thread(target=self._run, name="plc-modbus", daemon=True)
-        self._thread.start()
+    def _check_target(self, target: GraspTarget) -> None:
+        """``RegisterRangeError`` at once if a field does not fit its register."""
+        self._box.encode_block(target, 1, self._wo)
 
-    def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
-        """Queue ``target``. Raises ``RegisterRangeError`` at once if a field does not fit its register."""
-        self._box.encode_block(target, 1, self._wo)  # range check in the caller, not later in the thread
-        with self._lock:
-            if self._closed:
-                raise PlcConnectionError("link is shut down", backend=self.backend_name)
-            accepted, dropped = self._outbox.put(target, recovered=recovered)
-            self._queue_drops(dropped)
+    def _wake_thread(self) -> None:
         self._wake.set()
-        return accepted
 
-    def _queue_drops(self, dropped: list[Dropped]) -> None:
-        """Under the lock. Emitted by the link thread: listeners are promised that thread only."""
-        now = time.monotonic()
-        for d in dropped:
-            e = d.entry
-            self._pending_events.append(
-                DeliveryEvent("dropped", e.target, e.seq or 0, now, reason=d.reason, replayed=e.replayed)
-            )
-        if dropped:
-            self._changed.notify_all()
+    def _in_flight_locked(self) -> int:
+        return sum(1 for s in self._slots if s is not None)
 
-    def _expire(self) -> None:
+    def _join_timeout_s(self) -> float:
+        return 10 + 2 * self._mb.timeout_s * (self._mb.retries + 1)
+
+    def _stop_transport(self) -> None:
         with self._lock:
-            self._queue_drops(self._outbox.expire())
-
-    def _held(self) -> bool:
-        with self._lock:
-            cmd = self._plc_command
-        return bool(self._enable_mask) and cmd is not None and not cmd & self._enable_mask
+            self._connected = False
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
-            ob = self._outbox
-            return PlcLinkStats(
-                connected=self._connected,
-                queued=len(ob),
-                in_flight=sum(1 for s in self._slots if s is not None),
-                written=self._written,
-                acked=self._acked,
-                dropped=ob.dropped,
-                reconnects=self._reconnects,
-                expired=ob.expired,
-                held=bool(self._enable_mask)
-                and self._plc_command is not None
-                and not self._plc_command & self._enable_mask,
-                duplicates_ignored=ob.duplicates,
-                replayed=ob.replayed,
-                journal_ok=ob.journal_ok,
-                journal_errors=ob.journal_errors,
-            )
-
-    def wait_idle(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self._changed:
-            while len(self._outbox) or any(s is not None for s in self._slots):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._changed.wait(remaining)
-            return True
-
-    def set_status(self, status: int, faults: int) -> None:
-        """Status word and fault bits (see the map) written with the next heartbeat."""
-        for name, value in (("status", status), ("faults", faults)):
-            if not 0 <= value <= 0xFFFF:
-                raise ValueError(f"{name} must fit 16 bits, got {value}")
-        with self._lock:
-            self._status, self._faults = status, faults
-
-    @property
-    def plc_heartbeat(self) -> int | None:
-        """Last PLC heartbeat read (with each of our heartbeats); None before the first read."""
-        with self._lock:
-            return self._plc_heartbeat
-
-    @property
-    def plc_command(self) -> int | None:
-        """Last PLC command word read; None before the first read."""
-        with self._lock:
-            return self._plc_command
-
-    def _shutdown(self) -> None:
-        self._stop_requested = True
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10 + 2 * self._mb.timeout_s * (self._mb.retries + 1))
-            if self._thread.is_alive():
-                log.error("link thread did not stop")
-        with self._lock:
-            queued, in_flight = len(self._outbox), sum(1 for s in self._slots if s is not None)
-            self._connected = False
-            journal_ok = self._outbox.journal_ok
-            self._outbox.close()
-            self._changed.notify_all()
-        if queued or in_flight:
-            kept = "kept in the journal" if self.journal_path is not None and journal_ok else "NOT journalled"
-            log.warning(
-                "shutdown with %d target(s) queued and %d in flight undelivered (%s)", queued, in_flight, kept
-            )
+            return self._stats_locked(connected=self._connected)
 
     # --------------------------------------------------------------------------------- link thread
 
     def _run(self) -> None:
         mb = self._mb
-        self._client = ModbusTcpClient(
-            mb.host, port=mb.port, timeout=mb.timeout_s, retries=mb.retries, name="plc"
-        )
+        self._client = ModbusTcpClient(mb.host, port=mb.port, timeout=mb.timeout_s, retries=mb.retries, name="plc")
         # Backoff doubles on every failed connect or failed cycle and resets only after a good cycle,
         # so a PLC that accepts connections but refuses requests is not hammered either.
         delay = mb.reconnect_delay_s
@@ -287,9 +175,7 @@ class ModbusPlcLink(PlcLink):
                         connect_client(self._client, mb.host, mb.port, mb.timeout_s)
                     except OSError as exc:
                         level = logging.DEBUG if announced_down else logging.WARNING
-                        log.log(
-                            level, "PLC %s:%d unreachable: %s; retry in %.2fs", mb.host, mb.port, exc, delay
-                        )
+                        log.log(level, "PLC %s:%d unreachable: %s; retry in %.2fs", mb.host, mb.port, exc, delay)
                         announced_down = True
                         self._sleep(delay, wake_early=False)
                         delay = min(delay * 2, mb.reconnect_delay_max_s)
@@ -342,20 +228,6 @@ class ModbusPlcLink(PlcLink):
             if woken and wake_early:
                 self._flush_events()
                 return
-
-    def _flush_events(self) -> None:
-        while True:
-            with self._lock:
-                if not self._pending_events:
-                    return
-                event = self._pending_events.popleft()
-            self._notify(event)
-
-    def _notify(self, event: DeliveryEvent) -> None:
-        try:
-            self._emit(event)
-        except Exception:  # a listener's bug must not stop deliveries
-            log.exception("delivery listener failed on %s target_id=%s", event.kind, event.target.target_id)
 
     def _cycle(self) -> None:
         now = time.monotonic()
@@ -424,9 +296,7 @@ class ModbusPlcLink(PlcLink):
         self._write(self._box.address(slot, "valid"), [1])
         inf.published = True
         if rewrite:
-            log.warning(
-                "rewritten target_id=%s seq=%d slot=%d (same seq)", inf.target.target_id, inf.seq, slot
-            )
+            log.warning("rewritten target_id=%s seq=%d slot=%d (same seq)", inf.target.target_id, inf.seq, slot)
             return
         inf.written_emitted = True
         with self._lock:
@@ -488,14 +358,10 @@ class ModbusPlcLink(PlcLink):
         assert self._client is not None
         rr = self._client.read_holding_registers(address, count=count, device_id=self._mb.device_id)
         if rr.isError():
-            raise PlcProtocolError(
-                f"read of {count} register(s) at {address} refused: {rr}", backend="modbus"
-            )
+            raise PlcProtocolError(f"read of {count} register(s) at {address} refused: {rr}", backend="modbus")
         regs = list(rr.registers)
         if len(regs) < count:
-            raise PlcProtocolError(
-                f"read at {address}: asked {count} registers, got {len(regs)}", backend="modbus"
-            )
+            raise PlcProtocolError(f"read at {address}: asked {count} registers, got {len(regs)}", backend="modbus")
         return regs[:count]
 
     def _write(self, address: int, values: list[int]) -> None:
@@ -503,6 +369,4 @@ class ModbusPlcLink(PlcLink):
         assert self._client is not None
         rr = self._client.write_registers(address, values, device_id=self._mb.device_id)
         if rr.isError():
-            raise PlcProtocolError(
-                f"write of {len(values)} register(s) at {address} refused: {rr}", backend="modbus"
-            )
+            raise PlcProtocolError(f"write of {len(values)} register(s) at {address} refused: {rr}", backend="modbus")
