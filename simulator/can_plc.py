@@ -23,7 +23,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import can
@@ -39,12 +38,12 @@ from drivers.plc.dbc import (
     assemble_target,
     load_dbc,
 )
-from simulator.plc import Receipt
+from simulator.robot import Receipt, SimulatedRobot
 
 RETAINED_SEQS = 256
 
 
-class SimulatedCanPlc:
+class SimulatedCanPlc(SimulatedRobot):
     def __init__(
         self,
         channel: str,
@@ -56,6 +55,7 @@ class SimulatedCanPlc:
         heartbeat_period_s: float = 0.05,
         ack_delay_s: float = 0.0,
     ) -> None:
+        super().__init__()
         self.dbc = dbc if isinstance(dbc, GangueDbc) else load_dbc(dbc)
         self.channel = channel
         self.interface = interface
@@ -67,11 +67,9 @@ class SimulatedCanPlc:
         self.heartbeat_enabled = True
         self.enable = True
         self.reset_faults = False
-        self._lock = threading.Lock()
-        self._receipts: list[Receipt] = []
         self._consumed: deque[int] = deque(maxlen=RETAINED_SEQS)  # retentive
         self._last_seq = 0  # retentive
-        self._redelivered = self._incomplete = self._malformed = self._restarts = 0
+        self._incomplete = self._malformed = 0
         self._appliance: ApplianceHeartbeat | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -103,42 +101,17 @@ class SimulatedCanPlc:
     def restart(self, down_s: float = 0.0) -> None:
         """Power cycle: volatile state (half-received targets, pending acks) lost; silent for ``down_s``."""
         self.stop()
-        with self._lock:
-            self._restarts += 1
+        self._count_restart()
         if down_s:
             time.sleep(down_s)
         self.start()
 
-    def __enter__(self) -> SimulatedCanPlc:
-        self.start()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.stop()
-
     # -------------------------------------------------------------------------- observation
-
-    @property
-    def receipts(self) -> list[Receipt]:
-        with self._lock:
-            return list(self._receipts)
-
-    @property
-    def redelivered(self) -> int:
-        with self._lock:
-            return self._redelivered
 
     @property
     def incomplete(self) -> int:
         with self._lock:
             return self._incomplete
-
-    @property
-    def restarts(self) -> int:
-        with self._lock:
-            return self._restarts
 
     @property
     def appliance_heartbeat(self) -> ApplianceHeartbeat | None:

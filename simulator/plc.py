@@ -26,9 +26,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any, TypeVar
 
 from pymodbus.constants import ExcCodes
@@ -37,13 +35,13 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from appliance.config import BUILTIN_REGISTER_MAP, WordOrder
 from drivers.plc.register_map import (
-    DecodedTarget,
     RegisterMap,
     SlotState,
     from_registers,
     load_register_map,
     to_registers,
 )
+from simulator.robot import Receipt, SimulatedRobot
 
 T = TypeVar("T")
 
@@ -51,17 +49,7 @@ _READ_CODES = frozenset({3, 4})  # read holding / input registers (one shared bl
 _WRITE_CODE = 16
 
 
-@dataclass(frozen=True)
-class Receipt:
-    """One target the simulated robot latched from the mailbox."""
-
-    seq: int
-    slot: int
-    target: DecodedTarget
-    host_time: float
-
-
-class SimulatedPlc:
+class SimulatedPlc(SimulatedRobot):
     """Robot PLC on ``host``; ``port=0`` picks a free port (read ``.port`` after ``start``)."""
 
     def __init__(
@@ -76,6 +64,7 @@ class SimulatedPlc:
         poll_s: float = 0.002,
         heartbeat_period_s: float = 0.5,
     ) -> None:
+        super().__init__()
         self.map = register_map if isinstance(register_map, RegisterMap) else load_register_map(register_map)
         self.word_order: WordOrder = word_order
         self.encoder = encoder
@@ -85,11 +74,7 @@ class SimulatedPlc:
         self.port = port
         self.poll_s = poll_s
         self.heartbeat_period_s = heartbeat_period_s
-        self._lock = threading.Lock()
-        self._receipts: list[Receipt] = []
         self._consumed: dict[int, int] = {}  # slot -> last seq consumed (survives restart())
-        self._redelivered = 0
-        self._restarts = 0
         self._refusals = 0
         self._restore: list[int] | None = None  # registers to load at the next start (refuse_connections)
         self._thread: threading.Thread | None = None
@@ -114,9 +99,7 @@ class SimulatedPlc:
         if self._start_error is not None:
             self._thread.join(5)
             self._thread = None
-            raise RuntimeError(
-                f"simulated PLC could not listen on {self.host}:{self.port}"
-            ) from self._start_error
+            raise RuntimeError(f"simulated PLC could not listen on {self.host}:{self.port}") from self._start_error
 
     def stop(self) -> None:
         """Close the server and every connection. Safe to call twice."""
@@ -132,8 +115,7 @@ class SimulatedPlc:
     def restart(self) -> None:
         """Power cycle: stop, then listen again on the same port with all registers reset."""
         self.stop()
-        with self._lock:
-            self._restarts += 1
+        self._count_restart()
         self.start()
 
     def refuse_connections(self, duration_s: float) -> None:
@@ -161,44 +143,11 @@ class SimulatedPlc:
 
         return self._call(drop())
 
-    def __enter__(self) -> SimulatedPlc:
-        self.start()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.stop()
-
     # ----------------------------------------------------------------------------- observation
 
     @property
     def running(self) -> bool:
         return self._thread is not None
-
-    @property
-    def receipts(self) -> list[Receipt]:
-        """Copy of every target received so far, in the order the robot latched them."""
-        with self._lock:
-            return list(self._receipts)
-
-    def take_receipts(self) -> list[Receipt]:
-        """The targets received since the last call, handed over and forgotten (long soaks: the list
-        would otherwise grow for ever)."""
-        with self._lock:
-            out, self._receipts = self._receipts, []
-        return out
-
-    @property
-    def redelivered(self) -> int:
-        """Times a slot showed a seq already consumed (re-acknowledged, not received again)."""
-        with self._lock:
-            return self._redelivered
-
-    @property
-    def restarts(self) -> int:
-        with self._lock:
-            return self._restarts
 
     @property
     def refusals(self) -> int:
@@ -322,9 +271,7 @@ class SimulatedPlc:
                     await self._set(box.address(slot, "ack"), [ack])
             await asyncio.sleep(self.poll_s)
 
-    def _serve_slot(
-        self, slot: int, st: SlotState, pending: dict[int, tuple[int, float]], now: float
-    ) -> int | None:
+    def _serve_slot(self, slot: int, st: SlotState, pending: dict[int, tuple[int, float]], now: float) -> int | None:
         """The robot program for one slot; returns the seq to acknowledge now, if any."""
         if not self.ack_enabled:
             return None
