@@ -338,6 +338,85 @@ class FaultInjector:
             self.faults_seen |= self.read_faults() or set()
 
 
+class ServiceUnderFaults:
+    """The running service, the faults on the appliance's side of the cables, and the injector.
+
+    ``make_service(generation)`` builds a service: generation 0 at the start, 1, 2, ... after each
+    ``appliance-restart``. ``service`` is the current one (read it under ``lock``).
+    """
+
+    def __init__(
+        self,
+        make_service: Callable[[int], Service],
+        spool: Path,
+        fault_names: Sequence[str],
+        plc: SimulatedPlc,
+        interval_s: float,
+    ) -> None:
+        self.lock = threading.Lock()
+        self._make_service = make_service
+        self.service = make_service(0)
+        self.restarts = 0
+        self.corrupt = CorruptRecognition(spool)
+        self.dropped_frames = 0
+        self.fault_names = list(fault_names)
+        hooks: dict[str, Callable[[], None]] = {
+            "camera-drop": self._camera_drop,
+            "corrupt-recognition": self.corrupt.inject,
+            "slow-match": lambda: slow_match(self.service),
+        }
+        self.injector = FaultInjector(fault_names, plc, self.restart_appliance, interval_s, hooks)
+
+    def restart_appliance(self) -> None:
+        """The appliance-restart fault: a stop without drain, a torn journal line, a new service."""
+        with self.lock:
+            old = self.service
+            old.stop(drain_timeout_s=0.0)  # no drain: what the link holds stays in the journal
+            journal = old.journal_path()
+            if journal is not None and journal.exists():
+                with open(journal, "a", encoding="utf-8") as f:
+                    f.write('{"op":"ack","id":"t0')  # torn by the "crash": no newline, half a record
+            self.restarts += 1
+            del old
+            gc.collect()  # in-process "crash": free the old service's frames before the new one runs
+            self.service = self._make_service(self.restarts)
+            self.service.start()
+
+    def _camera_drop(self) -> None:
+        with self.lock:
+            cam = self.service.camera
+        assert isinstance(cam, SimCamera)
+        before = cam.dropped_frames
+        cam.drop_frames(CAMERA_DROP_S)
+        time.sleep(CAMERA_DROP_S)
+        self.dropped_frames += cam.dropped_frames - before
+
+    def finish(self, drain_timeout_s: float) -> set[str] | None:
+        """After the injector stopped: the final fault reset, then the service stopped with a drain.
+
+        Returns the fault bits left after the reset (None without faults)."""
+        faults_left = _final_reset(self.injector) if self.fault_names else None
+        with self.lock:
+            self.service.stop(drain_timeout_s=drain_timeout_s)
+        return faults_left
+
+    def summary(self, faults_left: set[str] | None) -> dict[str, Any]:
+        """What was injected and what the PLC saw (empty without faults)."""
+        if not self.fault_names:
+            return {}
+        inj = self.injector
+        return {
+            "faults_injected": dict(inj.injected),
+            "appliance_restarts": self.restarts,
+            "corrupt_injected": len(self.corrupt.ids),
+            "corrupt_moved_aside": self.corrupt.moved_aside(),
+            "camera_frames_dropped": self.dropped_frames,
+            "status_bits_seen": sorted(inj.status_seen),
+            "fault_bits_seen": sorted(inj.faults_seen),
+            "fault_bits_after_reset": sorted(faults_left) if faults_left is not None else None,
+        }
+
+
 def run_demo(
     targets: int = 50,
     seed: int = 1,
@@ -384,49 +463,20 @@ def run_demo(
                 terminal.add(ev.target_id)
                 bar.update(1)
 
-    def new_service(cam: SimCamera) -> Service:
+    def new_service(generation: int) -> Service:
+        cam = (
+            camera
+            if generation == 0
+            else SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
+        )
         svc = Service(config, calibration=sorter.calibration, camera=cam)
         svc.add_listener(on_event)
         return svc
 
-    service = new_service(camera)
-    service_lock = threading.Lock()
-
-    def restart_appliance() -> None:
-        nonlocal service
-        with service_lock:
-            old = service
-            old.stop(drain_timeout_s=0.0)  # no drain: what the link holds stays in the journal
-            journal = old.journal_path()
-            if journal is not None and journal.exists():
-                with open(journal, "a", encoding="utf-8") as f:
-                    f.write('{"op":"ack","id":"t0')  # torn by the "crash": no newline, half a record
-            cam = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + 1)
-            del old
-            gc.collect()  # in-process "crash": free the old service's frames before the new one runs
-            service = new_service(cam)
-            service.start()
-
-    corrupt = CorruptRecognition(config.spool.directory)
-    dropped_frames = [0]
-
-    def camera_drop() -> None:
-        with service_lock:
-            cam = service.camera
-        assert isinstance(cam, SimCamera)
-        before = cam.dropped_frames
-        cam.drop_frames(CAMERA_DROP_S)
-        time.sleep(CAMERA_DROP_S)
-        dropped_frames[0] += cam.dropped_frames - before
-
-    hooks: dict[str, Callable[[], None]] = {
-        "camera-drop": camera_drop,
-        "corrupt-recognition": corrupt.inject,
-        "slow-match": lambda: slow_match(service),
-    }
-    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s, hooks)
+    run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
+    injector = run.injector
     t_start = time.monotonic()
-    service.start()
+    run.service.start()
     recognition.start()
     injector.start()
     limit = timeout_s if timeout_s is not None else 60.0 + targets * 2.0
@@ -439,22 +489,11 @@ def run_demo(
     finally:
         injector.stop()
         recognition.stop()
-        faults_left = _final_reset(injector) if fault_names else None
-        with service_lock:
-            service.stop(drain_timeout_s=5.0)
+        faults_left = run.finish(drain_timeout_s=5.0)
         sorter.plc.stop()
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
-    if fault_names:
-        if "corrupt-recognition" in fault_names:
-            summary["corrupt_injected"] = len(corrupt.ids)
-            summary["corrupt_moved_aside"] = corrupt.moved_aside()
-        if "camera-drop" in fault_names:
-            summary["camera_frames_dropped"] = dropped_frames[0]
-        summary["faults_injected"] = dict(injector.injected)
-        summary["status_bits_seen"] = sorted(injector.status_seen)
-        summary["fault_bits_seen"] = sorted(injector.faults_seen)
-        summary["fault_bits_after_reset"] = sorted(faults_left) if faults_left is not None else None
+    summary.update(run.summary(faults_left))
     if tmp is not None:
         tmp.cleanup()
     return summary

@@ -23,7 +23,6 @@ does not grow like a leak would.
 
 from __future__ import annotations
 
-import gc
 import logging
 import re
 import statistics
@@ -32,7 +31,6 @@ import threading
 import time
 from array import array
 from collections import Counter
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,19 +43,15 @@ from calibration.model import save_calibration
 from simulator.belt import BeltProfile
 from simulator.camera import SimCamera
 from simulator.demo import (
-    CAMERA_DROP_S,
     GROUP_SPACING_MM,
     RECOGNITION_OFFSET_MM,
-    CorruptRecognition,
-    FaultInjector,
+    ServiceUnderFaults,
     SimulatedSorter,
-    _final_reset,
     demo_config,
     parse_faults,
-    slow_match,
 )
-from simulator.plc import Receipt
 from simulator.recognition import SimRecognitionSystem
+from simulator.robot import Receipt
 from simulator.world import SimRock
 
 log = logging.getLogger("simulator.soak")
@@ -181,50 +175,15 @@ def run_soak(
     )
     recognition = SimRecognitionSystem(world, sorter.renderer, config.spool.directory, [], seed, endless=True)
     tally = Tally()
-    service_lock = threading.Lock()
 
-    def new_service(cam_seed: int) -> Service:
-        cam = SimCamera(config.camera, world, sorter.sorting_camera, sorter.renderer, seed=cam_seed)
+    def new_service(generation: int) -> Service:
+        cam = SimCamera(config.camera, world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
         svc = Service(config, calibration=sorter.calibration, camera=cam)
         svc.add_listener(tally)
         return svc
 
-    service = new_service(seed)
-    restarts = [0]
-
-    def restart_appliance() -> None:
-        nonlocal service
-        with service_lock:
-            old = service
-            old.stop(drain_timeout_s=0.0)  # no drain: what the link holds stays in the journal
-            journal = old.journal_path()
-            if journal is not None and journal.exists():
-                with open(journal, "a", encoding="utf-8") as f:
-                    f.write('{"op":"ack","id":"t0')  # torn by the "crash"
-            restarts[0] += 1
-            del old
-            gc.collect()  # in-process "crash": free the old service's frames before the new one runs
-            service = new_service(seed + restarts[0])
-            service.start()
-
-    corrupt = CorruptRecognition(config.spool.directory)
-    dropped_frames = [0]
-
-    def camera_drop() -> None:
-        with service_lock:
-            cam = service.camera
-        assert isinstance(cam, SimCamera)
-        before = cam.dropped_frames
-        cam.drop_frames(CAMERA_DROP_S)
-        time.sleep(CAMERA_DROP_S)
-        dropped_frames[0] += cam.dropped_frames - before
-
-    hooks: dict[str, Callable[[], None]] = {
-        "camera-drop": camera_drop,
-        "corrupt-recognition": corrupt.inject,
-        "slow-match": lambda: slow_match(service),
-    }
-    injector = FaultInjector(fault_names, sorter.plc, restart_appliance, fault_interval_s, hooks)
+    run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
+    injector, corrupt = run.injector, run.corrupt
 
     # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
     stop_feed = threading.Event()
@@ -287,7 +246,7 @@ def run_soak(
     sampler = threading.Thread(target=sample_rss, name="soak-rss", daemon=True)
     bar = tqdm(total=int(duration_s), desc="soak", unit="s", disable=quiet, leave=False)
     t_start = time.monotonic()
-    service.start()
+    run.service.start()
     feeder.start()
     recognition.start()
     sampler.start()
@@ -312,11 +271,9 @@ def run_soak(
         ):
             time.sleep(0.1)
         stop_rss.set()
-        faults_left = _final_reset(injector) if fault_names else None
-        with service_lock:
-            service.stop(drain_timeout_s=5.0)
-            final_counters = dict(service.counters)
-            stage_ms = service.stage_means_ms()
+        faults_left = run.finish(drain_timeout_s=5.0)
+        final_counters = dict(run.service.counters)
+        stage_ms = run.service.stage_means_ms()
     finally:
         stop_feed.set()
         stop_rss.set()
@@ -340,7 +297,7 @@ def run_soak(
     growth = (rss_end - rss_warm) / rss_warm * 100.0 if warm and end else float("nan")
     summary: dict[str, Any] = {
         "mode": "soak",
-        "locator": service.locator.backend_name,
+        "locator": run.service.locator.backend_name,
         "settings": settings or {},
         "duration_s": round(feed_s, 1),
         "rate_target_per_s": rate,
@@ -378,14 +335,7 @@ def run_soak(
         "service_counters_last_run": final_counters,
         "stage_mean_ms_last_run": stage_ms,
     }
-    if fault_names:
-        summary["faults_injected"] = dict(injector.injected)
-        summary["appliance_restarts"] = restarts[0]
-        summary["corrupt_injected"] = len(corrupt.ids)
-        summary["corrupt_moved_aside"] = corrupt.moved_aside()
-        summary["camera_frames_dropped"] = dropped_frames[0]
-        summary["fault_bits_seen"] = sorted(injector.faults_seen)
-        summary["fault_bits_after_reset"] = sorted(faults_left) if faults_left is not None else None
+    summary.update(run.summary(faults_left))
     summary["pass"] = bool(
         summary["lost"] == 0
         and summary["duplicated"] == 0
