@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -21,3 +22,12 @@ def _restore_root_logging() -> Iterator[None]:
         if type(h) is logging.StreamHandler and h not in handlers:
             root.removeHandler(h)
     root.setLevel(level)
+
+
+@pytest.fixture
+def cleanup() -> Iterator[list[Any]]:
+    """Things with stop()/shutdown() to close at the end of the test (last first), even when it fails."""
+    things: list[Any] = []
+    yield things
+    for thing in reversed(things):
+        (getattr(thing, "shutdown", None) or thing.stop)()

@@ -1,4 +1,4 @@
-"""Helpers shared by the PLC link tests (journal, CAN, mbpoll): settings, targets, event recorder."""
+"""Helpers shared by the PLC link tests (Modbus, journal, CAN, mbpoll): settings, targets, recorder."""
 
 from __future__ import annotations
 
@@ -6,13 +6,16 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 from appliance.config import CanPlcSettings, ModbusPlcSettings, PlcSettings, WordOrder
 from drivers.plc.base import DeliveryEvent, GraspTarget
-from simulator.plc import Receipt
+from drivers.plc.modbus import ModbusPlcLink
+from simulator.plc import SimulatedPlc
+from simulator.robot import Receipt
 
 
 def free_port() -> int:
@@ -111,3 +114,23 @@ def assert_delivered_once(receipts: Sequence[Receipt], targets: Sequence[GraspTa
         assert d.length_mm == pytest.approx(t.length_mm, abs=0.05 + 1e-9)
         assert d.width_mm == pytest.approx(t.width_mm, abs=0.05 + 1e-9)
         assert d.class_code == t.class_code
+
+
+def start_plc(cleanup: list[Any], **kw: Any) -> SimulatedPlc:
+    """A simulated Modbus PLC on 127.0.0.1 (free port), stopped at the end of the test."""
+    plc = SimulatedPlc(**kw)
+    cleanup.append(plc)
+    plc.start()
+    return plc
+
+
+def start_link(
+    settings: PlcSettings, cleanup: list[Any], journal: Path | None = None
+) -> tuple[ModbusPlcLink, Recorder]:
+    """A started Modbus link with a ``Recorder`` listening, shut down at the end of the test."""
+    link = ModbusPlcLink(settings, journal_path=journal)
+    rec = Recorder()
+    link.add_listener(rec)
+    cleanup.append(link)
+    link.start()
+    return link, rec

@@ -7,7 +7,6 @@ import itertools
 import logging
 import time
 import uuid
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -33,14 +32,6 @@ DBC = REPO_ROOT / "config" / "gangue.dbc"
 @pytest.fixture
 def channel() -> str:
     return f"gangue-test-{uuid.uuid4().hex[:8]}"  # virtual buses meet by channel name: one per test
-
-
-@pytest.fixture
-def cleanup() -> Iterator[list[Any]]:
-    things: list[Any] = []
-    yield things
-    for thing in reversed(things):
-        (getattr(thing, "shutdown", None) or thing.stop)()
 
 
 def start_plc(channel: str, cleanup: list[Any], **kw: Any) -> SimulatedCanPlc:

@@ -6,44 +6,24 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import pytest
-from plc_support import Recorder, assert_delivered_once, free_port, make_target, modbus_settings, wait_until
+from plc_support import (
+    assert_delivered_once,
+    free_port,
+    make_target,
+    modbus_settings,
+    start_link,
+    start_plc,
+    wait_until,
+)
 from pymodbus.client import ModbusTcpClient
 
-from appliance.config import PlcSettings
 from drivers.plc.journal import DeliveryJournal
-from drivers.plc.modbus import ModbusPlcLink
 from drivers.plc.outbox import Outbox
-from simulator.plc import SimulatedPlc
-
-
-@pytest.fixture
-def cleanup() -> Iterator[list[Any]]:
-    things: list[Any] = []
-    yield things
-    for thing in reversed(things):
-        (getattr(thing, "shutdown", None) or thing.stop)()
-
-
-def start_plc(cleanup: list[Any], **kw: Any) -> SimulatedPlc:
-    plc = SimulatedPlc(**kw)
-    cleanup.append(plc)
-    plc.start()
-    return plc
-
-
-def start_link(settings: PlcSettings, cleanup: list[Any], journal: Path | None) -> tuple[ModbusPlcLink, Recorder]:
-    link = ModbusPlcLink(settings, journal_path=journal)
-    rec = Recorder()
-    link.add_listener(rec)
-    cleanup.append(link)
-    link.start()
-    return link, rec
 
 
 def records(path: Path) -> list[dict[str, Any]]:

@@ -4,135 +4,39 @@ from __future__ import annotations
 
 import errno
 import logging
-import socket
-import threading
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
+from plc_support import (
+    Recorder,
+    assert_delivered_once,
+    free_port,
+    make_target,
+    start_link,
+    start_plc,
+    wait_until,
+)
+from plc_support import modbus_settings as plc_settings
 from pymodbus.client import ModbusTcpClient
 
 from appliance.config import (
     BUILTIN_REGISTER_MAP,
     EncoderSettings,
     ModbusEndpoint,
-    ModbusPlcSettings,
-    PlcSettings,
     WordOrder,
 )
 from appliance.errors import EncoderError, PlcProtocolError
 from drivers.encoder.base import open_encoder
 from drivers.encoder.modbus import ModbusEncoder
-from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats, open_plc_link
+from drivers.plc.base import GraspTarget, PlcLinkStats, open_plc_link
 from drivers.plc.modbus import ModbusPlcLink, next_seq
 from drivers.plc.register_map import RegisterRangeError, decode_u32, from_registers
-from simulator.plc import Receipt, SimulatedPlc
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
-
-
-def plc_settings(port: int, *, outbox_limit: int = 256, word_order: WordOrder = "ABCD") -> PlcSettings:
-    # Short timeouts and backoff keep the whole file fast.
-    mb = ModbusPlcSettings(
-        port=port,
-        timeout_s=0.3,
-        retries=0,
-        word_order=word_order,
-        reconnect_delay_s=0.02,
-        reconnect_delay_max_s=0.1,
-        heartbeat_period_s=0.05,
-        ack_poll_s=0.005,
-    )
-    return PlcSettings(outbox_limit=outbox_limit, modbus=mb)
-
-
-def make_target(i: int) -> GraspTarget:
-    # Distinct, mixed-sign values; encoder_count doubles as the payload identity.
-    return GraspTarget(
-        target_id=f"t{i:03d}",
-        x_mm=round(-850.0 + 37.3 * i, 1),
-        y_mm=round(412.7 - 19.9 * i, 1),
-        angle_deg=round((11.37 * i) % 360 - 180, 2),
-        length_mm=round(80.0 + 3.1 * i, 1),
-        width_mm=round(40.0 + 1.7 * i, 1),
-        class_code=1 + i % 2,
-        encoder_count=(2**32 - 40 + 7 * i) % 2**32,  # crosses the 32-bit wrap
-    )
-
-
-class Recorder:
-    def __init__(self) -> None:
-        self.events: list[DeliveryEvent] = []
-        self.lock = threading.Lock()
-
-    def __call__(self, event: DeliveryEvent) -> None:
-        with self.lock:
-            self.events.append(event)
-
-    def of(self, kind: str) -> list[DeliveryEvent]:
-        with self.lock:
-            return [e for e in self.events if e.kind == kind]
-
-
-@pytest.fixture
-def cleanup() -> Iterator[list[Any]]:
-    """Things with stop()/shutdown() to close at the end of the test, even when it fails."""
-    things: list[Any] = []
-    yield things
-    for thing in reversed(things):
-        (getattr(thing, "shutdown", None) or thing.stop)()
-
-
-def start_link(settings: PlcSettings, cleanup: list[Any]) -> tuple[ModbusPlcLink, Recorder]:
-    link = ModbusPlcLink(settings)
-    rec = Recorder()
-    link.add_listener(rec)
-    cleanup.append(link)
-    link.start()
-    return link, rec
-
-
-def start_plc(cleanup: list[Any], **kw: Any) -> SimulatedPlc:
-    plc = SimulatedPlc(**kw)
-    cleanup.append(plc)
-    plc.start()
-    return plc
-
-
-def assert_delivered_once(receipts: list[Receipt], targets: list[GraspTarget]) -> None:
-    """Each target reached the robot exactly once, with its payload intact to the register step."""
-    seqs = [r.seq for r in receipts]
-    assert len(seqs) == len(set(seqs)), "a seq was received twice"
-    by_identity: dict[int, list[Receipt]] = {}
-    for r in receipts:
-        by_identity.setdefault(r.target.encoder_count, []).append(r)
-    assert sorted(by_identity) == sorted(t.encoder_count for t in targets)
-    for t in targets:
-        (r,) = by_identity[t.encoder_count]  # exactly one: no duplicate by payload identity
-        d = r.target
-        assert d.x_mm == pytest.approx(t.x_mm, abs=0.05 + 1e-9)
-        assert d.y_mm == pytest.approx(t.y_mm, abs=0.05 + 1e-9)
-        assert d.angle_deg == pytest.approx(t.angle_deg, abs=0.005 + 1e-9)
-        assert d.length_mm == pytest.approx(t.length_mm, abs=0.05 + 1e-9)
-        assert d.width_mm == pytest.approx(t.width_mm, abs=0.05 + 1e-9)
-        assert d.class_code == t.class_code
+from simulator.plc import SimulatedPlc
+from simulator.robot import Receipt
 
 
 def assert_events_consistent(rec: Recorder, receipts: list[Receipt], targets: list[GraspTarget]) -> None:
