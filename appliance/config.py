@@ -213,7 +213,11 @@ class ImsspSettings:
         "land any way up and the learned descriptors tolerate only about +-25 degrees",
     )
     rotation_candidates: int = setting(
-        2, doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first", min=1, max=4
+        2,
+        doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first; the next "
+        "only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far",
+        min=1,
+        max=4,
     )
     sorting_preselect: int = setting(
         0,

@@ -6,10 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.config import LocatorSettings
+from appliance.bench.metrics import localization_errors, localized
+from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import METHODS
-from appliance.locator.imssp import TurnedFeatures, _unturn, turn_matrix
+from appliance.locator.imssp import TurnedFeatures, _homography_support, _unturn, turn_matrix
+from simulator.datasets import make_pair
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
 
@@ -67,6 +69,29 @@ def test_finds_a_rock_any_way_up(imssp: Locator, renderer: SceneRenderer, seed: 
     assert result.inliers >= 30
     # Matches are handed to PROSAC best first.
     assert result.scores is not None and np.all(np.diff(result.scores) <= 0)
+
+
+def test_homography_support_counts_the_matches_one_homography_explains() -> None:
+    rng = np.random.default_rng(0)
+    h = np.array([[0.9, -0.3, 40.0], [0.3, 0.9, -10.0], [2e-4, 0.0, 1.0]])
+    src = rng.uniform(0, 400, (60, 2))
+    dst = cv2.perspectiveTransform(src.reshape(-1, 1, 2), h).reshape(-1, 2)
+    dst[40:] = rng.uniform(0, 400, (20, 2))  # 20 outliers
+    conf = rng.uniform(0, 1, 60)
+    support = _homography_support(src, dst, conf, GeometrySettings())
+    assert 40 <= support <= 42  # a random outlier may land within 3 px by chance
+    assert _homography_support(src[:3], dst[:3], conf[:3], GeometrySettings()) == 0
+
+
+# GD-RT pairs where the best-agreeing turn gives dozens of matches that no homography explains; the
+# next turn finds the rock. Judging a turn by its match count (not its support) missed each of them.
+@pytest.mark.parametrize(("level", "index"), [("+45deg", 22), ("-45deg", 39), ("-90deg", 92)])
+def test_a_turn_with_inconsistent_matches_does_not_end_the_search(imssp: Locator, level: str, index: int) -> None:
+    pair = make_pair("GD-RT", level, index)
+    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.found, result.summary()
+    assert result.polygon is not None
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon), pair.truth))
 
 
 def test_prosac_is_what_runs_by_default() -> None:

@@ -2,9 +2,11 @@
 (LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (shared geometry in ``base``).
 
 Speed by design: everything that depends on the recognition image alone (enhancement, features of the
-image turned by 0/90/180/270 degrees) is computed once in ``prepare``, when the target arrives. At
-sorting time only the crop around the tracker's prediction is enhanced and extracted, resampled to the
-recognition scale, and matched against the one or two turned copies whose descriptors agree best.
+image turned by ``rotations_deg``, 45-degree steps by default) is computed once in ``prepare``, when the
+target arrives. At sorting time only the crop around the tracker's prediction is resampled to the
+recognition scale, enhanced and extracted, and matched against the turned copy whose descriptors agree
+best; the next best (up to ``rotation_candidates``) only when one homography explains too few of the
+first copy's matches.
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.config import LocatorSettings, MatchRefineSettings
+from appliance.config import GeometrySettings, LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.locator.geometry import METHODS
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
 
@@ -143,15 +146,21 @@ class ImsspLocator(Locator):
         # microseconds of matrix algebra instead of one matcher run per turn.
         order = sorted(range(len(turned)), key=lambda i: -_mutual_agreement(turned[i].features, fs))
         best: tuple[int, np.ndarray, np.ndarray] | None = None
-        need = self.settings.geometry.min_inliers
+        best_support = -1
+        geometry = self.settings.geometry
         keep_n = self.imssp.sorting_preselect
         for i in order[: self.imssp.rotation_candidates]:
             sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
             m = self.models.matcher.match_features(turned[i].features, sub)
             pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
-            if best is None or len(m) > len(best[1]):
-                best = (i, pairs, m.confidences)
-            if len(m) >= 2 * need:  # plenty for a verified fit: don't spend another matcher run
+            # Judge a turn by how many of its matches one homography explains, not by how many matches
+            # it has: a wrong turn can still give dozens of (inconsistent) matches.
+            support = _homography_support(
+                turned[i].keypoints_original[pairs[:, 0]], all_dst[pairs[:, 1]], m.confidences, geometry
+            )
+            if support > best_support:
+                best, best_support = (i, pairs, m.confidences), support
+            if support >= 2 * geometry.min_inliers:  # plenty for a verified fit: no other matcher run
                 break
         timings["match"] = (time.perf_counter() - t3) * 1e3
         assert best is not None
@@ -162,6 +171,22 @@ class ImsspLocator(Locator):
         src = t.keypoints_original[pairs[:, 0]]
         dst = all_dst[pairs[:, 1]]
         return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+
+
+def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geometry: GeometrySettings) -> int:
+    """Matches one robust homography explains (the configured estimator, best-first, no refinement)."""
+    if len(src) < 4:
+        return 0
+    order = np.argsort(-conf, kind="stable")
+    _, mask = cv2.findHomography(
+        src[order].reshape(-1, 1, 2).astype(np.float32),
+        dst[order].reshape(-1, 1, 2).astype(np.float32),
+        METHODS[geometry.method],
+        geometry.reproj_threshold_px,
+        maxIters=2000,
+        confidence=0.995,
+    )
+    return 0 if mask is None else int(mask.sum())
 
 
 def _preselect(rec: Features, sort: Features, n: int) -> tuple[Features, np.ndarray]:
