@@ -34,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     run, meta = load_runs([args.source])
+    run_pairs = len({(r.dataset, r.level, r.index) for r in run.records})
     datasets = args.datasets or run.datasets
     methods = args.methods or [m.name for m in run.methods]
     unknown = sorted(set(datasets) - set(run.datasets)) + sorted(set(methods) - {m.name for m in run.methods})
@@ -55,6 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     cut = f"python tools/subset_run.py {args.source} ... --pairs {pairs} --suffix {args.suffix!r}"
     meta["command"] = f"{meta['command']}  (cut by {cut})"
     meta["methods"] = [m.name for m in run.methods]
+    meta["datasets"] = run.datasets
+    meta["pairs_per_level"] = pairs
+    meta["pairs"] = len({(r.dataset, r.level, r.index) for r in records})
+    # Load and times stay those of the whole source run: per-pair samples cannot be cut out honestly.
+    meta["cut_from"] = {"path": str(args.source), "pairs": run_pairs, "elapsed_s": meta.get("elapsed_s")}
     data = pickle.dumps({"run": run, "meta": meta, "partial": False})
     args.out.write_bytes(gzip.compress(data) if args.out.suffix == ".gz" else data)
     print(f"wrote {args.out}: {len(records)} records, {len(run.methods)} methods, {pairs} pairs per level")

@@ -7,7 +7,6 @@ import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from appliance.bench.metrics import (
 from appliance.bench.runner import BenchRun, PairRecord
 from appliance.errors import GangueError
 from appliance.locator import LocateResult
+from appliance.machine import machine_info
 from simulator.datasets import Pair, get_dataset
 
 SUMMARY_BEGIN = "<!-- bench-summary:begin -->"
@@ -195,29 +195,6 @@ def format_report(run: BenchRun) -> str:
 # --------------------------------------------------------------------------------------------------
 # Machine, JSON, Markdown results file
 # --------------------------------------------------------------------------------------------------
-
-
-def machine_info() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        model = platform.processor()
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 0
-    return {
-        "nproc": cores,
-        "cpu": model,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "opencv": cv2.__version__,
-        "numpy": np.__version__,
-    }
 
 
 def load_average() -> list[float]:

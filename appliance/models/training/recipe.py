@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from appliance.machine import machine_info
 from appliance.models.definitions.superglue import SuperGlue, SuperGlueConfig, superglue_config
 from appliance.models.definitions.superpoint import SuperPoint, SuperPointConfig, SuperPointExtractor, superpoint_config
 from appliance.models.training import data as tdata
@@ -298,6 +299,8 @@ def train(
         record({"stage": "evaluation", "step": 0, **ev, "elapsed_s": time.monotonic() - t0})
     summary["seconds"]["total"] = time.monotonic() - t_start
     summary["files"] = sorted(p.name for p in out.iterdir() if p.suffix in (".pt", ".jsonl"))
+    # Bit-identical reruns need the same CPU model and torch build (kernels differ between CPUs).
+    summary["machine"] = {**machine_info(), "torch": torch.__version__, "threads": threads}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     record({"stage": "done", "step": 0, "seconds": summary["seconds"], "elapsed_s": summary["seconds"]["total"]})
     log_file.close()
