@@ -226,7 +226,8 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
     assert all("step" in x and "elapsed_s" in x for x in lines)
     ev = s1["evaluation"]
     assert isinstance(ev, dict) and {"repeatability_3px", "superglue_precision", "superglue_recall"} <= set(ev)
-    assert (tmp_path / "a" / "summary.json").exists()
+    machine = json.loads((tmp_path / "a" / "summary.json").read_text())["machine"]
+    assert machine["torch"] == torch.__version__ and "cpu" in machine and machine["nproc"] >= 1
     # the checkpoints load into the definitions
     from appliance.models.training.recipe import load_superglue, load_superpoint
 
