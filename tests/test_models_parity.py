@@ -8,6 +8,7 @@ README of models/ says); the runtime virtualenv has none of them and skips this 
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,13 @@ from appliance.models.runtime import Extractor, Matcher, read_manifest  # noqa: 
 if not _MISSING:
     import torch
 
-    torch.set_grad_enabled(False)
+
+@pytest.fixture(autouse=True)
+def _no_grad() -> Iterator[None]:
+    """Autograd off for these tests only (switched off for the whole module at import, it also was for
+    every test collected after it: the training tests then failed in backward())."""
+    with torch.no_grad():
+        yield
 
 
 def _grey_photo(name: str, crop: tuple[int, int] | None = None) -> np.ndarray:

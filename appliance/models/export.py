@@ -9,6 +9,7 @@ definition on a test image and a test pair, or the command fails and leaves the 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -18,7 +19,7 @@ import warnings
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 
@@ -121,6 +122,24 @@ def _warp(img: np.ndarray, hmat: np.ndarray) -> np.ndarray:
     return cv2.warpPerspective(img[0, 0], hmat, (w, h), borderMode=cv2.BORDER_REFLECT)[None, None]
 
 
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def without_grad(fn: Callable[P, R]) -> Callable[P, R]:
+    """Run an export with autograd off and give the caller its mode back afterwards (``gangue train``
+    and a test session go on training after an export)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        torch, _, _ = _require_tooling()
+        with torch.no_grad():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@without_grad
 def export_models(
     out_dir: Path,
     *,
@@ -141,7 +160,6 @@ def export_models(
         raise GangueError(f"--opset must be in [17, 23], got {opset}")
     dist, files, licence_file = _source_files()
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.set_grad_enabled(False)
 
     xfeat = XFeatExtractor(top_k=top_k, detection_threshold=DETECTION_THRESHOLD, nms_kernel=NMS_KERNEL).eval()
     xfeat.load_reference_state_dict(torch.load(files[XFEAT_WEIGHTS], map_location="cpu", weights_only=True))

@@ -28,6 +28,7 @@ from appliance.models.export import (
     _warp,
     log,
     sha256_file,
+    without_grad,
 )
 
 SUPERPOINT_NAME = "superpoint"
@@ -95,6 +96,7 @@ def load_networks(
     return extractor, glue, sp, sg
 
 
+@without_grad
 def export_spsg(
     sp_ckpt: Path,
     sg_ckpt: Path,
@@ -112,7 +114,6 @@ def export_spsg(
     if not 16 <= top_k <= 16384:
         raise GangueError(f"--top-k must be in [16, 16384], got {top_k}")
     extractor, glue, sp, sg = load_networks(sp_ckpt, sg_ckpt, top_k, sinkhorn_iterations)
-    torch.set_grad_enabled(False)
     out_dir.mkdir(parents=True, exist_ok=True)
     dim = extractor.config.descriptor_dim
 
