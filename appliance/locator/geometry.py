@@ -26,6 +26,22 @@ class HomographyFit:
         return int(self.inlier_mask.sum())
 
 
+def robust_homography(
+    src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, max_iters: int = 5000, confidence: float = 0.999
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``cv2.findHomography`` with the configured estimator and threshold; (H, inlier mask), None on failure.
+    ``src``/``dst`` best match first (PROSAC relies on it)."""
+    h, mask = cv2.findHomography(
+        src.reshape(-1, 1, 2).astype(np.float32),
+        dst.reshape(-1, 1, 2).astype(np.float32),
+        METHODS[settings.method],
+        settings.reproj_threshold_px,
+        maxIters=max_iters,
+        confidence=confidence,
+    )
+    return h, mask
+
+
 def fit_homography(
     src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, target_polygon: np.ndarray
 ) -> HomographyFit:
@@ -34,14 +50,7 @@ def fit_homography(
     none = np.zeros(n, dtype=bool)
     if n < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
-    h, mask = cv2.findHomography(
-        src.reshape(-1, 1, 2).astype(np.float32),
-        dst.reshape(-1, 1, 2).astype(np.float32),
-        METHODS[settings.method],
-        settings.reproj_threshold_px,
-        maxIters=5000,
-        confidence=0.999,
-    )
+    h, mask = robust_homography(src, dst, settings)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography")
     inliers = mask.ravel().astype(bool)

@@ -20,7 +20,7 @@ import numpy as np
 from appliance.config import GeometrySettings, LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
-from appliance.locator.geometry import METHODS
+from appliance.locator.geometry import robust_homography
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
 
@@ -178,14 +178,8 @@ def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geom
     if len(src) < 4:
         return 0
     order = np.argsort(-conf, kind="stable")
-    _, mask = cv2.findHomography(
-        src[order].reshape(-1, 1, 2).astype(np.float32),
-        dst[order].reshape(-1, 1, 2).astype(np.float32),
-        METHODS[geometry.method],
-        geometry.reproj_threshold_px,
-        maxIters=2000,
-        confidence=0.995,
-    )
+    # Fewer iterations than the final fit: a count to compare turns by, not the answer.
+    _, mask = robust_homography(src[order], dst[order], geometry, max_iters=2000, confidence=0.995)
     return 0 if mask is None else int(mask.sum())
 
 
