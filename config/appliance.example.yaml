@@ -170,6 +170,11 @@ locator:
       top_k_sorting: 512
       # Matches with a lower confidence are dropped.
       match_threshold: 0.1
+      # ONNX Runtime worker threads busy-wait between runs (off: on 2 cores they take the CPU from
+      # each other and from the rest of the pipeline).
+      allow_spinning: false
+      # numpy's BLAS threads, process-wide, set when the models load (0: leave them).
+      blas_threads: 1
     msrcr:
       # Gaussian surround sigmas of the retinex scales (px) and the weight of each scale.
       sigmas: [15.0, 80.0, 250.0]
@@ -231,6 +236,8 @@ locator:
       # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size
       # weights; the small ones trained here are less confident (0.05 measured best on held-out photos).
       match_threshold: 0.05
+      allow_spinning: false
+      blas_threads: 1
   delayed:
     # Backend that does the matching behind the delay: classical or imssp.
     inner: classical

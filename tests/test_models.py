@@ -90,6 +90,24 @@ def test_missing_model_or_manifest_is_refused_naming_the_file(tmp_path: Path) ->
         load_models(d)
 
 
+def test_thread_settings_reach_onnx_runtime_and_blas() -> None:
+    """Spinning off by default (both sessions), on when asked; numpy's BLAS capped when the models load."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def spinning(m: Models) -> list[str]:
+        return [
+            s._session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
+            for s in (m.extractor, m.matcher)
+        ]
+
+    with threadpool_limits(limits=None):  # restore the process's BLAS threads afterwards
+        m = load_models(settings=dataclasses.replace(SETTINGS, blas_threads=1))
+        assert spinning(m) == ["0", "0"]
+        blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
+        assert blas and all(p["num_threads"] == 1 for p in blas)
+    assert spinning(load_models(settings=dataclasses.replace(SETTINGS, allow_spinning=True))) == ["1", "1"]
+
+
 def test_budget_beyond_the_exported_top_k_is_refused() -> None:
     top_k = read_manifest(MODELS_DIR)["models"]["xfeat"]["export"]["top_k"]
     with pytest.raises(LocatorError, match="top_k_sorting"):

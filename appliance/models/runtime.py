@@ -69,6 +69,19 @@ class OnnxSettings:
     match_threshold: float = setting(
         0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
     )
+    allow_spinning: bool = setting(
+        False,
+        doc="Let ONNX Runtime's worker threads busy-wait between runs. Off: on 2 cores the spinning threads of "
+        "the two sessions take the CPU from each other and from the rest of the pipeline (sorting-time "
+        "matching p50 171 -> 100 ms measured with spinning off, README)",
+    )
+    blas_threads: int = setting(
+        1,
+        doc="Threads of numpy's BLAS, process-wide, set when the models load (0: leave them). Its products "
+        "here are small; more threads only spin against ONNX Runtime's",
+        min=0,
+        max=256,
+    )
 
 
 SPSG_MODELS_DIR = MODELS_DIR / "superpoint-superglue"
@@ -146,7 +159,7 @@ def resolve_providers(requested: tuple[str, ...] | list[str]) -> list[str]:
     return out
 
 
-def _session(path: Path, threads: int, providers: list[str]) -> Any:
+def _session(path: Path, threads: int, providers: list[str], spinning: bool = False) -> Any:
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -158,6 +171,7 @@ def _session(path: Path, threads: int, providers: list[str]) -> Any:
     # Flush denormals to zero: attention softmaxes underflow into the denormal range, where the CPU is
     # an order of magnitude slower (LighterGlue at 512 x 512 keypoints: 117 ms -> 31 ms here).
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     try:
         return ort.InferenceSession(str(path), so, providers=providers)
     except Exception as exc:  # onnxruntime raises its own (untyped) exception classes
@@ -194,6 +208,7 @@ class Extractor:
         default_top_k: int = 512,
         threads: int = 2,
         providers: tuple[str, ...] | list[str] = ("cpu",),
+        spinning: bool = False,
     ) -> None:
         if not 1 <= default_top_k <= top_k_max:
             raise LocatorError(f"{model_path}: top_k {default_top_k} outside [1, {top_k_max}] of the exported graph")
@@ -201,7 +216,7 @@ class Extractor:
         self.top_k_max = int(top_k_max)
         self.default_top_k = int(default_top_k)
         self.providers = resolve_providers(tuple(providers))
-        self._session = _session(self.model_path, threads, self.providers)
+        self._session = _session(self.model_path, threads, self.providers, spinning)
         names = [i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()]
         if tuple(names[0]) != EXTRACTOR_INPUTS or tuple(names[1]) != EXTRACTOR_OUTPUTS:
             raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
@@ -264,11 +279,12 @@ class Matcher:
         threshold: float = 0.1,
         threads: int = 2,
         providers: tuple[str, ...] | list[str] = ("cpu",),
+        spinning: bool = False,
     ) -> None:
         self.model_path = Path(model_path)
         self.threshold = float(threshold)
         self.providers = resolve_providers(tuple(providers))
-        self._session = _session(self.model_path, threads, self.providers)
+        self._session = _session(self.model_path, threads, self.providers, spinning)
         inputs = self._session.get_inputs()
         names = [i.name for i in inputs], [o.name for o in self._session.get_outputs()]
         self.takes_scores = tuple(names[0]) == (*MATCHER_INPUTS, *MATCHER_SCORE_INPUTS)
@@ -416,6 +432,16 @@ def model_for_role(models_dir: Path, manifest: dict[str, Any], role: str, defaul
     return names[0] if names else default
 
 
+def limit_blas_threads(threads: int) -> None:
+    """Cap numpy's BLAS thread pool, process-wide (0: leave it). The products the locators make (descriptor
+    similarities of a few hundred keypoints) take a millisecond on one thread, and idle BLAS threads
+    busy-wait against ONNX Runtime's on a 2-core sorter."""
+    if threads > 0:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=threads, user_api="blas")
+
+
 def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | None = None) -> Models:
     """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
     the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
@@ -433,12 +459,20 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
     for key in ("top_k_recognition", "top_k_sorting"):
         if getattr(settings, key) > top_k_max:
             raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
+    limit_blas_threads(settings.blas_threads)
     extractor = Extractor(
         xpath,
         top_k_max=top_k_max,
         default_top_k=settings.top_k_sorting,
         threads=settings.threads,
         providers=settings.providers,
+        spinning=settings.allow_spinning,
     )
-    matcher = Matcher(mpath, threshold=settings.match_threshold, threads=settings.threads, providers=settings.providers)
+    matcher = Matcher(
+        mpath,
+        threshold=settings.match_threshold,
+        threads=settings.threads,
+        providers=settings.providers,
+        spinning=settings.allow_spinning,
+    )
     return Models(extractor, matcher, settings, manifest, (time.perf_counter() - t0) * 1000.0)
