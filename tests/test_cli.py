@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from appliance.config import REPO_ROOT
 from drivers.plc.register_map import load_register_map, markdown_table
@@ -103,3 +104,23 @@ def test_match_reports_not_found_on_unrelated_images(tmp_path: Path) -> None:
 def test_readme_register_table_is_generated_from_the_map() -> None:
     readme = (REPO_ROOT / "README.md").read_text()
     assert markdown_table(load_register_map()) in readme
+
+
+def test_log_lines_are_one_event_each_and_pymodbus_frame_dumps_are_cut(capsys: pytest.CaptureFixture[str]) -> None:
+    """pymodbus appends its last frames, one hex line each, to every error it logs; the service's log
+    keeps the error on one line (journald makes each stdout line an entry)."""
+    import logging
+
+    from pymodbus.logging import Log
+
+    from appliance.cli import _setup_logging
+
+    _setup_logging("INFO")
+    Log.transport_dump(Log.SEND_DATA, b"\x14\x02\x00\x00", b"")
+    Log.transport_dump(Log.RECV_DATA, b"\x14\x03\x00\x00", b"")
+    Log.error("Cancel send, because not connected!")
+    logging.getLogger("appliance.test").warning("first\nsecond")
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2, lines
+    assert lines[0].endswith("ERROR pymodbus.logging: Cancel send, because not connected!")
+    assert lines[1].endswith("WARNING appliance.test: first | second")
