@@ -220,7 +220,7 @@ class ImsspSettings:
         max=4,
     )
     sorting_preselect: int = setting(
-        0,
+        256,
         doc="Give the matcher only this many sorting keypoints, those most similar to a recognition "
         "descriptor (0: all of them)",
         min=0,

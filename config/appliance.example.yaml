@@ -145,8 +145,9 @@ locator:
     # next only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far.
     rotation_candidates: 2
     # Give the matcher only this many sorting keypoints, those most similar to a recognition descriptor
-    # (0: all of them). 256 measured P 98.1 / R 92.0 against 98.3 / 92.6 with all 512 (54 bench pairs).
-    sorting_preselect: 0
+    # (0: all of them). 256 against all 512, 108 bench pairs (6 a level): P 99.5 / R 93.0 against
+    # 98.7 / 93.3, every pair localized by both, sorting-time matching 15-25 ms faster.
+    sorting_preselect: 256
     # Resample the sorting crop to the recognition image's scale before matching.
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.
