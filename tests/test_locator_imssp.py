@@ -10,7 +10,8 @@ from appliance.bench.metrics import localization_errors, localized
 from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import METHODS
-from appliance.locator.imssp import TurnedFeatures, _homography_support, _unturn, turn_matrix
+from appliance.locator.imssp import TurnedFeatures, _homography_support, _mutual_agreement, _unturn, turn_matrix
+from appliance.models.runtime import Features
 from simulator.datasets import make_pair
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
@@ -142,3 +143,25 @@ def test_unturn_inverts_cv2_rotate(angle: int) -> None:
     uv = np.array([[u, v] for v in range(th) for u in range(tw)], np.float64)
     xy = np.rint(_unturn(uv, angle, w, h)).astype(int)
     assert np.array_equal(img[xy[:, 1], xy[:, 0]], turned[uv[:, 1].astype(int), uv[:, 0].astype(int)])
+
+
+def test_mutual_agreement_counts_mutual_nearest_neighbours_above_the_similarity() -> None:
+    """Against the definition, pair by pair: i and j are each other's most similar, and similar enough."""
+    rng = np.random.default_rng(3)
+
+    def features(d: np.ndarray) -> Features:
+        d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d, (64, 64))
+
+    for n, m in ((1, 1), (5, 40), (300, 120), (64, 64)):
+        a = rng.standard_normal((n, 64))
+        shared = min(n, m) // 2
+        copies = a[:shared] + 0.1 * rng.standard_normal((shared, 64))
+        b = np.concatenate([copies, rng.standard_normal((m - shared, 64))])
+        fa, fb = features(a), features(b)
+        sim = fa.descriptors @ fb.descriptors.T
+        best = sim.argmax(axis=1)
+        expected = sum(1 for i, j in enumerate(best) if sim[:, j].argmax() == i and sim[i, j] > 0.8)
+        assert _mutual_agreement(fa, fb) == expected
+        assert expected >= shared * 0.8  # the near-copies are found: the check can fail
+    assert _mutual_agreement(features(rng.standard_normal((0, 64))), features(rng.standard_normal((3, 64)))) == 0

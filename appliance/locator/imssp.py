@@ -142,8 +142,8 @@ class ImsspLocator(Locator):
         if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
             timings["match"] = 0.0
             return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
-        # Pre-select the turn whose descriptors agree best (mutual nearest neighbours): a few
-        # microseconds of matrix algebra instead of one matcher run per turn.
+        # Pre-select the turn whose descriptors agree best (mutual nearest neighbours): under a
+        # millisecond of matrix algebra per turned copy instead of a matcher run (35 ms) per turn.
         order = sorted(range(len(turned)), key=lambda i: -_mutual_agreement(turned[i].features, fs))
         best: tuple[int, np.ndarray, np.ndarray] | None = None
         best_support = -1
@@ -212,10 +212,11 @@ def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:
     if len(a) == 0 or len(b) == 0:
         return 0
     sim = a.descriptors @ b.descriptors.T
-    ab = sim.argmax(axis=1)
-    ba = sim.argmax(axis=0)
-    mutual = ba[ab] == np.arange(len(a))
-    return int(np.count_nonzero(mutual & (sim[np.arange(len(a)), ab] > min_sim)))
+    best = sim[np.arange(len(a)), sim.argmax(axis=1)]  # each row's best similarity
+    # Mutual: the row's best is also its column's best. Column maxima, not an argmax down the columns
+    # (strided: 15x slower, and this runs once per turned copy on the sorting-time path).
+    mutual = best >= sim.max(axis=0)[sim.argmax(axis=1)]
+    return int(np.count_nonzero(mutual & (best > min_sim)))
 
 
 class SuperPointSuperGlueLocator(ImsspLocator):
