@@ -190,6 +190,11 @@ class GeometrySettings:
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
     )
     mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
+    similarity_fallback: bool = setting(
+        True,
+        doc="A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity "
+        "(rotation, scale, shift) when that passes every check: clustered inliers can tilt a full homography",
+    )
 
 
 @dataclass(frozen=True)

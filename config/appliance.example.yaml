@@ -266,6 +266,10 @@ locator:
     max_anisotropy: 1.6
     # Target outline grown by this many pixels before recognition keypoints are taken.
     mask_dilate_px: 6
+    # A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity
+    # (rotation, scale, shift) when that passes every check: a few clustered inliers can tilt a full
+    # homography. The result's "model" says which one located the target.
+    similarity_fallback: true
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:

@@ -22,7 +22,7 @@ from appliance.errors import (
     UnknownBackendError,
 )
 from appliance.locator import Locator, open_locator, registry
-from appliance.locator.geometry import check_homography, project
+from appliance.locator.geometry import check_homography, fit_homography, project
 from drivers.camera import open_camera
 from drivers.camera.files import FileCamera
 from drivers.registry import BackendRegistry
@@ -242,6 +242,40 @@ def test_check_homography_rejects_perspective_and_degenerate() -> None:
     zero = np.eye(3)
     zero[2, 2] = 0.0
     assert check_homography(zero, g, POLYGON) == "degenerate_homography"
+
+
+def _clustered_matches(seed: int, outliers: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """30 matches from a 20 x 20 px patch of a 300 x 240 target under a similarity, 0.7 px noise: a full
+    homography fitted to them tilts far out of shape across the outline."""
+    rng = np.random.default_rng(seed)
+    polygon = np.array([[0, 0], [300, 0], [300, 240], [0, 240]], float)
+    a = np.deg2rad(30.0)
+    sim = np.array([[1.6 * np.cos(a), -1.6 * np.sin(a), 400], [1.6 * np.sin(a), 1.6 * np.cos(a), 200], [0, 0, 1]])
+    src = rng.uniform([140, 110], [160, 130], (30, 2))
+    dst = project(sim, src) + rng.normal(0, 0.7, (30, 2))
+    if outliers:
+        src = np.vstack([src, rng.uniform(0, 300, (outliers, 2))])
+        dst = np.vstack([dst, rng.uniform(0, 900, (outliers, 2))])
+    return src, dst, polygon, sim
+
+
+def test_homography_refused_for_its_shape_falls_back_to_a_similarity() -> None:
+    src, dst, polygon, sim = _clustered_matches(5, outliers=8)
+    off = fit_homography(src, dst, dataclasses.replace(GeometrySettings(), similarity_fallback=False), polygon)
+    assert off.reason == "perspective" and off.model == "homography"
+    fit = fit_homography(src, dst, GeometrySettings(), polygon)
+    assert fit.reason is None and fit.model == "similarity" and fit.homography is not None
+    assert fit.inlier_mask[:30].sum() >= 28 and not fit.inlier_mask[30:].any()
+    assert np.abs(project(fit.homography, polygon) - project(sim, polygon)).max() < 3.0
+
+
+def test_similarity_fallback_keeps_the_support_checks() -> None:
+    """Too few consistent matches stay refused whichever model: the fallback loosens the shape, not the bar."""
+    src, dst, polygon, _ = _clustered_matches(5)
+    g = dataclasses.replace(GeometrySettings(), min_inliers=31)  # one more than there are good matches
+    src, dst = np.vstack([src, src[:1] + 50]), np.vstack([dst, dst[:1] - 80])
+    fit = fit_homography(src, dst, g, polygon)
+    assert (fit.reason, fit.model) == ("few_inliers", "homography")
 
 
 # -- registries --------------------------------------------------------------------------------

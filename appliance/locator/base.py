@@ -53,6 +53,7 @@ class LocateResult:
     scores: np.ndarray | None = None  # match confidences, best first, aligned with src/dst
     all_src: np.ndarray | None = None  # every recognition keypoint (px)
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
+    model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
 
     def summary(self) -> dict[str, object]:
         """The JSON of ``gangue match --json``: sorting-image pixels, milliseconds."""
@@ -64,6 +65,7 @@ class LocateResult:
             "rect": None,
             "matches": self.matches,
             "inliers": self.inliers,
+            "model": self.model,
             "keypoints": list(self.keypoints),
             "ms": round(self.timings_ms.get("total", 0.0), 2),
             "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
@@ -216,6 +218,7 @@ class Locator(ABC):
                 scores=ms.scores,
                 all_src=ms.all_src,
                 all_dst=all_dst,
+                model=fit.model,
             )
 
         if fit.reason is not None or fit.homography is None:
@@ -260,7 +263,7 @@ class Locator(ABC):
         )
         src2, dst2 = got.src, got.dst + offset
         again = refit_homography(
-            src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon, select=(src, dst)
+            src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon, select=(src, dst), model=fit.model
         )
         if again is None or again.reason is not None:
             return src, dst, fit

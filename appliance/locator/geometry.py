@@ -20,6 +20,7 @@ class HomographyFit:
     homography: np.ndarray | None
     inlier_mask: np.ndarray  # bool per match
     reason: str | None  # None when the fit passed every check
+    model: str = "homography"  # or "similarity": the fallback of a homography refused for its shape
 
     @property
     def inliers(self) -> int:
@@ -60,7 +61,57 @@ def fit_homography(
         return HomographyFit(h, inliers, "few_inliers")
     if inliers.sum() / n < settings.min_inlier_ratio:
         return HomographyFit(h, inliers, "low_inlier_ratio")
-    return HomographyFit(h, inliers, check_homography(h, settings, target_polygon))
+    fit = HomographyFit(h, inliers, check_homography(h, settings, target_polygon))
+    if fit.reason in SHAPE_REASONS and settings.similarity_fallback:
+        similar = fit_similarity(src, dst, settings, target_polygon)
+        if similar.reason is None:
+            return similar
+    return fit
+
+
+# Refusals for the shape of the homography, not for a lack of support: its inliers may still be right.
+SHAPE_REASONS = ("perspective", "anisotropic")
+
+
+def fit_similarity(
+    src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, target_polygon: np.ndarray
+) -> HomographyFit:
+    """Robust rotation + uniform scale + shift, dst ~ S src, as a 3x3 homography, with the same checks.
+    A flat rock seen from above moves like this; when a few clustered inliers tilt a full homography
+    out of the allowed shape, four degrees of freedom still locate the target."""
+    n = len(src)
+    none = np.zeros(n, dtype=bool)
+    if n < max(3, settings.min_inliers):
+        return HomographyFit(None, none, "few_matches", "similarity")
+    m, mask = cv2.estimateAffinePartial2D(
+        src.reshape(-1, 1, 2).astype(np.float32),
+        dst.reshape(-1, 1, 2).astype(np.float32),
+        method=cv2.RANSAC,
+        ransacReprojThreshold=settings.reproj_threshold_px,
+        maxIters=5000,
+        confidence=0.999,
+    )
+    if m is None or mask is None:
+        return HomographyFit(None, none, "no_homography", "similarity")
+    h = np.vstack([m.astype(np.float64), [0.0, 0.0, 1.0]])
+    inliers = mask.ravel().astype(bool)
+    if inliers.sum() < settings.min_inliers:
+        return HomographyFit(h, inliers, "few_inliers", "similarity")
+    if inliers.sum() / n < settings.min_inlier_ratio:
+        return HomographyFit(h, inliers, "low_inlier_ratio", "similarity")
+    return HomographyFit(h, inliers, check_homography(h, settings, target_polygon), "similarity")
+
+
+def _least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray | None:
+    """Least-squares fit of the model on (inlier) points, None when degenerate."""
+    if model == "similarity":
+        m, _ = cv2.estimateAffinePartial2D(
+            src.reshape(-1, 1, 2).astype(np.float32), dst.reshape(-1, 1, 2).astype(np.float32), method=cv2.LMEDS
+        )
+        h = None if m is None else np.vstack([m.astype(np.float64), [0.0, 0.0, 1.0]])
+    else:
+        h, _ = cv2.findHomography(src.astype(np.float32), dst.astype(np.float32), 0)
+    return h if h is not None and np.all(np.isfinite(h)) else None
 
 
 def refit_homography(
@@ -70,6 +121,7 @@ def refit_homography(
     settings: GeometrySettings,
     target_polygon: np.ndarray,
     select: tuple[np.ndarray, np.ndarray] | None = None,
+    model: str = "homography",
 ) -> HomographyFit | None:
     """Least-squares fit on ``inliers`` of (refined) matches, the checks run again; None when the refit is
     degenerate (the caller keeps the earlier fit). The inliers are re-selected among ``select`` (the
@@ -77,16 +129,16 @@ def refit_homography(
     homography takes its recognition point within the threshold of its sorting point."""
     if inliers.sum() < max(8, settings.min_inliers):
         return None
-    h, _ = cv2.findHomography(src[inliers].astype(np.float32), dst[inliers].astype(np.float32), 0)
-    if h is None or not np.all(np.isfinite(h)):
+    h = _least_squares(src[inliers], dst[inliers], model)
+    if h is None:
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
     again = np.linalg.norm(project(h, sel_src) - sel_dst, axis=1) < settings.reproj_threshold_px
     if again.sum() < settings.min_inliers:
-        return HomographyFit(h, again, "few_inliers")
+        return HomographyFit(h, again, "few_inliers", model)
     if again.sum() / len(src) < settings.min_inlier_ratio:
-        return HomographyFit(h, again, "low_inlier_ratio")
-    return HomographyFit(h, again, check_homography(h, settings, target_polygon))
+        return HomographyFit(h, again, "low_inlier_ratio", model)
+    return HomographyFit(h, again, check_homography(h, settings, target_polygon), model)
 
 
 def _refine(
