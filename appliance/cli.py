@@ -10,6 +10,7 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from appliance import __version__
 from appliance.errors import GangueError
@@ -84,29 +85,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from simulator.demo import parse_settings
+
     tune_malloc()  # as gangue run does (appliance/memory.py)
-    if args.soak is not None:
-        from simulator.demo import parse_settings
-        from simulator.soak import parse_duration, run_soak
-
-        soak = run_soak(
-            parse_duration(args.soak),
-            rate=args.rate,
-            seed=args.seed,
-            state_dir=args.state_dir,
-            quiet=args.quiet,
-            log_level=args.log_level,
-            locator=args.locator,
-            faults=args.faults,
-            fault_interval_s=args.fault_interval,
-            settings=parse_settings(args.set),
-        )
-        print(json.dumps(soak, sort_keys=False))
-        return 0 if soak["pass"] else 1
-    from simulator.demo import parse_settings, run_demo
-
-    summary = run_demo(
-        targets=args.targets,
+    common: dict[str, Any] = dict(
         seed=args.seed,
         state_dir=args.state_dir,
         quiet=args.quiet,
@@ -116,6 +98,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         fault_interval_s=args.fault_interval,
         settings=parse_settings(args.set),
     )
+    if args.soak is not None:
+        from simulator.soak import parse_duration, run_soak
+
+        soak = run_soak(parse_duration(args.soak), rate=args.rate, **common)
+        print(json.dumps(soak, sort_keys=False))
+        return 0 if soak["pass"] else 1
+    from simulator.demo import run_demo
+
+    summary = run_demo(targets=args.targets, **common)
     summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
     print(json.dumps(summary, sort_keys=False))
     return 0 if summary["lost"] == 0 and summary["duplicated"] == 0 else 1
