@@ -30,6 +30,13 @@ def test_help_lists_subcommands() -> None:
         assert sub in out.stdout
 
 
+def test_demo_command_prints_its_summary_and_exits_0_when_nothing_is_lost(tmp_path: Path) -> None:
+    out = gangue("demo", "--targets", "2", "--locator", "classical", "--quiet", "--state-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert (summary["targets"], summary["acked"], summary["lost"], summary["duplicated"]) == (2, 2, 0, 0)
+
+
 def test_run_refuses_bad_config_naming_the_key(tmp_path: Path) -> None:
     example = (REPO_ROOT / "config" / "appliance.example.yaml").read_text()
     bad = tmp_path / "appliance.yaml"
