@@ -205,3 +205,23 @@ def test_saved_run_gz_is_compressed_and_loads_back(tmp_path: Path) -> None:
     again = gangue("bench", "--load-run", str(saved))
     assert again.returncode == 0, again.stderr
     assert "orb-prosac" in again.stdout and "### Summary" in again.stdout
+
+
+def test_bench_variants_tool_runs_settings_side_by_side() -> None:
+    """tools/bench_variants.py: named settings overrides benchmarked like methods; a bad variant is refused."""
+    tool = str(REPO_ROOT / "tools" / "bench_variants.py")
+    orb = '{"backend": "classical", "classical": {"detector": "orb"}}'
+    few = '{"backend": "classical", "classical": {"detector": "orb", "max_features": 16}}'
+    out = subprocess.run(
+        [sys.executable, tool, f"orb={orb}", f"orb16={few}", "--pairs", "1", "--datasets", "GD-ST"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = {line.split("|")[1].strip(): line for line in out.stdout.splitlines() if line.startswith("| orb")}
+    assert set(rows) == {"orb", "orb16"}
+    assert all("|     4 |" in row for row in rows.values())  # 4 GD-ST levels x 1 pair
+    assert "orb16: prepare" in out.stdout and "total" in out.stdout
+    bad = subprocess.run([sys.executable, tool, "x={"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "variant x: bad JSON" in bad.stderr
