@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
@@ -50,8 +51,10 @@ class DelayedLocator(Locator):
     def warm_up(self) -> None:
         self.inner.warm_up()
 
-    def prepare(self, recognition: np.ndarray, polygon: np.ndarray) -> PreparedTarget:
-        return self.inner.prepare(recognition, polygon)
+    def prepare(
+        self, recognition: np.ndarray, polygon: np.ndarray, yield_to: Callable[[], None] | None = None
+    ) -> PreparedTarget:
+        return self.inner.prepare(recognition, polygon, yield_to)
 
     def locate_prepared(
         self,

@@ -64,6 +64,7 @@ log = logging.getLogger("appliance.service")
 
 STATUS_PERIOD_S = 0.1
 IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
+PREPARE_YIELD_MAX_S = 1.0  # a preparation waits at most this long per step for sorting-time matching
 PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status")
 EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
 STAGES = ("capture", "queue", "match", "write", "ack")
@@ -561,11 +562,24 @@ class Service:
                 continue
             self._busy["prepare"] = tracked.target.target_id
             try:
-                tracked.prepared = self.locator.prepare(tracked.target.image, tracked.target.polygon)
+                tracked.prepared = self.locator.prepare(
+                    tracked.target.image, tracked.target.polygon, self._yield_to_sorting
+                )
             except Exception:  # the capture will try again and fail the target with the reason
                 log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
             finally:
                 self._busy.pop("prepare", None)
+
+    def _yield_to_sorting(self) -> None:
+        """Between two units of a preparation: wait while a capture is queued or being matched (at most
+        PREPARE_YIELD_MAX_S), so that sorting-time matching gets both cores. A preparation is needed
+        only when its rock reaches the camera, seconds later; a capture is needed now."""
+        deadline = time.monotonic() + PREPARE_YIELD_MAX_S
+        while (self._busy.get("locate") or not self._jobs.empty()) and not self._stop.is_set():
+            if time.monotonic() >= deadline:
+                return
+            self._beat("prepare")
+            time.sleep(0.002)
 
     def _locate_loop(self) -> None:
         while True:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -107,6 +109,18 @@ def test_unrelated_pair_is_not_found(imssp: Locator, renderer: SceneRenderer) ->
     result = imssp.locate(rec, polygon, other, box_around(other_truth), SCALE_HINT)
     assert not result.found
     assert result.reason is not None
+
+
+def test_preparation_yields_before_each_turned_extraction(imssp: Locator, renderer: SceneRenderer) -> None:
+    """The service's prepare thread waits in ``yield_to`` while a capture is matched: it must be called
+    before every extraction, and what it waits for must not change the result."""
+    rec, polygon, _, _ = render_pair(renderer, 9, 0)
+    calls: list[float] = []
+    prepared = imssp.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
+    assert len(calls) == len(prepared.features) == 8
+    plain = imssp.prepare(rec, polygon)
+    for a, b in zip(prepared.features, plain.features, strict=True):
+        assert np.array_equal(a.features.keypoints, b.features.keypoints)
 
 
 def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: SceneRenderer) -> None:

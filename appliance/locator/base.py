@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -119,8 +120,12 @@ class Locator(ABC):
         poly = np.array([[40, 40], [280, 40], [280, 200], [40, 200]], np.float32)
         self.locate(img, poly, img, None)
 
-    def prepare(self, recognition: np.ndarray, polygon: np.ndarray) -> PreparedTarget:
-        """Target mask (outline grown by ``mask_dilate_px``) and whatever the backend can compute ahead."""
+    def prepare(
+        self, recognition: np.ndarray, polygon: np.ndarray, yield_to: Callable[[], None] | None = None
+    ) -> PreparedTarget:
+        """Target mask (outline grown by ``mask_dilate_px``) and whatever the backend can compute ahead.
+        ``yield_to``: called between the backend's units of work (the service's prepare thread waits there
+        while sorting-time matching runs, so that a capture never shares the CPU with a preparation)."""
         t0 = time.perf_counter()
         mask: np.ndarray = np.zeros(recognition.shape[:2], np.uint8)
         cv2.fillPoly(mask, [np.round(polygon).astype(np.int32).reshape(-1, 1, 2)], 255)
@@ -128,7 +133,7 @@ class Locator(ABC):
         if grow > 0:
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
         prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask)
-        prepared.features = self._prepare_features(prepared)
+        prepared.features = self._prepare_features(prepared, yield_to or _no_wait)
         prepared.prepare_ms = _ms(t0)
         return prepared
 
@@ -277,7 +282,7 @@ class Locator(ABC):
     def _miss(reason: str, matches: int, inliers: int, kp: tuple[int, int], t: dict[str, float]) -> LocateResult:
         return LocateResult(False, reason, None, None, None, matches, inliers, kp, t)
 
-    def _prepare_features(self, prepared: PreparedTarget) -> Any:
+    def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> Any:
         """Backend hook: what can be computed from the recognition target alone (default: nothing)."""
         return None
 
@@ -286,6 +291,10 @@ class Locator(ABC):
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
         """Matched points best-first (``dst`` in crop pixels); record stage timings (ms) in ``timings``."""
+
+
+def _no_wait() -> None:
+    return None
 
 
 def _grey32(image: np.ndarray) -> np.ndarray:

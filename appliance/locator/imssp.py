@@ -12,6 +12,7 @@ first copy's matches.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -91,7 +92,7 @@ class ImsspLocator(Locator):
     def _enhance(self, image: np.ndarray) -> np.ndarray:
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
 
-    def _prepare_features(self, prepared: PreparedTarget) -> list[TurnedFeatures]:
+    def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> list[TurnedFeatures]:
         # Enhance the whole image (the MSRCR normalisation is global), then extract only around the target:
         # keypoints off the mask are dropped anyway, and eight turned copies of the full frame cost 3x more.
         enhanced = self._enhance(prepared.image)
@@ -102,6 +103,7 @@ class ImsspLocator(Locator):
         k = self.onnx.top_k_recognition
         out = []
         for angle in self.imssp.rotations_deg:
+            yield_to()  # one turned extraction (~35 ms) at a time: sorting-time matching goes first
             img = turn_image(image, angle)
             # Outside the turned image the canvas is black: the turned mask keeps keypoints off it.
             mask = turn_image(target_mask, angle, cv2.INTER_NEAREST)
