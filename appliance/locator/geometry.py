@@ -57,11 +57,7 @@ def fit_homography(
     inliers = mask.ravel().astype(bool)
     if settings.refine and inliers.sum() >= 8:
         h, inliers = _refine(src, dst, h, inliers, settings.reproj_threshold_px)
-    if inliers.sum() < settings.min_inliers:
-        return HomographyFit(h, inliers, "few_inliers")
-    if inliers.sum() / n < settings.min_inlier_ratio:
-        return HomographyFit(h, inliers, "low_inlier_ratio")
-    fit = HomographyFit(h, inliers, check_homography(h, settings, target_polygon))
+    fit = _verified(h, inliers, n, settings, target_polygon, "homography")
     if fit.reason in SHAPE_REASONS and settings.similarity_fallback:
         similar = fit_similarity(src, dst, settings, target_polygon)
         if similar.reason is None:
@@ -71,6 +67,23 @@ def fit_homography(
 
 # Refusals for the shape of the homography, not for a lack of support: its inliers may still be right.
 SHAPE_REASONS = ("perspective", "anisotropic")
+
+
+def _verified(
+    h: np.ndarray, inliers: np.ndarray, n: int, settings: GeometrySettings, target_polygon: np.ndarray, model: str
+) -> HomographyFit:
+    """The checks every fit passes, in order: enough inliers, a high enough inlier ratio (of ``n``
+    matches), a shape a flat rock seen from above can have."""
+    if inliers.sum() < settings.min_inliers:
+        return HomographyFit(h, inliers, "few_inliers", model)
+    if inliers.sum() / n < settings.min_inlier_ratio:
+        return HomographyFit(h, inliers, "low_inlier_ratio", model)
+    return HomographyFit(h, inliers, check_homography(h, settings, target_polygon), model)
+
+
+def _as_homography(m: np.ndarray | None) -> np.ndarray | None:
+    """A 2x3 similarity from ``cv2.estimateAffinePartial2D`` as a 3x3 homography."""
+    return None if m is None else np.vstack([m.astype(np.float64), [0.0, 0.0, 1.0]])
 
 
 def fit_similarity(
@@ -91,15 +104,10 @@ def fit_similarity(
         maxIters=5000,
         confidence=0.999,
     )
-    if m is None or mask is None:
+    h = _as_homography(m)
+    if h is None or mask is None:
         return HomographyFit(None, none, "no_homography", "similarity")
-    h = np.vstack([m.astype(np.float64), [0.0, 0.0, 1.0]])
-    inliers = mask.ravel().astype(bool)
-    if inliers.sum() < settings.min_inliers:
-        return HomographyFit(h, inliers, "few_inliers", "similarity")
-    if inliers.sum() / n < settings.min_inlier_ratio:
-        return HomographyFit(h, inliers, "low_inlier_ratio", "similarity")
-    return HomographyFit(h, inliers, check_homography(h, settings, target_polygon), "similarity")
+    return _verified(h, mask.ravel().astype(bool), n, settings, target_polygon, "similarity")
 
 
 def _least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray | None:
@@ -108,7 +116,7 @@ def _least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray |
         m, _ = cv2.estimateAffinePartial2D(
             src.reshape(-1, 1, 2).astype(np.float32), dst.reshape(-1, 1, 2).astype(np.float32), method=cv2.LMEDS
         )
-        h = None if m is None else np.vstack([m.astype(np.float64), [0.0, 0.0, 1.0]])
+        h = _as_homography(m)
     else:
         h, _ = cv2.findHomography(src.astype(np.float32), dst.astype(np.float32), 0)
     return h if h is not None and np.all(np.isfinite(h)) else None
@@ -134,11 +142,7 @@ def refit_homography(
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
     again = np.linalg.norm(project(h, sel_src) - sel_dst, axis=1) < settings.reproj_threshold_px
-    if again.sum() < settings.min_inliers:
-        return HomographyFit(h, again, "few_inliers", model)
-    if again.sum() / len(src) < settings.min_inlier_ratio:
-        return HomographyFit(h, again, "low_inlier_ratio", model)
-    return HomographyFit(h, again, check_homography(h, settings, target_polygon), model)
+    return _verified(h, again, len(src), settings, target_polygon, model)
 
 
 def _refine(

@@ -214,10 +214,11 @@ def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:
     if len(a) == 0 or len(b) == 0:
         return 0
     sim = a.descriptors @ b.descriptors.T
-    best = sim[np.arange(len(a)), sim.argmax(axis=1)]  # each row's best similarity
+    ab = sim.argmax(axis=1)
+    best = sim[np.arange(len(a)), ab]  # each row's best similarity
     # Mutual: the row's best is also its column's best. Column maxima, not an argmax down the columns
     # (strided: 15x slower, and this runs once per turned copy on the sorting-time path).
-    mutual = best >= sim.max(axis=0)[sim.argmax(axis=1)]
+    mutual = best >= sim.max(axis=0)[ab]
     return int(np.count_nonzero(mutual & (best > min_sim)))
 
 

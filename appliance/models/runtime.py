@@ -72,8 +72,8 @@ class OnnxSettings:
     allow_spinning: bool = setting(
         False,
         doc="Let ONNX Runtime's worker threads busy-wait between runs. Off: on 2 cores the spinning threads of "
-        "the two sessions take the CPU from each other and from the rest of the pipeline (sorting-time "
-        "matching p50 171 -> 100 ms measured with spinning off, README)",
+        "the two sessions take the CPU from each other and from the rest of the pipeline (quick-bench "
+        "matching p50 119 -> 89.5 ms with spinning off, BLAS capped in both; README, 'IMSSP speed')",
     )
     blas_threads: int = setting(
         1,
