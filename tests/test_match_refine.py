@@ -9,7 +9,7 @@ import skimage.data
 
 from appliance.config import LocatorSettings
 from appliance.locator import open_locator
-from appliance.locator.geometry import _parabola, project, refine_matches_ncc
+from appliance.locator.geometry import _parabola, ncc_maps, project, refine_matches_ncc
 from appliance.settings import build
 
 # Recognition -> sorting: about 2 sorting pixels per recognition pixel, turned 20 degrees, shifted.
@@ -40,9 +40,29 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 def test_parabola_vertex() -> None:
     # y = -(x - 0.25)^2 sampled at -1, 0, 1
-    a, b, c = (-((x - 0.25) ** 2) for x in (-1.0, 0.0, 1.0))
-    assert _parabola(a, b, c) == pytest.approx(0.25)
-    assert _parabola(1.0, 0.0, 1.0) == 0.0  # a minimum: no offset
+    a, b, c = (np.array([-((x - 0.25) ** 2), 1.0 - x * x, x * x]) for x in (-1.0, 0.0, 1.0))
+    # a vertex at +0.25; a symmetric peak; a minimum (no offset)
+    np.testing.assert_allclose(_parabola(a, b, c), [0.25, 0.0, 0.0])
+
+
+def test_ncc_maps_are_opencvs_tm_ccoeff_normed(images: tuple[np.ndarray, np.ndarray]) -> None:
+    _, sorting = images
+    g = grey(sorting)
+    rng = np.random.default_rng(5)
+    windows = np.stack([g[y - 11 : y + 12, x - 11 : x + 12] for y, x in rng.integers(100, 1000, (400, 2))])
+    textured = (windows[:, 4:19, 4:19].std(axis=(1, 2)) > 5) & (windows[:, 2:17, 5:20].std(axis=(1, 2)) > 5)
+    windows = windows[textured][:40].copy()  # on the photo, not on the warp's flat border
+    # templates: the window's own centre (a peak of 1 at offset (4, 4)) for half, shifted noisy patches for the rest
+    templates = windows[:, 4:19, 4:19].copy()
+    templates[20:] = windows[20:, 2:17, 5:20] * 0.7 + rng.normal(0, 4, (20, 15, 15)).astype(np.float32)
+    windows[-1] = 50.0  # a flat window: no correlation (OpenCV says 1 or 0 there; a match must not be moved)
+    got = ncc_maps(windows, templates)
+    assert got.shape == (40, 9, 9)
+    for k in range(39):
+        want = cv2.matchTemplate(windows[k], templates[k], cv2.TM_CCOEFF_NORMED)
+        np.testing.assert_allclose(got[k], want, atol=1e-3)  # OpenCV sums in float32
+    assert (got[:20, 4, 4] > 0.9999).all()
+    assert (got[-1] == 0).all()
 
 
 def test_refinement_recovers_sub_pixel_positions(images: tuple[np.ndarray, np.ndarray]) -> None:

@@ -254,28 +254,61 @@ def refine_matches_ncc(
     templates = cv2.remap(
         recognition_grey, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     ).reshape(len(idx), size, size)
-    inv = np.linalg.inv(h)
-    for k, (i, c) in enumerate(zip(idx, centres, strict=True)):
-        t = templates[k]
-        if float(t.std()) < 1.0:  # featureless: NCC is noise
-            continue
-        cx, cy = int(c[0]), int(c[1])
-        window = sorting_grey[cy - r - s : cy + r + s + 1, cx - r - s : cx + r + s + 1]
-        score = cv2.matchTemplate(window, t, cv2.TM_CCOEFF_NORMED)
-        _, peak, _, (px, py) = cv2.minMaxLoc(score)
-        if peak < min_ncc or not (0 < px < 2 * s and 0 < py < 2 * s):
-            continue
-        ox = px + _parabola(score[py, px - 1], score[py, px], score[py, px + 1]) - s
-        oy = py + _parabola(score[py - 1, px], score[py, px], score[py + 1, px]) - s
-        out_dst[i] = (c[0] + ox, c[1] + oy)
-        out_src[i] = project(inv, c.reshape(1, 2))[0]
-        refined[i] = True
+    t_std = templates.reshape(len(idx), -1).std(axis=1)  # < 1 grey level: featureless, its NCC is noise
+    cx, cy = centres[:, 0].astype(np.intp), centres[:, 1].astype(np.intp)
+    span = np.arange(-r - s, r + s + 1)
+    windows = sorting_grey[(cy[:, None] + span)[:, :, None], (cx[:, None] + span)[:, None, :]]
+    score = ncc_maps(windows, templates)
+    m = 2 * s + 1
+    flat = score.reshape(len(idx), -1).argmax(axis=1)
+    py, px = np.divmod(flat, m)
+    k = np.arange(len(idx))
+    peak = score[k, py, px]
+    ok = (t_std >= 1.0) & (peak >= min_ncc) & (px > 0) & (px < 2 * s) & (py > 0) & (py < 2 * s)
+    k, px, py = k[ok], px[ok], py[ok]
+    ox = px + _parabola(score[k, py, px - 1], score[k, py, px], score[k, py, px + 1]) - s
+    oy = py + _parabola(score[k, py - 1, px], score[k, py, px], score[k, py + 1, px]) - s
+    c = centres[k]
+    i = idx[k]
+    out_dst[i] = c + np.stack([ox, oy], axis=1)
+    out_src[i] = project(np.linalg.inv(h), c)
+    refined[i] = True
     return RefinedMatches(out_src, out_dst, refined)
 
 
-def _parabola(a: float, b: float, c: float) -> float:
-    """Offset of the vertex of the parabola through (-1, a), (0, b), (1, c), within (-0.5, 0.5)."""
+def ncc_maps(windows: np.ndarray, templates: np.ndarray) -> np.ndarray:
+    """Zero-mean normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``) of each (p, p) template at every
+    offset in its (w, w) window: (k, w-p+1, w-p+1), 0 where the window is flat.
+
+    All matches at once: a Python loop of ``cv2.matchTemplate`` calls cost ~0.2 ms a match (25 ms for 120
+    inliers on the sorting-time path); this is sum(t' * w) / sqrt(sum(t'^2) (sum(w^2) - sum(w)^2 / n))."""
+    k, p = templates.shape[0], templates.shape[1]
+    m = windows.shape[1] - p + 1
+    n = p * p
+    t0 = (templates - templates.mean(axis=(1, 2), keepdims=True)).astype(np.float32)
+    t_energy = np.einsum("kij,kij->k", t0, t0).astype(np.float64)
+    w32 = windows.astype(np.float32, copy=False)
+    num = np.empty((k, m, m))
+    for a in range(m):  # one product over every match per offset (strided views: no copies)
+        for b in range(m):
+            num[:, a, b] = np.einsum("kij,kij->k", w32[:, a : a + p, b : b + p], t0)
+    w64 = windows.astype(np.float64)
+    w_sum = _box_sums(w64, p)
+    w_energy = _box_sums(w64 * w64, p) - w_sum * w_sum / n
+    den = np.sqrt(np.maximum(w_energy, 0.0) * t_energy[:, None, None])
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-6 * n)
+
+
+def _box_sums(a: np.ndarray, size: int) -> np.ndarray:
+    """Sums of every ``size`` x ``size`` square of each (k, H, W) image, from an integral image."""
+    ii = np.zeros((a.shape[0], a.shape[1] + 1, a.shape[2] + 1))
+    ii[:, 1:, 1:] = a.cumsum(axis=1).cumsum(axis=2)
+    return ii[:, size:, size:] - ii[:, :-size, size:] - ii[:, size:, :-size] + ii[:, :-size, :-size]
+
+
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Offsets of the vertices of the parabolas through (-1, a), (0, b), (1, c), within [-0.5, 0.5]; 0 where
+    the middle sample is not a maximum."""
     den = a - 2.0 * b + c
-    if den >= 0:  # not a maximum
-        return 0.0
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+    off = np.divide(0.5 * (a - c), den, out=np.zeros_like(den), where=den < 0)
+    return np.clip(off, -0.5, 0.5)
