@@ -104,6 +104,11 @@ def test_eq4_brightness_by_hand() -> None:
     # The tone curve r^(gamma r) this makes is not monotonic (see the module doc): 0.48 at r = 0.4 is below
     # 0.53 at r = 0.2, and r = 0 maps to 1.
     assert out[0, 2] < out[0, 1] < out[0, 0]
+    # A zero base with a positive exponent is 0 (log 0 is -inf: the exp-log form must not give NaN or e^-87b).
+    zero = brightness_eq4(np.array([0.0, 0.0, 255.0], np.float32), np.array([0.0, 100.0, 200.0], np.float32))
+    np.testing.assert_array_equal(zero, [1.0, 0.0, 1.0])
+    # A strided (transposed) view gives the same as the contiguous array.
+    np.testing.assert_allclose(brightness_eq4(IOUT2.T.astype(np.float32), IOUT1.T.astype(np.float32)), OUT.T, atol=1e-5)
 
 
 def test_eq4_beta_is_one_at_the_brightest_pixel() -> None:
