@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from appliance.bench.metrics import (
     correct_matches,
     inside_polygon,
     localized,
+    maximum_matching,
     percentile,
     pr_curve,
     reprojection_errors,
@@ -78,6 +80,28 @@ def test_available_correspondences_by_hand() -> None:
     )
     assert available_correspondences(SHIFT, kp_src, kp_dst, SQUARE) == 2
     assert available_correspondences(SHIFT, kp_src, np.zeros((0, 2)), SQUARE) == 0
+    # One-to-one: two recognition keypoints near one sorting keypoint are one correspondence, not two.
+    crowded = np.array([[10.0, 10.0], [11.0, 10.0], [12.0, 10.0]])
+    assert available_correspondences(SHIFT, crowded, proj[:1] + np.array([1.0, 0.0]), SQUARE) == 1
+    # ... and a keypoint with two partners gives way to one with only one of them (an augmenting path).
+    two = np.array([[10.0, 10.0], [13.0, 10.0]])
+    partners = proj[:1] + np.array([[2.0, 0.0], [-2.0, 0.0]])  # near the first: both; near the second: one
+    assert available_correspondences(SHIFT, two, partners, SQUARE) == 2
+
+
+def test_maximum_matching_against_brute_force() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n_left, n_right = rng.integers(1, 7, 2)
+        partners = [
+            sorted(rng.choice(n_right, rng.integers(0, n_right + 1), replace=False).tolist()) for _ in range(n_left)
+        ]
+        best = 0
+        for choice in itertools.product(*[[-1, *p] for p in partners]):  # every assignment, -1: unmatched
+            used = [c for c in choice if c >= 0]
+            if len(used) == len(set(used)):
+                best = max(best, len(used))
+        assert maximum_matching(partners) == best, partners
 
 
 def _result(src: np.ndarray, dst: np.ndarray, inliers: np.ndarray, found: bool = True, **kw: object) -> LocateResult:

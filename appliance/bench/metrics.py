@@ -8,9 +8,11 @@ Definitions (each pair has a true homography H, recognition px -> sorting px, ex
   output; it does not drop out of the mean). "P_put" is the same ratio over all putative matches (before the
   robust fit), over pairs that have any.
 - Recall (Eq. 11) = TP / N_P. The seed's N_P, "the total number of matching points", is read as the number of
-  ground-truth correspondences available to that method: its recognition keypoints on the target (inside the
-  outline) whose true projection lies within 3 px of one of its sorting keypoints (in the search box). TP here
-  counts correct final matches whose src is on the target, so 0 <= R <= 1.
+  ground-truth correspondences available to that method: the most one-to-one pairs of its recognition
+  keypoints on the target (inside the outline) and its sorting keypoints (in the search box) in which the
+  true projection of the one lies within 3 px of the other (a maximum bipartite matching). TP here counts
+  correct final matches whose src is on the target; matchers' output is one-to-one, so R <= 1 up to
+  sub-pixel refinement moving a match across the 3 px line.
 - Table values are means over pairs (the seed "takes the average value").
 - P-R curve: the confidence threshold swept over the putative matches, pooled over the pairs of a set:
   P(t) = sum TP(score >= t) / sum kept(t), R(t) = sum TP_on_target(score >= t) / sum N_P. AP is the area under
@@ -81,16 +83,6 @@ def inside_polygon(points: npt.ArrayLike, polygon: npt.ArrayLike) -> BoolArray:
     return np.asarray(hits.sum(axis=1) % 2 == 1, dtype=bool)
 
 
-def _nearest_distance(points: FloatArray, candidates: FloatArray, chunk: int = 2048) -> FloatArray:
-    if not len(candidates):
-        return np.full(len(points), np.inf)
-    out = np.empty(len(points))
-    for i in range(0, len(points), chunk):
-        d = points[i : i + chunk, None, :] - candidates[None, :, :]
-        out[i : i + chunk] = np.sqrt((d * d).sum(axis=2).min(axis=1))
-    return out
-
-
 def available_correspondences(
     h: npt.ArrayLike,
     keypoints_src: npt.ArrayLike,
@@ -98,13 +90,68 @@ def available_correspondences(
     outline_src: npt.ArrayLike,
     threshold_px: float = MATCH_THRESHOLD_PX,
 ) -> int:
-    """N_P: recognition keypoints inside the outline whose true projection has a sorting keypoint within threshold."""
+    """N_P: the most one-to-one correct matches the keypoints allow: a maximum matching between the
+    recognition keypoints inside the outline and the sorting keypoints, pairing two only where the true
+    projection of the one lies within threshold of the other.
+
+    One-to-one because every matcher's output is (a sorting keypoint is matched at most once): counting
+    each recognition keypoint with a partner instead let two of them claim one sorting keypoint, so a
+    perfect matcher scored below 100 % (measured: 11 % of N_P on GD-ST, where a scale change crowds the
+    projected keypoints, and 0-1 % elsewhere)."""
     src = np.asarray(keypoints_src, dtype=np.float64).reshape(-1, 2)
     dst = np.asarray(keypoints_dst, dtype=np.float64).reshape(-1, 2)
     on = src[inside_polygon(src, outline_src)]
-    if not len(on):
+    if not len(on) or not len(dst):
         return 0
-    return int((_nearest_distance(project(h, on), dst) <= threshold_px).sum())
+    return maximum_matching(_partners(project(h, on), dst, threshold_px))
+
+
+def _partners(points: FloatArray, candidates: FloatArray, threshold_px: float, chunk: int = 2048) -> list[list[int]]:
+    """For each point, the indices of the candidates within threshold_px, nearest first."""
+    out: list[list[int]] = []
+    for i in range(0, len(points), chunk):
+        d = points[i : i + chunk, None, :] - candidates[None, :, :]
+        dist = np.sqrt((d * d).sum(axis=2))
+        for row in dist:
+            near = np.flatnonzero(row <= threshold_px)
+            out.append(near[np.argsort(row[near], kind="stable")].tolist())
+    return out
+
+
+def maximum_matching(partners: Sequence[Sequence[int]]) -> int:
+    """Size of a maximum matching of a bipartite graph given as each left node's right neighbours (Kuhn's
+    augmenting paths, iterative: keypoint graphs are sparse, a few partners each)."""
+    owner: dict[int, int] = {}  # right node -> the left node it is matched to
+    size = 0
+    for root, first in enumerate(partners):
+        if not first:
+            continue
+        seen: set[int] = set()
+        stack, iters = [root], [iter(first)]
+        via: list[int] = []  # via[k]: the right node that leads from stack[k] to stack[k + 1]
+        while stack:
+            for v in iters[-1]:
+                if v in seen:
+                    continue
+                seen.add(v)
+                w = owner.get(v)
+                if w is None:  # a free right node: flip the path's pairs, one more in the matching
+                    owner[v] = stack[-1]
+                    for k in range(len(via) - 1, -1, -1):
+                        owner[via[k]] = stack[k]
+                    size += 1
+                    stack = []
+                else:  # taken: try to move its owner to another partner
+                    stack.append(w)
+                    iters.append(iter(partners[w]))
+                    via.append(v)
+                break
+            else:  # no way on from this node
+                stack.pop()
+                iters.pop()
+                if via:
+                    via.pop()
+    return size
 
 
 def angle_difference_deg(a: float, b: float) -> float:
