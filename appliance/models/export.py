@@ -16,7 +16,7 @@ import logging
 import os
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
@@ -173,22 +173,7 @@ def export_models(
     image = torch.from_numpy(np.concatenate([_test_image(480, 640, 1), _test_image(480, 640, 2)]))
     batch = Dim("batch", min=1, max=64)
     xfeat_dyn = {"image": {0: batch, 2: Dim("height", min=32, max=8192), 3: Dim("width", min=32, max=8192)}}
-    with tempfile.TemporaryDirectory() as tmp:
-        xfeat_tmp = Path(tmp) / "xfeat.onnx"
-        _quiet_export(
-            torch,
-            xfeat,
-            (image,),
-            str(xfeat_tmp),
-            input_names=list(EXTRACTOR_INPUTS),
-            output_names=list(EXTRACTOR_OUTPUTS),
-            dynamic_shapes=xfeat_dyn,
-            opset_version=opset,
-            dynamo=True,
-            external_data=False,
-            verbose=False,
-        )
-        xfeat_onnx = onnx.load(str(xfeat_tmp))
+    xfeat_onnx = export_graph(torch, onnx, xfeat, (image,), EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, xfeat_dyn, opset)
 
     progress("exporting LighterGlue (dynamic keypoint counts)")
     kp = _example_pair(torch, image.shape[0], 300, 200)
@@ -202,22 +187,7 @@ def export_models(
         "size0": {0: batch},
         "size1": {0: batch},
     }
-    with tempfile.TemporaryDirectory() as tmp:
-        glue_tmp = Path(tmp) / "lighterglue.onnx"
-        _quiet_export(
-            torch,
-            glue,
-            kp,
-            str(glue_tmp),
-            input_names=list(MATCHER_INPUTS),
-            output_names=list(MATCHER_OUTPUTS),
-            dynamic_shapes=glue_dyn,
-            opset_version=opset,
-            dynamo=True,
-            external_data=False,
-            verbose=False,
-        )
-        glue_onnx = onnx.load(str(glue_tmp))
+    glue_onnx = export_graph(torch, onnx, glue, kp, MATCHER_INPUTS, MATCHER_OUTPUTS, glue_dyn, opset)
 
     progress("checking the ONNX graphs against PyTorch with ONNX Runtime")
     checks = _verify(torch, ort, xfeat, glue, xfeat_onnx.SerializeToString(), glue_onnx.SerializeToString())
@@ -229,14 +199,7 @@ def export_models(
     licence_src = files[licence_file]
     (out_dir / LICENCE_COPY).write_bytes(licence_src.read_bytes())
 
-    common_export = {
-        "exporter": "torch.onnx.export(dynamo=True)",
-        "opset": opset,
-        "torch": torch.__version__,
-        "onnx": onnx.__version__,
-        "checked_with_onnxruntime": ort.__version__,
-        "dtype": "float32",
-    }
+    common_export = export_info(torch, onnx, ort, opset)
 
     def source(weights: str) -> dict[str, Any]:
         return {
@@ -250,83 +213,146 @@ def export_models(
             "upstream": "XFeat: Accelerated Features for Lightweight Image Matching (CVPR 2024), verlab",
         }
 
-    xfeat_src = source(XFEAT_WEIGHTS)
+    extractor_export = {
+        **common_export,
+        "top_k": top_k,
+        "detection_threshold": DETECTION_THRESHOLD,
+        "nms_kernel": NMS_KERNEL,
+        "descriptor_sampling": "bicubic (as the reference), in the graph",
+        "input_layout": "NCHW, 1 channel: grey = mean of the colour channels, float32 in [0, 1]",
+        "dynamic_axes": {"image": {"0": "batch", "2": "height", "3": "width"}},
+        "min_image_size": [32, 32],
+        "resize": "inside the graph, to the multiple of 32 below (bilinear); keypoints scaled back",
+        "check": checks[EXTRACTOR_NAME],
+    }
+    extractor_outputs = {
+        "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
+        "scores": f"float32 [batch, {top_k}] in (0, 1]; -1 where padded (valid: score > 0)",
+        "descriptors": f"float32 [batch, {top_k}, 64] L2-normalised; 0 where padded",
+    }
+    matcher_export = {
+        **common_export,
+        "architecture": {"input_dim": 64, "descriptor_dim": 96, "n_layers": 6, "num_heads": 1},
+        "adaptive_depth": False,
+        "point_pruning": False,
+        "keypoint_count": "dynamic on both sides (no fixed K baked in; pass only valid keypoints)",
+        "dynamic_axes": {
+            "kpts0": {"0": "batch", "1": "num_keypoints0"},
+            "kpts1": {"0": "batch", "1": "num_keypoints1"},
+            "desc0": {"0": "batch", "1": "num_keypoints0"},
+            "desc1": {"0": "batch", "1": "num_keypoints1"},
+            "size0": {"0": "batch"},
+            "size1": {"0": "batch"},
+        },
+        "match_filter": "mutual nearest neighbour in the graph; score threshold applied by the runtime",
+        "check": checks[MATCHER_NAME],
+    }
+    matcher_inputs = {
+        "kpts0": "float32 [batch, M, 2] (x, y) pixels of image 0, inside size0",
+        "kpts1": "float32 [batch, N, 2] (x, y) pixels of image 1, inside size1",
+        "desc0": "float32 [batch, M, 64] XFeat descriptors",
+        "desc1": "float32 [batch, N, 64] XFeat descriptors",
+        "size0": "float32 [batch, 2] image 0 (width, height)",
+        "size1": "float32 [batch, 2] image 1 (width, height)",
+    }
+    matcher_source = {**source(LIGHTERGLUE_WEIGHTS), "weights_keys_used": "matcher.*", "weights_keys_dropped": dropped}
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT,
         "created_by": "gangue models export",
         "models": {
-            EXTRACTOR_NAME: {
-                "role": "extractor",
-                "file": xfeat_path.name,
-                "sha256": sha256_file(xfeat_path),
-                "size_bytes": xfeat_path.stat().st_size,
-                "source": xfeat_src,
-                "export": {
-                    **common_export,
-                    "top_k": top_k,
-                    "detection_threshold": DETECTION_THRESHOLD,
-                    "nms_kernel": NMS_KERNEL,
-                    "descriptor_sampling": "bicubic (as the reference), in the graph",
-                    "input_layout": "NCHW, 1 channel: grey = mean of the colour channels, float32 in [0, 1]",
-                    "dynamic_axes": {"image": {"0": "batch", "2": "height", "3": "width"}},
-                    "min_image_size": [32, 32],
-                    "resize": "inside the graph, to the multiple of 32 below (bilinear); keypoints scaled back",
-                    "check": checks[EXTRACTOR_NAME],
-                },
-                "inputs": {"image": "float32 [batch, 1, height, width]"},
-                "outputs": {
-                    "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
-                    "scores": f"float32 [batch, {top_k}] in (0, 1]; -1 where padded (valid: score > 0)",
-                    "descriptors": f"float32 [batch, {top_k}, 64] L2-normalised; 0 where padded",
-                },
-            },
-            MATCHER_NAME: {
-                "role": "matcher",
-                "file": glue_path.name,
-                "sha256": sha256_file(glue_path),
-                "size_bytes": glue_path.stat().st_size,
-                "source": {
-                    **source(LIGHTERGLUE_WEIGHTS),
-                    "weights_keys_used": "matcher.*",
-                    "weights_keys_dropped": dropped,
-                },
-                "export": {
-                    **common_export,
-                    "architecture": {"input_dim": 64, "descriptor_dim": 96, "n_layers": 6, "num_heads": 1},
-                    "adaptive_depth": False,
-                    "point_pruning": False,
-                    "keypoint_count": "dynamic on both sides (no fixed K baked in; pass only valid keypoints)",
-                    "dynamic_axes": {
-                        "kpts0": {"0": "batch", "1": "num_keypoints0"},
-                        "kpts1": {"0": "batch", "1": "num_keypoints1"},
-                        "desc0": {"0": "batch", "1": "num_keypoints0"},
-                        "desc1": {"0": "batch", "1": "num_keypoints1"},
-                        "size0": {"0": "batch"},
-                        "size1": {"0": "batch"},
-                    },
-                    "match_filter": "mutual nearest neighbour in the graph; score threshold applied by the runtime",
-                    "check": checks[MATCHER_NAME],
-                },
-                "inputs": {
-                    "kpts0": "float32 [batch, M, 2] (x, y) pixels of image 0, inside size0",
-                    "kpts1": "float32 [batch, N, 2] (x, y) pixels of image 1, inside size1",
-                    "desc0": "float32 [batch, M, 64] XFeat descriptors",
-                    "desc1": "float32 [batch, N, 64] XFeat descriptors",
-                    "size0": "float32 [batch, 2] image 0 (width, height)",
-                    "size1": "float32 [batch, 2] image 1 (width, height)",
-                },
-                "outputs": {
-                    "matches0": "int64 [batch, M] index in image 1 of the mutual match, -1 if none",
-                    "mscores0": "float32 [batch, M] match confidence in [0, 1], 0 if none",
-                },
-            },
+            EXTRACTOR_NAME: model_entry(
+                "extractor", xfeat_path, source(XFEAT_WEIGHTS), extractor_export, EXTRACTOR_IO, extractor_outputs
+            ),
+            MATCHER_NAME: model_entry(
+                "matcher", glue_path, matcher_source, matcher_export, matcher_inputs, matcher_outputs("confidence")
+            ),
         },
     }
-    tmp_manifest = out_dir / (MANIFEST_NAME + ".tmp")
-    tmp_manifest.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp_manifest, out_dir / MANIFEST_NAME)
+    write_manifest(out_dir, manifest)
     progress(f"wrote {xfeat_path} ({xfeat_path.stat().st_size} B), {glue_path} ({glue_path.stat().st_size} B)")
     return manifest
+
+
+# --- shared with export_spsg: one graph's export, a manifest entry, the manifest file ----------------------
+
+EXTRACTOR_IO = {"image": "float32 [batch, 1, height, width]"}
+
+
+def export_graph(
+    torch: Any,
+    onnx: Any,
+    model: Any,
+    example: tuple[Any, ...],
+    input_names: Sequence[str],
+    output_names: Sequence[str],
+    dynamic_shapes: Mapping[str, Any],
+    opset: int,
+) -> Any:
+    """``model`` exported by the dynamo exporter into one self-contained ONNX model (loaded back)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.onnx"
+        _quiet_export(
+            torch,
+            model,
+            example,
+            str(path),
+            input_names=list(input_names),
+            output_names=list(output_names),
+            dynamic_shapes=dynamic_shapes,
+            opset_version=opset,
+            dynamo=True,
+            external_data=False,
+            verbose=False,
+        )
+        return onnx.load(str(path))
+
+
+def export_info(torch: Any, onnx: Any, ort: Any, opset: int) -> dict[str, Any]:
+    """What every manifest entry records about how its graph was made and checked."""
+    return {
+        "exporter": "torch.onnx.export(dynamo=True)",
+        "opset": opset,
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        "checked_with_onnxruntime": ort.__version__,
+        "dtype": "float32",
+    }
+
+
+def model_entry(
+    role: str,
+    path: Path,
+    source: Mapping[str, Any],
+    export: Mapping[str, Any],
+    inputs: Mapping[str, str],
+    outputs: Mapping[str, str],
+) -> dict[str, Any]:
+    """One model's manifest entry: its role, the written file (sha256, size) and where it came from."""
+    return {
+        "role": role,
+        "file": path.name,
+        "sha256": sha256_file(path),
+        "size_bytes": path.stat().st_size,
+        "source": dict(source),
+        "export": dict(export),
+        "inputs": dict(inputs),
+        "outputs": dict(outputs),
+    }
+
+
+def matcher_outputs(score: str) -> dict[str, str]:
+    """The matcher graphs' outputs (one contract for LighterGlue and SuperGlue); ``score``: what mscores0 is."""
+    return {
+        "matches0": "int64 [batch, M] index in image 1 of the mutual match, -1 if none",
+        "mscores0": f"float32 [batch, M] match {score} in [0, 1], 0 if none",
+    }
+
+
+def write_manifest(out_dir: Path, manifest: Mapping[str, Any]) -> None:
+    """``manifest.json`` replaced atomically: a reader sees the old one or the new one, never half of one."""
+    tmp = out_dir / (MANIFEST_NAME + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, out_dir / MANIFEST_NAME)
 
 
 def _quiet_export(torch: Any, *args: Any, **kwargs: Any) -> None:

@@ -8,9 +8,6 @@ against the PyTorch definition before anything is written; a failed check leaves
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -18,17 +15,22 @@ from typing import Any
 import numpy as np
 
 from appliance.errors import GangueError
-from appliance.models import EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, MANIFEST_FORMAT, MANIFEST_NAME, MATCHER_OUTPUTS
+from appliance.models import EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, MANIFEST_FORMAT, MATCHER_OUTPUTS
 from appliance.models.export import (
     DEFAULT_OPSET,
-    _quiet_export,
+    EXTRACTOR_IO,
     _require_tooling,
     _save_onnx,
     _test_image,
     _warp,
+    export_graph,
+    export_info,
     log,
+    matcher_outputs,
+    model_entry,
     sha256_file,
     without_grad,
+    write_manifest,
 )
 
 SUPERPOINT_NAME = "superpoint"
@@ -121,14 +123,7 @@ def export_spsg(
     image = torch.from_numpy(np.concatenate([_test_image(480, 640, 1), _test_image(480, 640, 2)]))
     batch = Dim("batch", min=1, max=64)
     sp_dyn = {"image": {0: batch, 2: Dim("height", min=32, max=8192), 3: Dim("width", min=32, max=8192)}}
-    with tempfile.TemporaryDirectory() as tmp:
-        p = Path(tmp) / "sp.onnx"
-        _quiet_export(
-            torch, extractor, (image,), str(p), input_names=list(EXTRACTOR_INPUTS),
-            output_names=list(EXTRACTOR_OUTPUTS), dynamic_shapes=sp_dyn, opset_version=opset, dynamo=True,
-            external_data=False, verbose=False,
-        )  # fmt: skip
-        sp_onnx = onnx.load(str(p))
+    sp_onnx = export_graph(torch, onnx, extractor, (image,), EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, sp_dyn, opset)
 
     progress(f"exporting SuperGlue ({glue.config.gnn_layers} self/cross pairs, {glue.config.sinkhorn_iterations} "
              "Sinkhorn iterations, dynamic keypoint counts)")  # fmt: skip
@@ -139,92 +134,64 @@ def export_spsg(
         "desc1": {0: batch, 1: n1}, "size0": {0: batch}, "size1": {0: batch}, "scores0": {0: batch, 1: n0},
         "scores1": {0: batch, 1: n1},
     }  # fmt: skip
-    with tempfile.TemporaryDirectory() as tmp:
-        p = Path(tmp) / "sg.onnx"
-        _quiet_export(
-            torch, glue, example, str(p), input_names=list(SPSG_MATCHER_INPUTS), output_names=list(MATCHER_OUTPUTS),
-            dynamic_shapes=sg_dyn, opset_version=opset, dynamo=True, external_data=False, verbose=False,
-        )  # fmt: skip
-        sg_onnx = onnx.load(str(p))
+    sg_onnx = export_graph(torch, onnx, glue, example, SPSG_MATCHER_INPUTS, MATCHER_OUTPUTS, sg_dyn, opset)
 
     progress("checking the ONNX graphs against PyTorch with ONNX Runtime")
     checks = verify_spsg(torch, ort, extractor, glue, sp_onnx.SerializeToString(), sg_onnx.SerializeToString())
     sp_path, sg_path = out_dir / f"{SUPERPOINT_NAME}.onnx", out_dir / f"{SUPERGLUE_NAME}.onnx"
     _save_onnx(onnx, sp_onnx, sp_path)
     _save_onnx(onnx, sg_onnx, sg_path)
-    common = {
-        "exporter": "torch.onnx.export(dynamo=True)",
-        "opset": opset,
-        "torch": torch.__version__,
-        "onnx": onnx.__version__,
-        "checked_with_onnxruntime": ort.__version__,
-        "dtype": "float32",
-    }
+    common = export_info(torch, onnx, ort, opset)
 
     def source(path: Path, ckpt: Mapping[str, Any]) -> dict[str, Any]:
         return {"checkpoint": path.name, "checkpoint_sha256": sha256_file(path), "recipe": ckpt.get("recipe", {})}
 
+    sp_export = {
+        **common,
+        "architecture": extractor.config.to_dict(),
+        "top_k": top_k,
+        "descriptor_sampling": "bilinear (as the reference), in the graph",
+        "input_layout": "NCHW, 1 channel: grey = mean of the colour channels, float32 in [0, 1]",
+        "dynamic_axes": {"image": {"0": "batch", "2": "height", "3": "width"}},
+        "min_image_size": [32, 32],
+        "resize": "none: cropped inside the graph to the multiple of 8 below (keypoints in input pixels)",
+        "check": checks[SUPERPOINT_NAME],
+    }
+    sp_outputs = {
+        "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
+        "scores": f"float32 [batch, {top_k}] in (threshold, 1]; -1 where padded (valid: score > 0)",
+        "descriptors": f"float32 [batch, {top_k}, {dim}] L2-normalised; 0 where padded",
+    }
+    sg_export = {
+        **common,
+        "architecture": glue.config.to_dict(),
+        "keypoint_count": "dynamic on both sides (pass only valid keypoints)",
+        "match_filter": "mutual nearest neighbour in the graph; score threshold applied by the runtime",
+        "check": checks[SUPERGLUE_NAME],
+    }
+    sg_inputs = {
+        "kpts0": "float32 [batch, M, 2] (x, y) pixels of image 0",
+        "kpts1": "float32 [batch, N, 2] (x, y) pixels of image 1",
+        "desc0": f"float32 [batch, M, {dim}] SuperPoint descriptors",
+        "desc1": f"float32 [batch, N, {dim}] SuperPoint descriptors",
+        "size0": "float32 [batch, 2] image 0 (width, height)",
+        "size1": "float32 [batch, 2] image 1 (width, height)",
+        "scores0": "float32 [batch, M] SuperPoint scores",
+        "scores1": "float32 [batch, N] SuperPoint scores",
+    }
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT,
         "created_by": "gangue models export-spsg",
         "models": {
-            SUPERPOINT_NAME: {
-                "role": "extractor",
-                "file": sp_path.name,
-                "sha256": sha256_file(sp_path),
-                "size_bytes": sp_path.stat().st_size,
-                "source": source(sp_ckpt, sp),
-                "export": {
-                    **common,
-                    "architecture": extractor.config.to_dict(),
-                    "top_k": top_k,
-                    "descriptor_sampling": "bilinear (as the reference), in the graph",
-                    "input_layout": "NCHW, 1 channel: grey = mean of the colour channels, float32 in [0, 1]",
-                    "dynamic_axes": {"image": {"0": "batch", "2": "height", "3": "width"}},
-                    "min_image_size": [32, 32],
-                    "resize": "none: cropped inside the graph to the multiple of 8 below (keypoints in input pixels)",
-                    "check": checks[SUPERPOINT_NAME],
-                },
-                "inputs": {"image": "float32 [batch, 1, height, width]"},
-                "outputs": {
-                    "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
-                    "scores": f"float32 [batch, {top_k}] in (threshold, 1]; -1 where padded (valid: score > 0)",
-                    "descriptors": f"float32 [batch, {top_k}, {dim}] L2-normalised; 0 where padded",
-                },
-            },
-            SUPERGLUE_NAME: {
-                "role": "matcher",
-                "file": sg_path.name,
-                "sha256": sha256_file(sg_path),
-                "size_bytes": sg_path.stat().st_size,
-                "source": source(sg_ckpt, sg),
-                "export": {
-                    **common,
-                    "architecture": glue.config.to_dict(),
-                    "keypoint_count": "dynamic on both sides (pass only valid keypoints)",
-                    "match_filter": "mutual nearest neighbour in the graph; score threshold applied by the runtime",
-                    "check": checks[SUPERGLUE_NAME],
-                },
-                "inputs": {
-                    "kpts0": "float32 [batch, M, 2] (x, y) pixels of image 0",
-                    "kpts1": "float32 [batch, N, 2] (x, y) pixels of image 1",
-                    "desc0": f"float32 [batch, M, {dim}] SuperPoint descriptors",
-                    "desc1": f"float32 [batch, N, {dim}] SuperPoint descriptors",
-                    "size0": "float32 [batch, 2] image 0 (width, height)",
-                    "size1": "float32 [batch, 2] image 1 (width, height)",
-                    "scores0": "float32 [batch, M] SuperPoint scores",
-                    "scores1": "float32 [batch, N] SuperPoint scores",
-                },
-                "outputs": {
-                    "matches0": "int64 [batch, M] index in image 1 of the mutual match, -1 if none",
-                    "mscores0": "float32 [batch, M] match probability in [0, 1], 0 if none",
-                },
-            },
+            SUPERPOINT_NAME: model_entry(
+                "extractor", sp_path, source(sp_ckpt, sp), sp_export, EXTRACTOR_IO, sp_outputs
+            ),
+            SUPERGLUE_NAME: model_entry(
+                "matcher", sg_path, source(sg_ckpt, sg), sg_export, sg_inputs, matcher_outputs("probability")
+            ),
         },
     }
-    tmp_manifest = out_dir / (MANIFEST_NAME + ".tmp")
-    tmp_manifest.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp_manifest, out_dir / MANIFEST_NAME)
+    write_manifest(out_dir, manifest)
     progress(f"wrote {sp_path} ({sp_path.stat().st_size} B), {sg_path} ({sg_path.stat().st_size} B)")
     return manifest
 
