@@ -74,15 +74,26 @@ def spsg() -> Locator:
     return loc
 
 
-@pytest.mark.parametrize(("seed", "turn", "kind"), [(1, 0, "gangue"), (3, 90, "gangue"), (4, 180, "coal")])
-def test_locator_finds_a_rendered_rock(spsg: Locator, seed: int, turn: float, kind: str) -> None:
+def test_locator_finds_rendered_rocks_any_way_up(spsg: Locator) -> None:
+    """A sweep, not three hand-picked rocks: the small networks miss some rocks (the weights trained on the
+    recorded machine find 25 of these 30: 6/10 unturned, 10/10 at 90 degrees, 9/10 at 180), but what they
+    find is in the right place. A pipeline fault (turns, crop, scale) drops whole columns of this table."""
     renderer = SceneRenderer(BeltTexture(11))
-    rec, polygon, sort, truth = render_pair(renderer, seed, turn, kind)
-    r = spsg.locate(rec, polygon, sort, box_around(truth), SCALE_HINT)
-    assert r.found, r.summary()
-    assert r.polygon is not None
-    err = np.linalg.norm(r.polygon.mean(axis=0) - truth.mean(axis=0))
-    assert err < 3.0, f"centre off by {err:.2f} px"
+    hits: dict[float, int] = {}
+    misplaced = []
+    for seed in range(1, 11):
+        for turn, kind in ((0, "gangue"), (90, "gangue"), (180, "coal")):
+            rec, polygon, sort, truth = render_pair(renderer, seed, turn, kind)
+            r = spsg.locate(rec, polygon, sort, box_around(truth), SCALE_HINT)
+            if not r.found:
+                continue
+            assert r.polygon is not None
+            err = float(np.linalg.norm(r.polygon.mean(axis=0) - truth.mean(axis=0)))
+            hits[turn] = hits.get(turn, 0) + (err < 3.0)
+            if err >= 5.0:  # found but wrong is what the PLC must never get
+                misplaced.append((seed, turn, round(err, 1)))
+    assert not misplaced, misplaced
+    assert sum(hits.values()) >= 22 and min(hits.get(t, 0) for t in (0, 90, 180)) >= 5, hits
 
 
 def test_unrelated_pair_is_not_found(spsg: Locator) -> None:
