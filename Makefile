@@ -36,6 +36,7 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check appliance drivers calibration simulator tests tools
+	$(VENV)/bin/ruff format --check appliance drivers calibration simulator tests tools
 	$(VENV)/bin/mypy
 
 test: $(STAMP) system-packages lint

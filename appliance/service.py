@@ -649,9 +649,7 @@ class Service:
         box = self.search_box(tracked, count, (w, h))
         prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon)
         t_match = time.monotonic()
-        result: LocateResult = self.locator.locate_prepared(
-            prepared, frame.image, box, self.scale_hint(tracked, count)
-        )
+        result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, self.scale_hint(tracked, count))
         self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
             self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)

@@ -54,9 +54,7 @@ def missing_values(out: Path, counts_per_mm: float | None, recognition_offset_mm
     if recognition_offset_mm is None:
         missing.append("--recognition-offset-mm (belt travel from the recognition to the sorting frame origin)")
     if missing:
-        raise CalibrationError(
-            str(out), f"no existing calibration to take them from: pass {' and '.join(missing)}"
-        )
+        raise CalibrationError(str(out), f"no existing calibration to take them from: pass {' and '.join(missing)}")
 
 
 def write_belt_calibration(
@@ -72,12 +70,14 @@ def write_belt_calibration(
 ) -> SortingCalibration:
     """Write the complete calibration with ``belt``; the rest from the flags, else from ``base``."""
     cpm = counts_per_mm if counts_per_mm is not None else (base.counts_per_mm if base else None)
-    offset = recognition_offset_mm if recognition_offset_mm is not None else (
-        base.recognition_offset_mm if base else None)
+    offset = (
+        recognition_offset_mm if recognition_offset_mm is not None else (base.recognition_offset_mm if base else None)
+    )
     missing_values(out, cpm, offset)
     assert cpm is not None and offset is not None
-    rec_px = recognition_mm_per_px if recognition_mm_per_px is not None else (
-        base.recognition_mm_per_px if base else None)
+    rec_px = (
+        recognition_mm_per_px if recognition_mm_per_px is not None else (base.recognition_mm_per_px if base else None)
+    )
     meta: dict[str, Any] = dict(base.metadata) if base else {}
     now = _now()
     if base is not None:
@@ -151,9 +151,11 @@ def update_values(
         cal,
         counts_per_mm=float(counts_per_mm) if counts_per_mm is not None else cal.counts_per_mm,
         recognition_offset_mm=float(recognition_offset_mm)
-        if recognition_offset_mm is not None else cal.recognition_offset_mm,
+        if recognition_offset_mm is not None
+        else cal.recognition_offset_mm,
         recognition_mm_per_px=float(recognition_mm_per_px)
-        if recognition_mm_per_px is not None else cal.recognition_mm_per_px,
+        if recognition_mm_per_px is not None
+        else cal.recognition_mm_per_px,
         metadata=meta,
     )
     return _save(new, path)

@@ -121,8 +121,9 @@ def _coverage(px: np.ndarray, size: tuple[int, int]) -> float:
 
 def _geometry(h: np.ndarray, intr: Intrinsics | None, size: tuple[int, int]) -> BeltGeometry:
     """The appliance's own pixel -> belt path, so the residuals are those the appliance will see."""
-    cal = SortingCalibration(image_size=size, homography=h, counts_per_mm=1.0, recognition_offset_mm=0.0,
-                             intrinsics=intr)
+    cal = SortingCalibration(
+        image_size=size, homography=h, counts_per_mm=1.0, recognition_offset_mm=0.0, intrinsics=intr
+    )
     return BeltGeometry(cal)
 
 
@@ -161,8 +162,9 @@ def validate_correspondences(px: np.ndarray, mm: np.ndarray, labels: Sequence[st
                 if area2 < 0.01 * longest**2:
                     which = ", ".join(labels[k] for k in tri)
                     raise CalibrationError(
-                        source, f"three of the four points ({which}) are collinear {name}: "
-                        "a homography needs 4 points with no 3 on a line (add more points)"
+                        source,
+                        f"three of the four points ({which}) are collinear {name}: "
+                        "a homography needs 4 points with no 3 on a line (add more points)",
                     )
 
 
@@ -292,8 +294,9 @@ def belt_from_board(
     }
     if intrinsics is not None:
         # Camera pose over the belt: a plausibility check a technician can compare with a tape measure.
-        ok, rvec, tvec = cv2.solvePnP(det.object_points, det.image_points, intrinsics.camera_matrix,
-                                      intrinsics.dist_coeffs)
+        ok, rvec, tvec = cv2.solvePnP(
+            det.object_points, det.image_points, intrinsics.camera_matrix, intrinsics.dist_coeffs
+        )
         if ok:
             rot = cv2.Rodrigues(rvec)[0]
             cam = -rot.T @ tvec.reshape(3)

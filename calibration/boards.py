@@ -207,8 +207,11 @@ class BoardSpec:
         d = np.linalg.norm(corners[:, None, :] - corners[None, :, :], axis=2)
         np.fill_diagonal(d, np.inf)
         gap_px = d.min(axis=1) * (self.square_mm - self.marker_mm) / (2.0 * self.square_mm)
-        halves = np.full(len(corners), self.subpix_window) if self.subpix_window else np.clip(
-            np.rint(0.8 * gap_px), 2, 11).astype(int)
+        halves = (
+            np.full(len(corners), self.subpix_window)
+            if self.subpix_window
+            else np.clip(np.rint(0.8 * gap_px), 2, 11).astype(int)
+        )
         out = corners.copy()
         for half in np.unique(halves):
             sel = halves == half

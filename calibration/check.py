@@ -39,8 +39,9 @@ class CheckSummary:
             "calibration": self.source,
             "image_size": list(self.image_size),
             "mm_per_px": {k: round(v, 5) for k, v in self.mm_per_px.items()},
-            "fov_corners_mm": {n: [round(float(v), 2) for v in p] for n, p in zip(CORNER_NAMES, self.fov_corners_mm,
-                                                                                  strict=True)},
+            "fov_corners_mm": {
+                n: [round(float(v), 2) for v in p] for n, p in zip(CORNER_NAMES, self.fov_corners_mm, strict=True)
+            },
             "fov_mm": {"along": round(self.fov_along_mm, 2), "across": round(self.fov_across_mm, 2)},
             "counts_per_mm": self.counts_per_mm,
             "recognition_offset_mm": self.recognition_offset_mm,
@@ -108,8 +109,9 @@ def check_calibration(cal: SortingCalibration) -> CheckSummary:
         recognition_offset_mm=cal.recognition_offset_mm,
         recognition_mm_per_px=cal.recognition_mm_per_px,
         belt_rms_mm=None if cal.belt_rms_mm is None else float(cal.belt_rms_mm),
-        intrinsics_rms_px=None if cal.intrinsics is None or cal.intrinsics.rms_px is None else float(
-            cal.intrinsics.rms_px),
+        intrinsics_rms_px=None
+        if cal.intrinsics is None or cal.intrinsics.rms_px is None
+        else float(cal.intrinsics.rms_px),
         has_intrinsics=cal.intrinsics is not None,
         metadata=dict(cal.metadata),
         warnings=tuple(warnings),
@@ -123,14 +125,20 @@ def format_check(s: CheckSummary) -> str:
         f"  created {meta.get('created', '?')}, updated {meta.get('updated', meta.get('created', '?'))}, "
         f"camera serial {meta.get('camera_serial') or '?'}",
         f"image: {s.image_size[0]} x {s.image_size[1]} px; intrinsics: "
-        + (f"yes (RMS {s.intrinsics_rms_px:.3f} px)" if s.intrinsics_rms_px is not None else
-           "yes" if s.has_intrinsics else "none"),
+        + (
+            f"yes (RMS {s.intrinsics_rms_px:.3f} px)"
+            if s.intrinsics_rms_px is not None
+            else "yes"
+            if s.has_intrinsics
+            else "none"
+        ),
         "mm per pixel on the belt:",
     ]
     out += [f"  {name:<13} {v:.4f}" for name, v in s.mm_per_px.items()]
     out.append(f"field of view on the belt: {s.fov_along_mm:.1f} mm along travel x {s.fov_across_mm:.1f} mm across")
-    out += [f"  {name:<13} x {p[0]:9.1f}  y {p[1]:9.1f} mm" for name, p in zip(CORNER_NAMES, s.fov_corners_mm,
-                                                                             strict=True)]
+    out += [
+        f"  {name:<13} x {p[0]:9.1f}  y {p[1]:9.1f} mm" for name, p in zip(CORNER_NAMES, s.fov_corners_mm, strict=True)
+    ]
     out.append(f"belt fit: RMS {s.belt_rms_mm:.3f} mm" if s.belt_rms_mm is not None else "belt fit: RMS not recorded")
     out.append(f"encoder: {s.counts_per_mm:.5f} counts/mm ({1.0 / s.counts_per_mm:.5f} mm/count)")
     out.append(

@@ -103,8 +103,9 @@ def _refuse_full_calibration(out: Path) -> None:
         return
     if isinstance(data, dict) and "belt" in data:
         raise CalibrationError(
-            str(out), "is a sorting calibration: write the intrinsics to their own file and rerun "
-            "`gangue calibrate belt --intrinsics FILE --out " + str(out) + "` (the belt depends on them)"
+            str(out),
+            "is a sorting calibration: write the intrinsics to their own file and rerun "
+            "`gangue calibrate belt --intrinsics FILE --out " + str(out) + "` (the belt depends on them)",
         )
 
 
@@ -146,8 +147,7 @@ def cmd_belt(args: argparse.Namespace) -> int:
             size = intr_size
         else:
             raise CalibrationError(str(args.points), "image size unknown: pass --image, --image-size or --intrinsics")
-        result = belt_from_points(px, mm, intr, size, intrinsics_size=intr_size, labels=labels,
-                                  source=str(args.points))
+        result = belt_from_points(px, mm, intr, size, intrinsics_size=intr_size, labels=labels, source=str(args.points))
     else:
         if image is None:
             raise CalibrationError("", "give --image (a board laid flat on the belt) or --points CSV")
@@ -169,11 +169,15 @@ def cmd_belt(args: argparse.Namespace) -> int:
     geo = result.geometry()
     w, h = result.image_size
     c = geo.pixels_to_belt(np.array([[(w - 1) / 2.0, (h - 1) / 2.0]]))[0]
-    print(f"belt calibration from {result.method}: {len(result.image_points)} points, "
-          f"{100 * result.coverage:.0f} % of the image covered")
+    print(
+        f"belt calibration from {result.method}: {len(result.image_points)} points, "
+        f"{100 * result.coverage:.0f} % of the image covered"
+    )
     if "camera_height_mm" in result.details:
-        print(f"camera {result.details['camera_height_mm']:.1f} mm above the belt, "
-              f"{result.details['camera_tilt_deg']:.2f} deg from vertical")
+        print(
+            f"camera {result.details['camera_height_mm']:.1f} mm above the belt, "
+            f"{result.details['camera_tilt_deg']:.2f} deg from vertical"
+        )
     print(f"image centre at x {c[0]:.1f} y {c[1]:.1f} mm; {geo.mm_per_px_at((float(c[0]), float(c[1]))):.4f} mm/px")
     print(f"residual: RMS {result.rms_mm:.4f} mm, max {result.max_mm:.4f} mm (limit RMS {args.max_rms_mm:g} mm)")
     print(f"wrote {report}")
@@ -190,8 +194,10 @@ def cmd_belt(args: argparse.Namespace) -> int:
         camera_serial=args.camera_serial,
         base=base,
     )
-    print(f"wrote {out} ({'updated' if base else 'new'}: {cal.counts_per_mm:g} counts/mm, "
-          f"recognition offset {cal.recognition_offset_mm:g} mm)")
+    print(
+        f"wrote {out} ({'updated' if base else 'new'}: {cal.counts_per_mm:g} counts/mm, "
+        f"recognition offset {cal.recognition_offset_mm:g} mm)"
+    )
     return 0
 
 
@@ -213,15 +219,20 @@ def cmd_encoder(args: argparse.Namespace) -> int:
         scale = scale_from_two_counts(args.count_a, args.count_b, args.distance_mm, bits=args.counter_bits)
     for warn in scale.warnings():
         _warn(warn)
-    print(f"encoder scale ({scale.method}, {scale.samples} readings, {scale.counts} counts over "
-          f"{scale.travelled_mm:g} mm): {scale.counts_per_mm:.6f} counts/mm ({scale.mm_per_count:.6f} mm/count)")
+    print(
+        f"encoder scale ({scale.method}, {scale.samples} readings, {scale.counts} counts over "
+        f"{scale.travelled_mm:g} mm): {scale.counts_per_mm:.6f} counts/mm ({scale.mm_per_count:.6f} mm/count)"
+    )
     if scale.rms_residual_mm is not None:
-        print(f"residual: RMS {scale.rms_residual_mm:.4f} mm, max {scale.max_residual_mm:.4f} mm "
-              f"(limit RMS {args.max_rms_mm:g} mm)")
+        print(
+            f"residual: RMS {scale.rms_residual_mm:.4f} mm, max {scale.max_residual_mm:.4f} mm "
+            f"(limit RMS {args.max_rms_mm:g} mm)"
+        )
         if scale.rms_residual_mm > args.max_rms_mm:
             raise CalibrationError(
-                str(args.samples), f"residual RMS {scale.rms_residual_mm:.3f} mm is above the limit "
-                f"{args.max_rms_mm:g} mm: the belt slipped or a reading is wrong; nothing written"
+                str(args.samples),
+                f"residual RMS {scale.rms_residual_mm:.3f} mm is above the limit "
+                f"{args.max_rms_mm:g} mm: the belt slipped or a reading is wrong; nothing written",
             )
     else:
         print("residual: none (two readings fit exactly; use --samples with 3 or more to check)")
@@ -257,8 +268,10 @@ def cmd_set(args: argparse.Namespace) -> int:
         camera_serial=args.camera_serial,
     )
     rec = "unknown" if cal.recognition_mm_per_px is None else f"{cal.recognition_mm_per_px:g}"
-    print(f"wrote {args.calibration}: {cal.counts_per_mm:g} counts/mm, recognition offset "
-          f"{cal.recognition_offset_mm:g} mm, recognition image {rec} mm/px")
+    print(
+        f"wrote {args.calibration}: {cal.counts_per_mm:g} counts/mm, recognition offset "
+        f"{cal.recognition_offset_mm:g} mm, recognition image {rec} mm/px"
+    )
     return 0
 
 
@@ -266,22 +279,36 @@ def cmd_set(args: argparse.Namespace) -> int:
 
 
 def _board_args(p: argparse.ArgumentParser, required: bool) -> None:
-    p.add_argument("--board", required=required,
-                   help="chessboard:COLSxROWS (inner corners, e.g. 9x6) or charuco:COLSxROWS (squares, e.g. 7x5)")
+    p.add_argument(
+        "--board",
+        required=required,
+        help="chessboard:COLSxROWS (inner corners, e.g. 9x6) or charuco:COLSxROWS (squares, e.g. 7x5)",
+    )
     p.add_argument("--square-mm", type=float, required=required, help="side of one printed square, mm")
     p.add_argument("--marker-mm", type=float, help="ChArUco: side of one marker, mm")
     p.add_argument("--dict", default=DEFAULT_DICT, help=f"ChArUco: ArUco dictionary (default {DEFAULT_DICT})")
-    p.add_argument("--legacy-charuco", action="store_true",
-                   help="ChArUco board printed by OpenCV < 4.6 (different layout with an even number of rows)")
-    p.add_argument("--subpix-window", type=int, default=0, metavar="PX",
-                   help="half-size of the corner refinement window (default 0: from the square size in the image; "
-                   "OpenCV's calibration sample uses 11)")
+    p.add_argument(
+        "--legacy-charuco",
+        action="store_true",
+        help="ChArUco board printed by OpenCV < 4.6 (different layout with an even number of rows)",
+    )
+    p.add_argument(
+        "--subpix-window",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="half-size of the corner refinement window (default 0: from the square size in the image; "
+        "OpenCV's calibration sample uses 11)",
+    )
 
 
 def _value_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--counts-per-mm", type=float, help="encoder counts per mm of travel (gangue calibrate encoder)")
-    p.add_argument("--recognition-offset-mm", type=float,
-                   help="belt travel from the recognition frame's origin to the sorting frame's, mm")
+    p.add_argument(
+        "--recognition-offset-mm",
+        type=float,
+        help="belt travel from the recognition frame's origin to the sorting frame's, mm",
+    )
     p.add_argument("--recognition-mm-per-px", type=float, help="belt mm per recognition-image pixel, if known")
     p.add_argument("--camera-serial", default=None, help="sorting camera serial number (recorded in the metadata)")
 
@@ -300,10 +327,18 @@ def add_calibrate_parser(sub: Any) -> None:
     p.add_argument("--out", required=True, type=Path, help="intrinsics YAML fragment to write")
     p.add_argument("--report", type=Path, help="report PNG (default OUT stem + _report.png)")
     p.add_argument("--camera-serial", default="", help="camera serial number (recorded in the metadata)")
-    p.add_argument("--min-views", type=int, default=DEFAULT_MIN_VIEWS,
-                   help=f"refuse with fewer views showing the board (default {DEFAULT_MIN_VIEWS})")
-    p.add_argument("--max-rms", type=float, default=DEFAULT_MAX_RMS_PX,
-                   help=f"refuse above this RMS reprojection error, px (default {DEFAULT_MAX_RMS_PX:g})")
+    p.add_argument(
+        "--min-views",
+        type=int,
+        default=DEFAULT_MIN_VIEWS,
+        help=f"refuse with fewer views showing the board (default {DEFAULT_MIN_VIEWS})",
+    )
+    p.add_argument(
+        "--max-rms",
+        type=float,
+        default=DEFAULT_MAX_RMS_PX,
+        help=f"refuse above this RMS reprojection error, px (default {DEFAULT_MAX_RMS_PX:g})",
+    )
     p.add_argument("--fix-aspect-ratio", action="store_true", help="fit fx = fy (square pixels)")
     p.add_argument("--zero-tangent", action="store_true", help="no tangential distortion (p1 = p2 = 0)")
     p.add_argument("--fix-k3", action="store_true", help="no k3 term (few or central views)")
@@ -315,17 +350,31 @@ def add_calibrate_parser(sub: Any) -> None:
     p.add_argument("--points", type=Path, help="CSV of >= 4 surveyed points: u,v,x_mm,y_mm (instead of a board)")
     p.add_argument("--image-size", type=_image_size, help="WIDTHxHEIGHT for --points without --image/--intrinsics")
     _board_args(p, required=False)
-    p.add_argument("--travel-axis", default="cols", choices=TRAVEL_AXES,
-                   help="which board axis points along travel: cols, rows, reverse-cols, reverse-rows, or the "
-                   "image direction the belt moves in: right, left, down, up (default cols)")
-    p.add_argument("--board-origin-mm", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
-                   help="belt coordinates of the board's first inner corner (default 0 0)")
+    p.add_argument(
+        "--travel-axis",
+        default="cols",
+        choices=TRAVEL_AXES,
+        help="which board axis points along travel: cols, rows, reverse-cols, reverse-rows, or the "
+        "image direction the belt moves in: right, left, down, up (default cols)",
+    )
+    p.add_argument(
+        "--board-origin-mm",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("X", "Y"),
+        help="belt coordinates of the board's first inner corner (default 0 0)",
+    )
     p.add_argument("--intrinsics", type=Path, help="intrinsics YAML (default: those of an existing --out)")
     p.add_argument("--out", required=True, type=Path, help="sorting calibration YAML to write or update")
     p.add_argument("--replace", action="store_true", help="ignore an existing --out instead of merging into it")
     p.add_argument("--report", type=Path, help="report PNG (default OUT stem + _belt_report.png)")
-    p.add_argument("--max-rms-mm", type=float, default=DEFAULT_MAX_RMS_MM,
-                   help=f"refuse above this RMS error on the belt, mm (default {DEFAULT_MAX_RMS_MM:g})")
+    p.add_argument(
+        "--max-rms-mm",
+        type=float,
+        default=DEFAULT_MAX_RMS_MM,
+        help=f"refuse above this RMS error on the belt, mm (default {DEFAULT_MAX_RMS_MM:g})",
+    )
     _value_args(p)
     p.set_defaults(func=cmd_belt)
 
@@ -334,8 +383,13 @@ def add_calibrate_parser(sub: Any) -> None:
     p.add_argument("--count-b", type=int, help="raw counter when the marker is at the second mark")
     p.add_argument("--distance-mm", type=float, help="belt travel between the two marks, mm")
     p.add_argument("--samples", type=Path, help="CSV of readings in travel order: count,position_mm")
-    p.add_argument("--counter-bits", type=int, default=32, choices=(16, 24, 32, 48, 64),
-                   help="width of the wrapping counter (default 32)")
+    p.add_argument(
+        "--counter-bits",
+        type=int,
+        default=32,
+        choices=(16, 24, 32, 48, 64),
+        help="width of the wrapping counter (default 32)",
+    )
     p.add_argument("--max-rms-mm", type=float, default=1.0, help="refuse a --samples fit above this RMS (default 1)")
     p.add_argument("--out", type=Path, help="update encoder.counts_per_mm in this sorting calibration")
     p.set_defaults(func=cmd_encoder)

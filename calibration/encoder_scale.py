@@ -82,8 +82,9 @@ def scale_from_two_counts(count_a: int, count_b: int, distance_mm: float, *, bit
         raise CalibrationError("", "the counter did not change between A and B: is the encoder connected?")
     if delta < 0:
         raise CalibrationError(
-            "", f"the counter went down by {-delta} from A to B: the belt ran backwards, A and B are swapped, "
-            "or the encoder counts down (the appliance needs counts increasing along travel)"
+            "",
+            f"the counter went down by {-delta} from A to B: the belt ran backwards, A and B are swapped, "
+            "or the encoder counts down (the appliance needs counts increasing along travel)",
         )
     return EncoderScale(delta / distance_mm, "two counts", 2, float(distance_mm), int(delta), bits=bits)
 
@@ -117,8 +118,15 @@ def scale_from_samples(
     rms = float(np.sqrt(np.mean(res_mm**2))) if len(c) > 2 else None
     mx = float(np.max(np.abs(res_mm))) if len(c) > 2 else None
     return EncoderScale(
-        float(a), "least squares", len(c), float(np.ptp(p)), int(c[-1] - c[0]), rms, mx,
-        tuple(float(r) for r in res_mm), bits,
+        float(a),
+        "least squares",
+        len(c),
+        float(np.ptp(p)),
+        int(c[-1] - c[0]),
+        rms,
+        mx,
+        tuple(float(r) for r in res_mm),
+        bits,
     )
 
 
@@ -145,7 +153,8 @@ def read_samples_csv(path: str | Path) -> tuple[list[int], list[float]]:
             positions.append(float(rec["position_mm"]))
         except ValueError:
             raise CalibrationError(
-                where, f"line {reader.line_num}: count must be an integer and position_mm a number, got "
-                f"{rec['count']!r}, {rec['position_mm']!r}"
+                where,
+                f"line {reader.line_num}: count must be an integer and position_mm a number, got "
+                f"{rec['count']!r}, {rec['position_mm']!r}",
             ) from None
     return counts, positions

@@ -253,8 +253,11 @@ def belt_report(result: BeltResult, image: np.ndarray | None, max_rms_mm: float,
             f"(limit {max_rms_mm:g}); {mmpx:.3f} mm/px at the centre; residuals x{mag:g}",
             WHITE,
         ),
-        (f"grid {step:g} mm (x = 0 and y = 0 in blue); axes in yellow; points cover {100 * result.coverage:.0f} % "
-         "of the image", WHITE),
+        (
+            f"grid {step:g} mm (x = 0 and y = 0 in blue); axes in yellow; points cover {100 * result.coverage:.0f} % "
+            "of the image",
+            WHITE,
+        ),
     ]
     if pose:
         lines.append((pose, WHITE))

@@ -123,8 +123,9 @@ def render_board(
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def look_at_board(board: BoardSpec, rvec: tuple[float, float, float], distance_mm: float,
-                  shift_mm: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def look_at_board(
+    board: BoardSpec, rvec: tuple[float, float, float], distance_mm: float, shift_mm: tuple[float, float] = (0.0, 0.0)
+) -> np.ndarray:
     """camera_from_board for a board turned by ``rvec`` whose centre lies ``distance_mm`` in front of the
     camera (shifted by ``shift_mm`` in camera x, y)."""
     c, r = board.inner_size
@@ -137,8 +138,9 @@ def look_at_board(board: BoardSpec, rvec: tuple[float, float, float], distance_m
     return m
 
 
-def camera_above_belt(centre_mm: tuple[float, float], height_mm: float,
-                      tilt_rvec: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+def camera_above_belt(
+    centre_mm: tuple[float, float], height_mm: float, tilt_rvec: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> np.ndarray:
     """camera_from_belt (4x4) for a camera ``height_mm`` above belt point ``centre_mm``.
 
     Belt frame: x along travel, y across, z down into the belt; with no tilt the camera axes are the

@@ -633,9 +633,7 @@ class Rock:
             small.setflags(write=False)
             sx, sy = nw / tw, nh / th
             # New pixel centre c sits at old pixel coordinate (c + 0.5) / s - 0.5.
-            old_from_new = np.array(
-                [[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]]
-            )
+            old_from_new = np.array([[1.0 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1.0 / sy, 0.5 / sy - 0.5], [0.0, 0.0, 1.0]])
             levels.append((small, prev_m @ old_from_new))
         return tuple(levels)
 
@@ -740,9 +738,7 @@ def _gangue_texture(
     a = rng.uniform(0.0, math.pi)
     warp = _value_noise(rng, shape, 40.0 * ppm) * np.float32(rng.uniform(2.0, 8.0))
     t = xs * np.float32(math.cos(a)) + ys * np.float32(math.sin(a)) + warp
-    bands = _layer_profile(rng, t, rng.uniform(3.0, 12.0), rng.uniform(0.2, 1.0)) * np.float32(
-        rng.uniform(14, 30)
-    )
+    bands = _layer_profile(rng, t, rng.uniform(3.0, 12.0), rng.uniform(0.2, 1.0)) * np.float32(rng.uniform(14, 30))
     bands += _layer_profile(rng, t, rng.uniform(0.8, 2.0), 0.15) * np.float32(rng.uniform(5, 10))
     lum = np.full(shape, base, dtype=np.float32) + bands
     # Mottling (weathering, iron staining) at two scales.
@@ -915,9 +911,7 @@ def _coal_texture(
             at = (fx + rng.normal(0.0, spread), fy + rng.normal(0.0, spread))
             radius = math.exp(rng.uniform(math.log(1.0), math.log(4.0))) * ppm
             glint = float(min(12.0 + rng.exponential(35.0), 170.0))  # mostly a dull sheen, a few mirrors
-            cv2.fillConvexPoly(
-                marks, _fixed_point(_random_polygon(rng, at, radius)), glint, cv2.LINE_8, _SHIFT
-            )
+            cv2.fillConvexPoly(marks, _fixed_point(_random_polygon(rng, at, radius)), glint, cv2.LINE_8, _SHIFT)
     # Specular flecks: glints of vitrinite and pyrite, clustered along the cleats, mostly dim.
     fleck_ang = math.degrees(c_ang)
     for _ in range(int(area * rng.uniform(0.003, 0.006))):
@@ -947,9 +941,7 @@ def _coal_texture(
     return np.asarray(lum[:, :, None] * tint[None, None, :], dtype=np.float32)
 
 
-def _shade(
-    bgr: Float32Array, mask: Image, ppm: float, size_mm: float, rng: np.random.Generator
-) -> Float32Array:
+def _shade(bgr: Float32Array, mask: Image, ppm: float, size_mm: float, rng: np.random.Generator) -> Float32Array:
     """Brighter centre, darker rim: the rock's curvature towards the belt under diffuse light."""
     dist = np.asarray(cv2.distanceTransform(mask, cv2.DIST_L2, 5), dtype=np.float32) / np.float32(ppm)
     rim_width = np.float32(rng.uniform(0.08, 0.16) * size_mm)
@@ -972,9 +964,7 @@ class RockFactory:
         self.texture_px_per_mm = float(texture_px_per_mm)
         self._photos = _PhotoBank(enabled=use_photos)
 
-    def make(
-        self, kind: RockKind, rock_id: int, size_mm: float | None = None, aspect: float | None = None
-    ) -> Rock:
+    def make(self, kind: RockKind, rock_id: int, size_mm: float | None = None, aspect: float | None = None) -> Rock:
         """A rock of the given kind.
 
         size_mm is the long side of its minimum-area rectangle (default: drawn from 70..190 mm; belt rocks
@@ -1028,9 +1018,7 @@ class BeltTexture:
     (a seam at +-width/2, outside any normal view).
     """
 
-    def __init__(
-        self, seed: int, px_per_mm: float = 2.0, period_mm: float = 4000.0, width_mm: float = 1200.0
-    ):
+    def __init__(self, seed: int, px_per_mm: float = 2.0, period_mm: float = 4000.0, width_mm: float = 1200.0):
         if px_per_mm <= 0 or period_mm <= 0 or width_mm <= 0:
             raise ValueError("px_per_mm, period_mm and width_mm must be positive")
         # Multiples of 16 px keep the 2x/4x mip levels exact, and noise cells divide the period.
@@ -1098,12 +1086,8 @@ def _periodic_zoom(small: Float32Array, factor: int) -> Float32Array:
     """Upsample a tile that is periodic along x by an integer factor, keeping it seamless."""
     pad = 2
     wrapped = np.concatenate([small[:, -pad:], small, small[:, :pad]], axis=1)
-    big = cv2.resize(
-        wrapped, (wrapped.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR
-    )
-    return np.ascontiguousarray(
-        np.asarray(big, dtype=np.float32)[:, pad * factor : (pad + small.shape[1]) * factor]
-    )
+    big = cv2.resize(wrapped, (wrapped.shape[1] * factor, small.shape[0] * factor), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(np.asarray(big, dtype=np.float32)[:, pad * factor : (pad + small.shape[1]) * factor])
 
 
 def _make_belt_tile(rng: np.random.Generator, shape: tuple[int, int], ppm: float) -> Image:
@@ -1599,6 +1583,7 @@ def make_foreign_object(seed: int, material: ForeignMaterial, object_id: int, te
 # Renderer
 # --------------------------------------------------------------------------------------------------
 
+
 class SceneRenderer:
     """Composes rocks onto the belt for one camera and applies the lighting."""
 
@@ -1668,9 +1653,7 @@ class SceneRenderer:
         shadow = np.asarray(cv2.stackBlur(shadow, (k, k)), dtype=np.uint8)  # ~5x cheaper than GaussianBlur
         if lighting.specular > 0.0:
             glare = self._highlight(warped, local_pts, rock.gloss_value, lighting.specular, light_dir)
-            warped = np.asarray(
-                cv2.add(warped, cv2.merge([glare, glare, glare]), dtype=cv2.CV_8U), dtype=np.uint8
-            )
+            warped = np.asarray(cv2.add(warped, cv2.merge([glare, glare, glare]), dtype=cv2.CV_8U), dtype=np.uint8)
         roi = frame[y0:y1, x0:x1]
         keep = shadow.astype(np.float32) * np.float32(-self.shadow_strength / 255.0) + np.float32(1.0)
         # blendLinear computes (w1*a + w2*b) / (w1 + w2): with b = 0 it is a plain per-pixel scale.
@@ -1679,9 +1662,7 @@ class SceneRenderer:
         roi[...] = cv2.blendLinear(warped, darkened, a, 1.0 - a)
 
     @staticmethod
-    def _highlight(
-        warped: Image, pts: FloatArray, gloss: float, strength: float, light_dir: float
-    ) -> Float32Array:
+    def _highlight(warped: Image, pts: FloatArray, gloss: float, strength: float, light_dir: float) -> Float32Array:
         """A soft view-dependent glare spot towards the light, brightest on already bright texture."""
         h, w = warped.shape[:2]
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -1747,9 +1728,7 @@ def place_touching(
     """A pose that puts rock against the anchor outline (within gap_mm + 0.25 mm), clear of avoid."""
     anchor = _as_points(anchor_world_mm)
     centre = np.array(_polygon_centroid(anchor))
-    reach = float(np.linalg.norm(anchor - centre, axis=1).max()) + float(
-        np.linalg.norm(rock.outline_mm, axis=1).max()
-    )
+    reach = float(np.linalg.norm(anchor - centre, axis=1).max()) + float(np.linalg.norm(rock.outline_mm, axis=1).max())
     for attempt in range(tries):
         theta = float(rng.uniform(-180.0, 180.0)) if theta_deg is None else float(theta_deg)
         if direction_deg is None or attempt > 0:

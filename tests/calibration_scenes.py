@@ -49,9 +49,13 @@ CHARUCO_SQUARE_MM, CHARUCO_MARKER_MM = 36.0, 27.0
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
 
 
-def render_views(board: BoardSpec, out_dir: Path, poses: list[tuple[tuple[float, float, float], float,
-                                                                     tuple[float, float]]] = VIEW_POSES,
-                 size: tuple[int, int] = SIZE, px_per_square: int = 40) -> list[Path]:
+def render_views(
+    board: BoardSpec,
+    out_dir: Path,
+    poses: list[tuple[tuple[float, float, float], float, tuple[float, float]]] = VIEW_POSES,
+    size: tuple[int, int] = SIZE,
+    px_per_square: int = 40,
+) -> list[Path]:
     printed = print_board(board, px_per_square)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -63,8 +67,9 @@ def render_views(board: BoardSpec, out_dir: Path, poses: list[tuple[tuple[float,
     return paths
 
 
-def projection_error_px(k_est: np.ndarray, d_est: np.ndarray, k: np.ndarray = K, d: np.ndarray = D,
-                        size: tuple[int, int] = SIZE) -> float:
+def projection_error_px(
+    k_est: np.ndarray, d_est: np.ndarray, k: np.ndarray = K, d: np.ndarray = D, size: tuple[int, int] = SIZE
+) -> float:
     """Largest difference, over rays filling the image, between where two camera models put them (px).
 
     Distortion coefficients trade off against each other (k2 vs k3); what matters is the mapping."""
@@ -80,11 +85,18 @@ def projection_error_px(k_est: np.ndarray, d_est: np.ndarray, k: np.ndarray = K,
 
 def write_intrinsics(path: Path, k: np.ndarray = K, d: np.ndarray = D, size: tuple[int, int] = SIZE) -> Path:
     """An intrinsics fragment as `gangue calibrate intrinsics` writes it (here: the true camera)."""
-    path.write_text(yaml.safe_dump({
-        "version": 1, "kind": "intrinsics", "metadata": {"camera_serial": "SIM-1", "board": "truth"},
-        "image_size": list(size),
-        "intrinsics": {"camera_matrix": k.tolist(), "dist_coeffs": d.tolist(), "rms_px": 0.0},
-    }, sort_keys=False))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "version": 1,
+                "kind": "intrinsics",
+                "metadata": {"camera_serial": "SIM-1", "board": "truth"},
+                "image_size": list(size),
+                "intrinsics": {"camera_matrix": k.tolist(), "dist_coeffs": d.tolist(), "rms_px": 0.0},
+            },
+            sort_keys=False,
+        )
+    )
     return path
 
 

@@ -94,8 +94,7 @@ def test_too_few_views_are_refused(chessboard_views: list[str]) -> None:
 
 def test_wrong_board_size_finds_no_view_and_lists_them(chessboard_views: list[str]) -> None:
     with pytest.raises(CalibrationError) as err:
-        calibrate_intrinsics(chessboard_views[:2], BoardSpec.parse("chessboard:8x6", 40.0), min_views=2,
-                             progress=False)
+        calibrate_intrinsics(chessboard_views[:2], BoardSpec.parse("chessboard:8x6", 40.0), min_views=2, progress=False)
     msg = str(err.value)
     assert "only 0 of 2 views" in msg and "view00.png: board not found" in msg and "inner corners" in msg
 
@@ -139,8 +138,14 @@ def test_charuco_on_the_belt_recovers_the_homography(turn_deg: int, travel_axis:
     rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
     origin = np.array([600.0, 0.0]) - rot @ half  # board centred under the camera
     img = render_board_on_belt(BELT_BOARD, board_on_belt(turn_deg, (origin[0], origin[1])), seed=turn_deg)
-    res = belt_from_board(img, BELT_BOARD, INTR, intrinsics_size=SIZE, travel_axis=travel_axis,
-                          board_origin_mm=(float(origin[0]), float(origin[1])))
+    res = belt_from_board(
+        img,
+        BELT_BOARD,
+        INTR,
+        intrinsics_size=SIZE,
+        travel_axis=travel_axis,
+        board_origin_mm=(float(origin[0]), float(origin[1])),
+    )
     assert res.rms_mm < 0.2 and res.max_mm < 0.5
     assert field_error_mm(res.homography, INTR) < 0.5
     camera_centre = -CAMERA_FROM_BELT[:3, :3].T @ CAMERA_FROM_BELT[:3, 3]
@@ -198,9 +203,12 @@ def test_surveyed_points_round_trip(tmp_path: Path) -> None:
     mm = _survey_grid()
     px = belt_to_raw_px(mm) + np.random.default_rng(3).normal(0, 0.1, (len(mm), 2))
     csv = tmp_path / "points.csv"
-    csv.write_text("name,u,v,x_mm,y_mm\n" + "".join(
-        f"p{i},{u:.3f},{v:.3f},{x:.2f},{y:.2f}\n" for i, ((u, v), (x, y)) in enumerate(zip(px, mm, strict=True))
-    ))
+    csv.write_text(
+        "name,u,v,x_mm,y_mm\n"
+        + "".join(
+            f"p{i},{u:.3f},{v:.3f},{x:.2f},{y:.2f}\n" for i, ((u, v), (x, y)) in enumerate(zip(px, mm, strict=True))
+        )
+    )
     px2, mm2, labels = read_points_csv(csv)
     assert labels[0] == "line 2 (p0)"
     res = belt_from_points(px2, mm2, INTR, SIZE, labels=labels)
@@ -305,7 +313,8 @@ def test_check_reports_scale_and_field_of_view() -> None:
     assert min(corner_scales) > 1.2 * s.mm_per_px["centre"]
     corners = geo.pixels_to_belt(np.array([[0.0, 0.0], [799, 0], [799, 599], [0, 599]]))
     assert s.fov_along_mm == pytest.approx(np.ptp(corners[:, 0])) and s.fov_across_mm == pytest.approx(
-        np.ptp(corners[:, 1]))
+        np.ptp(corners[:, 1])
+    )
     assert 900 < s.fov_along_mm < 1200  # wider than 800 px x 1.09 mm/px: the lens squeezes the edges
     assert s.as_dict()["recognition_offset_counts"] == pytest.approx(2350 * 12.5)
     assert not s.warnings  # a slightly tilted camera: the ideal image's scale is nearly uniform

@@ -55,9 +55,15 @@ def gangue(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[s
 def _opencv_reference(path: Path) -> dict[str, float]:
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     k = fs.getNode("camera_matrix").mat()
-    out = {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2],
-           "rms": fs.getNode("avg_reprojection_error").real(), "views": fs.getNode("nframes").real(),
-           "square": fs.getNode("square_size").real()}
+    out = {
+        "fx": k[0, 0],
+        "fy": k[1, 1],
+        "cx": k[0, 2],
+        "cy": k[1, 2],
+        "rms": fs.getNode("avg_reprojection_error").real(),
+        "views": fs.getNode("nframes").real(),
+        "square": fs.getNode("square_size").real(),
+    }
     fs.release()
     return out
 
@@ -77,9 +83,23 @@ def test_intrinsics_on_opencv_doc_views_match_the_reference(
     assert ref["square"] == pytest.approx(0.025)  # metres: 25 mm squares, as NOTES.md says
     out = tmp_path / "intrinsics.yaml"
     # The reference was fitted with a fixed aspect ratio (flags 2 = CALIB_FIX_ASPECT_RATIO, fx = fy).
-    run = gangue("calibrate", "intrinsics", "--images", *map(str, views), "--board", "chessboard:9x6",
-                 "--square-mm", "25", "--fix-aspect-ratio", "--subpix-window", window, "--out", str(out),
-                 "--camera-serial", "opencv-left")
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        *map(str, views),
+        "--board",
+        "chessboard:9x6",
+        "--square-mm",
+        "25",
+        "--fix-aspect-ratio",
+        "--subpix-window",
+        window,
+        "--out",
+        str(out),
+        "--camera-serial",
+        "opencv-left",
+    )
     assert run.returncode == 0, run.stderr
     doc = yaml.safe_load(out.read_text())
     k = np.array(doc["intrinsics"]["camera_matrix"])
@@ -111,9 +131,22 @@ def charuco_views(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_charuco_intrinsics_round_trip(charuco_views: Path, tmp_path: Path) -> None:
     """ChArUco views rendered with a known camera; tolerances: fx, fy 0.3 % [0.1 %], cx, cy 1.5 px [0.6]."""
     out = tmp_path / "intr.yaml"
-    run = gangue("calibrate", "intrinsics", "--images", str(charuco_views / "*.png"), "--board", CHARUCO,
-                 "--square-mm", str(CHARUCO_SQUARE_MM), "--marker-mm", str(CHARUCO_MARKER_MM),
-                 "--dict", "DICT_5X5_100", "--out", str(out))
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(charuco_views / "*.png"),
+        "--board",
+        CHARUCO,
+        "--square-mm",
+        str(CHARUCO_SQUARE_MM),
+        "--marker-mm",
+        str(CHARUCO_MARKER_MM),
+        "--dict",
+        "DICT_5X5_100",
+        "--out",
+        str(out),
+    )
     assert run.returncode == 0, run.stderr
     doc = yaml.safe_load(out.read_text())
     k, d = np.array(doc["intrinsics"]["camera_matrix"]), np.array(doc["intrinsics"]["dist_coeffs"])
@@ -128,21 +161,51 @@ def test_technician_workflow_end_to_end(charuco_views: Path, tmp_path: Path) -> 
     """intrinsics -> encoder -> belt (new file) -> check -> encoder/set/belt updates; the appliance loads it."""
     intr = tmp_path / "intrinsics.yaml"
     sorting = tmp_path / "sorting.yaml"
-    run = gangue("calibrate", "intrinsics", "--images", str(charuco_views / "*.png"), "--board", CHARUCO,
-                 "--square-mm", str(CHARUCO_SQUARE_MM), "--marker-mm", str(CHARUCO_MARKER_MM),
-                 "--out", str(intr), "--camera-serial", "SIM-42", "--quiet")
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(charuco_views / "*.png"),
+        "--board",
+        CHARUCO,
+        "--square-mm",
+        str(CHARUCO_SQUARE_MM),
+        "--marker-mm",
+        str(CHARUCO_MARKER_MM),
+        "--out",
+        str(intr),
+        "--camera-serial",
+        "SIM-42",
+        "--quiet",
+    )
     assert run.returncode == 0, run.stderr
-    enc = gangue("calibrate", "encoder", "--count-a", str(2**32 - 10_000), "--count-b", "14450",
-                 "--distance-mm", "2000")
+    enc = gangue(
+        "calibrate", "encoder", "--count-a", str(2**32 - 10_000), "--count-b", "14450", "--distance-mm", "2000"
+    )
     assert enc.returncode == 0 and "12.225000 counts/mm" in enc.stdout
 
     image = tmp_path / "belt.png"
-    cv2.imwrite(str(image), render_board_on_belt(BoardSpec.parse(BELT_BOARD[0], 45, 33, "DICT_5X5_100"),
-                                                 board_on_belt(0.0, BELT_ORIGIN)))
-    belt_args = ["calibrate", "belt", "--image", str(image), "--board", BELT_BOARD[0], "--square-mm", BELT_BOARD[1],
-                 "--marker-mm", BELT_BOARD[2], "--board-origin-mm", *map(str, BELT_ORIGIN), "--out", str(sorting)]
-    run = gangue(*belt_args, "--intrinsics", str(intr), "--counts-per-mm", "12.225",
-                 "--recognition-offset-mm", "2350")
+    cv2.imwrite(
+        str(image),
+        render_board_on_belt(BoardSpec.parse(BELT_BOARD[0], 45, 33, "DICT_5X5_100"), board_on_belt(0.0, BELT_ORIGIN)),
+    )
+    belt_args = [
+        "calibrate",
+        "belt",
+        "--image",
+        str(image),
+        "--board",
+        BELT_BOARD[0],
+        "--square-mm",
+        BELT_BOARD[1],
+        "--marker-mm",
+        BELT_BOARD[2],
+        "--board-origin-mm",
+        *map(str, BELT_ORIGIN),
+        "--out",
+        str(sorting),
+    ]
+    run = gangue(*belt_args, "--intrinsics", str(intr), "--counts-per-mm", "12.225", "--recognition-offset-mm", "2350")
     assert run.returncode == 0, run.stderr
     assert "residual: RMS" in run.stdout and (tmp_path / "sorting_belt_report.png").is_file()
     cal = load_calibration(sorting)  # exactly what the appliance does at start
@@ -157,8 +220,13 @@ def test_technician_workflow_end_to_end(charuco_views: Path, tmp_path: Path) -> 
 
     chk = gangue("calibrate", "check", "--calibration", str(sorting))
     assert chk.returncode == 0, chk.stderr
-    for text in ("mm per pixel on the belt", "centre", "bottom-right", "field of view on the belt",
-                 "recognition -> sorting camera offset along the belt: 2350.0 mm (28729 counts)"):
+    for text in (
+        "mm per pixel on the belt",
+        "centre",
+        "bottom-right",
+        "field of view on the belt",
+        "recognition -> sorting camera offset along the belt: 2350.0 mm (28729 counts)",
+    ):
         assert text in chk.stdout
     summary = json.loads(gangue("calibrate", "check", "--calibration", str(sorting), "--json").stdout)
     assert summary["mm_per_px"]["centre"] == pytest.approx(760 / 698, rel=0.02)
@@ -166,8 +234,10 @@ def test_technician_workflow_end_to_end(charuco_views: Path, tmp_path: Path) -> 
 
     # Updates keep the rest of the file: a new encoder scale, a new offset, a new belt pose.
     samples = tmp_path / "samples.csv"
-    samples.write_text("count,position_mm\n4294967000,0\n" + f"{(4294967000 + 12_500) % 2**32},1000\n"
-                       f"{(4294967000 + 25_010) % 2**32},2000\n")
+    samples.write_text(
+        "count,position_mm\n4294967000,0\n" + f"{(4294967000 + 12_500) % 2**32},1000\n"
+        f"{(4294967000 + 25_010) % 2**32},2000\n"
+    )
     run = gangue("calibrate", "encoder", "--samples", str(samples), "--out", str(sorting))
     assert run.returncode == 0, run.stderr
     assert "least squares" in run.stdout and "residual: RMS" in run.stdout
@@ -189,12 +259,25 @@ def test_surveyed_points_through_the_cli(tmp_path: Path) -> None:
     mm = np.round(true_geometry().pixels_to_belt(np.stack([uu.ravel(), vv.ravel()], axis=1)), 1)
     px = belt_to_raw_px(mm)
     pts = tmp_path / "points.csv"
-    pts.write_text("u,v,x_mm,y_mm\n" + "".join(f"{u:.2f},{v:.2f},{x},{y}\n" for (u, v), (x, y) in zip(px, mm,
-                                                                                                      strict=True)))
+    pts.write_text(
+        "u,v,x_mm,y_mm\n" + "".join(f"{u:.2f},{v:.2f},{x},{y}\n" for (u, v), (x, y) in zip(px, mm, strict=True))
+    )
     intr = write_intrinsics(tmp_path / "intr.yaml")
     out = tmp_path / "sorting.yaml"
-    run = gangue("calibrate", "belt", "--points", str(pts), "--intrinsics", str(intr), "--out", str(out),
-                 "--counts-per-mm", "10", "--recognition-offset-mm", "1800")
+    run = gangue(
+        "calibrate",
+        "belt",
+        "--points",
+        str(pts),
+        "--intrinsics",
+        str(intr),
+        "--out",
+        str(out),
+        "--counts-per-mm",
+        "10",
+        "--recognition-offset-mm",
+        "1800",
+    )
     assert run.returncode == 0, run.stderr
     cal = load_calibration(out)
     assert cal.metadata["belt"]["method"] == "points" and cal.image_size == SIZE
@@ -206,8 +289,20 @@ def test_surveyed_points_through_the_cli(tmp_path: Path) -> None:
 
 def test_too_few_views_refused(tmp_path: Path, charuco_views: Path) -> None:
     views = sorted(charuco_views.glob("*.png"))[:3]
-    run = gangue("calibrate", "intrinsics", "--images", *map(str, views), "--board", CHARUCO, "--square-mm", "36",
-                 "--marker-mm", "27", "--out", str(tmp_path / "i.yaml"))
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        *map(str, views),
+        "--board",
+        CHARUCO,
+        "--square-mm",
+        "36",
+        "--marker-mm",
+        "27",
+        "--out",
+        str(tmp_path / "i.yaml"),
+    )
     assert run.returncode == 2
     assert "gangue: error:" in run.stderr and "only 3 of 3 views show the board charuco:10x7" in run.stderr
     assert not (tmp_path / "i.yaml").exists()
@@ -216,8 +311,20 @@ def test_too_few_views_refused(tmp_path: Path, charuco_views: Path) -> None:
 def test_wrong_board_size_refused(tmp_path: Path) -> None:
     board = BoardSpec.parse(CHESSBOARD, CHESSBOARD_SQUARE_MM)
     views = render_views(board, tmp_path / "v", size=(640, 480))[:2]
-    run = gangue("calibrate", "intrinsics", "--images", *map(str, views), "--board", "chessboard:10x6",
-                 "--square-mm", "40", "--min-views", "2", "--out", str(tmp_path / "i.yaml"))
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        *map(str, views),
+        "--board",
+        "chessboard:10x6",
+        "--square-mm",
+        "40",
+        "--min-views",
+        "2",
+        "--out",
+        str(tmp_path / "i.yaml"),
+    )
     assert run.returncode == 2
     assert "only 0 of 2 views" in run.stderr and "view00.png: board not found" in run.stderr
     assert "a chessboard counts inner corners" in run.stderr
@@ -225,8 +332,22 @@ def test_wrong_board_size_refused(tmp_path: Path) -> None:
 
 def test_rms_above_the_limit_refused_but_reported(tmp_path: Path, charuco_views: Path) -> None:
     out = tmp_path / "i.yaml"
-    run = gangue("calibrate", "intrinsics", "--images", str(charuco_views / "*.png"), "--board", CHARUCO,
-                 "--square-mm", "36", "--marker-mm", "27", "--max-rms", "0.02", "--out", str(out))
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(charuco_views / "*.png"),
+        "--board",
+        CHARUCO,
+        "--square-mm",
+        "36",
+        "--marker-mm",
+        "27",
+        "--max-rms",
+        "0.02",
+        "--out",
+        str(out),
+    )
     assert run.returncode == 2
     assert "above the limit 0.02 px" in run.stderr and f"nothing written to {out}" in run.stderr
     assert not out.exists() and (tmp_path / "i_report.png").is_file()
@@ -234,17 +355,44 @@ def test_rms_above_the_limit_refused_but_reported(tmp_path: Path, charuco_views:
 
 def test_belt_refusals(tmp_path: Path) -> None:
     image = tmp_path / "belt.png"
-    cv2.imwrite(str(image), render_board_on_belt(BoardSpec.parse(BELT_BOARD[0], 45, 33, "DICT_5X5_100"),
-                                                 board_on_belt(0.0, BELT_ORIGIN)))
+    cv2.imwrite(
+        str(image),
+        render_board_on_belt(BoardSpec.parse(BELT_BOARD[0], 45, 33, "DICT_5X5_100"), board_on_belt(0.0, BELT_ORIGIN)),
+    )
     out = tmp_path / "sorting.yaml"
     intr = write_intrinsics(tmp_path / "intr.yaml")
     # A new file without the encoder scale and offset: refused before any work.
-    run = gangue("calibrate", "belt", "--image", str(image), "--board", "charuco:14x10", "--square-mm", "45",
-                 "--marker-mm", "33", "--out", str(out))
+    run = gangue(
+        "calibrate",
+        "belt",
+        "--image",
+        str(image),
+        "--board",
+        "charuco:14x10",
+        "--square-mm",
+        "45",
+        "--marker-mm",
+        "33",
+        "--out",
+        str(out),
+    )
     assert run.returncode == 2 and "--counts-per-mm" in run.stderr and "--recognition-offset-mm" in run.stderr
     values = ["--counts-per-mm", "10", "--recognition-offset-mm", "1000"]
-    run = gangue("calibrate", "belt", "--image", str(image), "--board", "chessboard:9x6", "--square-mm", "45",
-                 "--intrinsics", str(intr), "--out", str(out), *values)
+    run = gangue(
+        "calibrate",
+        "belt",
+        "--image",
+        str(image),
+        "--board",
+        "chessboard:9x6",
+        "--square-mm",
+        "45",
+        "--intrinsics",
+        str(intr),
+        "--out",
+        str(out),
+        *values,
+    )
     assert run.returncode == 2 and f"{image}: board chessboard:9x6 not found" in run.stderr
     pts = tmp_path / "pts.csv"
     pts.write_text("u,v,x_mm,y_mm\n100,100,0,0\n200,200,100,100\n300,300,200,200\n400,400,300,300\n")
@@ -265,8 +413,10 @@ def test_encoder_refusals() -> None:
 
 def test_check_refuses_an_invalid_file_naming_it(tmp_path: Path) -> None:
     bad = tmp_path / "sorting.yaml"
-    bad.write_text("version: 1\nimage_size: [800, 600]\nbelt: {homography: [[1,0,0],[0,1,0],[0,0,1]]}\n"
-                   "recognition: {offset_mm: 0}\n")
+    bad.write_text(
+        "version: 1\nimage_size: [800, 600]\nbelt: {homography: [[1,0,0],[0,1,0],[0,0,1]]}\n"
+        "recognition: {offset_mm: 0}\n"
+    )
     run = gangue("calibrate", "check", "--calibration", str(bad))
     assert run.returncode == 2 and f"{bad}: missing key encoder.counts_per_mm" in run.stderr
     run = gangue("calibrate", "check", "--calibration", str(tmp_path / "none.yaml"))
@@ -276,8 +426,20 @@ def test_check_refuses_an_invalid_file_naming_it(tmp_path: Path) -> None:
 def test_intrinsics_never_overwrite_a_sorting_calibration(tmp_path: Path, charuco_views: Path) -> None:
     sorting = tmp_path / "sorting.yaml"
     sorting.write_text("version: 1\nbelt: {}\n")
-    run = gangue("calibrate", "intrinsics", "--images", str(charuco_views / "*.png"), "--board", CHARUCO,
-                 "--square-mm", "36", "--marker-mm", "27", "--out", str(sorting))
+    run = gangue(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(charuco_views / "*.png"),
+        "--board",
+        CHARUCO,
+        "--square-mm",
+        "36",
+        "--marker-mm",
+        "27",
+        "--out",
+        str(sorting),
+    )
     assert run.returncode == 2 and "is a sorting calibration" in run.stderr
     assert sorting.read_text() == "version: 1\nbelt: {}\n"
 

@@ -62,13 +62,9 @@ def _angle_diff(a: float, b: float) -> float:
 def build_case(renderer: SceneRenderer, seed: int, kind: RockKind) -> Case:
     factory = RockFactory(seed)
     rng = np.random.default_rng(seed)
-    target = factory.make(
-        kind, 0, size_mm=float(rng.uniform(130.0, 180.0)), aspect=float(rng.uniform(1.3, 1.6))
-    )
+    target = factory.make(kind, 0, size_mm=float(rng.uniform(130.0, 180.0)), aspect=float(rng.uniform(1.3, 1.6)))
     kinds: list[RockKind] = ["coal", "gangue", "gangue", "coal"]
-    clutter = [
-        factory.make(k, i, size_mm=float(rng.uniform(70.0, 120.0))) for i, k in enumerate(kinds, start=1)
-    ]
+    clutter = [factory.make(k, i, size_mm=float(rng.uniform(70.0, 120.0))) for i, k in enumerate(kinds, start=1)]
     rec_pose = Pose2D(float(rng.uniform(-20, 20)), float(rng.uniform(-15, 15)), float(rng.uniform(-180, 180)))
 
     # Recognition view: two neighbours touch the target, two more lie nearby.
@@ -78,9 +74,7 @@ def build_case(renderer: SceneRenderer, seed: int, kind: RockKind) -> Case:
     occupied = [t_out, clutter[0].outline_world(p1), clutter[1].outline_world(p2)]
     near = scatter_rocks(clutter[2:], ((-180.0, -140.0), (180.0, 140.0)), rng, avoid=occupied)
     rec_clutter = [(clutter[0], p1), (clutter[1], p2), *near]
-    rec_image, rec_outline = recognition_view(
-        renderer, REC_CAM, target, rec_pose, rec_clutter, 500.0, REC_LIGHT, rng
-    )
+    rec_image, rec_outline = recognition_view(renderer, REC_CAM, target, rec_pose, rec_clutter, 500.0, REC_LIGHT, rng)
 
     # Sorting view: the target moved and turned; its neighbours came along but jostled, still touching;
     # the other clutter and more rocks lie elsewhere on the belt (12 rocks in all).
@@ -108,9 +102,7 @@ class Relocation:
 
 def _detector() -> tuple[cv2.Feature2D, int, str]:
     """AKAZE where this OpenCV has it; OpenCV 5 moved AKAZE to contrib (opencv#25292), so SIFT otherwise."""
-    create = getattr(cv2, "AKAZE_create", None) or getattr(
-        getattr(cv2, "xfeatures2d", None), "AKAZE_create", None
-    )
+    create = getattr(cv2, "AKAZE_create", None) or getattr(getattr(cv2, "xfeatures2d", None), "AKAZE_create", None)
     if create is not None:
         return create(), cv2.NORM_HAMMING, "AKAZE"
     return cv2.SIFT.create(), cv2.NORM_L2, "SIFT"
@@ -136,9 +128,7 @@ def relocate(case: Case) -> Relocation:
     dst = np.array([kp2[m.trainIdx].pt for _, m in good], dtype=np.float32)
     h, inl = cv2.findHomography(src, dst, cv2.USAC_PROSAC, 3.0)
     assert h is not None
-    mapped = cv2.perspectiveTransform(case.rec_outline_px.reshape(-1, 1, 2).astype(np.float64), h).reshape(
-        -1, 2
-    )
+    mapped = cv2.perspectiveTransform(case.rec_outline_px.reshape(-1, 1, 2).astype(np.float64), h).reshape(-1, 2)
     est = outline_rect(SORT_CAM.image_to_world(mapped))
     truth = outline_rect(case.target.outline_world(case.sort_pose))
     return Relocation(
@@ -173,15 +163,11 @@ def test_rendering_is_deterministic() -> None:
     assert np.array_equal(rocks[0].texture, again[0].texture)
     assert np.array_equal(rocks[1].outline_mm, again[1].outline_mm)
     poses = [Pose2D(-60.0, 10.0, 30.0), Pose2D(90.0, -20.0, -75.0)]
-    light = Lighting(
-        gain=0.9, gamma=1.1, gradient=0.2, noise_sigma=2.5, specular=0.3, blur_px=1.5, jpeg_quality=90
-    )
+    light = Lighting(gain=0.9, gamma=1.1, gradient=0.2, noise_sigma=2.5, specular=0.3, blur_px=1.5, jpeg_quality=90)
     cam = CameraModel.looking_down((640, 480), (0.0, 0.0), 0.6, tilt_deg=(2.0, -1.0))
 
     def frame(seed: int, scene: list[Rock]) -> np.ndarray:
-        return renderer.render(
-            cam, list(zip(scene, poses, strict=True)), 123.0, light, np.random.default_rng(seed)
-        )
+        return renderer.render(cam, list(zip(scene, poses, strict=True)), 123.0, light, np.random.default_rng(seed))
 
     first = frame(9, rocks)
     assert np.array_equal(first, frame(9, again))
@@ -228,9 +214,7 @@ def test_rock_geometry() -> None:
     for i in range(8):
         rock = factory.make("coal" if i % 2 else "gangue", i)
         pts = rock.outline_mm
-        area = 0.5 * float(
-            np.dot(pts[:, 0], np.roll(pts[:, 1], -1)) - np.dot(pts[:, 1], np.roll(pts[:, 0], -1))
-        )
+        area = 0.5 * float(np.dot(pts[:, 0], np.roll(pts[:, 1], -1)) - np.dot(pts[:, 1], np.roll(pts[:, 0], -1)))
         assert area > 0  # counter-clockwise
         assert 60.0 <= rock.size_mm <= 220.0
         assert np.linalg.norm(pts.mean(axis=0)) < 0.1 * rock.size_mm
@@ -302,10 +286,7 @@ def test_lighting_effects() -> None:
     along_x = apply_lighting(flat, Lighting(gradient=0.4, gradient_angle_deg=0.0, noise_sigma=0.0), rng)
     assert along_x[60, 150, 1] > along_x[60, 80, 1] + 10 > along_x[60, 10, 1] + 20
     along_y = apply_lighting(flat, Lighting(gradient=0.4, gradient_angle_deg=90.0, noise_sigma=0.0), rng)
-    assert (
-        along_y[110, 80, 1] > along_y[10, 80, 1] + 20
-        and abs(int(along_y[60, 10, 1]) - along_y[60, 150, 1]) <= 1
-    )
+    assert along_y[110, 80, 1] > along_y[10, 80, 1] + 20 and abs(int(along_y[60, 10, 1]) - along_y[60, 150, 1]) <= 1
     noisy = apply_lighting(flat, Lighting(noise_sigma=3.0), rng).astype(float)
     assert abs(noisy.mean() - 100.0) < 0.2 and abs(noisy.std() - 3.0) < 0.2
     blurred = apply_lighting(
@@ -327,9 +308,7 @@ def test_recognition_view_outline() -> None:
     renderer = SceneRenderer(BeltTexture(seed=1, period_mm=800.0, width_mm=600.0))
     rock = RockFactory(2).make("gangue", 0, size_mm=120.0)
     pose = Pose2D(10.0, -5.0, 40.0)
-    image, outline = recognition_view(
-        renderer, REC_CAM, rock, pose, [], 0.0, Lighting(), np.random.default_rng(1)
-    )
+    image, outline = recognition_view(renderer, REC_CAM, rock, pose, [], 0.0, Lighting(), np.random.default_rng(1))
     assert image.shape == (360, 455, 3) and image.dtype == np.uint8
     assert outline.dtype == np.float32 and outline.shape == rock.outline_mm.shape
     assert np.allclose(REC_CAM.image_to_world(outline), rock.outline_world(pose), atol=1e-3)

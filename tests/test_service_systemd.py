@@ -110,9 +110,7 @@ def test_hung_pipeline_stops_the_watchdog_pings(sorter: StaticSorter, notify: No
         run.kill()  # what systemd does to a service that stopped pinging (SIGABRT, then SIGKILL)
 
 
-def test_sigterm_mid_run_and_restart_ack_every_located_target_once(
-    sorter: StaticSorter, notify: Notifications
-) -> None:
+def test_sigterm_mid_run_and_restart_ack_every_located_target_once(sorter: StaticSorter, notify: Notifications) -> None:
     port = free_port()
     config = sorter.config(port, drain_timeout_s=15.0)
     sorter.plc.ack_delay_s = 0.2  # a slow robot: targets are written and unacknowledged at SIGTERM

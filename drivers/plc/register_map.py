@@ -85,9 +85,7 @@ def _check_word_order(word_order: str) -> None:
         raise ValueError(f"word order must be one of {', '.join(WORD_ORDERS)}, got {word_order!r}")
 
 
-def to_registers(
-    value: int, reg_type: RegType, word_order: WordOrder = "ABCD", *, field: str = "value"
-) -> list[int]:
+def to_registers(value: int, reg_type: RegType, word_order: WordOrder = "ABCD", *, field: str = "value") -> list[int]:
     """Encode one integer into 1 (16-bit types) or 2 (32-bit types) registers."""
     _check_word_order(word_order)
     if isinstance(value, bool) or not isinstance(value, int):
@@ -273,9 +271,7 @@ class Mailbox:
             self._put(regs, base, name, raw, word_order)
         return regs
 
-    def decode_block(
-        self, registers: Sequence[int], word_order: WordOrder = "ABCD"
-    ) -> tuple[int, DecodedTarget]:
+    def decode_block(self, registers: Sequence[int], word_order: WordOrder = "ABCD") -> tuple[int, DecodedTarget]:
         """(seq, payload) from the registers of the seq + payload block."""
         if len(registers) != self.block_length:
             raise ValueError(f"block needs {self.block_length} registers, got {len(registers)}")
@@ -293,9 +289,7 @@ class Mailbox:
             target=target,
         )
 
-    def _decode(
-        self, registers: Sequence[int], base: int, word_order: WordOrder
-    ) -> tuple[int, DecodedTarget]:
+    def _decode(self, registers: Sequence[int], base: int, word_order: WordOrder) -> tuple[int, DecodedTarget]:
         def phys(name: str) -> float:
             return self._get(registers, base, name, word_order) * self.field(name).scale
 
@@ -377,9 +371,7 @@ def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
             raise ConfigError(file, f"registers.{name}", "required register is missing")
     enc = next(r for r in registers if r.name == "encoder_count")
     if enc.type not in ("u16", "u32"):
-        raise ConfigError(
-            file, "registers.encoder_count.type", f"encoder counter must be u16 or u32, got {enc.type}"
-        )
+        raise ConfigError(file, "registers.encoder_count.type", f"encoder counter must be u16 or u32, got {enc.type}")
     mailbox = _mailbox(top["mailbox"], file)
 
     owner: dict[int, str] = {}
@@ -391,13 +383,10 @@ def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
                 raise ConfigError(
                     file,
                     f"registers.{r.name}.address",
-                    f"address {a} lies inside the mailbox "
-                    f"({mailbox.base_address}..{mailbox.end_address - 1})",
+                    f"address {a} lies inside the mailbox ({mailbox.base_address}..{mailbox.end_address - 1})",
                 )
             if a in owner:
-                raise ConfigError(
-                    file, f"registers.{r.name}.address", f"address {a} is already used by {owner[a]}"
-                )
+                raise ConfigError(file, f"registers.{r.name}.address", f"address {a} is already used by {owner[a]}")
             owner[a] = r.name
     return RegisterMap(file=file, version=version, registers=tuple(registers), mailbox=mailbox)
 
@@ -445,9 +434,7 @@ def _register(item: Any, file: str, index: int) -> RegisterDef:
 
 
 def _mailbox(data: Any, file: str) -> Mailbox:
-    d = _mapping(
-        data, file, "mailbox", required=("slots", "base_address", "stride", "fields"), optional=("reserved",)
-    )
+    d = _mapping(data, file, "mailbox", required=("slots", "base_address", "stride", "fields"), optional=("reserved",))
     slots = _int(d["slots"], file, "mailbox.slots", lo=1, hi=64)
     base = _int(d["base_address"], file, "mailbox.base_address", lo=0, hi=0xFFFF)
     stride = _int(d["stride"], file, "mailbox.stride", lo=1, hi=MAX_READ_REGISTERS)
@@ -494,9 +481,7 @@ def _mailbox(data: Any, file: str) -> Mailbox:
             raise ConfigError(file, f"{where}.writer", f"{name} is written by the {expected_writer}")
         for off in range(f.offset, f.offset + f.width):
             if off in used:
-                raise ConfigError(
-                    file, f"{where}.offset", f"slot offset {off} is already used by {used[off]}"
-                )
+                raise ConfigError(file, f"{where}.offset", f"slot offset {off} is already used by {used[off]}")
             used[off] = name
         fields.append(f)
     for name in SLOT_FIELDS:
@@ -509,14 +494,10 @@ def _mailbox(data: Any, file: str) -> Mailbox:
     for j, r in enumerate(reserved_raw):
         off = _int(r, file, f"mailbox.reserved[{j}]", lo=0, hi=stride - 1)
         if off in used:
-            raise ConfigError(
-                file, f"mailbox.reserved[{j}]", f"slot offset {off} is already used by {used[off]}"
-            )
+            raise ConfigError(file, f"mailbox.reserved[{j}]", f"slot offset {off} is already used by {used[off]}")
         used[off] = "reserved"
         reserved.append(off)
-    box = Mailbox(
-        slots=slots, base_address=base, stride=stride, fields=tuple(fields), reserved=tuple(reserved)
-    )
+    box = Mailbox(slots=slots, base_address=base, stride=stride, fields=tuple(fields), reserved=tuple(reserved))
     # seq + payload go out in one request, data-valid after it: valid and ack must lie outside that block.
     lo, hi = box.block_offset, box.block_offset + box.block_length
     for name in ("valid", "ack"):
@@ -524,19 +505,14 @@ def _mailbox(data: Any, file: str) -> Mailbox:
             raise ConfigError(
                 file,
                 f"mailbox.fields.{name}.offset",
-                f"must lie outside the seq + payload block (offsets {lo}..{hi - 1}), "
-                "which is written in one request",
+                f"must lie outside the seq + payload block (offsets {lo}..{hi - 1}), which is written in one request",
             )
     if box.block_length > MAX_WRITE_REGISTERS:
-        raise ConfigError(
-            file, "mailbox.fields", f"seq + payload block exceeds {MAX_WRITE_REGISTERS} registers"
-        )
+        raise ConfigError(file, "mailbox.fields", f"seq + payload block exceeds {MAX_WRITE_REGISTERS} registers")
     return box
 
 
-def _mapping(
-    data: Any, file: str, key: str, *, required: Sequence[str], optional: Sequence[str]
-) -> Mapping[str, Any]:
+def _mapping(data: Any, file: str, key: str, *, required: Sequence[str], optional: Sequence[str]) -> Mapping[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError(file, key, f"expected a mapping, got {type(data).__name__}")
     valid = (*required, *optional)
@@ -559,12 +535,7 @@ def _int(value: Any, file: str, key: str, *, lo: int, hi: int) -> int:
 
 
 def _scale(value: Any, file: str, key: str) -> float:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not math.isfinite(value)
-        or value <= 0
-    ):
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
         raise ConfigError(file, key, f"expected a positive number, got {value!r}")
     return float(value)
 
