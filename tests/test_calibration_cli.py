@@ -44,6 +44,8 @@ from calibration.model import load_calibration
 
 BELT_BOARD = ("charuco:14x10", "45", "33")  # spec, square mm, marker mm: 630 x 450 mm on the belt
 BELT_ORIGIN = (330.0, -180.0)  # the board centred under the simulated camera
+# The ChArUco board options of the intrinsics views.
+CHARUCO_BOARD = ("--board", CHARUCO, "--square-mm", str(CHARUCO_SQUARE_MM), "--marker-mm", str(CHARUCO_MARKER_MM))
 
 
 def gangue(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -136,12 +138,7 @@ def test_charuco_intrinsics_round_trip(charuco_views: Path, tmp_path: Path) -> N
         "intrinsics",
         "--images",
         str(charuco_views / "*.png"),
-        "--board",
-        CHARUCO,
-        "--square-mm",
-        str(CHARUCO_SQUARE_MM),
-        "--marker-mm",
-        str(CHARUCO_MARKER_MM),
+        *CHARUCO_BOARD,
         "--dict",
         "DICT_5X5_100",
         "--out",
@@ -166,12 +163,7 @@ def test_technician_workflow_end_to_end(charuco_views: Path, tmp_path: Path) -> 
         "intrinsics",
         "--images",
         str(charuco_views / "*.png"),
-        "--board",
-        CHARUCO,
-        "--square-mm",
-        str(CHARUCO_SQUARE_MM),
-        "--marker-mm",
-        str(CHARUCO_MARKER_MM),
+        *CHARUCO_BOARD,
         "--out",
         str(intr),
         "--camera-serial",
@@ -337,12 +329,7 @@ def test_rms_above_the_limit_refused_but_reported(tmp_path: Path, charuco_views:
         "intrinsics",
         "--images",
         str(charuco_views / "*.png"),
-        "--board",
-        CHARUCO,
-        "--square-mm",
-        "36",
-        "--marker-mm",
-        "27",
+        *CHARUCO_BOARD,
         "--max-rms",
         "0.02",
         "--out",
@@ -431,12 +418,7 @@ def test_intrinsics_never_overwrite_a_sorting_calibration(tmp_path: Path, charuc
         "intrinsics",
         "--images",
         str(charuco_views / "*.png"),
-        "--board",
-        CHARUCO,
-        "--square-mm",
-        "36",
-        "--marker-mm",
-        "27",
+        *CHARUCO_BOARD,
         "--out",
         str(sorting),
     )
