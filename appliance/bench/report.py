@@ -152,8 +152,9 @@ def summary_table(run: BenchRun) -> str:
 DEFINITIONS = (
     f"A match is correct when the true homography puts it within {MATCH_THRESHOLD_PX:g} px. "
     "P (Eq. 10) = TP / (TP + FP) over the method's final matches (the inliers it outputs; a pair with no "
-    "output counts 0); R (Eq. 11) = TP / N_P, N_P = recognition keypoints on the target whose true projection "
-    f"lies within {MATCH_THRESHOLD_PX:g} px of a sorting keypoint; both are means over pairs. P_put: precision of "
+    "output counts 0); R (Eq. 11) = TP / N_P, N_P = the most one-to-one pairs of recognition keypoints on the "
+    f"target and sorting keypoints with the true projection of the one within {MATCH_THRESHOLD_PX:g} px of the "
+    "other (a maximum matching); both are means over pairs. P_put: precision of "
     "all putative matches (before the robust fit). AP: area under the pooled P-R curve (threshold swept over putative "
     f"matches). success: centre within {CENTRE_THRESHOLD_MM:g} mm on the belt and angle within "
     f"{ANGLE_THRESHOLD_DEG:g} deg (modulo 180). err: centre error on the belt over pairs with an output. "
