@@ -219,7 +219,7 @@ class ImsspSettings:
     )
     rotation_candidates: int = setting(
         2,
-        doc="Turned copies tried with the matcher, best pre-selected by descriptor agreement first; the next "
+        doc="Turned copies tried with the matcher, the one nearest the turn estimated from the descriptors first; the next "
         "only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far",
         min=1,
         max=4,

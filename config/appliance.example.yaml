@@ -141,7 +141,7 @@ locator:
     # Recognition features are also computed turned by these angles (degrees, clockwise): a rock can
     # land any way up and learned descriptors tolerate only about +-25 degrees.
     rotations_deg: [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]
-    # Turned copies tried with the matcher, the best pre-selected by descriptor agreement first; the
+    # Turned copies tried with the matcher, the one nearest the turn estimated from descriptors first; the
     # next only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far.
     rotation_candidates: 2
     # Give the matcher only this many sorting keypoints, those most similar to a recognition descriptor

@@ -12,7 +12,14 @@ from appliance.bench.metrics import localization_errors, localized
 from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import METHODS
-from appliance.locator.imssp import TurnedFeatures, _homography_support, _mutual_agreement, _unturn, turn_matrix
+from appliance.locator.imssp import (
+    TurnedFeatures,
+    _homography_support,
+    _mutual_pairs,
+    _turn_order,
+    _unturn,
+    turn_matrix,
+)
 from appliance.models.runtime import Features
 from simulator.datasets import make_pair
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
@@ -159,23 +166,67 @@ def test_unturn_inverts_cv2_rotate(angle: int) -> None:
     assert np.array_equal(img[xy[:, 1], xy[:, 0]], turned[uv[:, 1].astype(int), uv[:, 0].astype(int)])
 
 
-def test_mutual_agreement_counts_mutual_nearest_neighbours_above_the_similarity() -> None:
+def _unit_features(d: np.ndarray, kpts: np.ndarray | None = None) -> Features:
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    k = np.zeros((len(d), 2), np.float32) if kpts is None else kpts.astype(np.float32)
+    return Features(k, np.ones(len(d), np.float32), d, (64, 64))
+
+
+def test_mutual_pairs_are_the_mutual_nearest_neighbours_above_the_similarity() -> None:
     """Against the definition, pair by pair: i and j are each other's most similar, and similar enough."""
     rng = np.random.default_rng(3)
-
-    def features(d: np.ndarray) -> Features:
-        d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-        return Features(np.zeros((len(d), 2), np.float32), np.ones(len(d), np.float32), d, (64, 64))
-
     for n, m in ((1, 1), (5, 40), (300, 120), (64, 64)):
         a = rng.standard_normal((n, 64))
         shared = min(n, m) // 2
         copies = a[:shared] + 0.1 * rng.standard_normal((shared, 64))
         b = np.concatenate([copies, rng.standard_normal((m - shared, 64))])
-        fa, fb = features(a), features(b)
+        fa, fb = _unit_features(a), _unit_features(b)
         sim = fa.descriptors @ fb.descriptors.T
         best = sim.argmax(axis=1)
-        expected = sum(1 for i, j in enumerate(best) if sim[:, j].argmax() == i and sim[i, j] > 0.8)
-        assert _mutual_agreement(fa, fb) == expected
-        assert expected >= shared * 0.8  # the near-copies are found: the check can fail
-    assert _mutual_agreement(features(rng.standard_normal((0, 64))), features(rng.standard_normal((3, 64)))) == 0
+        expected = [(i, int(j)) for i, j in enumerate(best) if sim[:, j].argmax() == i and sim[i, j] > 0.8]
+        i0, i1 = _mutual_pairs(fa, fb)
+        assert list(zip(i0.tolist(), i1.tolist(), strict=True)) == expected
+        assert len(expected) >= shared * 0.8  # the near-copies are found: the check can fail
+    i0, i1 = _mutual_pairs(_unit_features(rng.standard_normal((0, 64))), _unit_features(rng.standard_normal((3, 64))))
+    assert len(i0) == len(i1) == 0
+
+
+def _turn_scene(
+    rng: np.random.Generator, turn_deg: float, consistent: dict[float, int], random: dict[float, int]
+) -> tuple[list[TurnedFeatures], Features, np.ndarray]:
+    """Turned copies (angle -> how many of its keypoints have a sorting partner where a rotation by
+    ``turn_deg`` puts them, and how many have a partner at a random place), and the sorting features."""
+    a = np.deg2rad(turn_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    turned, sort_desc, sort_pts = [], [], []
+    for angle in sorted(set(consistent) | set(random)):
+        n_ok, n_bad = consistent.get(angle, 0), random.get(angle, 0)
+        pts = rng.uniform(0, 300, (n_ok + n_bad, 2))
+        desc = rng.standard_normal((n_ok + n_bad, 64))
+        sort_desc.append(desc + 0.05 * rng.standard_normal(desc.shape))
+        sort_pts.append(np.concatenate([pts[:n_ok] @ rot.T * 2.0 + 40.0, rng.uniform(0, 700, (n_bad, 2))]))
+        f = _unit_features(desc, pts)
+        turned.append(TurnedFeatures(angle, f, pts))
+    fs = _unit_features(np.concatenate(sort_desc))
+    return turned, fs, np.concatenate(sort_pts)
+
+
+def test_turn_order_puts_the_geometrically_consistent_copy_first_not_the_one_with_most_agreement() -> None:
+    rng = np.random.default_rng(5)
+    # The 0-degree copy has twice the mutual neighbours, but only the 45-degree copy's fit one rotation.
+    turned, fs, dst = _turn_scene(rng, 40.0, {45.0: 30, 90.0: 4}, {0.0: 60, 90.0: 10})
+    order = _turn_order(turned, fs, dst, 3.0)
+    assert [turned[i].angle_deg for i in order][:1] == [45.0]
+    assert sorted(order) == list(range(len(turned)))
+
+
+def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() -> None:
+    rng = np.random.default_rng(6)
+    # The rock turned 170 degrees; the best evidence is the 135-degree copy's, whose fit says 170: the
+    # 180-degree copy (10 degrees off) goes first although its evidence is weaker.
+    turned, fs, dst = _turn_scene(rng, 170.0, {135.0: 40, 180.0: 25}, {0.0: 10})
+    assert turned[_turn_order(turned, fs, dst, 3.0)[0]].angle_deg == 180.0
+    # Turned 22 degrees: half-way between 0 and 45 (within TURN_TIE_DEG), so the evidence decides.
+    for stronger, weaker in ((0.0, 45.0), (45.0, 0.0)):
+        turned, fs, dst = _turn_scene(rng, 22.0, {stronger: 40, weaker: 25}, {})
+        assert [turned[i].angle_deg for i in _turn_order(turned, fs, dst, 3.0)[:2]] == [stronger, weaker]

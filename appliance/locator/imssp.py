@@ -4,9 +4,9 @@
 Speed by design: everything that depends on the recognition image alone (enhancement, features of the
 image turned by ``rotations_deg``, 45-degree steps by default) is computed once in ``prepare``, when the
 target arrives. At sorting time only the crop around the tracker's prediction is resampled to the
-recognition scale, enhanced and extracted, and matched against the turned copy whose descriptors agree
-best; the next best (up to ``rotation_candidates``) only when one homography explains too few of the
-first copy's matches.
+recognition scale, enhanced and extracted, and matched against the turned copy nearest to the rock's
+turn, estimated from the descriptors alone (see :func:`_turn_order`); the next (up to
+``rotation_candidates``) only when one homography explains too few of the first copy's matches.
 """
 
 from __future__ import annotations
@@ -23,6 +23,11 @@ from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.locator.geometry import robust_homography
 from appliance.models.runtime import Features, OnnxSettings, load_models
+
+# Copies whose turn is within this much of the nearest one's (to the rock's estimated turn) are ranked by
+# their evidence, not their angle: the estimate is good to a few degrees, and near half-way between two
+# copies the farther one can match better (bench GD-CX mixed).
+TURN_TIE_DEG = 15.0
 
 
 @dataclass(frozen=True)
@@ -144,9 +149,9 @@ class ImsspLocator(Locator):
         if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
             timings["match"] = 0.0
             return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
-        # Pre-select the turn whose descriptors agree best (mutual nearest neighbours): under a
-        # millisecond of matrix algebra per turned copy instead of a matcher run (35 ms) per turn.
-        order = sorted(range(len(turned)), key=lambda i: -_mutual_agreement(turned[i].features, fs))
+        # Pre-select the turn from the descriptors alone (about a millisecond per turned copy instead of a
+        # matcher run, 35 ms, per turn). 3 network pixels, in sorting pixels.
+        order = _turn_order(turned, fs, all_dst, 3.0 / min(fx, fy))
         best: tuple[int, np.ndarray, np.ndarray] | None = None
         best_support = -1
         geometry = self.settings.geometry
@@ -210,16 +215,56 @@ def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]
     return x0, y0, x1, y1
 
 
-def _mutual_agreement(a: Features, b: Features, min_sim: float = 0.8) -> int:
+def _mutual_pairs(a: Features, b: Features, min_sim: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (into ``a``, into ``b``) of the mutual nearest neighbours with a similarity above ``min_sim``."""
     if len(a) == 0 or len(b) == 0:
-        return 0
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
     sim = a.descriptors @ b.descriptors.T
     ab = sim.argmax(axis=1)
     best = sim[np.arange(len(a)), ab]  # each row's best similarity
     # Mutual: the row's best is also its column's best. Column maxima, not an argmax down the columns
     # (strided: 15x slower, and this runs once per turned copy on the sorting-time path).
-    mutual = best >= sim.max(axis=0)[ab]
-    return int(np.count_nonzero(mutual & (best > min_sim)))
+    keep = np.flatnonzero((best >= sim.max(axis=0)[ab]) & (best > min_sim))
+    return keep, ab[keep]
+
+
+def _turn_evidence(src: np.ndarray, dst: np.ndarray, threshold_px: float) -> tuple[int, float | None]:
+    """How many of the pairs one rotation + scale + shift explains (RANSAC), and that rotation (degrees,
+    clockwise on screen, in [0, 360)); (count, None) when there is no fit."""
+    if len(src) < 3:
+        return 0, None
+    m, inliers = cv2.estimateAffinePartial2D(
+        src.astype(np.float32),
+        dst.astype(np.float32),
+        method=cv2.RANSAC,
+        ransacReprojThreshold=threshold_px,
+        maxIters=500,
+        refineIters=0,
+    )
+    if m is None or inliers is None:
+        return 0, None
+    return int(inliers.sum()), float(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360.0)
+
+
+def _turn_order(turned: list[TurnedFeatures], fs: Features, dst: np.ndarray, threshold_px: float) -> list[int]:
+    """Turned copies best first for the matcher. A copy's evidence is how many of its mutual nearest
+    neighbours one similarity transform explains, not how many there are: a neighbouring turn (45 degrees
+    off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches
+    (bench GD-RT +-45 deg: the nearest copy came first for 13 of 24 pairs by count, 21 by consistency).
+    The best copy's fit also measures the rock's turn: the copies nearest to it go first (the nearest, and
+    any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
+    with more evidence first."""
+    evidence = []
+    for t in turned:
+        i0, i1 = _mutual_pairs(t.features, fs)
+        evidence.append(_turn_evidence(t.keypoints_original[i0], dst[i1], threshold_px))
+    order = sorted(range(len(turned)), key=lambda i: -evidence[i][0])
+    count, angle = evidence[order[0]]
+    if count < 3 or angle is None:
+        return order
+    off = [abs((t.angle_deg - angle + 180.0) % 360.0 - 180.0) for t in turned]
+    near = [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
+    return near + [i for i in order if i not in near]
 
 
 class SuperPointSuperGlueLocator(ImsspLocator):
