@@ -202,7 +202,9 @@ def cmd_models_export(args: argparse.Namespace) -> int:
     def progress(msg: str) -> None:
         print(f"gangue models export: {msg}", file=sys.stderr)
 
-    manifest = export_models(args.out, top_k=args.top_k, opset=args.opset, progress=progress)
+    manifest = export_models(
+        args.out, top_k=args.top_k, sorting_top_k=args.sorting_top_k, opset=args.opset, progress=progress
+    )
     _print_models(args.out, manifest)
     return 0
 
@@ -391,6 +393,12 @@ def build_parser() -> argparse.ArgumentParser:
     m_export.add_argument("--out", type=Path, default=MODELS_DIR, help=f"output folder (default {MODELS_DIR})")
     m_export.add_argument(
         "--top-k", type=int, default=2048, help="keypoints per image in the extractor graph (default 2048)"
+    )
+    m_export.add_argument(
+        "--sorting-top-k",
+        type=int,
+        default=512,
+        help="keypoints of the second XFeat graph, for the sorting crop (default 512; 0: none)",
     )
     m_export.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     m_export.set_defaults(func=cmd_models_export)

@@ -219,8 +219,9 @@ class ImsspSettings:
     )
     rotation_candidates: int = setting(
         2,
-        doc="Turned copies tried with the matcher, the one nearest the turn estimated from the descriptors first; the next "
-        "only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far",
+        doc="Turned copies tried with the matcher, the one nearest the turn estimated from the descriptors "
+        "first; the next only while one homography explains fewer than 2 x geometry.min_inliers of the "
+        "matches so far",
         min=1,
         max=4,
     )

@@ -171,9 +171,12 @@ locator:
       top_k_sorting: 512
       # Matches with a lower confidence are dropped.
       match_threshold: 0.1
-      # ONNX Runtime worker threads busy-wait between runs (off: on 2 cores they take the CPU from
-      # each other and from the rest of the pipeline).
-      allow_spinning: false
+      # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
+      # thousand small operators: waking a sleeping thread for each costs more).
+      allow_spinning: true
+      # ... and after it returns (off: they stop then; on, on 2 cores the two sessions' threads and
+      # the numpy/OpenCV work between runs take the CPU from each other).
+      spin_between_runs: false
       # numpy's BLAS threads, process-wide, set when the models load (0: leave them).
       blas_threads: 1
     msrcr:
@@ -237,7 +240,8 @@ locator:
       # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size
       # weights; the small ones trained here are less confident (0.05 measured best on held-out photos).
       match_threshold: 0.05
-      allow_spinning: false
+      allow_spinning: true
+      spin_between_runs: false
       blas_threads: 1
   delayed:
     # Backend that does the matching behind the delay: classical or imssp.

@@ -214,6 +214,8 @@ def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
     if manifest["models"]["xfeat"]["export"]["torch"] != torch.__version__:
         pytest.skip(f"shipped files were exported with torch {manifest['models']['xfeat']['export']['torch']}")
     top_k = manifest["models"]["xfeat"]["export"]["top_k"]
-    fresh = export_models(tmp_path, top_k=top_k, opset=manifest["models"]["xfeat"]["export"]["opset"])
-    for name in ("xfeat", "lighterglue"):
+    sorting_top_k = manifest["models"]["xfeat-sorting"]["export"]["top_k"]
+    opset = manifest["models"]["xfeat"]["export"]["opset"]
+    fresh = export_models(tmp_path, top_k=top_k, sorting_top_k=sorting_top_k, opset=opset)
+    for name in ("xfeat", "xfeat-sorting", "lighterglue"):
         assert fresh["models"][name]["sha256"] == manifest["models"][name]["sha256"], name

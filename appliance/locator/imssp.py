@@ -137,7 +137,8 @@ class ImsspLocator(Locator):
         t1 = time.perf_counter()
         crop = self._enhance(crop)
         t2 = time.perf_counter()
-        fs = self.models.extractor.extract(crop, top_k=self.onnx.top_k_sorting, pad=self.imssp.pad)
+        k = self.onnx.top_k_sorting
+        fs = self.models.extractor_for(k, masked=self.imssp.pad).extract(crop, top_k=k, pad=self.imssp.pad)
         t3 = time.perf_counter()
         timings["resample"] = (t1 - t0) * 1e3
         timings["enhance"] = (t2 - t1) * 1e3

@@ -16,6 +16,9 @@ MODELS_DIR = Path(__file__).resolve().parents[2] / "models"  # the repository's 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = 1
 EXTRACTOR_NAME = "xfeat"
+# The same network with a smaller top-K, for the sorting crop (no mask there): the graph samples
+# descriptors for its top-K only, so a 512-keypoint graph skips three quarters of that work.
+SORTING_EXTRACTOR_NAME = "xfeat-sorting"
 MATCHER_NAME = "lighterglue"
 DESCRIPTOR_DIM = 64
 
@@ -38,4 +41,5 @@ __all__ = [
     "MATCHER_OUTPUTS",
     "MATCHER_SCORE_INPUTS",
     "MODELS_DIR",
+    "SORTING_EXTRACTOR_NAME",
 ]

@@ -1,5 +1,6 @@
 """Run the shipped ONNX models with ONNX Runtime (numpy only; no torch at run time): an extractor (XFeat or
-SuperPoint) and a matcher (LighterGlue or SuperGlue), found by their role in a models folder's manifest.
+SuperPoint), optionally the same extractor with a smaller top-K for the sorting crop, and a matcher
+(LighterGlue or SuperGlue), found by their role in a models folder's manifest.
 
 Coordinates are pixels of the image given to :meth:`Extractor.extract`: x to the right, y down, the centre
 of the top-left pixel at (0, 0). Image sizes are (width, height).
@@ -7,7 +8,8 @@ of the top-left pixel at (0, 0). Image sizes are (width, height).
     models = load_models(settings=OnnxSettings())        # checks manifest + sha256 of each ONNX file
     models.warm_up()
     f0 = models.extractor.extract(recognition_bgr, top_k=settings.top_k_recognition, mask=target_mask)
-    f1 = models.extractor.extract(sorting_crop_bgr, top_k=settings.top_k_sorting)
+    k = settings.top_k_sorting  # the smaller sorting graph when the folder has one (same keypoints, faster)
+    f1 = models.extractor_for(k, masked=False).extract(sorting_crop_bgr, top_k=k)
     m = models.matcher.match_features(f0, f1)             # best first: PROSAC-ready
     src, dst = f0.keypoints[m.matches[:, 0]], f1.keypoints[m.matches[:, 1]]
 """
@@ -37,6 +39,7 @@ from appliance.models import (
     MATCHER_OUTPUTS,
     MATCHER_SCORE_INPUTS,
     MODELS_DIR,
+    SORTING_EXTRACTOR_NAME,
 )
 from appliance.settings import setting
 
@@ -70,10 +73,17 @@ class OnnxSettings:
         0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
     )
     allow_spinning: bool = setting(
+        True,
+        doc="Let ONNX Runtime's worker threads busy-wait for work while a run is in progress (see "
+        "spin_between_runs): a run is about a thousand small operators, and waking a sleeping thread for "
+        "each costs more than the operator (quick bench, 54 pairs, sorting-time p50 93.8 -> 83.0 ms; "
+        "README, 'IMSSP speed')",
+    )
+    spin_between_runs: bool = setting(
         False,
-        doc="Let ONNX Runtime's worker threads busy-wait between runs. Off: on 2 cores the spinning threads of "
-        "the two sessions take the CPU from each other and from the rest of the pipeline (quick-bench "
-        "matching p50 119 -> 89.5 ms with spinning off, BLAS capped in both; README, 'IMSSP speed')",
+        doc="With allow_spinning: keep spinning after a run returns (ONNX Runtime's default). Off: they stop "
+        "when it returns (session.force_spinning_stop). On, the two sessions' pools and the numpy/OpenCV work "
+        "between runs take the 2 cores from each other (quick bench p50 85.4 -> 122.7 ms)",
     )
     blas_threads: int = setting(
         1,
@@ -159,7 +169,9 @@ def resolve_providers(requested: tuple[str, ...] | list[str]) -> list[str]:
     return out
 
 
-def _session(path: Path, threads: int, providers: list[str], spinning: bool = False) -> Any:
+def _session(
+    path: Path, threads: int, providers: list[str], spinning: bool = False, spin_between_runs: bool = False
+) -> Any:
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -172,6 +184,8 @@ def _session(path: Path, threads: int, providers: list[str], spinning: bool = Fa
     # an order of magnitude slower (LighterGlue at 512 x 512 keypoints: 117 ms -> 31 ms here).
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    if spinning and not spin_between_runs:
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     try:
         return ort.InferenceSession(str(path), so, providers=providers)
     except Exception as exc:  # onnxruntime raises its own (untyped) exception classes
@@ -209,6 +223,7 @@ class Extractor:
         threads: int = 2,
         providers: tuple[str, ...] | list[str] = ("cpu",),
         spinning: bool = False,
+        spin_between_runs: bool = False,
     ) -> None:
         if not 1 <= default_top_k <= top_k_max:
             raise LocatorError(f"{model_path}: top_k {default_top_k} outside [1, {top_k_max}] of the exported graph")
@@ -216,7 +231,7 @@ class Extractor:
         self.top_k_max = int(top_k_max)
         self.default_top_k = int(default_top_k)
         self.providers = resolve_providers(tuple(providers))
-        self._session = _session(self.model_path, threads, self.providers, spinning)
+        self._session = _session(self.model_path, threads, self.providers, spinning, spin_between_runs)
         names = [i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()]
         if tuple(names[0]) != EXTRACTOR_INPUTS or tuple(names[1]) != EXTRACTOR_OUTPUTS:
             raise LocatorError(f"{model_path}: unexpected graph inputs/outputs {names}")
@@ -280,11 +295,12 @@ class Matcher:
         threads: int = 2,
         providers: tuple[str, ...] | list[str] = ("cpu",),
         spinning: bool = False,
+        spin_between_runs: bool = False,
     ) -> None:
         self.model_path = Path(model_path)
         self.threshold = float(threshold)
         self.providers = resolve_providers(tuple(providers))
-        self._session = _session(self.model_path, threads, self.providers, spinning)
+        self._session = _session(self.model_path, threads, self.providers, spinning, spin_between_runs)
         inputs = self._session.get_inputs()
         names = [i.name for i in inputs], [o.name for o in self._session.get_outputs()]
         self.takes_scores = tuple(names[0]) == (*MATCHER_INPUTS, *MATCHER_SCORE_INPUTS)
@@ -388,9 +404,22 @@ class Models:
     settings: OnnxSettings
     manifest: dict[str, Any] = field(repr=False)
     load_ms: float = 0.0
+    # The same network exported with a smaller top-K (None when the folder has none): it gives exactly the
+    # extractor's best keypoints, sampling descriptors for fewer of them.
+    sorting_extractor: Extractor | None = None
+
+    def extractor_for(self, top_k: int, masked: bool) -> Extractor:
+        """The extractor to give ``top_k`` keypoints: the smaller graph when its top-K covers them and no mask
+        (or padding, which masks) drops keypoints after the graph's top-K."""
+        small = self.sorting_extractor
+        if small is not None and not masked and top_k <= small.top_k_max:
+            return small
+        return self.extractor
 
     def warm_up(self) -> None:
         self.extractor.warm_up()
+        if self.sorting_extractor is not None:
+            self.sorting_extractor.warm_up()
         self.matcher.warm_up(self.settings.top_k_sorting)
 
 
@@ -452,10 +481,9 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
     xname = model_for_role(root, manifest, "extractor", EXTRACTOR_NAME)
     xpath, xentry = verify_model(root, manifest, xname)
     mpath, _ = verify_model(root, manifest, model_for_role(root, manifest, "matcher", MATCHER_NAME))
-    try:
-        top_k_max = int(xentry["export"]["top_k"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise LocatorError(f"{root / MANIFEST_NAME}: {xname}.export.top_k is missing") from exc
+    top_k_max = _exported_top_k(root, xname, xentry)
+    sname = model_for_role(root, manifest, "sorting_extractor", SORTING_EXTRACTOR_NAME)
+    sorting = verify_model(root, manifest, sname) if sname in manifest["models"] else None
     for key in ("top_k_recognition", "top_k_sorting"):
         if getattr(settings, key) > top_k_max:
             raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
@@ -467,12 +495,34 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
         threads=settings.threads,
         providers=settings.providers,
         spinning=settings.allow_spinning,
+        spin_between_runs=settings.spin_between_runs,
     )
+    sorting_extractor = None
+    if sorting is not None:
+        sorting_top_k = _exported_top_k(root, sname, sorting[1])
+        sorting_extractor = Extractor(
+            sorting[0],
+            top_k_max=sorting_top_k,
+            default_top_k=min(settings.top_k_sorting, sorting_top_k),
+            threads=settings.threads,
+            providers=settings.providers,
+            spinning=settings.allow_spinning,
+            spin_between_runs=settings.spin_between_runs,
+        )
     matcher = Matcher(
         mpath,
         threshold=settings.match_threshold,
         threads=settings.threads,
         providers=settings.providers,
         spinning=settings.allow_spinning,
+        spin_between_runs=settings.spin_between_runs,
     )
-    return Models(extractor, matcher, settings, manifest, (time.perf_counter() - t0) * 1000.0)
+    load_ms = (time.perf_counter() - t0) * 1000.0
+    return Models(extractor, matcher, settings, manifest, load_ms, sorting_extractor)
+
+
+def _exported_top_k(root: Path, name: str, entry: dict[str, Any]) -> int:
+    try:
+        return int(entry["export"]["top_k"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LocatorError(f"{root / MANIFEST_NAME}: {name}.export.top_k is missing") from exc
