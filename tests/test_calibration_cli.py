@@ -54,6 +54,13 @@ def gangue(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[s
     )
 
 
+def charuco_intrinsics(views: Path, out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    """``gangue calibrate intrinsics`` on the rendered ChArUco views, writing ``out``."""
+    return gangue(
+        "calibrate", "intrinsics", "--images", str(views / "*.png"), *CHARUCO_BOARD, *extra, "--out", str(out)
+    )
+
+
 def _opencv_reference(path: Path) -> dict[str, float]:
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     k = fs.getNode("camera_matrix").mat()
@@ -133,17 +140,7 @@ def charuco_views(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_charuco_intrinsics_round_trip(charuco_views: Path, tmp_path: Path) -> None:
     """ChArUco views rendered with a known camera; tolerances: fx, fy 0.3 % [0.1 %], cx, cy 1.5 px [0.6]."""
     out = tmp_path / "intr.yaml"
-    run = gangue(
-        "calibrate",
-        "intrinsics",
-        "--images",
-        str(charuco_views / "*.png"),
-        *CHARUCO_BOARD,
-        "--dict",
-        "DICT_5X5_100",
-        "--out",
-        str(out),
-    )
+    run = charuco_intrinsics(charuco_views, out, "--dict", "DICT_5X5_100")
     assert run.returncode == 0, run.stderr
     doc = yaml.safe_load(out.read_text())
     k, d = np.array(doc["intrinsics"]["camera_matrix"]), np.array(doc["intrinsics"]["dist_coeffs"])
@@ -158,18 +155,7 @@ def test_technician_workflow_end_to_end(charuco_views: Path, tmp_path: Path) -> 
     """intrinsics -> encoder -> belt (new file) -> check -> encoder/set/belt updates; the appliance loads it."""
     intr = tmp_path / "intrinsics.yaml"
     sorting = tmp_path / "sorting.yaml"
-    run = gangue(
-        "calibrate",
-        "intrinsics",
-        "--images",
-        str(charuco_views / "*.png"),
-        *CHARUCO_BOARD,
-        "--out",
-        str(intr),
-        "--camera-serial",
-        "SIM-42",
-        "--quiet",
-    )
+    run = charuco_intrinsics(charuco_views, intr, "--camera-serial", "SIM-42", "--quiet")
     assert run.returncode == 0, run.stderr
     enc = gangue(
         "calibrate", "encoder", "--count-a", str(2**32 - 10_000), "--count-b", "14450", "--distance-mm", "2000"
@@ -324,17 +310,7 @@ def test_wrong_board_size_refused(tmp_path: Path) -> None:
 
 def test_rms_above_the_limit_refused_but_reported(tmp_path: Path, charuco_views: Path) -> None:
     out = tmp_path / "i.yaml"
-    run = gangue(
-        "calibrate",
-        "intrinsics",
-        "--images",
-        str(charuco_views / "*.png"),
-        *CHARUCO_BOARD,
-        "--max-rms",
-        "0.02",
-        "--out",
-        str(out),
-    )
+    run = charuco_intrinsics(charuco_views, out, "--max-rms", "0.02")
     assert run.returncode == 2
     assert "above the limit 0.02 px" in run.stderr and f"nothing written to {out}" in run.stderr
     assert not out.exists() and (tmp_path / "i_report.png").is_file()
@@ -413,15 +389,7 @@ def test_check_refuses_an_invalid_file_naming_it(tmp_path: Path) -> None:
 def test_intrinsics_never_overwrite_a_sorting_calibration(tmp_path: Path, charuco_views: Path) -> None:
     sorting = tmp_path / "sorting.yaml"
     sorting.write_text("version: 1\nbelt: {}\n")
-    run = gangue(
-        "calibrate",
-        "intrinsics",
-        "--images",
-        str(charuco_views / "*.png"),
-        *CHARUCO_BOARD,
-        "--out",
-        str(sorting),
-    )
+    run = charuco_intrinsics(charuco_views, sorting)
     assert run.returncode == 2 and "is a sorting calibration" in run.stderr
     assert sorting.read_text() == "version: 1\nbelt: {}\n"
 

@@ -250,11 +250,6 @@ def export_models(
         "resize": "inside the graph, to the multiple of 32 below (bilinear); keypoints scaled back",
         "check": checks[EXTRACTOR_NAME],
     }
-    extractor_outputs = {
-        "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
-        "scores": f"float32 [batch, {top_k}] in (0, 1]; -1 where padded (valid: score > 0)",
-        "descriptors": f"float32 [batch, {top_k}, 64] L2-normalised; 0 where padded",
-    }
     matcher_export = {
         **common_export,
         "architecture": {"input_dim": 64, "descriptor_dim": 96, "n_layers": 6, "num_heads": 1},
@@ -286,7 +281,12 @@ def export_models(
         "created_by": "gangue models export",
         "models": {
             EXTRACTOR_NAME: model_entry(
-                "extractor", xfeat_path, source(XFEAT_WEIGHTS), extractor_export, EXTRACTOR_IO, extractor_outputs
+                "extractor",
+                xfeat_path,
+                source(XFEAT_WEIGHTS),
+                extractor_export,
+                EXTRACTOR_IO,
+                _extractor_outputs(top_k),
             ),
             MATCHER_NAME: model_entry(
                 "matcher", glue_path, matcher_source, matcher_export, matcher_inputs, matcher_outputs("confidence")
@@ -300,9 +300,13 @@ def export_models(
             "same_as": f"the first {sorting_top_k} keypoints of {EXTRACTOR_NAME} (used where no mask applies)",
             "check": checks[SORTING_EXTRACTOR_NAME],
         }
-        sorting_outputs = {k: v.replace(f"{top_k}", f"{sorting_top_k}", 1) for k, v in extractor_outputs.items()}
         manifest["models"][SORTING_EXTRACTOR_NAME] = model_entry(
-            "sorting_extractor", sorting_path, source(XFEAT_WEIGHTS), sorting_export, EXTRACTOR_IO, sorting_outputs
+            "sorting_extractor",
+            sorting_path,
+            source(XFEAT_WEIGHTS),
+            sorting_export,
+            EXTRACTOR_IO,
+            _extractor_outputs(sorting_top_k),
         )
     write_manifest(out_dir, manifest)
     progress(f"wrote {xfeat_path} ({xfeat_path.stat().st_size} B), {glue_path} ({glue_path.stat().st_size} B)")
@@ -411,6 +415,15 @@ def _example_pair(torch: Any, b: int, m: int, n: int, seed: int = 0) -> tuple[An
         return torch.nn.functional.normalize(torch.randn(b, k, 64, generator=g), dim=-1)
 
     return kpts(m), kpts(n), desc(m), desc(n), size, size.clone()
+
+
+def _extractor_outputs(top_k: int) -> dict[str, str]:
+    """The manifest's output contract of an XFeat graph with ``top_k`` keypoints."""
+    return {
+        "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
+        "scores": f"float32 [batch, {top_k}] in (0, 1]; -1 where padded (valid: score > 0)",
+        "descriptors": f"float32 [batch, {top_k}, 64] L2-normalised; 0 where padded",
+    }
 
 
 def _verify_sorting(ort: Any, xfeat_bytes: bytes, sorting_bytes: bytes, top_k: int) -> dict[str, Any]:

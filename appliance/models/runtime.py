@@ -483,7 +483,6 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
     mpath, _ = verify_model(root, manifest, model_for_role(root, manifest, "matcher", MATCHER_NAME))
     top_k_max = _exported_top_k(root, xname, xentry)
     sname = model_for_role(root, manifest, "sorting_extractor", SORTING_EXTRACTOR_NAME)
-    sorting = verify_model(root, manifest, sname) if sname in manifest["models"] else None
     for key in ("top_k_recognition", "top_k_sorting"):
         if getattr(settings, key) > top_k_max:
             raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
@@ -498,10 +497,11 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
         spin_between_runs=settings.spin_between_runs,
     )
     sorting_extractor = None
-    if sorting is not None:
-        sorting_top_k = _exported_top_k(root, sname, sorting[1])
+    if sname in manifest["models"]:
+        spath, sentry = verify_model(root, manifest, sname)
+        sorting_top_k = _exported_top_k(root, sname, sentry)
         sorting_extractor = Extractor(
-            sorting[0],
+            spath,
             top_k_max=sorting_top_k,
             default_top_k=min(settings.top_k_sorting, sorting_top_k),
             threads=settings.threads,
