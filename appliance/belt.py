@@ -26,15 +26,62 @@ class GraspPose:
     width_mm: float
 
 
-def rect_pose(points: np.ndarray) -> GraspPose:
-    """Minimum-area rectangle of a polygon with the long-side convention of ``GraspPose``."""
-    (cx, cy), (w, h), angle = cv2.minAreaRect(np.asarray(points, dtype=np.float32).reshape(-1, 1, 2))
-    if w < h:
+# Bounding rectangles within this fraction of the minimum area are equally tight boxes around the rock. A rock
+# often has two such rectangles at quite different angles (0.06 % apart in area, 14 deg apart, on a GD-ST rock
+# with sides 1.6 : 1), and a 0.1 px change of its outline then swaps them: fitted afresh in every view, the
+# grasp angle would jump. Among the near-ties, the rectangle nearest a reference direction (the recognition
+# rectangle's, carried by the homography) is taken, so that the grasp follows the rock, not the noise.
+RECT_AREA_TIE = 0.01
+
+
+def rect_pose(points: np.ndarray, reference_deg: float | None = None, tie: float = RECT_AREA_TIE) -> GraspPose:
+    """Minimum-area rectangle of a polygon with the long-side convention of ``GraspPose``.
+
+    ``reference_deg``: a direction the rectangle should follow where the minimum is not clear: of the
+    rectangles within ``tie`` (a fraction) of the minimum area, the one whose sides lie nearest it.
+    Without a reference: ``cv2.minAreaRect``.
+    """
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+    if reference_deg is None or len(pts) < 3:
+        (cx, cy), (w, h), angle = cv2.minAreaRect(pts.reshape(-1, 1, 2))
+        if w < h:
+            w, h, angle = h, w, angle + 90.0
+        return GraspPose(float(cx), float(cy), _half_turn(angle), float(w), float(h))
+    cx, cy, w, h, angle = _rect_near(pts.astype(np.float64), reference_deg, tie)
+    if w < h:  # length >= width always, near-squares included (the convention the PLC reads)
         w, h, angle = h, w, angle + 90.0
-    angle = (angle + 90.0) % 180.0 - 90.0  # into [-90, 90)
-    if angle == -90.0:
-        angle = 90.0
-    return GraspPose(float(cx), float(cy), float(angle), float(w), float(h))
+    return GraspPose(cx, cy, _half_turn(angle), w, h)
+
+
+def _half_turn(angle: float) -> float:
+    """A direction in degrees into (-90, 90]."""
+    angle = (float(angle) + 90.0) % 180.0 - 90.0
+    return 90.0 if angle == -90.0 else angle
+
+
+def _rect_near(pts: np.ndarray, reference_deg: float, tie: float) -> tuple[float, float, float, float, float]:
+    """Rotating calipers over the convex hull: every rectangle with a side on a hull edge (the minimum-area
+    one is among them), then the near-minimal one whose sides are nearest ``reference_deg``.
+    Returns (cx, cy, side along the edge, side across it, edge direction in degrees)."""
+    hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    edges = np.roll(hull, -1, axis=0) - hull
+    length = np.hypot(edges[:, 0], edges[:, 1])
+    if len(hull) < 3 or not np.any(length > 0):
+        (cx, cy), (w, h), angle = cv2.minAreaRect(pts.astype(np.float32).reshape(-1, 1, 2))
+        return float(cx), float(cy), float(w), float(h), float(angle)
+    u = edges[length > 0] / length[length > 0, None]  # one unit direction per hull edge
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    along, across = hull @ u.T, hull @ v.T  # (points, edges)
+    lo_u, hi_u, lo_v, hi_v = along.min(0), along.max(0), across.min(0), across.max(0)
+    area = (hi_u - lo_u) * (hi_v - lo_v)
+    angles = np.degrees(np.arctan2(u[:, 1], u[:, 0]))
+    near = np.flatnonzero(area <= area.min() * (1.0 + tie))
+    # Sides are perpendicular: a rectangle is as near the reference along either side (gap modulo 90 deg).
+    gap = np.abs((angles[near] - reference_deg + 45.0) % 90.0 - 45.0)
+    k = int(near[np.argmin(gap)])
+    mid_u, mid_v = (lo_u[k] + hi_u[k]) / 2.0, (lo_v[k] + hi_v[k]) / 2.0
+    centre = u[k] * mid_u + v[k] * mid_v
+    return float(centre[0]), float(centre[1]), float(hi_u[k] - lo_u[k]), float(hi_v[k] - lo_v[k]), float(angles[k])
 
 
 class BeltGeometry:
@@ -75,10 +122,16 @@ class BeltGeometry:
         ideal = cv2.perspectiveTransform(pts, self._h_inv).reshape(-1, 2)
         return self.distort(ideal)
 
-    def grasp_from_polygon(self, polygon_px: np.ndarray) -> GraspPose:
+    def grasp_from_polygon(self, polygon_px: np.ndarray, axis_px: np.ndarray | None = None) -> GraspPose:
         """Map the target outline to the belt first, then fit the rectangle there: the homography is
-        not a similarity, so a rectangle fitted in pixels would not be a rectangle on the belt."""
-        return rect_pose(self.pixels_to_belt(polygon_px))
+        not a similarity, so a rectangle fitted in pixels would not be a rectangle on the belt.
+        ``axis_px``: two sorting pixels along the direction the rectangle should follow where the minimum
+        area does not decide (see ``RECT_AREA_TIE``), for example the recognition rectangle's long side."""
+        reference: float | None = None
+        if axis_px is not None:
+            a, b = self.pixels_to_belt(np.asarray(axis_px, np.float64).reshape(2, 2))
+            reference = float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0])))
+        return rect_pose(self.pixels_to_belt(polygon_px), reference)
 
     def mm_per_px_at(self, belt_mm: tuple[float, float]) -> float:
         """Local scale of the sorting image on the belt (mm per pixel, geometric mean of both axes)."""

@@ -655,7 +655,7 @@ class Service:
             self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)
             self._fail(target.target_id, f"not found: {result.reason} (inliers {result.inliers})", emit=False)
             return
-        pose: GraspPose = self.geometry.grasp_from_polygon(result.polygon)
+        pose: GraspPose = self.geometry.grasp_from_polygon(result.polygon, result.axis)
         grasp = GraspTarget(
             target_id=target.target_id,
             x_mm=pose.x_mm,

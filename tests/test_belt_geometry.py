@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import astuple
 from pathlib import Path
 from typing import Any
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from appliance.belt import BeltGeometry, rect_pose
+from appliance.belt import RECT_AREA_TIE, BeltGeometry, rect_pose
 from appliance.errors import CalibrationError
 from calibration.model import (
     Intrinsics,
@@ -93,6 +94,57 @@ def test_rect_pose_of_a_polygon_is_its_minimum_area_rectangle() -> None:
     assert pose.width_mm == pytest.approx(20.0, abs=1e-3)
     assert pose.angle_deg == pytest.approx(35.0, abs=1e-3)
     assert pose.x_mm == pytest.approx(500.0, abs=1e-3)
+
+
+def hexagon(radius: float, centre: tuple[float, float], jitter: float = 0.0, seed: int = 0) -> np.ndarray:
+    """A regular hexagon with edges along 0, 60 and 120 deg: three bounding rectangles of exactly the same
+    (minimum) area at those angles; ``jitter`` (units) moves each corner at random, so which is smallest is
+    noise."""
+    t = np.deg2rad(np.arange(6) * 60.0 + 30.0)
+    pts = radius * np.stack([np.cos(t), np.sin(t)], axis=1) + np.array(centre)
+    return pts + np.random.default_rng(seed).normal(scale=jitter, size=pts.shape)
+
+
+@pytest.mark.parametrize("angle", [0.0, 10.0, 35.0, 60.0, 89.0, 135.0, -30.0])
+@pytest.mark.parametrize("reference", [-80.0, -20.0, 0.0, 40.0, 75.0])
+def test_a_reference_never_overrides_a_clear_minimum(angle: float, reference: float) -> None:
+    pts = rectangle((100.0, 50.0), 40.0, 10.0, angle)
+    assert astuple(rect_pose(pts, reference)) == pytest.approx(astuple(rect_pose(pts)), abs=1e-3)
+
+
+@pytest.mark.parametrize("reference", [0.0, 60.0, 120.0])
+@pytest.mark.parametrize("seed", range(4))
+def test_among_near_ties_the_rectangle_follows_the_reference(reference: float, seed: int) -> None:
+    pts = hexagon(50.0, (300.0, 200.0), jitter=0.05, seed=seed)
+    pose = rect_pose(pts, reference + 3.0)  # a reference a few degrees off still picks its rectangle
+    sides = (pose.angle_deg - reference + 45.0) % 90.0 - 45.0  # either side may be the long one
+    assert abs(sides) < 1.0, pose
+    assert pose.x_mm == pytest.approx(300.0, abs=0.5)
+    assert pose.y_mm == pytest.approx(200.0, abs=0.5)
+    assert pose.length_mm >= pose.width_mm
+    # Every rectangle it may choose is within the tie of the minimum: here the three hexagon rectangles.
+    smallest = rect_pose(pts)
+    assert pose.length_mm * pose.width_mm <= smallest.length_mm * smallest.width_mm * (1.0 + RECT_AREA_TIE)
+
+
+def test_without_a_reference_near_ties_follow_the_noise() -> None:
+    # Why the reference exists: the plain minimum-area rectangle of the jittered hexagon changes direction
+    # from one jitter to the next, by 60 deg, though the shape hardly changes.
+    angles = {round(rect_pose(hexagon(50.0, (0.0, 0.0), jitter=0.05, seed=s)).angle_deg / 30.0) % 6 for s in range(12)}
+    assert len(angles) > 1
+
+
+def test_the_rectangle_turns_with_the_rock() -> None:
+    # A rock with near-tied rectangles, turned by 37 deg and moved, with its reference turned alike: the pose
+    # turns and moves with it (fitted afresh without the reference it may swap to another rectangle).
+    pts = hexagon(50.0, (0.0, 0.0), jitter=0.05, seed=3)
+    before = rect_pose(pts, 60.0)
+    t = np.deg2rad(37.0)
+    rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    after = rect_pose(pts @ rot.T + np.array([120.0, -40.0]), 97.0)
+    assert after.angle_deg == pytest.approx(wrap_angle(before.angle_deg + 37.0), abs=1e-3)
+    assert (after.x_mm, after.y_mm) == pytest.approx(tuple(rot @ [before.x_mm, before.y_mm] + [120.0, -40.0]), abs=1e-3)
+    assert (after.length_mm, after.width_mm) == pytest.approx((before.length_mm, before.width_mm), abs=1e-3)
 
 
 # -- BeltGeometry ------------------------------------------------------------------------------

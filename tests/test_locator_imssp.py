@@ -101,7 +101,22 @@ def test_a_turn_with_inconsistent_matches_does_not_end_the_search(imssp: Locator
     result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert result.found, result.summary()
     assert result.polygon is not None
-    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon), pair.truth))
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+
+
+# Rocks with two bounding rectangles within 0.1 % of the same area, 14 and 6 deg apart: with the outline 0.1 px
+# off, a rectangle fitted afresh took the other one (angle 14 / 6 deg, centre 8 / 1.5 mm off). The recognition
+# rectangle's direction, carried by the homography, keeps the grasp on the rock's own rectangle.
+@pytest.mark.parametrize(("dataset", "level", "index"), [("GD-ST", "0.5alpha", 163), ("GD-OT", "80cm", 102)])
+def test_the_grasp_rectangle_follows_the_recognition_rectangle(
+    imssp: Locator, dataset: str, level: str, index: int
+) -> None:
+    pair = make_pair(dataset, level, index)
+    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.found and result.polygon is not None and result.axis is not None, result.summary()
+    assert np.abs(result.polygon - pair.sorting_outline).max() < 1.0  # the outline itself is right
+    centre, angle = localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth)
+    assert centre < 1.0 and angle < 0.5, (centre, angle)
 
 
 def test_prosac_is_what_runs_by_default() -> None:

@@ -257,7 +257,7 @@ def score_pair(
     centre_err: float | None = None
     angle_err: float | None = None
     if result.found and result.polygon is not None:
-        centre_err, angle_err = localization_errors(geometry.grasp_from_polygon(result.polygon), truth)
+        centre_err, angle_err = localization_errors(geometry.grasp_from_polygon(result.polygon, result.axis), truth)
     metrics = PairMetrics(
         found=result.found,
         reason=result.reason,

@@ -55,6 +55,9 @@ class LocateResult:
     all_src: np.ndarray | None = None  # every recognition keypoint (px)
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
     model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
+    # The recognition rectangle's long side carried by the homography (2 sorting px: centre, a point along it):
+    # the direction the grasp rectangle follows where two rectangles are nearly as small (belt.RECT_AREA_TIE).
+    axis: np.ndarray | None = None
 
     def summary(self) -> dict[str, object]:
         """The JSON of ``gangue match --json``: sorting-image pixels, milliseconds."""
@@ -206,13 +209,18 @@ class Locator(ABC):
         offset = np.array([x0, y0], dtype=np.float64)
         all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
 
+        axis = None if fit.homography is None else project(fit.homography, recognition_axis(polygon))
+
         def result(found: bool, reason: str | None, outline: np.ndarray | None) -> LocateResult:
+            rect = None
+            if found and outline is not None and axis is not None:
+                rect = rect_pose(outline, float(np.degrees(np.arctan2(*(axis[1] - axis[0])[::-1]))))
             return LocateResult(
                 found=found,
                 reason=reason,
                 homography=fit.homography,
                 polygon=outline,
-                rect=rect_pose(outline) if found and outline is not None else None,
+                rect=rect,
                 matches=len(ms.src),
                 inliers=fit.inliers,
                 keypoints=(ms.keypoints_src, ms.keypoints_dst),
@@ -224,6 +232,7 @@ class Locator(ABC):
                 all_src=ms.all_src,
                 all_dst=all_dst,
                 model=fit.model,
+                axis=axis,
             )
 
         if fit.reason is not None or fit.homography is None:
@@ -291,6 +300,15 @@ class Locator(ABC):
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
         """Matched points best-first (``dst`` in crop pixels); record stage timings (ms) in ``timings``."""
+
+
+def recognition_axis(polygon: np.ndarray) -> np.ndarray:
+    """The long side of the recognition outline's minimum-area rectangle: its centre and the middle of its
+    short side (recognition px), the two points ``LocateResult.axis`` carries into the sorting image."""
+    r = rect_pose(polygon)
+    half = np.array([np.cos(np.radians(r.angle_deg)), np.sin(np.radians(r.angle_deg))]) * r.length_mm / 2.0
+    c = np.array([r.x_mm, r.y_mm])
+    return np.stack([c, c + half])
 
 
 def _no_wait() -> None:
