@@ -13,6 +13,7 @@ from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import METHODS
 from appliance.locator.imssp import (
+    TURN_MIN_SIMILARITY,
     TurnedFeatures,
     _homography_support,
     _mutual_pairs,
@@ -198,7 +199,9 @@ def test_mutual_pairs_are_the_mutual_nearest_neighbours_above_the_similarity() -
         fa, fb = _unit_features(a), _unit_features(b)
         sim = fa.descriptors @ fb.descriptors.T
         best = sim.argmax(axis=1)
-        expected = [(i, int(j)) for i, j in enumerate(best) if sim[:, j].argmax() == i and sim[i, j] > 0.8]
+        expected = [
+            (i, int(j)) for i, j in enumerate(best) if sim[:, j].argmax() == i and sim[i, j] > TURN_MIN_SIMILARITY
+        ]
         i0, i1 = _mutual_pairs(fa, fb)
         assert list(zip(i0.tolist(), i1.tolist(), strict=True)) == expected
         assert len(expected) >= shared * 0.8  # the near-copies are found: the check can fail

@@ -28,6 +28,11 @@ from appliance.models.runtime import Features, OnnxSettings, load_models
 # their evidence, not their angle: the estimate is good to a few degrees, and near half-way between two
 # copies the farther one can match better (bench GD-CX mixed).
 TURN_TIE_DEG = 15.0
+# Descriptor similarity (cosine) a mutual nearest neighbour needs to count as turn evidence. At 0.8, under the
+# harsh light, blur and JPEG of GD-CX mixed too few pairs passed: the turn estimate was more than 22.5 deg off
+# for 15 of 200 pairs and the nearest copy came 3rd or later for 8 (6 of them not found); at 0.7 for none,
+# and 5 of the 9 pairs not found are found. The order on GD-RT full / +45 deg and GD-ST 0.3 alpha is unchanged.
+TURN_MIN_SIMILARITY = 0.7
 
 
 @dataclass(frozen=True)
@@ -216,7 +221,7 @@ def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]
     return x0, y0, x1, y1
 
 
-def _mutual_pairs(a: Features, b: Features, min_sim: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+def _mutual_pairs(a: Features, b: Features, min_sim: float = TURN_MIN_SIMILARITY) -> tuple[np.ndarray, np.ndarray]:
     """Indices (into ``a``, into ``b``) of the mutual nearest neighbours with a similarity above ``min_sim``."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros(0, np.intp), np.zeros(0, np.intp)
