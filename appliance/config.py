@@ -183,8 +183,11 @@ class GeometrySettings:
     scale_range: tuple[float, float] = setting(
         (0.25, 6.0), doc="Allowed linear scale recognition -> sorting pixels, sqrt(det)"
     )
+    # 1.1: both cameras look down on a flat belt, so the true ratio is near 1 (at most 1.017 on 320 bench
+    # pairs of four levels); fits tilted up to 1.3 came from inliers on one part of the rock and put the
+    # centre 5-8 mm off (GD-CX mixed pairs 62, 96), while the similarity that then replaces them localizes both.
     max_perspective_ratio: float = setting(
-        1.3, doc="Largest ratio of the homogeneous scale w across the target outline (1 = affine)", min=1
+        1.1, doc="Largest ratio of the homogeneous scale w across the target outline (1 = affine)", min=1
     )
     max_anisotropy: float = setting(
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1

@@ -264,8 +264,9 @@ locator:
     min_inlier_ratio: 0.2
     # Allowed linear scale recognition -> sorting pixels.
     scale_range: [0.25, 6.0]
-    # Largest ratio of the homogeneous scale w across the target outline (1 = affine).
-    max_perspective_ratio: 1.3
+    # Largest ratio of the homogeneous scale w across the target outline (1 = affine). Cameras looking
+    # down on a flat belt give nearly 1; a camera tilted towards the belt needs more.
+    max_perspective_ratio: 1.1
     # Largest ratio of the singular values of the linear part (shear/stretch).
     max_anisotropy: 1.6
     # Target outline grown by this many pixels before recognition keypoints are taken.

@@ -120,6 +120,18 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
     assert centre < 1.0 and angle < 0.5, (centre, angle)
 
 
+# GD-CX mixed pairs whose inliers lie on one part of the rock: the homography through them tilts (w ratio
+# 1.2-1.3 across the outline, against at most 1.02 for the true one) and put the centre 8 / 5 mm off. Refused
+# for its perspective, it gives way to the similarity fit, which localizes the rock.
+@pytest.mark.parametrize("index", [62, 96])
+def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(imssp: Locator, index: int) -> None:
+    pair = make_pair("GD-CX", "mixed", index)
+    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.found and result.polygon is not None, result.summary()
+    assert result.model == "similarity"
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+
+
 def test_prosac_is_what_runs_by_default() -> None:
     settings = LocatorSettings()
     assert settings.geometry.method == "prosac"
