@@ -42,15 +42,19 @@ def rect_pose(points: np.ndarray, reference_deg: float | None = None, tie: float
     Without a reference: ``cv2.minAreaRect``.
     """
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
-    if reference_deg is None or len(pts) < 3:
+    near = None if reference_deg is None else _rect_near(pts.astype(np.float64), reference_deg, tie)
+    if near is None:
         (cx, cy), (w, h), angle = cv2.minAreaRect(pts.reshape(-1, 1, 2))
-        if w < h:
-            w, h, angle = h, w, angle + 90.0
-        return GraspPose(float(cx), float(cy), _half_turn(angle), float(w), float(h))
-    cx, cy, w, h, angle = _rect_near(pts.astype(np.float64), reference_deg, tie)
+        near = float(cx), float(cy), float(w), float(h), float(angle)
+    cx, cy, w, h, angle = near
     if w < h:  # length >= width always, near-squares included (the convention the PLC reads)
         w, h, angle = h, w, angle + 90.0
     return GraspPose(cx, cy, _half_turn(angle), w, h)
+
+
+def direction_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Direction from point a to point b, degrees against +x."""
+    return float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0])))
 
 
 def _half_turn(angle: float) -> float:
@@ -59,16 +63,18 @@ def _half_turn(angle: float) -> float:
     return 90.0 if angle == -90.0 else angle
 
 
-def _rect_near(pts: np.ndarray, reference_deg: float, tie: float) -> tuple[float, float, float, float, float]:
+def _rect_near(pts: np.ndarray, reference_deg: float, tie: float) -> tuple[float, float, float, float, float] | None:
     """Rotating calipers over the convex hull: every rectangle with a side on a hull edge (the minimum-area
     one is among them), then the near-minimal one whose sides are nearest ``reference_deg``.
-    Returns (cx, cy, side along the edge, side across it, edge direction in degrees)."""
+    Returns (cx, cy, side along the edge, side across it, edge direction in degrees); None for fewer than
+    three distinct hull points (``cv2.minAreaRect`` handles those)."""
+    if len(pts) < 3:
+        return None
     hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     edges = np.roll(hull, -1, axis=0) - hull
     length = np.hypot(edges[:, 0], edges[:, 1])
     if len(hull) < 3 or not np.any(length > 0):
-        (cx, cy), (w, h), angle = cv2.minAreaRect(pts.astype(np.float32).reshape(-1, 1, 2))
-        return float(cx), float(cy), float(w), float(h), float(angle)
+        return None
     u = edges[length > 0] / length[length > 0, None]  # one unit direction per hull edge
     v = np.stack([-u[:, 1], u[:, 0]], axis=1)
     along, across = hull @ u.T, hull @ v.T  # (points, edges)
@@ -127,10 +133,7 @@ class BeltGeometry:
         not a similarity, so a rectangle fitted in pixels would not be a rectangle on the belt.
         ``axis_px``: two sorting pixels along the direction the rectangle should follow where the minimum
         area does not decide (see ``RECT_AREA_TIE``), for example the recognition rectangle's long side."""
-        reference: float | None = None
-        if axis_px is not None:
-            a, b = self.pixels_to_belt(np.asarray(axis_px, np.float64).reshape(2, 2))
-            reference = float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0])))
+        reference = None if axis_px is None else direction_deg(*self.pixels_to_belt(np.asarray(axis_px).reshape(2, 2)))
         return rect_pose(self.pixels_to_belt(polygon_px), reference)
 
     def mm_per_px_at(self, belt_mm: tuple[float, float]) -> float:

@@ -15,7 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.belt import GraspPose, rect_pose
+from appliance.belt import GraspPose, direction_deg, rect_pose
 from appliance.config import LocatorSettings, MatchRefineSettings
 from appliance.locator.geometry import HomographyFit, fit_homography, project, refine_matches_ncc, refit_homography
 from drivers.registry import BackendRegistry
@@ -108,6 +108,10 @@ class PreparedTarget:
     mask: np.ndarray
     features: Any = None
     prepare_ms: float = 0.0
+    axis: np.ndarray = field(init=False)  # recognition_axis(polygon): what LocateResult.axis carries
+
+    def __post_init__(self) -> None:
+        self.axis = recognition_axis(self.polygon)
 
 
 class Locator(ABC):
@@ -209,12 +213,12 @@ class Locator(ABC):
         offset = np.array([x0, y0], dtype=np.float64)
         all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
 
-        axis = None if fit.homography is None else project(fit.homography, recognition_axis(polygon))
+        axis = None if fit.homography is None else project(fit.homography, prepared.axis)
 
         def result(found: bool, reason: str | None, outline: np.ndarray | None) -> LocateResult:
             rect = None
             if found and outline is not None and axis is not None:
-                rect = rect_pose(outline, float(np.degrees(np.arctan2(*(axis[1] - axis[0])[::-1]))))
+                rect = rect_pose(outline, direction_deg(axis[0], axis[1]))
             return LocateResult(
                 found=found,
                 reason=reason,

@@ -31,7 +31,7 @@ TURN_TIE_DEG = 15.0
 # Descriptor similarity (cosine) a mutual nearest neighbour needs to count as turn evidence. At 0.8, under the
 # harsh light, blur and JPEG of GD-CX mixed too few pairs passed: the turn estimate was more than 22.5 deg off
 # for 15 of 200 pairs and the nearest copy came 3rd or later for 8 (6 of them not found); at 0.7 for none,
-# and 5 of the 9 pairs not found are found. The order on GD-RT full / +45 deg and GD-ST 0.3 alpha is unchanged.
+# and 4 of the 9 pairs not found are found. The order on GD-RT full / +45 deg and GD-ST 0.3 alpha is unchanged.
 TURN_MIN_SIMILARITY = 0.7
 
 
