@@ -203,7 +203,12 @@ def cmd_models_export(args: argparse.Namespace) -> int:
         print(f"gangue models export: {msg}", file=sys.stderr)
 
     manifest = export_models(
-        args.out, top_k=args.top_k, sorting_top_k=args.sorting_top_k, opset=args.opset, progress=progress
+        args.out,
+        top_k=args.top_k,
+        sorting_top_k=args.sorting_top_k,
+        matcher_depths=args.matcher_depths,
+        opset=args.opset,
+        progress=progress,
     )
     _print_models(args.out, manifest)
     return 0
@@ -282,6 +287,8 @@ def _print_models(models_dir: Path, manifest: dict[str, object]) -> bool:
                 f"({src.get('licence_file', '?')}; copy: {src.get('licence_copy', '?')})"
             )
         detail = f"top-K {exp['top_k']}" if "top_k" in exp else str(exp.get("keypoint_count", ""))
+        if "layers_run" in exp:
+            detail += f"; {exp['layers_run']} layers run"
         print(f"  opset {exp.get('opset', '?')}, torch {exp.get('torch', '?')}, {detail}")
     return ok
 
@@ -399,6 +406,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=512,
         help="keypoints of the second XFeat graph, for the sorting crop (default 512; 0: none)",
+    )
+    m_export.add_argument(
+        "--matcher-depths",
+        type=int,
+        nargs="*",
+        default=[4, 3],
+        metavar="N",
+        help="also export LighterGlue stopped after N of its 6 layers, as lighterglue-dN (default 4 3; none: "
+        "only the full network)",
     )
     m_export.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     m_export.set_defaults(func=cmd_models_export)

@@ -165,6 +165,10 @@ locator:
       threads: 2
       # Execution providers in order of preference: cpu, cuda, tensorrt (one the build lacks is an error).
       providers: [cpu]
+      # Matcher model: lighterglue (all 6 layers), or lighterglue-d4 / lighterglue-d3, the same network
+      # stopped after 4 / 3 layers with its own trained head there: faster, fewer matches (README,
+      # 'IMSSP speed').
+      matcher: lighterglue
       # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
       top_k_recognition: 512
       # Keypoint budget of the sorting crop (on the time-critical path).
@@ -235,6 +239,7 @@ locator:
       models_dir: ../models/superpoint-superglue
       threads: 2
       providers: [cpu]
+      matcher: superglue
       top_k_recognition: 512
       top_k_sorting: 512
       # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size

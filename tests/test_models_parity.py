@@ -193,14 +193,19 @@ def test_onnx_extractor_matches_pytorch(xfeat_def: Any, name: str, crop: Any) ->
     np.testing.assert_allclose(s[valid][ia], f.scores[ib], atol=1e-4)
 
 
-def test_onnx_matcher_matches_pytorch(xfeat_def: Any, glue_def: Any) -> None:
+@pytest.mark.parametrize(("name", "depth"), [("lighterglue", 6), ("lighterglue-d4", 4), ("lighterglue-d3", 3)])
+def test_onnx_matcher_matches_pytorch(xfeat_def: Any, glue_def: Any, name: str, depth: int) -> None:
+    from appliance.models.definitions.lighterglue import LighterGlue
+
     k0, k1, d0, d1, s0, s1 = _pair(xfeat_def)
-    m0, ms0 = (t[0].numpy() for t in glue_def(*(torch.from_numpy(x)[None] for x in (k0, k1, d0, d1, s0, s1))))
-    matcher = Matcher(MODELS_DIR / "lighterglue.onnx", threshold=0.1)
+    glue = LighterGlue(depth=depth).eval()
+    glue.load_state_dict(glue_def.state_dict())  # the published weights, stopped after ``depth`` layers
+    m0, ms0 = (t[0].numpy() for t in glue(*(torch.from_numpy(x)[None] for x in (k0, k1, d0, d1, s0, s1))))
+    matcher = Matcher(MODELS_DIR / f"{name}.onnx", threshold=0.1)
     got = matcher.match(k0, d0, k1, d1, (int(s0[0]), int(s0[1])), (int(s1[0]), int(s1[1])))
     torch_set = {(i, int(m0[i])) for i in np.flatnonzero((m0 >= 0) & (ms0 > 0.1))}
     onnx_set = set(map(tuple, got.matches.tolist()))
-    assert len(torch_set) > 200
+    assert len(torch_set) > 150
     assert len(torch_set ^ onnx_set) <= max(2, 0.01 * len(torch_set))  # only matches at the threshold may flip
     for (i, _), c in zip(got.matches.tolist(), got.confidences.tolist(), strict=True):
         assert abs(c - float(ms0[i])) < 1e-3
@@ -217,5 +222,6 @@ def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
     sorting_top_k = manifest["models"]["xfeat-sorting"]["export"]["top_k"]
     opset = manifest["models"]["xfeat"]["export"]["opset"]
     fresh = export_models(tmp_path, top_k=top_k, sorting_top_k=sorting_top_k, opset=opset)
-    for name in ("xfeat", "xfeat-sorting", "lighterglue"):
+    assert set(fresh["models"]) == set(manifest["models"])
+    for name in ("xfeat", "xfeat-sorting", "lighterglue", "lighterglue-d4", "lighterglue-d3"):
         assert fresh["models"][name]["sha256"] == manifest["models"][name]["sha256"], name

@@ -99,7 +99,7 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
         merged.load_samples.extend(getattr(other, "load_samples", []))
         commands.append(other_meta["command"])
     if len(runs) > 1:
-        meta["command"] = " ; ".join(commands) + "  (run in parallel processes, merged by --load-run)"
+        meta["command"] = " ; ".join(commands) + "  (separate runs of the same pairs, merged by --load-run)"
         meta["methods"] = [m.name for m in merged.methods]
         meta["merged_runs"] = [m for _, m in runs]
     return merged, meta

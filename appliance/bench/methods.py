@@ -51,6 +51,16 @@ PRESETS: dict[str, Method] = {
         _preset("imssp-nomsrcr", "imssp", "IMSSP without the improved MSRCR", imssp={"enhance": False}),
         _preset("imssp-ransac", "imssp", "IMSSP with RANSAC instead of PROSAC", geometry={"method": "ransac"}),
         _preset("imssp-eq4", "imssp", "IMSSP, Eq. 4 as written (beta_floor 0)", imssp={"msrcr": {"beta_floor": 0.0}}),
+        # LighterGlue stopped after 4 / 3 of its 6 layers (its own trained heads there): the speed it buys.
+        *(
+            _preset(
+                f"imssp-d{d}",
+                "imssp",
+                f"IMSSP with LighterGlue stopped after layer {d} of 6",
+                imssp={"onnx": {"matcher": f"lighterglue-d{d}"}},
+            )
+            for d in (4, 3)
+        ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(
             "superpoint+superglue",

@@ -109,9 +109,11 @@ class PreparedTarget:
     features: Any = None
     prepare_ms: float = 0.0
     axis: np.ndarray = field(init=False)  # recognition_axis(polygon): what LocateResult.axis carries
+    grey32: np.ndarray = field(init=False, repr=False)  # float32 grey: the sub-pixel refinement's templates
 
     def __post_init__(self) -> None:
         self.axis = recognition_axis(self.polygon)
+        self.grey32 = _grey32(self.image)
 
 
 class Locator(ABC):
@@ -269,7 +271,7 @@ class Locator(ABC):
         offset = np.array([bx0, by0], np.float64)
         shift = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64)
         got = refine_matches_ncc(
-            _grey32(prepared.image),
+            prepared.grey32,
             _grey32(region),
             shift @ fit.homography,
             src,

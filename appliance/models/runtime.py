@@ -65,6 +65,12 @@ class OnnxSettings:
         doc="Execution providers in order of preference: cpu, cuda, tensorrt (or full ONNX Runtime names); "
         "one that the installed onnxruntime lacks is an error",
     )
+    matcher: str = setting(
+        MATCHER_NAME,
+        doc="Matcher model of the manifest: lighterglue (all 6 layers), or lighterglue-d4 / lighterglue-d3, the "
+        "same network stopped after 4 / 3 layers with its own trained head there (faster, fewer matches; "
+        "README, 'IMSSP speed')",
+    )
     top_k_recognition: int = setting(
         512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
     )
@@ -102,6 +108,7 @@ class SpsgOnnxSettings(OnnxSettings):
     """The same settings for the ``superpoint+superglue`` backend; only the defaults differ."""
 
     models_dir: Path = setting(SPSG_MODELS_DIR, doc="Folder holding manifest.json, superpoint.onnx and superglue.onnx")
+    matcher: str = setting("superglue", doc="Matcher model of the manifest (superglue)")
     match_threshold: float = setting(
         0.05,
         doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2 suits its full-size "
@@ -461,6 +468,19 @@ def model_for_role(models_dir: Path, manifest: dict[str, Any], role: str, defaul
     return names[0] if names else default
 
 
+def matcher_name(models_dir: Path, manifest: dict[str, Any], wanted: str | None) -> str:
+    """``wanted`` when the manifest lists it as a matcher; with ``wanted`` None, the manifest's only matcher
+    (or ``lighterglue`` among several); otherwise LocatorError listing the matchers."""
+    names = [n for n, e in manifest["models"].items() if isinstance(e, dict) and e.get("role") == "matcher"]
+    if wanted is None:
+        wanted = names[0] if len(names) == 1 else MATCHER_NAME
+    if wanted in names:
+        return wanted
+    raise LocatorError(
+        f"{Path(models_dir) / MANIFEST_NAME}: no matcher model {wanted!r}; valid matchers: {', '.join(names) or 'none'}"
+    )
+
+
 def limit_blas_threads(threads: int) -> None:
     """Cap numpy's BLAS thread pool, process-wide (0: leave it). The products the locators make (descriptor
     similarities of a few hundred keypoints) take a millisecond on one thread, and idle BLAS threads
@@ -475,12 +495,13 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
     """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
     the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
     t0 = time.perf_counter()
+    wanted_matcher = settings.matcher if settings is not None else None  # None: the folder's matcher
     settings = settings or OnnxSettings()
     root = Path(models_dir) if models_dir is not None else settings.models_dir
     manifest = read_manifest(root)
     xname = model_for_role(root, manifest, "extractor", EXTRACTOR_NAME)
     xpath, xentry = verify_model(root, manifest, xname)
-    mpath, _ = verify_model(root, manifest, model_for_role(root, manifest, "matcher", MATCHER_NAME))
+    mpath, _ = verify_model(root, manifest, matcher_name(root, manifest, wanted_matcher))
     top_k_max = _exported_top_k(root, xname, xentry)
     sname = model_for_role(root, manifest, "sorting_extractor", SORTING_EXTRACTOR_NAME)
     for key in ("top_k_recognition", "top_k_sorting"):

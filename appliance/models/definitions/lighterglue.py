@@ -7,8 +7,11 @@ Imported only by the export command and the parity tests (needs torch). The modu
 
 Made for export:
 
-- no adaptive depth (early stopping) and no point pruning: all 6 layers run on all points, so the
+- no adaptive depth (early stopping) and no point pruning: the layers run on all points, so the
   token-confidence heads of the checkpoint are not used (dropped by the key mapping, on purpose);
+- a fixed depth instead: ``depth`` layers (default all 6), then that layer's match head. LightGlue trains a
+  head after every layer (deep supervision, for its early stopping), so a shallower graph is the same
+  trained network stopping at a fixed layer: less arithmetic, fewer matches;
 - attention written as plain MatMul/Softmax (no fused SDPA kernel; batch and keypoint counts stay dynamic);
 - the cross-attention similarity is computed once and used in both directions (equal to the reference,
   which computes it twice);
@@ -188,14 +191,19 @@ class LighterGlue(nn.Module):
         descriptor_dim: int = DESCRIPTOR_DIM,
         n_layers: int = N_LAYERS,
         num_heads: int = NUM_HEADS,
+        depth: int | None = None,
     ) -> None:
         super().__init__()
         self.n_layers = n_layers
+        self.depth = n_layers if depth is None else depth  # layers run before the match head
+        if not 1 <= self.depth <= n_layers:
+            raise ValueError(f"depth must be in [1, {n_layers}], got {depth}")
         self.input_proj = nn.Linear(input_dim, descriptor_dim, bias=True)
         head_dim = descriptor_dim // num_heads
         self.posenc = LearnableFourierPositionalEncoding(2, head_dim)
         self.transformers = nn.ModuleList([TransformerLayer(descriptor_dim, num_heads) for _ in range(n_layers)])
-        # One assignment head per layer in the checkpoint (for early stopping/pruning); only the last one is used.
+        # One assignment head per layer in the checkpoint (LightGlue's deep supervision); the one after layer
+        # ``depth`` is used (all are loaded, so that the state dict loads strictly).
         self.log_assignment = nn.ModuleList([MatchAssignment(descriptor_dim) for _ in range(n_layers)])
 
     def load_reference_state_dict(self, state_dict: Mapping[str, torch.Tensor]) -> list[str]:
@@ -231,9 +239,9 @@ class LighterGlue(nn.Module):
         d1 = self.input_proj(desc1)
         enc0 = self.posenc(k0)
         enc1 = self.posenc(k1)
-        for layer in self.transformers:
+        for layer in self.transformers[: self.depth]:
             d0, d1 = layer(d0, d1, enc0, enc1)
-        return self.log_assignment[self.n_layers - 1](d0, d1)
+        return self.log_assignment[self.depth - 1](d0, d1)
 
 
 def map_reference_state_dict(
