@@ -313,6 +313,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         save_run=args.save_run,
         load_run=args.load_run,
         resume=args.resume,
+        stage_speed=not args.no_stage_speed,
+        stages_only=args.stages_only,
     )
     return run(options)
 
@@ -481,6 +483,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--load-run", type=Path, nargs="+", help="re-render the tables/JSON/plots of saved runs, merged (no matching)"
     )
+    bench.add_argument(
+        "--stages-only",
+        action="store_true",
+        help="only time the single-stage targets (improved MSRCR on 455 x 360 and 640 x 480), no matching",
+    )
+    bench.add_argument("--no-stage-speed", action="store_true", help="skip the single-stage timings after the matching")
     bench.set_defaults(func=cmd_bench)
     # --- bench (end) ---
     return p

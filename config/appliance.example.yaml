@@ -169,6 +169,10 @@ locator:
       # stopped after 4 / 3 layers with its own trained head there: faster, fewer matches (README,
       # 'IMSSP speed').
       matcher: lighterglue
+      # A deeper matcher run on the same turned copy when one homography explains fewer than
+      # 2 x geometry.min_inliers of the first matcher's matches (matcher: lighterglue-d4 with
+      # fallback_matcher: lighterglue runs the shallow network where it suffices); empty: none.
+      fallback_matcher: ""
       # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
       top_k_recognition: 512
       # Keypoint budget of the sorting crop (on the time-critical path).
@@ -240,6 +244,7 @@ locator:
       threads: 2
       providers: [cpu]
       matcher: superglue
+      fallback_matcher: ""
       top_k_recognition: 512
       top_k_sorting: 512
       # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from appliance.bench import report
+from appliance.bench import report, stages
 from appliance.bench.methods import PRESETS, Method, available_methods, get_method, resolve_methods
 from appliance.bench.metrics import PairMetrics
 from appliance.bench.runner import BenchRun, run_bench
@@ -147,6 +147,43 @@ def test_bench_command_quick(tmp_path: Path) -> None:
     data = json.loads((tmp_path / "r.json").read_text())
     assert data["meta"]["pairs_per_level"] == 3 and data["meta"]["methods"] == ["orb-prosac"]
     assert len(data["levels"]) == 6
+    # The stage speeds run after the matching and travel with the run's metadata.
+    assert "### Stage speed" in text and "improved MSRCR" in text
+    assert [(r["width"], r["height"], r["target_ms"]) for r in data["meta"]["stage_speed"]] == [
+        (455, 360, 10.0),
+        (640, 480, 25.0),
+    ]
+
+
+def test_stage_speeds_time_the_enhancement_on_the_benchmark_images() -> None:
+    speeds = stages.measure_enhance(runs=5)
+    assert [(s.width, s.height) for s in speeds] == [(455, 360), (640, 480)]
+    for s in speeds:
+        assert s.runs == 5 and 0 < s.p50_ms <= s.p99_ms
+        assert s.met == (s.p50_ms <= s.target_ms)
+    rows = stages.to_json(speeds)
+    table = stages.format_table(rows)
+    assert table.count("improved MSRCR") == 2 and "455 x 360" in table and "640 x 480" in table
+    slow = dict(rows[0], p50_ms=99.0, met=False)
+    assert "| NO |" in stages.format_table([slow])
+    with pytest.raises(ValueError, match="runs must be at least 1"):
+        stages.measure_enhance(runs=0)
+
+
+def test_stage_region_stays_inside_the_image() -> None:
+    img = np.arange(100 * 200).reshape(100, 200)
+    r = stages._region(img, (195.0, 2.0), (64, 48))  # near a corner: shifted inside
+    assert r.shape == (48, 64) and r[0, -1] == img[0, 199]
+    with pytest.raises(ValueError, match="does not fit"):
+        stages._region(img, (50.0, 50.0), (300, 48))
+
+
+def test_bench_stages_only(tmp_path: Path) -> None:
+    out = gangue("bench", "--stages-only", "--json", str(tmp_path / "s.json"))
+    assert out.returncode == 0, out.stderr
+    assert "improved MSRCR" in out.stdout and "### GD" not in out.stdout  # no matching benchmark
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert len(data["stage_speed"]) == 2 and data["meta"]["machine"]["nproc"] >= 1
 
 
 def test_bench_command_refuses_unknown_names() -> None:

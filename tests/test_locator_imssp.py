@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import cv2
@@ -260,3 +261,41 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
     for stronger, weaker in ((0.0, 45.0), (45.0, 0.0)):
         turned, fs, dst = _turn_scene(rng, 22.0, {stronger: 40, weaker: 25}, {})
         assert [turned[i].angle_deg for i in _turn_order(turned, fs, dst, 3.0)[:2]] == [stronger, weaker]
+
+
+def _imssp_with(**onnx: str) -> Locator:
+    settings = LocatorSettings()
+    imssp_settings = dataclasses.replace(settings.imssp, onnx=dataclasses.replace(settings.imssp.onnx, **onnx))
+    return open_locator(dataclasses.replace(settings, imssp=imssp_settings))
+
+
+@pytest.fixture(scope="module")
+def shallow() -> Locator:
+    return _imssp_with(matcher="lighterglue-d4")
+
+
+@pytest.fixture(scope="module")
+def cascade() -> Locator:
+    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue")
+
+
+# GD-CX mixed 162 and 174: LighterGlue stopped after layer 4 leaves too few supported matches to verify
+# a fit (not found; all 6 layers find and localize both). The cascade runs the full network there.
+@pytest.mark.parametrize("index", [162, 174])
+def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
+    pair = make_pair("GD-CX", "mixed", index)
+    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert not shallow.locate(*args).found
+    result = cascade.locate(*args)
+    assert result.found and result.polygon is not None, result.summary()
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+
+
+def test_the_fallback_matcher_stays_idle_where_the_shallow_one_suffices(shallow: Locator, cascade: Locator) -> None:
+    pair = make_pair("GD-OT", "80cm", 0)
+    prepared = shallow.prepare(pair.recognition, pair.recognition_outline)
+    a = shallow.locate_prepared(prepared, pair.sorting, pair.search_box, pair.scale_hint)
+    b = cascade.locate_prepared(prepared, pair.sorting, pair.search_box, pair.scale_hint)
+    assert a.found and b.found and a.inliers >= 24  # plenty: the deeper matcher has nothing to add
+    assert a.src is not None and b.src is not None
+    np.testing.assert_array_equal(a.src, b.src)  # the shallow matcher's matches, not the full network's

@@ -115,6 +115,14 @@ def test_unknown_matcher_is_refused_listing_the_shipped_ones() -> None:
     assert "valid matchers: lighterglue, lighterglue-d4, lighterglue-d3" in str(exc.value)
     with pytest.raises(LocatorError, match="no matcher model 'xfeat'"):  # a model, but not a matcher
         load_models(settings=OnnxSettings(matcher="xfeat"))
+    with pytest.raises(LocatorError, match="no matcher model 'lighterglue-d9'"):
+        load_models(settings=OnnxSettings(matcher="lighterglue-d4", fallback_matcher="lighterglue-d9"))
+    with pytest.raises(LocatorError, match="fallback_matcher is the matcher itself"):
+        load_models(settings=OnnxSettings(matcher="lighterglue", fallback_matcher="lighterglue"))
+    both = load_models(settings=OnnxSettings(matcher="lighterglue-d4", fallback_matcher="lighterglue"))
+    assert both.matcher.model_path.name == "lighterglue-d4.onnx"
+    assert both.fallback_matcher is not None and both.fallback_matcher.model_path.name == "lighterglue.onnx"
+    assert load_models(settings=SETTINGS).fallback_matcher is None  # none by default
     # Without settings, a folder's only matcher is its matcher (the seed's networks' folder: superglue).
     assert load_models(SPSG_MODELS_DIR).matcher.model_path == SPSG_MODELS_DIR / "superglue.onnx"
     assert load_models(MODELS_DIR).matcher.model_path == MODELS_DIR / "lighterglue.onnx"  # several: the full one

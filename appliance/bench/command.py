@@ -11,12 +11,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from appliance.bench import report
+from appliance.bench import report, stages
 from appliance.bench.methods import Method, resolve_methods
 from appliance.bench.metrics import PairMetrics
 from appliance.bench.runner import BenchRun, run_bench
 from appliance.errors import GangueError
 from appliance.locator import LocateResult
+from appliance.machine import machine_info
 from simulator.datasets import DATASETS, Pair, get_dataset, pairs_per_level
 
 
@@ -37,6 +38,8 @@ class BenchOptions:
     load_run: Sequence[Path] | None = None
     resume: bool = False  # continue the partial run checkpointed in save_run (same command otherwise)
     pictures_per_dataset: int = 2  # match pictures per method and dataset (first and last level, pair 0)
+    stage_speed: bool = True  # time the single-stage targets (improved MSRCR) after the matching
+    stages_only: bool = False  # only those (no matching benchmark)
 
 
 def _datasets(names: Sequence[str] | None) -> list[str]:
@@ -106,6 +109,8 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
 
 
 def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
+    if options.stages_only:
+        return _stages_only(options, argv)
     if options.load_run:
         saved_run, meta = load_runs(options.load_run)
         meta["rendered_by"] = report.command_line(argv)
@@ -153,10 +158,12 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         resumed_by = [*old.get("resumed_by", []), command]
         command = old["command"]
 
+    extra: dict[str, Any] = {}  # what is measured after the matching (the stage speeds)
+
     def save(run_so_far: BenchRun, partial: bool) -> None:
         if options.save_run is None:
             return
-        meta = report.run_meta(run_so_far, command, started, load_start)
+        meta = report.run_meta(run_so_far, command, started, load_start) | extra
         if resumed_by:
             meta["resumed_by"] = resumed_by
         options.save_run.parent.mkdir(parents=True, exist_ok=True)
@@ -180,7 +187,9 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
     )
     if not result.methods:
         raise GangueError("no bench method could run: " + "; ".join(f"{k}: {v}" for k, v in result.skipped.items()))
-    meta = report.run_meta(result, command, started, load_start)
+    if options.stage_speed:
+        extra["stage_speed"] = stages.to_json(stages.measure_enhance())
+    meta = report.run_meta(result, command, started, load_start) | extra
     if resumed_by:
         meta["resumed_by"] = resumed_by
     save(result, partial=False)
@@ -194,6 +203,8 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
 def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> int:
     """Print the tables; write the JSON, the results file and the P-R plots where asked."""
     text = report.format_report(result)
+    if meta.get("stage_speed"):
+        text += f"\n### Stage speed\n\n{stages.format_table(meta['stage_speed'])}\n{STAGE_NOTE}\n"
     print(text, end="")
     print(
         f"({len(result.datasets)} datasets, {result.pairs_per_level} pairs per level, {len(result.methods)} "
@@ -208,6 +219,30 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
     if options.plots_dir is not None:
         for path in report.write_pr_plots(result, options.plots_dir):
             print(f"wrote {path}")
+    return 0
+
+
+STAGE_NOTE = (
+    "Single stages timed alone after the matching (appliance/bench/stages.py): the improved MSRCR at the "
+    "appliance's settings on the benchmark's own images; a target is met when the median is within it."
+)
+
+
+def _stages_only(options: BenchOptions, argv: Sequence[str] | None) -> int:
+    """``--stages-only``: the stage speeds alone (a new sorter's CPU checked in seconds)."""
+    started = _dt.datetime.now(_dt.UTC)
+    rows = stages.to_json(stages.measure_enhance())
+    print(stages.format_table(rows), end="")
+    print(STAGE_NOTE)
+    if options.json_path is not None:
+        meta = {
+            "command": report.command_line(argv),
+            "date": started.isoformat(timespec="seconds"),
+            "machine": machine_info(),
+            "load_average_end": report.load_average(),
+        }
+        report.write_json(options.json_path, {"meta": meta, "stage_speed": rows})
+        print(f"wrote {options.json_path}")
     return 0
 
 

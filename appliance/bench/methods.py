@@ -61,6 +61,12 @@ PRESETS: dict[str, Method] = {
             )
             for d in (4, 3)
         ),
+        _preset(
+            "imssp-cascade",
+            "imssp",
+            "IMSSP with LighterGlue stopped after layer 4, all 6 layers where its matches are weakly supported",
+            imssp={"onnx": {"matcher": "lighterglue-d4", "fallback_matcher": "lighterglue"}},
+        ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(
             "superpoint+superglue",

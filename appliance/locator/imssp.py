@@ -6,7 +6,9 @@ image turned by ``rotations_deg``, 45-degree steps by default) is computed once 
 target arrives. At sorting time only the crop around the tracker's prediction is resampled to the
 recognition scale, enhanced and extracted, and matched against the turned copy nearest to the rock's
 turn, estimated from the descriptors alone (see :func:`_turn_order`); the next (up to
-``rotation_candidates``) only when one homography explains too few of the first copy's matches.
+``rotation_candidates``) only when one homography explains too few of the first copy's matches. With
+``onnx.fallback_matcher`` set, a copy whose matches are too weakly supported is matched again by that
+(deeper) matcher before the next copy is tried.
 """
 
 from __future__ import annotations
@@ -162,18 +164,24 @@ class ImsspLocator(Locator):
         best_support = -1
         geometry = self.settings.geometry
         keep_n = self.imssp.sorting_preselect
+        plenty = 2 * geometry.min_inliers  # supported matches enough for a verified fit: no other matcher run
         for i in order[: self.imssp.rotation_candidates]:
             sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
-            m = self.models.matcher.match_features(turned[i].features, sub)
-            pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
-            # Judge a turn by how many of its matches one homography explains, not by how many matches
-            # it has: a wrong turn can still give dozens of (inconsistent) matches.
-            support = _homography_support(
-                turned[i].keypoints_original[pairs[:, 0]], all_dst[pairs[:, 1]], m.confidences, geometry
-            )
-            if support > best_support:
-                best, best_support = (i, pairs, m.confidences), support
-            if support >= 2 * geometry.min_inliers:  # plenty for a verified fit: no other matcher run
+            for matcher in (self.models.matcher, self.models.fallback_matcher):
+                if matcher is None:
+                    break
+                if matcher is self.models.fallback_matcher and best_support >= plenty:
+                    break  # the first matcher's matches suffice: the deeper one only for weak support
+                m = matcher.match_features(turned[i].features, sub)
+                pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
+                # Judge a turn by how many of its matches one homography explains, not by how many matches
+                # it has: a wrong turn can still give dozens of (inconsistent) matches.
+                support = _homography_support(
+                    turned[i].keypoints_original[pairs[:, 0]], all_dst[pairs[:, 1]], m.confidences, geometry
+                )
+                if support > best_support:
+                    best, best_support = (i, pairs, m.confidences), support
+            if best_support >= plenty:
                 break
         timings["match"] = (time.perf_counter() - t3) * 1e3
         assert best is not None

@@ -21,7 +21,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import cv2
 import numpy as np
@@ -71,6 +71,12 @@ class OnnxSettings:
         "same network stopped after 4 / 3 layers with its own trained head there (faster, fewer matches; "
         "README, 'IMSSP speed')",
     )
+    fallback_matcher: str = setting(
+        "",
+        doc="A deeper matcher of the manifest run on the same turned copy when one homography explains fewer "
+        "than 2 x geometry.min_inliers of the first matcher's matches (e.g. matcher lighterglue-d4, "
+        "fallback lighterglue: the shallow network where it suffices); empty: none",
+    )
     top_k_recognition: int = setting(
         512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
     )
@@ -109,6 +115,7 @@ class SpsgOnnxSettings(OnnxSettings):
 
     models_dir: Path = setting(SPSG_MODELS_DIR, doc="Folder holding manifest.json, superpoint.onnx and superglue.onnx")
     matcher: str = setting("superglue", doc="Matcher model of the manifest (superglue)")
+    fallback_matcher: str = setting("", doc="A second matcher model for weakly supported matches (empty: none)")
     match_threshold: float = setting(
         0.05,
         doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2 suits its full-size "
@@ -414,6 +421,7 @@ class Models:
     # The same network exported with a smaller top-K (None when the folder has none): it gives exactly the
     # extractor's best keypoints, sampling descriptors for fewer of them.
     sorting_extractor: Extractor | None = None
+    fallback_matcher: Matcher | None = None  # OnnxSettings.fallback_matcher, None when not set
 
     def extractor_for(self, top_k: int, masked: bool) -> Extractor:
         """The extractor to give ``top_k`` keypoints: the smaller graph when its top-K covers them and no mask
@@ -428,6 +436,8 @@ class Models:
         if self.sorting_extractor is not None:
             self.sorting_extractor.warm_up()
         self.matcher.warm_up(self.settings.top_k_sorting)
+        if self.fallback_matcher is not None:
+            self.fallback_matcher.warm_up(self.settings.top_k_sorting)
 
 
 def read_manifest(models_dir: Path) -> dict[str, Any]:
@@ -491,6 +501,13 @@ def limit_blas_threads(threads: int) -> None:
         threadpool_limits(limits=threads, user_api="blas")
 
 
+class _SessionOptions(TypedDict):
+    threads: int
+    providers: tuple[str, ...]
+    spinning: bool
+    spin_between_runs: bool
+
+
 def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | None = None) -> Models:
     """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
     the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
@@ -508,38 +525,30 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
         if getattr(settings, key) > top_k_max:
             raise LocatorError(f"{xpath}: {key} {getattr(settings, key)} exceeds the exported top-K {top_k_max}")
     limit_blas_threads(settings.blas_threads)
-    extractor = Extractor(
-        xpath,
-        top_k_max=top_k_max,
-        default_top_k=settings.top_k_sorting,
-        threads=settings.threads,
-        providers=settings.providers,
-        spinning=settings.allow_spinning,
-        spin_between_runs=settings.spin_between_runs,
-    )
+    # Every session gets the same threads, providers and spinning.
+    sessions: _SessionOptions = {
+        "threads": settings.threads,
+        "providers": settings.providers,
+        "spinning": settings.allow_spinning,
+        "spin_between_runs": settings.spin_between_runs,
+    }
+    extractor = Extractor(xpath, top_k_max=top_k_max, default_top_k=settings.top_k_sorting, **sessions)
     sorting_extractor = None
     if sname in manifest["models"]:
         spath, sentry = verify_model(root, manifest, sname)
         sorting_top_k = _exported_top_k(root, sname, sentry)
         sorting_extractor = Extractor(
-            spath,
-            top_k_max=sorting_top_k,
-            default_top_k=min(settings.top_k_sorting, sorting_top_k),
-            threads=settings.threads,
-            providers=settings.providers,
-            spinning=settings.allow_spinning,
-            spin_between_runs=settings.spin_between_runs,
+            spath, top_k_max=sorting_top_k, default_top_k=min(settings.top_k_sorting, sorting_top_k), **sessions
         )
-    matcher = Matcher(
-        mpath,
-        threshold=settings.match_threshold,
-        threads=settings.threads,
-        providers=settings.providers,
-        spinning=settings.allow_spinning,
-        spin_between_runs=settings.spin_between_runs,
-    )
+    fallback = None
+    if settings.fallback_matcher:
+        fpath, _ = verify_model(root, manifest, matcher_name(root, manifest, settings.fallback_matcher))
+        if fpath == mpath:
+            raise LocatorError(f"{root / MANIFEST_NAME}: fallback_matcher is the matcher itself ({fpath.name})")
+        fallback = Matcher(fpath, threshold=settings.match_threshold, **sessions)
+    matcher = Matcher(mpath, threshold=settings.match_threshold, **sessions)
     load_ms = (time.perf_counter() - t0) * 1000.0
-    return Models(extractor, matcher, settings, manifest, load_ms, sorting_extractor)
+    return Models(extractor, matcher, settings, manifest, load_ms, sorting_extractor, fallback)
 
 
 def _exported_top_k(root: Path, name: str, entry: dict[str, Any]) -> int:
