@@ -392,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     enhance.set_defaults(func=cmd_enhance)
     # --- enhance (end) ---
     # --- models (begin) ---
-    from appliance.models import MODELS_DIR
+    from appliance.models import MATCHER_DEPTHS, MODELS_DIR
 
     models = sub.add_parser("models", help="the learned models: export them to ONNX, list the shipped ones")
     models_sub = models.add_subparsers(dest="models_command", required=True)
@@ -413,10 +413,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--matcher-depths",
         type=int,
         nargs="*",
-        default=[4, 3],
+        default=list(MATCHER_DEPTHS),
         metavar="N",
-        help="also export LighterGlue stopped after N of its 6 layers, as lighterglue-dN (default 4 3; none: "
-        "only the full network)",
+        help="also export LighterGlue stopped after N of its 6 layers, as lighterglue-dN (default "
+        f"{' '.join(map(str, MATCHER_DEPTHS))}; none: only the full network)",
     )
     m_export.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     m_export.set_defaults(func=cmd_models_export)

@@ -12,6 +12,7 @@ from typing import Any
 
 from appliance.config import LocatorSettings
 from appliance.locator import registry
+from appliance.models import MATCHER_DEPTHS, MATCHER_NAME, depth_name
 from appliance.settings import build
 
 
@@ -57,15 +58,15 @@ PRESETS: dict[str, Method] = {
                 f"imssp-d{d}",
                 "imssp",
                 f"IMSSP with LighterGlue stopped after layer {d} of 6",
-                imssp={"onnx": {"matcher": f"lighterglue-d{d}"}},
+                imssp={"onnx": {"matcher": depth_name(d)}},
             )
-            for d in (4, 3)
+            for d in MATCHER_DEPTHS
         ),
         _preset(
             "imssp-cascade",
             "imssp",
             "IMSSP with LighterGlue stopped after layer 4, all 6 layers where its matches are weakly supported",
-            imssp={"onnx": {"matcher": "lighterglue-d4", "fallback_matcher": "lighterglue"}},
+            imssp={"onnx": {"matcher": depth_name(4), "fallback_matcher": MATCHER_NAME}},
         ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(

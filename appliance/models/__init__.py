@@ -20,6 +20,16 @@ EXTRACTOR_NAME = "xfeat"
 # descriptors for its top-K only, so a 512-keypoint graph skips three quarters of that work.
 SORTING_EXTRACTOR_NAME = "xfeat-sorting"
 MATCHER_NAME = "lighterglue"
+# LighterGlue stopped after these many of its 6 layers, exported beside the full network (its own trained
+# match heads there): about 2/3 and 1/2 of the arithmetic (README, 'IMSSP speed').
+MATCHER_DEPTHS = (4, 3)
+
+
+def depth_name(depth: int) -> str:
+    """Manifest name (and file stem) of LighterGlue stopped after ``depth`` layers."""
+    return f"{MATCHER_NAME}-d{depth}"
+
+
 DESCRIPTOR_DIM = 64
 
 # Graph input/output names (the manifest and the runtime rely on them).
@@ -36,10 +46,12 @@ __all__ = [
     "EXTRACTOR_OUTPUTS",
     "MANIFEST_FORMAT",
     "MANIFEST_NAME",
+    "MATCHER_DEPTHS",
     "MATCHER_INPUTS",
     "MATCHER_NAME",
     "MATCHER_OUTPUTS",
     "MATCHER_SCORE_INPUTS",
     "MODELS_DIR",
     "SORTING_EXTRACTOR_NAME",
+    "depth_name",
 ]

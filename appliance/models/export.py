@@ -30,10 +30,12 @@ from appliance.models import (
     EXTRACTOR_OUTPUTS,
     MANIFEST_FORMAT,
     MANIFEST_NAME,
+    MATCHER_DEPTHS,
     MATCHER_INPUTS,
     MATCHER_NAME,
     MATCHER_OUTPUTS,
     SORTING_EXTRACTOR_NAME,
+    depth_name,
 )
 
 log = logging.getLogger("appliance.models.export")
@@ -47,9 +49,6 @@ DEFAULT_OPSET = 18  # GridSample-free graphs; 18 is read by ONNX Runtime >= 1.14
 DEFAULT_TOP_K = 2048  # keypoints per image in the extractor graph; the runtime takes the best top_k of them
 DEFAULT_SORTING_TOP_K = 512  # keypoints of the sorting-crop graph (locator.imssp.onnx.top_k_sorting)
 N_LAYERS = 6  # LighterGlue's layers (definitions.lighterglue.N_LAYERS; not imported here: that module needs torch)
-# Shallower LighterGlue graphs exported beside the full one (locator.imssp.onnx.matcher selects): its own
-# trained heads after layers 4 and 3, about 2/3 and 1/2 of the arithmetic (README, 'IMSSP speed').
-DEFAULT_MATCHER_DEPTHS = (4, 3)
 DETECTION_THRESHOLD = 0.05  # XFeat's default heat-map threshold
 NMS_KERNEL = 5
 
@@ -151,7 +150,7 @@ def export_models(
     *,
     top_k: int = DEFAULT_TOP_K,
     sorting_top_k: int = DEFAULT_SORTING_TOP_K,
-    matcher_depths: Sequence[int] = DEFAULT_MATCHER_DEPTHS,
+    matcher_depths: Sequence[int] = MATCHER_DEPTHS,
     opset: int = DEFAULT_OPSET,
     progress: Callable[[str], None] = log.info,
 ) -> dict[str, Any]:
@@ -490,11 +489,6 @@ def _verify_sorting(ort: Any, xfeat_bytes: bytes, sorting_bytes: bytes, top_k: i
     if worst > 1e-5:
         raise GangueError(f"XFeat sorting graph check: differs from the main graph's first {top_k} by {worst}")
     return {"keypoints": n, "max_diff_from_main_graph": worst}
-
-
-def depth_name(depth: int) -> str:
-    """Manifest name (and file stem) of LighterGlue stopped after ``depth`` layers."""
-    return f"{MATCHER_NAME}-d{depth}"
 
 
 def _verify(
