@@ -208,9 +208,40 @@ def cmd_models_export(args: argparse.Namespace) -> int:
         sorting_top_k=args.sorting_top_k,
         matcher_depths=args.matcher_depths,
         opset=args.opset,
+        finetuned=args.finetuned,
         progress=progress,
     )
     _print_models(args.out, manifest)
+    return 0
+
+
+def cmd_models_finetune(args: argparse.Namespace) -> int:
+    from appliance.models.export import export_models, finetuned_checkpoints
+    from appliance.models.training.finetune import finetune_matcher
+    from appliance.models.training.lighterglue import FinetuneSettings
+
+    settings = [
+        FinetuneSettings(
+            depth=d, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, eval_every=args.eval_every
+        )
+        for d in args.depths
+    ]
+    written = finetune_matcher(
+        args.checkpoints,
+        scenes=args.scenes,
+        held_out_scenes=args.held_out_scenes,
+        settings=settings,
+        threads=args.threads,
+        progress=_models_progress,
+    )
+    if args.no_export:
+        names = " ".join(map(str, written))
+        print(f"checkpoints {names}; export them with: gangue models export --finetuned {names}")
+        return 0
+    # Every checkpoint of that folder (the one just written among them), with the published models.
+    manifest = export_models(args.out, finetuned=finetuned_checkpoints(args.checkpoints), progress=_models_progress)
+    _print_models(args.out, manifest)
+    print(f"use one: locator.imssp.onnx.matcher: {written[0].stem}")
     return 0
 
 
@@ -285,6 +316,15 @@ def _print_models(models_dir: Path, manifest: dict[str, object]) -> bool:
                 f"  from {src.get('package', '?')} {src.get('version', '?')} {src.get('weights_file', '?')} "
                 f"(sha256 {str(src.get('weights_sha256', '?'))[:16]}...), licence {src.get('licence', '?')} "
                 f"({src.get('licence_file', '?')}; copy: {src.get('licence_copy', '?')})"
+            )
+        tuned = src.get("fine_tuned")
+        if isinstance(tuned, dict):
+            after, steps = tuned.get("held_out_after", {}), tuned.get("settings", {}).get("steps", "?")
+            print(
+                f"  fine-tuned here ({tuned.get('by', '?')}) from checkpoint {tuned.get('checkpoint', '?')} "
+                f"(sha256 {str(tuned.get('checkpoint_sha256'))[:16]}...): {steps} steps on "
+                f"{tuned.get('data', {}).get('scenes', '?')} simulated belt scenes, held-out matcher precision "
+                f"{after.get('precision', float('nan')):.1f} % / recall {after.get('recall', float('nan')):.1f} %"
             )
         detail = f"top-K {exp['top_k']}" if "top_k" in exp else str(exp.get("keypoint_count", ""))
         if "layers_run" in exp:
@@ -392,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     enhance.set_defaults(func=cmd_enhance)
     # --- enhance (end) ---
     # --- models (begin) ---
-    from appliance.models import MATCHER_DEPTHS, MODELS_DIR
+    from appliance.models import FINETUNED_DIR, MATCHER_DEPTHS, MODELS_DIR
 
     models = sub.add_parser("models", help="the learned models: export them to ONNX, list the shipped ones")
     models_sub = models.add_subparsers(dest="models_command", required=True)
@@ -419,7 +459,47 @@ def build_parser() -> argparse.ArgumentParser:
         f"{' '.join(map(str, MATCHER_DEPTHS))}; none: only the full network)",
     )
     m_export.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
+    m_export.add_argument(
+        "--finetuned",
+        type=Path,
+        nargs="*",
+        default=None,
+        metavar="PT",
+        help=f"fine-tuned matcher checkpoints (gangue models finetune) to export as matchers of their name "
+        f"(default: those in {FINETUNED_DIR}; none: no fine-tuned matcher)",
+    )
     m_export.set_defaults(func=cmd_models_export)
+    m_tune = models_sub.add_parser(
+        "finetune",
+        help="fine-tune LighterGlue on the pipeline's own matcher inputs from simulated belt scenes, then export "
+        "it (needs [export])",
+        description="Render belt scenes at seeds the benchmark never uses, extract them as the sorting-time path "
+        "does, fine-tune the published LighterGlue stopped after --depth layers, write the checkpoint and its "
+        "summary, and export it (with the other models, byte-identical) as the matcher lighterglue-belt-d<depth>. "
+        "Deterministic for a given seed and thread count.",
+    )
+    m_tune.add_argument(
+        "--depths",
+        type=int,
+        nargs="+",
+        default=[4],
+        metavar="N",
+        help="layers run, then that layer's match head; one fine-tuning per depth on the same scenes (default 4)",
+    )
+    m_tune.add_argument("--scenes", type=int, default=900, help="scenes rendered (2 matcher calls each; default 900)")
+    m_tune.add_argument("--held-out-scenes", type=int, default=90, help="the last N scenes, for the evaluation")
+    m_tune.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    m_tune.add_argument("--batch", type=int, default=4, help="matcher calls per step (default 4)")
+    m_tune.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    m_tune.add_argument("--eval-every", type=int, default=500, help="evaluate the held-out scenes every N steps")
+    m_tune.add_argument("--seed", type=int, default=0, help="sample order and initialisation seed (default 0)")
+    m_tune.add_argument("--threads", type=int, default=2)
+    m_tune.add_argument(
+        "--checkpoints", type=Path, default=FINETUNED_DIR, help=f"checkpoint folder (default {FINETUNED_DIR})"
+    )
+    m_tune.add_argument("--out", type=Path, default=MODELS_DIR, help=f"models folder (default {MODELS_DIR})")
+    m_tune.add_argument("--no-export", action="store_true", help="write the checkpoint only")
+    m_tune.set_defaults(func=cmd_models_finetune)
     from appliance.models.runtime import SPSG_MODELS_DIR
 
     m_spsg = models_sub.add_parser(

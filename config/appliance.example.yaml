@@ -167,7 +167,9 @@ locator:
       providers: [cpu]
       # Matcher model: lighterglue (all 6 layers), or lighterglue-d4 / lighterglue-d3, the same network
       # stopped after 4 / 3 layers with its own trained head there: faster, fewer matches (README,
-      # 'IMSSP speed').
+      # 'IMSSP speed'); or lighterglue-belt-d4, the 4-layer network fine-tuned on simulated belt
+      # scenes (gangue models finetune): about the full network's recall at the 4-layer speed there;
+      # check it on your belt with gangue bench (README, 'Fine-tuning the matcher').
       matcher: lighterglue
       # A deeper matcher run on the same turned copy when one homography explains fewer than
       # 2 x geometry.min_inliers of the first matcher's matches (matcher: lighterglue-d4 with

@@ -211,6 +211,26 @@ def test_onnx_matcher_matches_pytorch(xfeat_def: Any, glue_def: Any, name: str, 
         assert abs(c - float(ms0[i])) < 1e-3
 
 
+def test_onnx_finetuned_matcher_matches_its_checkpoint(xfeat_def: Any) -> None:
+    """The shipped fine-tuned graph is the committed checkpoint (gangue models finetune), exported."""
+    from appliance.models import FINETUNED_DIR, finetuned_name
+    from appliance.models.definitions.lighterglue import LighterGlue
+
+    entry = read_manifest(MODELS_DIR)["models"][finetuned_name(4)]
+    ckpt = MODELS_DIR / entry["source"]["fine_tuned"]["checkpoint"]
+    assert ckpt == FINETUNED_DIR / f"{finetuned_name(4)}.pt"
+    glue = LighterGlue(depth=entry["export"]["layers_run"]).eval()
+    glue.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=True))
+    k0, k1, d0, d1, s0, s1 = _pair(xfeat_def)
+    m0, ms0 = (t[0].numpy() for t in glue(*(torch.from_numpy(x)[None] for x in (k0, k1, d0, d1, s0, s1))))
+    got = Matcher(MODELS_DIR / entry["file"], threshold=0.1).match(
+        k0, d0, k1, d1, (int(s0[0]), int(s0[1])), (int(s1[0]), int(s1[1]))
+    )
+    torch_set = {(i, int(m0[i])) for i in np.flatnonzero((m0 >= 0) & (ms0 > 0.1))}
+    assert len(torch_set) > 150
+    assert len(torch_set ^ set(map(tuple, got.matches.tolist()))) <= max(2, 0.01 * len(torch_set))
+
+
 @pytest.mark.slow
 def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
     from appliance.models.export import export_models
@@ -223,5 +243,5 @@ def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
     opset = manifest["models"]["xfeat"]["export"]["opset"]
     fresh = export_models(tmp_path, top_k=top_k, sorting_top_k=sorting_top_k, opset=opset)
     assert set(fresh["models"]) == set(manifest["models"])
-    for name in ("xfeat", "xfeat-sorting", "lighterglue", "lighterglue-d4", "lighterglue-d3"):
+    for name in manifest["models"]:  # the fine-tuned matcher too, from its committed checkpoint
         assert fresh["models"][name]["sha256"] == manifest["models"][name]["sha256"], name

@@ -12,7 +12,7 @@ from typing import Any
 
 from appliance.config import LocatorSettings
 from appliance.locator import registry
-from appliance.models import MATCHER_DEPTHS, MATCHER_NAME, depth_name
+from appliance.models import MATCHER_DEPTHS, MATCHER_NAME, depth_name, finetuned_name
 from appliance.settings import build
 
 
@@ -67,6 +67,21 @@ PRESETS: dict[str, Method] = {
             "imssp",
             "IMSSP with LighterGlue stopped after layer 4, all 6 layers where its matches are weakly supported",
             imssp={"onnx": {"matcher": depth_name(4), "fallback_matcher": MATCHER_NAME}},
+        ),
+        # LighterGlue stopped after layer 4 and fine-tuned here on the pipeline's matcher inputs of simulated belt
+        # scenes (gangue models finetune), alone and as the first of the cascade.
+        _preset(
+            "imssp-belt-d4",
+            "imssp",
+            "IMSSP with LighterGlue stopped after layer 4, fine-tuned on simulated belt scenes",
+            imssp={"onnx": {"matcher": finetuned_name(4)}},
+        ),
+        _preset(
+            "imssp-belt-cascade",
+            "imssp",
+            "IMSSP with the fine-tuned 4-layer LighterGlue, all 6 published layers where its matches are weakly "
+            "supported",
+            imssp={"onnx": {"matcher": finetuned_name(4), "fallback_matcher": MATCHER_NAME}},
         ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(

@@ -14,7 +14,7 @@ turn, estimated from the descriptors alone (see :func:`_turn_order`); the next (
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -123,11 +123,12 @@ class ImsspLocator(Locator):
             out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h) + origin))
         return out
 
-    def _match(
-        self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
-    ) -> MatchSet:
+    def _sorting_features(
+        self, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
+    ) -> tuple[Features, np.ndarray, float]:
+        """XFeat features of the crop resampled to the recognition scale and enhanced; their keypoints in
+        crop pixels; and the resampling factor (network pixels per crop pixel, the smaller axis's)."""
         t0 = time.perf_counter()
-        turned: list[TurnedFeatures] = prepared.features
         # Resample the crop to the recognition scale: the network then sees the rock at the size it was
         # recognised at, and a smaller crop is faster.
         ch, cw = sorting_crop.shape[:2]
@@ -146,27 +147,42 @@ class ImsspLocator(Locator):
         t2 = time.perf_counter()
         k = self.onnx.top_k_sorting
         fs = self.models.extractor_for(k, masked=self.imssp.pad).extract(crop, top_k=k, pad=self.imssp.pad)
-        t3 = time.perf_counter()
         timings["resample"] = (t1 - t0) * 1e3
         timings["enhance"] = (t2 - t1) * 1e3
-        timings["features"] = (t3 - t2) * 1e3
-        empty = np.zeros((0, 2), np.float64)
+        timings["features"] = (time.perf_counter() - t2) * 1e3
         # Pixel centres, not corners, scale: (x + 0.5) / f - 0.5 (half a sorting pixel off otherwise).
         all_dst = (fs.keypoints.astype(np.float64) + 0.5) / np.array([fx, fy]) - 0.5
+        return fs, all_dst, min(fx, fy)
+
+    def _matcher_inputs(
+        self, turned: list[TurnedFeatures], fs: Features, all_dst: np.ndarray, f: float
+    ) -> Iterator[tuple[int, Features, np.ndarray | None]]:
+        """What the matcher is given, best turned copy first (up to ``rotation_candidates``): the copy's index,
+        the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
+        # Pre-select the turn from the descriptors alone (about a millisecond per turned copy instead of a
+        # matcher run, 35 ms, per turn). 3 network pixels, in sorting pixels.
+        order = _turn_order(turned, fs, all_dst, 3.0 / f)
+        keep_n = self.imssp.sorting_preselect
+        for i in order[: self.imssp.rotation_candidates]:
+            sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
+            yield i, sub, idx
+
+    def _match(
+        self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
+    ) -> MatchSet:
+        turned: list[TurnedFeatures] = prepared.features
+        fs, all_dst, f = self._sorting_features(sorting_crop, timings, scale_hint)
+        t3 = time.perf_counter()
+        empty = np.zeros((0, 2), np.float64)
         all_src = turned[0].keypoints_original if turned else empty
         if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
             timings["match"] = 0.0
             return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
-        # Pre-select the turn from the descriptors alone (about a millisecond per turned copy instead of a
-        # matcher run, 35 ms, per turn). 3 network pixels, in sorting pixels.
-        order = _turn_order(turned, fs, all_dst, 3.0 / min(fx, fy))
         best: tuple[int, np.ndarray, np.ndarray] | None = None
         best_support = -1
         geometry = self.settings.geometry
-        keep_n = self.imssp.sorting_preselect
         plenty = 2 * geometry.min_inliers  # supported matches enough for a verified fit: no other matcher run
-        for i in order[: self.imssp.rotation_candidates]:
-            sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
+        for i, sub, idx in self._matcher_inputs(turned, fs, all_dst, f):
             for matcher in (self.models.matcher, self.models.fallback_matcher):
                 if matcher is None:
                     break

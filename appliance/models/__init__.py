@@ -30,6 +30,17 @@ def depth_name(depth: int) -> str:
     return f"{MATCHER_NAME}-d{depth}"
 
 
+# LighterGlue fine-tuned here on the pipeline's own matcher inputs (``gangue models finetune``): checkpoints
+# in this folder (each with a .json summary) are exported as matchers of the same name.
+FINETUNED_DIR = MODELS_DIR / "lighterglue-belt"
+FINETUNED_PREFIX = f"{MATCHER_NAME}-belt-d"
+
+
+def finetuned_name(depth: int) -> str:
+    """Manifest name (file stem of the checkpoint and the graph) of LighterGlue fine-tuned at ``depth``."""
+    return f"{FINETUNED_PREFIX}{depth}"
+
+
 DESCRIPTOR_DIM = 64
 
 # Graph input/output names (the manifest and the runtime rely on them).
@@ -44,6 +55,8 @@ __all__ = [
     "EXTRACTOR_INPUTS",
     "EXTRACTOR_NAME",
     "EXTRACTOR_OUTPUTS",
+    "FINETUNED_DIR",
+    "FINETUNED_PREFIX",
     "MANIFEST_FORMAT",
     "MANIFEST_NAME",
     "MATCHER_DEPTHS",
@@ -54,4 +67,5 @@ __all__ = [
     "MODELS_DIR",
     "SORTING_EXTRACTOR_NAME",
     "depth_name",
+    "finetuned_name",
 ]

@@ -28,6 +28,8 @@ from appliance.models import (
     EXTRACTOR_INPUTS,
     EXTRACTOR_NAME,
     EXTRACTOR_OUTPUTS,
+    FINETUNED_DIR,
+    FINETUNED_PREFIX,
     MANIFEST_FORMAT,
     MANIFEST_NAME,
     MATCHER_DEPTHS,
@@ -36,6 +38,7 @@ from appliance.models import (
     MATCHER_OUTPUTS,
     SORTING_EXTRACTOR_NAME,
     depth_name,
+    finetuned_name,
 )
 
 log = logging.getLogger("appliance.models.export")
@@ -152,12 +155,15 @@ def export_models(
     sorting_top_k: int = DEFAULT_SORTING_TOP_K,
     matcher_depths: Sequence[int] = MATCHER_DEPTHS,
     opset: int = DEFAULT_OPSET,
+    finetuned: Sequence[Path] | None = None,
     progress: Callable[[str], None] = log.info,
 ) -> dict[str, Any]:
     """Export the models to ``out_dir`` (created), check them with ONNX Runtime, write the manifest; return it.
     ``sorting_top_k``: also export XFeat with this smaller top-K for the sorting crop (0: do not).
     ``matcher_depths``: also export LighterGlue stopped after this many layers, each as ``lighterglue-d<N>``
-    (its own trained match head after layer N; the full 6 layers are always ``lighterglue``)."""
+    (its own trained match head after layer N; the full 6 layers are always ``lighterglue``).
+    ``finetuned``: checkpoints of ``gangue models finetune`` (``lighterglue-belt-d<N>.pt`` beside its ``.json``
+    summary), each exported as the matcher of that name; None: those in ``models/lighterglue-belt``."""
     torch, onnx, ort = _require_tooling()
     from torch.export import Dim
 
@@ -176,6 +182,8 @@ def export_models(
         )
     if not 17 <= opset <= 23:
         raise GangueError(f"--opset must be in [17, 23], got {opset}")
+    tuned_files = finetuned_checkpoints() if finetuned is None else [Path(p) for p in finetuned]
+    tuned_info = {p: _finetuned_summary(p) for p in tuned_files}
     dist, files, licence_file = _source_files()
     out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -222,6 +230,15 @@ def export_models(
         g = LighterGlue(depth=depth).eval()
         g.load_state_dict(glue.state_dict())
         shallow[depth] = (g, export_graph(torch, onnx, g, kp, MATCHER_INPUTS, MATCHER_OUTPUTS, glue_dyn, opset))
+    tuned: dict[str, tuple[Any, Any, Path, dict[str, Any]]] = {}
+    for path, summary in tuned_info.items():
+        depth = int(summary["settings"]["depth"])
+        progress(f"exporting the fine-tuned {path.stem} ({depth} layers) from {path}")
+        g = LighterGlue(depth=depth)
+        g.load_state_dict(torch.load(path, map_location="cpu", weights_only=True), strict=True)
+        g.eval()
+        graph = export_graph(torch, onnx, g, kp, MATCHER_INPUTS, MATCHER_OUTPUTS, glue_dyn, opset)
+        tuned[path.stem] = (g, graph, path, summary)
 
     progress("checking the ONNX graphs against PyTorch with ONNX Runtime")
     checks = _verify(
@@ -230,7 +247,8 @@ def export_models(
         xfeat,
         xfeat_onnx.SerializeToString(),
         {MATCHER_NAME: (glue, glue_onnx.SerializeToString())}
-        | {depth_name(d): (g, m.SerializeToString()) for d, (g, m) in shallow.items()},
+        | {depth_name(d): (g, m.SerializeToString()) for d, (g, m) in shallow.items()}
+        | {name: (g, m.SerializeToString()) for name, (g, m, _, _) in tuned.items()},
     )
     if sorting_onnx is not None:
         checks[SORTING_EXTRACTOR_NAME] = _verify_sorting(
@@ -244,8 +262,11 @@ def export_models(
     shallow_paths = {d: out_dir / f"{depth_name(d)}.onnx" for d in shallow}
     for d, (_, m) in shallow.items():
         _save_onnx(onnx, m, shallow_paths[d])
-    for stale in out_dir.glob(f"{MATCHER_NAME}-d*.onnx"):
-        if stale not in shallow_paths.values():
+    tuned_paths = {name: out_dir / f"{name}.onnx" for name in tuned}
+    for name, (_, m, _, _) in tuned.items():
+        _save_onnx(onnx, m, tuned_paths[name])
+    for stale in (*out_dir.glob(f"{MATCHER_NAME}-d*.onnx"), *out_dir.glob(f"{FINETUNED_PREFIX}*.onnx")):
+        if stale not in shallow_paths.values() and stale not in tuned_paths.values():
             stale.unlink()
     sorting_path = out_dir / f"{SORTING_EXTRACTOR_NAME}.onnx"
     if sorting_onnx is not None:
@@ -336,6 +357,29 @@ def export_models(
         manifest["models"][name] = model_entry(
             "matcher", path, matcher_source, shallow_export, matcher_inputs, matcher_outputs("confidence")
         )
+    for name, (_, _, ckpt, summary) in tuned.items():
+        tuned_source = {
+            **matcher_source,
+            "fine_tuned": {
+                "by": "gangue models finetune",
+                "checkpoint": _relative(ckpt, out_dir),
+                "checkpoint_sha256": summary["checkpoint_sha256"],
+                "settings": summary["settings"],
+                "data": summary["data"],
+                "held_out_before": summary["held_out_before"],
+                "held_out_after": summary["held_out_after"],
+            },
+        }
+        depth = int(summary["settings"]["depth"])
+        tuned_export = {
+            **matcher_export,
+            "layers_run": depth,
+            "match_head": f"the head after layer {depth}, fine-tuned with the layers it reads",
+            "check": checks[name],
+        }
+        manifest["models"][name] = model_entry(
+            "matcher", tuned_paths[name], tuned_source, tuned_export, matcher_inputs, matcher_outputs("confidence")
+        )
     if sorting_onnx is not None:
         sorting_export = {
             **extractor_export,
@@ -354,6 +398,38 @@ def export_models(
     write_manifest(out_dir, manifest)
     progress(f"wrote {xfeat_path} ({xfeat_path.stat().st_size} B), {glue_path} ({glue_path.stat().st_size} B)")
     return manifest
+
+
+def finetuned_checkpoints(folder: Path = FINETUNED_DIR) -> list[Path]:
+    """The fine-tuned matcher checkpoints in ``folder`` (those with a ``.json`` summary beside them), by name."""
+    return sorted(p for p in folder.glob(f"{FINETUNED_PREFIX}*.pt") if p.with_suffix(".json").is_file())
+
+
+def _finetuned_summary(path: Path) -> dict[str, Any]:
+    """The checkpoint's summary, after checking that it describes this file (sha256) and names a depth."""
+    summary_path = path.with_suffix(".json")
+    try:
+        summary = json.loads(summary_path.read_text())
+        depth = int(summary["settings"]["depth"])
+        expected = str(summary["checkpoint_sha256"])
+    except FileNotFoundError as exc:
+        raise GangueError(f"{path}: no summary {summary_path} beside it (written by gangue models finetune)") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise GangueError(f"{summary_path}: not a gangue models finetune summary ({exc!r})") from exc
+    if not path.is_file():
+        raise GangueError(f"{path}: fine-tuned checkpoint not found")
+    if sha256_file(path) != expected:
+        raise GangueError(f"{path}: sha256 differs from the one its summary {summary_path.name} records")
+    if path.stem != finetuned_name(depth):
+        raise GangueError(f"{path}: its summary says depth {depth}, so the file must be {finetuned_name(depth)}.pt")
+    return dict(summary)
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(path)
 
 
 # --- shared with export_spsg: one graph's export, a manifest entry, the manifest file ----------------------

@@ -1,0 +1,101 @@
+# mypy: disable-error-code="import-not-found,import-untyped,misc,no-any-return"
+"""``gangue models finetune``: LighterGlue fine-tuned on the pipeline's matcher inputs, then exported.
+
+Render belt scenes at non-benchmark seeds and run the shipped extractors on them as the sorting-time path
+does (:mod:`matcher_data`), fine-tune the published LighterGlue stopped after ``depth`` layers
+(:mod:`lighterglue`), write ``lighterglue-belt-d<depth>.pt`` with its summary and log to the checkpoint
+folder, and export it (with the rest, byte-identical) into the models folder as the matcher
+``lighterglue-belt-d<depth>``. Export environment only (torch).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from appliance.models import MODELS_DIR, finetuned_name
+from appliance.models.runtime import read_manifest, sha256_file
+
+
+def finetune_matcher(
+    out_dir: Path,
+    *,
+    scenes: int,
+    held_out_scenes: int,
+    settings: Sequence[Any],
+    threads: int = 2,
+    models_dir: Path = MODELS_DIR,
+    progress: Callable[[str], None] = print,
+) -> list[Path]:
+    """Render and extract the scenes once, then fine-tune once per entry of ``settings`` (a
+    :class:`~appliance.models.training.lighterglue.FinetuneSettings` each, one per depth); write each
+    checkpoint, its summary (``.json``) and log (``.jsonl``); return the checkpoints."""
+    import torch
+
+    from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
+    from appliance.models.training.data import TRAIN_SEED_BASE
+    from appliance.models.training.lighterglue import finetune
+    from appliance.models.training.matcher_data import pipeline_samples
+
+    if held_out_scenes >= scenes:
+        raise ValueError(f"--held-out-scenes {held_out_scenes} must be below --scenes {scenes}")
+    depths = [s.depth for s in settings]
+    if len(set(depths)) != len(depths):
+        raise ValueError(f"one fine-tuning per depth, got depths {depths}")
+    dist, files, _ = _source_files()
+    reference = torch.load(files[LIGHTERGLUE_WEIGHTS], map_location="cpu", weights_only=True)
+    progress(f"rendering {scenes} belt scenes at seeds {TRAIN_SEED_BASE}+ and extracting them as the pipeline does")
+    samples = pipeline_samples(scenes, seed=TRAIN_SEED_BASE, log=progress)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(models_dir)
+    extractors = {
+        n: {"file": e["file"], "sha256": sha256_file(models_dir / e["file"])}
+        for n, e in manifest["models"].items()
+        if e.get("role") in ("extractor", "sorting_extractor")
+    }
+    written: list[Path] = []
+    for one in settings:
+        name = finetuned_name(one.depth)
+        log_path = out_dir / f"{name}.jsonl"
+        with log_path.open("w") as log_file:
+
+            def log(entry: dict[str, object]) -> None:
+                log_file.write(json.dumps(entry) + "\n")
+                log_file.flush()
+                held = entry.get("held_out")
+                extra = f", held out {held}" if held else ""
+                progress(f"step {entry['step']}: loss {float(entry['loss']):.4f}{extra}")  # type: ignore[arg-type]
+
+            progress(f"fine-tuning {name}: {one.steps} steps of {one.batch} matcher calls")
+            glue, summary = finetune(reference, samples, one, held_out_scenes=held_out_scenes, threads=threads, log=log)
+        summary.update(
+            {
+                "name": name,
+                "base_weights": {
+                    "package": dist.metadata["Name"],
+                    "version": dist.version,
+                    "weights_file": LIGHTERGLUE_WEIGHTS,
+                    "weights_sha256": sha256_file(files[LIGHTERGLUE_WEIGHTS]),
+                },
+                "data": {
+                    "scenes": scenes,
+                    "held_out_scenes": held_out_scenes,
+                    "scene_seeds_from": TRAIN_SEED_BASE,
+                    "source": "simulator.datasets, every level of GD-OT/ST/RT/CX in turn, at non-benchmark seeds",
+                    "matcher_calls_per_scene": 2,
+                    "features_from": extractors,
+                },
+                "threads": threads,
+                "torch": torch.__version__,
+            }
+        )
+        ckpt = out_dir / f"{name}.pt"
+        state = {k: v.detach().clone().contiguous() for k, v in glue.state_dict().items()}
+        torch.save(state, ckpt)
+        summary["checkpoint_sha256"] = sha256_file(ckpt)
+        ckpt.with_suffix(".json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+        progress(f"wrote {ckpt} and its summary {ckpt.with_suffix('.json')}")
+        written.append(ckpt)
+    return written

@@ -1,0 +1,75 @@
+"""The matcher's fine-tuning samples are the sorting-time path's own matcher inputs (no torch needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.bench.metrics import project
+from appliance.config import LocatorSettings
+from appliance.locator.imssp import ImsspLocator
+from appliance.models.training.data import TRAIN_SEED_BASE
+from appliance.models.training.matcher_data import pipeline_samples
+from simulator.datasets import make_pair
+
+
+@pytest.fixture(scope="module")
+def samples() -> list:
+    return pipeline_samples(2)
+
+
+def test_two_copies_a_scene_at_training_seeds_through_the_levels(samples: list) -> None:
+    assert [s.scene for s in samples] == [0, 0, 1, 1]
+    assert [s.first for s in samples] == [True, False, True, False]
+    assert [s.level for s in samples[::2]] == [("GD-OT", "80cm"), ("GD-OT", "70cm")]
+    preselect = LocatorSettings().imssp.sorting_preselect
+    for s in samples:
+        assert s.kpts0.shape == (len(s.desc0), 2) and s.desc0.shape[1] == 64 and s.src.shape == s.kpts0.shape
+        assert s.kpts1.shape == (len(s.desc1), 2) and len(s.kpts1) == preselect and s.dst.shape == s.kpts1.shape
+        # Keypoints in the network's own pixels (inside the turned copy / the rescaled crop).
+        assert (s.kpts0 >= 0).all() and (s.kpts0 <= np.array(s.size0)).all()
+        assert (s.kpts1 >= 0).all() and (s.kpts1 <= np.array(s.size1)).all()
+    # Not the benchmark's scene (seed 0) but one of the training seeds.
+    bench = make_pair("GD-OT", "80cm", 0)
+    train = make_pair("GD-OT", "80cm", 0, TRAIN_SEED_BASE)
+    assert not np.array_equal(bench.recognition, train.recognition)
+    np.testing.assert_array_equal(samples[0].homography, train.homography)
+
+
+def test_the_first_copy_holds_true_correspondences_in_sorting_pixels(samples: list) -> None:
+    """src (recognition px) projected by the scene's homography lands within 3 px of dst (sorting px) for
+    many keypoints, and those true pairs' descriptors agree better in the copy tried first (the turn nearest
+    the rock's) than in the second (45 degrees off): what the turned copies are for."""
+    for first, second in (samples[0:2], samples[2:4]):
+        agreement = []
+        for s in (first, second):
+            proj = project(s.homography, s.src)
+            d = np.linalg.norm(proj[:, None, :] - s.dst[None, :, :], axis=2)
+            true = np.flatnonzero(d.min(axis=1) <= 3.0)
+            assert len(true) >= 60, len(true)
+            agreement.append(float((s.desc0[true] * s.desc1[d[true].argmin(axis=1)]).sum(axis=1).mean()))
+        assert agreement[0] > agreement[1] + 0.05, agreement
+
+
+def test_the_locator_split_gives_what_match_uses() -> None:
+    """_match is _sorting_features + _matcher_inputs: the turned copy it reports is the first input's."""
+    loc = ImsspLocator(LocatorSettings())
+    pair = make_pair("GD-RT", "+90deg", 0, TRAIN_SEED_BASE)
+    prepared = loc.prepare(pair.recognition, pair.recognition_outline)
+    x0, y0, x1, y1 = pair.search_box
+    crop = pair.sorting[y0:y1, x0:x1]
+    timings: dict[str, float] = {}
+    fs, dst, f = loc._sorting_features(crop, timings, pair.scale_hint)
+    assert {"resample", "enhance", "features"} <= set(timings) and 0 < f < 1
+    first, sub, idx = next(iter(loc._matcher_inputs(prepared.features, fs, dst, f)))
+    assert idx is not None and np.array_equal(sub.keypoints, fs.keypoints[idx])
+    ms = loc._match(prepared, crop, {}, pair.scale_hint)
+    np.testing.assert_array_equal(ms.all_src, prepared.features[first].keypoints_original)
+    np.testing.assert_array_equal(ms.all_dst, dst)
+
+
+def test_benchmark_seeds_and_empty_requests_are_refused() -> None:
+    with pytest.raises(ValueError, match="benchmark's own scenes"):
+        pipeline_samples(1, seed=0)
+    with pytest.raises(ValueError, match="scenes and copies must be >= 1"):
+        pipeline_samples(0)
