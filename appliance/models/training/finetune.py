@@ -3,9 +3,9 @@
 
 Render belt scenes at non-benchmark seeds and run the shipped extractors on them as the sorting-time path
 does (:mod:`matcher_data`), fine-tune the published LighterGlue stopped after ``depth`` layers
-(:mod:`lighterglue`), write ``lighterglue-belt-d<depth>.pt`` with its summary and log to the checkpoint
-folder, and export it (with the rest, byte-identical) into the models folder as the matcher
-``lighterglue-belt-d<depth>``. Export environment only (torch).
+(:mod:`lighterglue`) and write ``lighterglue-belt-d<depth>.pt`` with its summary and log to the checkpoint
+folder; the command then exports it (with the rest, byte-identical) into the models folder as the matcher
+``lighterglue-belt-d<depth>`` (:func:`appliance.models.export.export_models`). Export environment only (torch).
 """
 
 from __future__ import annotations
@@ -13,10 +13,13 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from appliance.models import MODELS_DIR, finetuned_name
 from appliance.models.runtime import read_manifest, sha256_file
+
+if TYPE_CHECKING:
+    from appliance.models.training.lighterglue import FinetuneSettings
 
 
 def finetune_matcher(
@@ -24,14 +27,13 @@ def finetune_matcher(
     *,
     scenes: int,
     held_out_scenes: int,
-    settings: Sequence[Any],
+    settings: Sequence[FinetuneSettings],
     threads: int = 2,
     models_dir: Path = MODELS_DIR,
     progress: Callable[[str], None] = print,
 ) -> list[Path]:
-    """Render and extract the scenes once, then fine-tune once per entry of ``settings`` (a
-    :class:`~appliance.models.training.lighterglue.FinetuneSettings` each, one per depth); write each
-    checkpoint, its summary (``.json``) and log (``.jsonl``); return the checkpoints."""
+    """Render and extract the scenes once, then fine-tune once per entry of ``settings`` (one per depth);
+    write each checkpoint, its summary (``.json``) and log (``.jsonl``); return the checkpoints."""
     import torch
 
     from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
