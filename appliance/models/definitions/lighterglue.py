@@ -233,6 +233,18 @@ class LighterGlue(nn.Module):
         size0: torch.Tensor,
         size1: torch.Tensor,
     ) -> torch.Tensor:
+        return self.log_assignment[self.depth - 1](*self.transformed(kpts0, kpts1, desc0, desc1, size0, size1))
+
+    def transformed(
+        self,
+        kpts0: torch.Tensor,
+        kpts1: torch.Tensor,
+        desc0: torch.Tensor,
+        desc1: torch.Tensor,
+        size0: torch.Tensor,
+        size1: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both images' descriptors after the ``depth`` layers run (what the match head reads)."""
         k0 = normalize_keypoints(kpts0, size0)
         k1 = normalize_keypoints(kpts1, size1)
         d0 = self.input_proj(desc0)
@@ -241,7 +253,7 @@ class LighterGlue(nn.Module):
         enc1 = self.posenc(k1)
         for layer in self.transformers[: self.depth]:
             d0, d1 = layer(d0, d1, enc0, enc1)
-        return self.log_assignment[self.depth - 1](d0, d1)
+        return d0, d1
 
 
 def map_reference_state_dict(

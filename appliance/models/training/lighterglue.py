@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from appliance.models.definitions.lighterglue import N_LAYERS, LighterGlue, normalize_keypoints
+from appliance.models.definitions.lighterglue import N_LAYERS, LighterGlue, mutual_matches
 from appliance.models.training.matcher_data import MatcherSample
 from appliance.models.training.superglue import ground_truth, nll_loss
 
@@ -72,11 +72,7 @@ def to_tensors(sample: MatcherSample) -> _Tensors:
 def augmented_log_assignment(glue: LighterGlue, x: _Tensors) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, M+1, N+1) log assignment with the matchability dustbins (for the loss) and the (B, M, N) part
     the exported graph's mutual filter reads."""
-    k0, k1 = normalize_keypoints(x.k0, x.s0), normalize_keypoints(x.k1, x.s1)
-    d0, d1 = glue.input_proj(x.d0), glue.input_proj(x.d1)
-    enc0, enc1 = glue.posenc(k0), glue.posenc(k1)
-    for layer in glue.transformers[: glue.depth]:
-        d0, d1 = layer(d0, d1, enc0, enc1)
+    d0, d1 = glue.transformed(x.k0, x.k1, x.d0, x.d1, x.s0, x.s1)
     head = glue.log_assignment[glue.depth - 1]
     scores = head(d0, d1)
     b, m, n = scores.shape
@@ -99,10 +95,8 @@ def evaluate(glue: LighterGlue, data: Sequence[_Tensors], threshold: float = EVA
     for x in data:
         aug, scores = augmented_log_assignment(glue, x)
         loss += float(nll_loss(aug, x.m0, x.m1))
-        best, a0 = scores.max(dim=2)
-        a1 = scores.max(dim=1).indices
-        mutual = a1.gather(1, a0) == torch.arange(a0.shape[1]).unsqueeze(0)
-        kept = mutual & (best.exp() > threshold)
+        a0, confidence = mutual_matches(scores)  # the exported graph's own filter (-1: no mutual match)
+        kept = (a0 >= 0) & (confidence > threshold)
         tp += int((kept & (a0 == x.m0)).sum())
         fp += int((kept & (a0 != x.m0) & (x.m0 != -2)).sum())
         positives += int((x.m0 >= 0).sum())
