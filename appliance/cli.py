@@ -549,7 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--quick", action="store_true", help="a few pairs per level (CI) instead of the full 200")
     bench.add_argument("--methods", nargs="+", help="methods by name (default: every available one)")
-    bench.add_argument("--datasets", nargs="+", help="GD-OT, GD-ST, GD-RT, GD-CX (default: all)")
+    bench.add_argument(
+        "--datasets", nargs="+", help="GD-OT, GD-ST, GD-RT, GD-CX (default: all four); GD-PH: held-out photo surfaces"
+    )
     bench.add_argument("--json", type=Path, help="write every table, the P-R curves and the run's metadata as JSON")
     bench.add_argument("--plots", type=Path, help="write P-R curves and match pictures (PNG) into this folder")
     bench.add_argument("--markdown", type=Path, help="write the results file (machine, date, command, tables)")

@@ -12,6 +12,11 @@ Datasets (named after the seed's, Section "Experiment"; each level is one test c
   (50-80 cm, 0.7-1 alpha, -90..90 deg), as the seed's complex-belt figures mix those conditions.
   The seed sets 50 cm / alpha / 0 deg for its scale and rotation sets, and those defaults hold here wherever a
   dataset does not vary a condition.
+- GD-PH, held-out validation (VALIDATION_DATASETS, not in DATASETS: no training data generator renders it):
+  every rock dressed in a real photograph that no simulated texture and no fine-tuning used
+  (simulator.photos: Debian's opencv-doc images, other scikit-image photos), at "plain" (50 cm, 0 deg),
+  "turned" (0..360 deg), "scaled" (50-80 cm, 0.5-0.9 alpha drawn) and "mixed" (GD-CX mixed's conditions).
+  It checks that a matcher tuned on the simulator's rocks is not merely tuned to their textures.
 
 Cameras and conventions (world = the sorting camera's belt frame, mm, x along travel, y across, as in scene.py):
 
@@ -45,6 +50,7 @@ Per-process caches (belt texture, rock pools, targets) make a pair cost about 0.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Iterator
@@ -55,6 +61,8 @@ import numpy as np
 from appliance.belt import BeltGeometry, GraspPose, rect_pose
 from appliance.config import TrackingSettings
 from calibration.model import SortingCalibration
+from simulator.photos import clear_cache as clear_photo_cache
+from simulator.photos import validation_photos
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import (
     FOREIGN_MATERIALS,
@@ -73,6 +81,7 @@ from simulator.scene import (
     dusted,
     make_foreign_object,
     outline_rect,
+    photographed,
     place_touching,
     polygons_overlap,
     random_slag,
@@ -120,6 +129,7 @@ class Level:
     slag: bool = False
     foreign: bool = False
     harsh: bool = False  # harsher lighting, blur and JPEG
+    photo: bool = False  # every rock dressed in a real photograph (simulator.photos), the GD-PH validation set
 
     def describe(self) -> str:
         def vals(v: tuple[float, ...], unit: str) -> str:
@@ -130,6 +140,8 @@ class Level:
         extra = [n for n, on in (("water", self.water), ("slag", self.slag), ("foreign", self.foreign)) if on]
         if self.harsh:
             extra.append("harsh light/blur/JPEG")
+        if self.photo:
+            extra.append("photographed surfaces")
         return ", ".join([vals(self.distances_cm, " cm"), vals(self.alphas, " alpha"), rot, *extra])
 
 
@@ -197,12 +209,33 @@ DATASETS: dict[str, Dataset] = {
 }
 
 
+# Held out: not in DATASETS, so neither the default benchmark nor any training data generator
+# (appliance.models.training iterates DATASETS) ever renders it; `gangue bench --datasets GD-PH` does.
+VALIDATION_DATASETS: dict[str, Dataset] = {
+    d.name: d
+    for d in (
+        Dataset(
+            "GD-PH",
+            "photographed surfaces (held out)",
+            5,
+            (
+                Level("plain", photo=True),
+                Level("turned", rotation_deg=(0.0, 360.0), photo=True),
+                Level("scaled", distances_cm=(50.0, 60.0, 70.0, 80.0), alphas=(0.5, 0.7, 0.9), photo=True),
+                dataclasses.replace(DATASETS["GD-CX"].level("mixed"), photo=True),  # GD-CX mixed's conditions
+            ),
+        ),
+    )
+}
+
+
 def get_dataset(name: str) -> Dataset:
-    """A dataset by name (case-insensitive); the error lists the valid names."""
-    for key, ds in DATASETS.items():
+    """A dataset by name (case-insensitive), the seed's or a validation set; the error lists the valid names."""
+    for key, ds in {**DATASETS, **VALIDATION_DATASETS}.items():
         if key.lower() == name.strip().lower():
             return ds
-    raise KeyError(f"unknown dataset {name!r}; valid datasets: {', '.join(DATASETS)}")
+    valid = ", ".join([*DATASETS, *VALIDATION_DATASETS])
+    raise KeyError(f"unknown dataset {name!r}; valid datasets: {valid}")
 
 
 def pairs_per_level(quick: bool) -> int:
@@ -337,6 +370,22 @@ class _Assets:
         self._pool: dict[int, Rock] = {}
         self._foreign: dict[int, Rock] = {}
         self._targets: dict[tuple[RockKind, int, float, float], Rock] = {}
+        self._photographed: dict[int, Rock] = {}
+
+    def photographed(self, rock: Rock) -> Rock:
+        """``rock`` dressed in one of the validation photos, chosen and placed by (seed, rock id): target and
+        clutter ids never collide (see build_scene and clutter)."""
+        key = rock.rock_id
+        out = self._photographed.get(key)
+        if out is None:
+            if len(self._photographed) >= 2 * _POOL_SIZE:
+                self._photographed.pop(next(iter(self._photographed)))
+            photos = validation_photos()
+            rng = np.random.default_rng([self.seed, 0x9407, rock.rock_id])
+            _, photo = photos[int(rng.integers(0, len(photos)))]
+            out = photographed(rock, photo, rng)
+            self._photographed[key] = out
+        return out
 
     def clutter(self, i: int) -> Rock:
         rock = self._pool.get(i)
@@ -375,8 +424,9 @@ def belt_texture(seed: int = 0) -> BeltTexture:
 
 
 def clear_caches() -> None:
-    """Forget the per-process belt, rocks and targets (they are rebuilt, identical, on the next pair)."""
+    """Forget the per-process belt, rocks, targets and photos (rebuilt, identical, on the next pair)."""
     _assets.cache_clear()
+    clear_photo_cache()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -481,7 +531,11 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
     kind: RockKind = "gangue" if index % 2 == 0 else "coal"
     size = float(r_scene.uniform(110.0, 190.0))
     aspect = float(r_scene.uniform(1.15, 1.8))
-    target = assets.target(kind, 1_000_000 + ds.code * 100_000 + index, size, aspect)
+
+    def dress(rock: Rock) -> Rock:  # GD-PH: every rock in a real photograph, same outline and id
+        return assets.photographed(rock) if lv.photo else rock
+
+    target = dress(assets.target(kind, 1_000_000 + ds.code * 100_000 + index, size, aspect))
     rec_pose = Pose2D(
         float(r_scene.uniform(-20.0, 20.0)),
         float(r_scene.uniform(-150.0, 150.0)),
@@ -509,7 +563,7 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
     rec_group: list[tuple[Rock, Pose2D]] = []
     sort_group: list[tuple[Rock, Pose2D]] = []
     for _ in range(int(r_scene.integers(1, 4))):
-        rock = assets.clutter(int(r_scene.integers(0, _POOL_SIZE)))
+        rock = dress(assets.clutter(int(r_scene.integers(0, _POOL_SIZE))))
         p_rec = place_touching(t_rec, rock, r_scene, avoid=[r.outline_world(p) for r, p in rec_group])
         direction = math.degrees(math.atan2(p_rec.y_mm - rec_pose.y_mm, p_rec.x_mm - rec_pose.x_mm))
         own_turn, own_dir = float(r_scene.normal(0.0, 6.0)), float(r_scene.normal(0.0, 10.0))
@@ -621,13 +675,13 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
         if not (in_rec or in_sort):
             continue  # never seen: no need to make the rock
         if math.hypot(c[0] - rcx, c[1] - rcy) < reach + r + abs(slip) + abs(drift):
-            rock = assets.clutter(i)
+            rock = assets.clutter(i)  # the outline is all the check needs
             o_rec, o_sort = rock.outline_world(p_rec), rock.outline_world(p_sort)
             if any(polygons_overlap(o_rec, o, 1.0) for o in group_rec) or any(
                 polygons_overlap(o_sort, o, 1.0) for o in group_sort
             ):
                 continue
-        rock = assets.clutter(i)
+        rock = dress(assets.clutter(i))
         # Scattered rocks go under the target's group: drawn first.
         if in_rec:
             rec_clutter.insert(0, (rock, p_rec))

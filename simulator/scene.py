@@ -1784,3 +1784,53 @@ def scatter_rocks(
                 placed.append((rock, pose))
                 break
     return placed
+
+
+PHOTO_DETAIL_FLOOR = 6.0  # grey levels of fine detail (photo minus its 8 px blur, std) a rock surface needs
+PHOTO_PLACEMENT_TRIES = 8
+
+
+def photographed(rock: Rock, photo: Float32Array, rng: np.random.Generator) -> Rock:
+    """The rock (outline, kind, texture frame) dressed in a patch of a real photograph instead of its own
+    texture: the photo turned, scaled and placed at random (mirror-tiled), its grey levels mapped to the
+    kind's brightness and contrast, tinted like the rock and shaded like one (bright centre, dark rim).
+
+    A placement on a featureless part of the photo (sky, a wall, a blurred background) is drawn again, up to
+    PHOTO_PLACEMENT_TRIES times, keeping the most detailed: rocks have surface texture, and a smooth patch
+    would only test that every method fails on a blank surface."""
+    h, w = rock.texture.shape[:2]
+    ph, pw = photo.shape[:2]
+    mask = rock.texture_mask()
+    inside = mask > 0
+    best: tuple[float, Float32Array] | None = None
+    for _ in range(PHOTO_PLACEMENT_TRIES):
+        ang = math.radians(rng.uniform(0.0, 360.0))
+        s = rng.uniform(0.5, 1.2)  # photo px per texture px: detail from 2.5 to 6 photo px per mm
+        c, si = math.cos(ang) * s, math.sin(ang) * s
+        cx, cy = rng.uniform(0, pw), rng.uniform(0, ph)
+        m = np.array([[c, -si, cx - c * w / 2.0 + si * h / 2.0], [si, c, cy - si * w / 2.0 - c * h / 2.0]])
+        patch = np.asarray(
+            cv2.warpAffine(
+                photo, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT_101
+            ),
+            dtype=np.float32,
+        )
+        detail = float((patch - np.asarray(cv2.GaussianBlur(patch, (0, 0), 8.0), dtype=np.float32))[inside].std())
+        if best is None or detail > best[0]:
+            best = (detail, patch)
+        if detail >= PHOTO_DETAIL_FLOOR:
+            break
+    assert best is not None
+    patch = best[1]
+    values = patch[inside]
+    z = (patch - np.float32(values.mean())) / np.float32(values.std() + 1e-3)
+    base, contrast = (rng.uniform(32.0, 52.0), rng.uniform(10.0, 16.0))
+    if rock.kind == "gangue":
+        base, contrast = (rng.uniform(80.0, 135.0), rng.uniform(18.0, 30.0))
+    own = rock.texture[inside].astype(np.float32)
+    tint = own.mean(axis=0) / np.float32(max(float(own.mean()), 1.0))  # the rock's colour cast, per channel
+    lum = np.float32(base) + np.float32(contrast) * z
+    bgr = lum[:, :, None] * tint.astype(np.float32)[None, None, :]
+    size_mm = float(np.ptp(rock.outline_mm, axis=0).max())
+    shaded = _shade(np.asarray(bgr, dtype=np.float32), mask, rock.texture_px_per_mm, size_mm, rng)
+    return rock.with_texture(np.clip(shaded, 0.0, 255.0).astype(np.uint8))

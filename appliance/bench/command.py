@@ -19,6 +19,7 @@ from appliance.errors import GangueError
 from appliance.locator import LocateResult
 from appliance.machine import machine_info
 from simulator.datasets import DATASETS, Pair, get_dataset, pairs_per_level
+from simulator.photos import PhotosMissing, validation_photos
 
 
 @dataclass(frozen=True)
@@ -49,9 +50,15 @@ def _datasets(names: Sequence[str] | None) -> list[str]:
     out: list[str] = []
     for n in flat:
         try:
-            name = get_dataset(n).name
+            ds = get_dataset(n)
         except KeyError as exc:
             raise GangueError(str(exc.args[0])) from None
+        if any(lv.photo for lv in ds.levels):
+            try:  # before the first pair, not as a traceback in the middle of a run
+                validation_photos()
+            except PhotosMissing as exc:
+                raise GangueError(str(exc)) from None
+        name = ds.name
         if name not in out:
             out.append(name)
     return out
