@@ -136,3 +136,25 @@ def test_bench_refuses_gd_ph_without_its_photos(tmp_path: Path) -> None:
     assert f"photos under {tmp_path / 'nowhere'}" in out.stderr and "Traceback" not in out.stderr
     with pytest.raises(GangueError, match="unknown dataset 'GD-QQ'"):
         _datasets(["GD-QQ"])
+
+
+def test_matcher_photo_warps_tool_scores_a_matcher() -> None:
+    """tools/matcher_photo_warps.py: a matcher alone on real photo warps, a table row per matcher."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(REPO_ROOT / "tools" / "matcher_photo_warps.py"),
+            "--matchers",
+            "lighterglue-d3",
+            "--trials",
+            "1",
+            "--photos",
+            "astronaut",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO_ROOT,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "| lighterglue-d3 | 1/1 | 1 |" in out.stdout  # a textured photo under a mild warp: found
