@@ -231,6 +231,7 @@ def cmd_models_finetune(args: argparse.Namespace) -> int:
         scenes=args.scenes,
         held_out_scenes=args.held_out_scenes,
         settings=settings,
+        photo_warps=args.photo_warps,
         threads=args.threads,
         progress=_models_progress,
     )
@@ -488,6 +489,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     m_tune.add_argument("--scenes", type=int, default=900, help="scenes rendered (2 matcher calls each; default 900)")
     m_tune.add_argument("--held-out-scenes", type=int, default=90, help="the last N scenes, for the evaluation")
+    m_tune.add_argument(
+        "--photo-warps",
+        type=int,
+        default=900,
+        help="real photos under random homographies mixed into the training samples, so the network keeps "
+        "what it learned from photographs (default 900; 0: belt scenes only; needs opencv-doc)",
+    )
     m_tune.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
     m_tune.add_argument("--batch", type=int, default=4, help="matcher calls per step (default 4)")
     m_tune.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")

@@ -165,16 +165,15 @@ locator:
       threads: 2
       # Execution providers in order of preference: cpu, cuda, tensorrt (one the build lacks is an error).
       providers: [cpu]
-      # Matcher model: lighterglue (all 6 layers), or lighterglue-d4 / lighterglue-d3, the same network
-      # stopped after 4 / 3 layers with its own trained head there: faster, fewer matches (README,
-      # 'IMSSP speed'); or lighterglue-belt-d4, the 4-layer network fine-tuned on simulated belt
-      # scenes (gangue models finetune): about the full network's recall at the 4-layer speed there;
-      # check it on your belt with gangue bench (README, 'Fine-tuning the matcher').
-      matcher: lighterglue
+      # Matcher model: lighterglue-belt-d4 (default), LighterGlue stopped after 4 layers and fine-tuned
+      # on simulated belt scenes and real photo warps (gangue models finetune; README, 'Held-out
+      # check'). Or lighterglue, the published network (all 6 layers), or lighterglue-d4 /
+      # lighterglue-d3, the published network stopped after 4 / 3 layers (README, 'IMSSP speed').
+      matcher: lighterglue-belt-d4
       # A deeper matcher run on the same turned copy when one homography explains fewer than
-      # 2 x geometry.min_inliers of the first matcher's matches (matcher: lighterglue-d4 with
-      # fallback_matcher: lighterglue runs the shallow network where it suffices); empty: none.
-      fallback_matcher: ""
+      # 2 x geometry.min_inliers of the first matcher's matches: the published network where the
+      # fine-tuned one is weakly supported (empty: none; fastest, a few more rocks missed).
+      fallback_matcher: lighterglue
       # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
       top_k_recognition: 512
       # Keypoint budget of the sorting crop (on the time-critical path).

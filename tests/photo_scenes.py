@@ -6,44 +6,13 @@ from typing import Any
 
 import cv2
 import numpy as np
-import skimage.data
 
-REC_W, REC_H = 455, 360  # recognition image
-SORT_W, SORT_H = 640, 480  # sorting crop
+# The scenes are the package's (the fine-tuning rehearses on the same kind of warp, of other photos).
+from appliance.models.training.photo_warps import REC_H, REC_W, SORT_H, SORT_W
+from appliance.models.training.photo_warps import skimage_photo as _photo
+from appliance.models.training.photo_warps import warp_scene as _scene
 
-
-def _photo(name: str) -> np.ndarray:
-    img = getattr(skimage.data, name)()
-    img = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    return cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2BGR)
-
-
-def _scene(photo: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(recognition 455x360, sorting crop 640x480, true homography recognition px -> sorting px).
-
-    The recognition image is a crop of the photo (enlarged so that the crop has surroundings); the sorting crop
-    sees the whole photo through a random homography: rotation up to 30 deg, scale 0.7-1.4, mild perspective,
-    a shift, then a gain/offset change and Gaussian noise.
-    """
-    f = max(1.0, 1.6 * REC_W / photo.shape[1], 1.6 * REC_H / photo.shape[0])
-    big = cv2.resize(photo, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
-    bh, bw = big.shape[:2]
-    ox = (bw - REC_W) // 2 + int(rng.integers(-20, 21))
-    oy = (bh - REC_H) // 2 + int(rng.integers(-20, 21))
-    rec = np.ascontiguousarray(big[oy : oy + REC_H, ox : ox + REC_W])
-    a, s = np.deg2rad(rng.uniform(-30, 30)), rng.uniform(0.7, 1.4)
-    rot = np.eye(3)
-    rot[:2, :2] = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    persp = np.eye(3)
-    persp[2, :2] = rng.uniform(-3e-4, 3e-4, 2)
-    to_origin, to_view, crop = np.eye(3), np.eye(3), np.eye(3)
-    to_origin[:2, 2] = [-REC_W / 2, -REC_H / 2]
-    to_view[:2, 2] = [SORT_W / 2 + rng.uniform(-30, 30), SORT_H / 2 + rng.uniform(-30, 30)]
-    crop[:2, 2] = [-ox, -oy]
-    h_true = to_view @ rot @ persp @ to_origin
-    sort = cv2.warpPerspective(big, h_true @ crop, (SORT_W, SORT_H), flags=cv2.INTER_LINEAR)
-    noisy = sort.astype(np.float32) * rng.uniform(0.75, 1.3) + rng.uniform(-20, 20) + rng.normal(0, 4, sort.shape)
-    return rec, np.clip(noisy, 0, 255).astype(np.uint8), h_true / h_true[2, 2]
+__all__ = ["REC_H", "REC_W", "SORT_H", "SORT_W", "_photo", "_scene"]
 
 
 def _corner_error(h_true: np.ndarray, h_est: np.ndarray) -> float:

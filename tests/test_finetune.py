@@ -89,7 +89,7 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     ckpts, models = tmp_path / "ckpt", tmp_path / "models"
     args = build_parser().parse_args(
         ["models", "finetune", "--depths", "2", "--scenes", "3", "--held-out-scenes", "1", "--steps", "2",
-         "--checkpoints", str(ckpts), "--no-export"]
+         "--photo-warps", "2", "--checkpoints", str(ckpts), "--no-export"]
     )  # fmt: skip
     assert args.func(args) == 0
     ckpt = ckpts / f"{finetuned_name(2)}.pt"
@@ -97,6 +97,9 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     assert summary["settings"]["depth"] == 2 and summary["data"]["scenes"] == 3
     assert summary["base_weights"]["weights_file"] == LIGHTERGLUE_WEIGHTS
     assert set(summary["data"]["features_from"]) == {"xfeat", "xfeat-sorting"}
+    # 3 scenes x 2 calls, the last scene's 2 held out; the 2 photo warps always trained on.
+    assert summary["data"]["photo_warps"] == 2 and len(summary["data"]["photo_warp_photos"]) == 13
+    assert (summary["samples"]["train"], summary["samples"]["held_out"]) == (6, 2)
     assert len(ckpt.with_suffix(".jsonl").read_text().splitlines()) == 1  # the last step (evaluated) only
 
     manifest = export_models(models, sorting_top_k=512, matcher_depths=(), finetuned=[ckpt])
@@ -130,7 +133,7 @@ def test_command_parser_defaults() -> None:
     from appliance.cli import build_parser
 
     args = build_parser().parse_args(["models", "finetune"])
-    assert isinstance(args, argparse.Namespace)
+    assert isinstance(args, argparse.Namespace) and args.photo_warps == 900
     assert (args.depths, args.scenes, args.held_out_scenes, args.steps, args.batch, args.lr) == (
         [4],
         900,

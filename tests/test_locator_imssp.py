@@ -125,9 +125,12 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
 # 1.2-1.3 across the outline, against at most 1.02 for the true one) and put the centre 8 / 5 mm off. Refused
 # for its perspective, it gives way to the similarity fit, which localizes the rock.
 @pytest.mark.parametrize("index", [62, 96])
-def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(imssp: Locator, index: int) -> None:
+def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: int) -> None:
+    # The published network's matches (the fit the geometry check is about; other matchers pick other inliers).
+    published = _imssp_with(matcher="lighterglue", fallback_matcher="")
     pair = make_pair("GD-CX", "mixed", index)
-    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    result = published.locate(*args)
     assert result.found and result.polygon is not None, result.summary()
     assert result.model == "similarity"
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
@@ -271,7 +274,7 @@ def _imssp_with(**onnx: str) -> Locator:
 
 @pytest.fixture(scope="module")
 def shallow() -> Locator:
-    return _imssp_with(matcher="lighterglue-d4")
+    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="")
 
 
 @pytest.fixture(scope="module")

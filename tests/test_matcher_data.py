@@ -73,3 +73,48 @@ def test_benchmark_seeds_and_empty_requests_are_refused() -> None:
         pipeline_samples(1, seed=0)
     with pytest.raises(ValueError, match="scenes and copies must be >= 1"):
         pipeline_samples(0)
+
+
+# --- photo-warp samples: the rehearsal on real photographs --------------------------------------------------
+
+
+def test_photo_warp_samples_hold_true_correspondences_and_are_never_held_out() -> None:
+    from appliance.models.runtime import OnnxSettings, load_models
+    from appliance.models.training.photo_warps import PHOTO_SCENE_BASE, photo_samples, training_photos
+
+    photos = training_photos()
+    got = photo_samples(len(photos) + 1, load_models(settings=OnnxSettings()))
+    # One per photo in turn, then around again; scene ids below every belt scene's (0, 1, ...): the
+    # held-out split takes the last scenes, so a photo sample is always trained on.
+    assert [s.level for s in got] == [("photo", n) for n, _ in photos] + [("photo", photos[0][0])]
+    assert [s.scene for s in got] == [PHOTO_SCENE_BASE - k for k in range(len(got))]
+    assert max(s.scene for s in got) < 0
+    for s in got[:3]:
+        proj = project(s.homography, s.src)
+        d = np.linalg.norm(proj[:, None, :] - s.dst[None, :, :], axis=2)
+        assert (d.min(axis=1) <= 3.0).sum() >= 60  # the homography is the warp's
+        assert len(s.kpts0) == OnnxSettings().top_k_recognition and s.size1 == (640, 480)
+    # Same count and seed: the same samples (the fine-tuning is deterministic).
+    again = photo_samples(2, load_models(settings=OnnxSettings()))
+    np.testing.assert_array_equal(again[1].desc1, got[1].desc1)
+    with pytest.raises(ValueError, match="count must be >= 0"):
+        photo_samples(-1, load_models(settings=OnnxSettings()))
+
+
+def test_training_photos_are_none_of_the_checks() -> None:
+    """The rehearsal photos, GD-PH's surfaces and tools/matcher_photo_warps.py's check are three disjoint sets."""
+    import importlib.util
+
+    from appliance.config import REPO_ROOT
+    from appliance.models.training.photo_warps import TRAINING_OPENCV_DOC, TRAINING_SKIMAGE
+    from simulator.photos import OPENCV_DOC_PHOTOS, SKIMAGE_PHOTOS
+
+    spec = importlib.util.spec_from_file_location("check", REPO_ROOT / "tools" / "matcher_photo_warps.py")
+    assert spec is not None and spec.loader is not None
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    stem = lambda name: name.rsplit(".", 1)[0]  # noqa: E731  skimage names with or without the extension
+    training = {stem(n) for n in (*TRAINING_SKIMAGE, *TRAINING_OPENCV_DOC)}
+    gd_ph = {stem(n) for n in (*OPENCV_DOC_PHOTOS, *SKIMAGE_PHOTOS)}
+    checked = {stem(n) for n in (*check.SKIMAGE, *check.OPENCV_DOC)}
+    assert not training & gd_ph and not training & checked, (training & gd_ph, training & checked)

@@ -18,7 +18,7 @@ from skimage import data
 
 from appliance.cli import main as gangue_main
 from appliance.errors import LocatorError
-from appliance.models import MANIFEST_NAME, MODELS_DIR
+from appliance.models import DEFAULT_MATCHER, MANIFEST_NAME, MODELS_DIR
 from appliance.models.runtime import (
     SPSG_MODELS_DIR,
     Extractor,
@@ -126,7 +126,11 @@ def test_unknown_matcher_is_refused_listing_the_shipped_ones() -> None:
     both = load_models(settings=OnnxSettings(matcher="lighterglue-d4", fallback_matcher="lighterglue"))
     assert both.matcher.model_path.name == "lighterglue-d4.onnx"
     assert both.fallback_matcher is not None and both.fallback_matcher.model_path.name == "lighterglue.onnx"
-    assert load_models(settings=SETTINGS).fallback_matcher is None  # none by default
+    # By default the fine-tuned 4 layers, the published 6 behind them.
+    default = load_models(settings=SETTINGS)
+    assert default.matcher.model_path.name == f"{DEFAULT_MATCHER}.onnx" == "lighterglue-belt-d4.onnx"
+    assert default.fallback_matcher is not None and default.fallback_matcher.model_path.name == "lighterglue.onnx"
+    assert load_models(settings=OnnxSettings(fallback_matcher="")).fallback_matcher is None
     # Without settings, a folder's only matcher is its matcher (the seed's networks' folder: superglue).
     assert load_models(SPSG_MODELS_DIR).matcher.model_path == SPSG_MODELS_DIR / "superglue.onnx"
     assert load_models(MODELS_DIR).matcher.model_path == MODELS_DIR / "lighterglue.onnx"  # several: the full one
@@ -142,7 +146,7 @@ def test_shallower_matchers_are_the_same_network_stopped_early(name: str, layers
     entry = manifest["models"][name]
     assert entry["role"] == "matcher" and entry["export"]["layers_run"] == layers
     assert entry["export"]["architecture"]["n_layers"] == 6
-    m = load_models(settings=OnnxSettings(matcher=name))
+    m = load_models(settings=OnnxSettings(matcher=name, fallback_matcher=""))
     assert m.matcher.model_path == MODELS_DIR / entry["file"]
     rng = np.random.default_rng(100)
     rec, sort, h_true = _scene(_photo("coffee"), rng)

@@ -48,17 +48,29 @@ PRESETS: dict[str, Method] = {
         *(_classical(d, g) for d in ("orb", "akaze", "sift") for g in ("ransac", "prosac")),
         # IMSSP and the seed's ablations: without the improved MSRCR, RANSAC instead of PROSAC, and Eq. 4 as
         # written (beta not floored).
-        _preset("imssp", "imssp", "improved MSRCR + XFeat + LighterGlue + PROSAC (default)"),
+        _preset(
+            "imssp",
+            "imssp",
+            "improved MSRCR + XFeat + LighterGlue (fine-tuned 4 layers, published 6 where weakly supported) + PROSAC "
+            "(default)",
+        ),
         _preset("imssp-nomsrcr", "imssp", "IMSSP without the improved MSRCR", imssp={"enhance": False}),
         _preset("imssp-ransac", "imssp", "IMSSP with RANSAC instead of PROSAC", geometry={"method": "ransac"}),
         _preset("imssp-eq4", "imssp", "IMSSP, Eq. 4 as written (beta_floor 0)", imssp={"msrcr": {"beta_floor": 0.0}}),
-        # LighterGlue stopped after 4 / 3 of its 6 layers (its own trained heads there): the speed it buys.
+        # The published LighterGlue alone, all 6 layers (the default until 2026-12-17), and stopped after 4 / 3
+        # of its 6 layers (its own trained heads there): the speed it buys.
+        _preset(
+            "imssp-lighterglue",
+            "imssp",
+            "IMSSP with the published LighterGlue alone, all 6 layers",
+            imssp={"onnx": {"matcher": MATCHER_NAME, "fallback_matcher": ""}},
+        ),
         *(
             _preset(
                 f"imssp-d{d}",
                 "imssp",
                 f"IMSSP with LighterGlue stopped after layer {d} of 6",
-                imssp={"onnx": {"matcher": depth_name(d)}},
+                imssp={"onnx": {"matcher": depth_name(d), "fallback_matcher": ""}},
             )
             for d in MATCHER_DEPTHS
         ),
@@ -68,20 +80,13 @@ PRESETS: dict[str, Method] = {
             "IMSSP with LighterGlue stopped after layer 4, all 6 layers where its matches are weakly supported",
             imssp={"onnx": {"matcher": depth_name(4), "fallback_matcher": MATCHER_NAME}},
         ),
-        # LighterGlue stopped after layer 4 and fine-tuned here on the pipeline's matcher inputs of simulated belt
-        # scenes (gangue models finetune), alone and as the first of the cascade.
+        # The default's first matcher alone: LighterGlue stopped after layer 4 and fine-tuned here
+        # (gangue models finetune), no fallback.
         _preset(
             "imssp-belt-d4",
             "imssp",
-            "IMSSP with LighterGlue stopped after layer 4, fine-tuned on simulated belt scenes",
-            imssp={"onnx": {"matcher": finetuned_name(4)}},
-        ),
-        _preset(
-            "imssp-belt-cascade",
-            "imssp",
-            "IMSSP with the fine-tuned 4-layer LighterGlue, all 6 published layers where its matches are weakly "
-            "supported",
-            imssp={"onnx": {"matcher": finetuned_name(4), "fallback_matcher": MATCHER_NAME}},
+            "IMSSP with LighterGlue stopped after layer 4, fine-tuned here, no fallback",
+            imssp={"onnx": {"matcher": finetuned_name(4), "fallback_matcher": ""}},
         ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(

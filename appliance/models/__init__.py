@@ -41,6 +41,11 @@ def finetuned_name(depth: int) -> str:
     return f"{FINETUNED_PREFIX}{depth}"
 
 
+# The appliance's matcher unless configured otherwise, with the published network (MATCHER_NAME) as its
+# fallback (README, 'Held-out check').
+DEFAULT_MATCHER = finetuned_name(4)
+
+
 DESCRIPTOR_DIM = 64
 
 # Graph input/output names (the manifest and the runtime rely on them).
@@ -51,6 +56,7 @@ MATCHER_OUTPUTS = ("matches0", "mscores0")
 MATCHER_SCORE_INPUTS = ("scores0", "scores1")  # SuperGlue's graph takes the keypoint scores after MATCHER_INPUTS
 
 __all__ = [
+    "DEFAULT_MATCHER",
     "DESCRIPTOR_DIM",
     "EXTRACTOR_INPUTS",
     "EXTRACTOR_NAME",

@@ -28,6 +28,7 @@ import numpy as np
 
 from appliance.errors import LocatorError
 from appliance.models import (
+    DEFAULT_MATCHER,
     DESCRIPTOR_DIM,
     EXTRACTOR_INPUTS,
     EXTRACTOR_NAME,
@@ -66,16 +67,18 @@ class OnnxSettings:
         "one that the installed onnxruntime lacks is an error",
     )
     matcher: str = setting(
-        MATCHER_NAME,
-        doc="Matcher model of the manifest: lighterglue (all 6 layers), or lighterglue-d4 / lighterglue-d3, the "
-        "same network stopped after 4 / 3 layers with its own trained head there (faster, fewer matches; "
-        "README, 'IMSSP speed')",
+        DEFAULT_MATCHER,
+        doc="Matcher model of the manifest: lighterglue-belt-d4 (LighterGlue stopped after 4 layers, fine-tuned on "
+        "simulated belt scenes and real photo warps; README, 'Held-out check'), lighterglue (the published "
+        "network, all 6 layers), or lighterglue-d4 / lighterglue-d3, the published network stopped after 4 / 3 "
+        "layers with its own trained head there (faster, fewer matches; README, 'IMSSP speed')",
     )
     fallback_matcher: str = setting(
-        "",
+        MATCHER_NAME,
         doc="A deeper matcher of the manifest run on the same turned copy when one homography explains fewer "
-        "than 2 x geometry.min_inliers of the first matcher's matches (e.g. matcher lighterglue-d4, "
-        "fallback lighterglue: the shallow network where it suffices); empty: none",
+        "than 2 x geometry.min_inliers of the first matcher's matches (default: the published 6 layers behind "
+        "the fine-tuned 4, so the published network still decides where the tuned one is weakly supported); "
+        "empty: none",
     )
     top_k_recognition: int = setting(
         512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
@@ -510,9 +513,11 @@ class _SessionOptions(TypedDict):
 
 def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | None = None) -> Models:
     """Verify the manifest and both ONNX files in ``models_dir`` (default ``settings.models_dir``) and build
-    the two sessions once. Raises LocatorError naming the file on a missing or altered file."""
+    the sessions once. Without ``settings``: the folder's matcher alone (its only one, or lighterglue). Raises
+    LocatorError naming the file on a missing or altered file."""
     t0 = time.perf_counter()
     wanted_matcher = settings.matcher if settings is not None else None  # None: the folder's matcher
+    fallback_name = settings.fallback_matcher if settings is not None else ""  # and without settings, alone
     settings = settings or OnnxSettings()
     root = Path(models_dir) if models_dir is not None else settings.models_dir
     manifest = read_manifest(root)
@@ -541,8 +546,8 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
             spath, top_k_max=sorting_top_k, default_top_k=min(settings.top_k_sorting, sorting_top_k), **sessions
         )
     fallback = None
-    if settings.fallback_matcher:
-        fpath, _ = verify_model(root, manifest, matcher_name(root, manifest, settings.fallback_matcher))
+    if fallback_name:
+        fpath, _ = verify_model(root, manifest, matcher_name(root, manifest, fallback_name))
         if fpath == mpath:
             raise LocatorError(f"{root / MANIFEST_NAME}: fallback_matcher is the matcher itself ({fpath.name})")
         fallback = Matcher(fpath, threshold=settings.match_threshold, **sessions)

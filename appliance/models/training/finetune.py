@@ -2,7 +2,8 @@
 """``gangue models finetune``: LighterGlue fine-tuned on the pipeline's matcher inputs, then exported.
 
 Render belt scenes at non-benchmark seeds and run the shipped extractors on them as the sorting-time path
-does (:mod:`matcher_data`), fine-tune the published LighterGlue stopped after ``depth`` layers
+does (:mod:`matcher_data`), add warped real photographs (:mod:`photo_warps`, rehearsal of what the published
+network learned from photos), fine-tune the published LighterGlue stopped after ``depth`` layers
 (:mod:`lighterglue`) and write ``lighterglue-belt-d<depth>.pt`` with its summary and log to the checkpoint
 folder; the command then exports it (with the rest, byte-identical) into the models folder as the matcher
 ``lighterglue-belt-d<depth>`` (:func:`appliance.models.export.export_models`). Export environment only (torch).
@@ -28,12 +29,15 @@ def finetune_matcher(
     scenes: int,
     held_out_scenes: int,
     settings: Sequence[FinetuneSettings],
+    photo_warps: int = 0,
     threads: int = 2,
     models_dir: Path = MODELS_DIR,
     progress: Callable[[str], None] = print,
 ) -> list[Path]:
-    """Render and extract the scenes once, then fine-tune once per entry of ``settings`` (one per depth);
-    write each checkpoint, its summary (``.json``) and log (``.jsonl``); return the checkpoints."""
+    """Render and extract the scenes once (and ``photo_warps`` warped real photos, mixed into the training
+    samples so the network keeps what it learned from photographs), then fine-tune once per entry of
+    ``settings`` (one per depth); write each checkpoint, its summary (``.json``) and log (``.jsonl``); return
+    the checkpoints."""
     import torch
 
     from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
@@ -50,6 +54,14 @@ def finetune_matcher(
     reference = torch.load(files[LIGHTERGLUE_WEIGHTS], map_location="cpu", weights_only=True)
     progress(f"rendering {scenes} belt scenes at seeds {TRAIN_SEED_BASE}+ and extracting them as the pipeline does")
     samples = pipeline_samples(scenes, seed=TRAIN_SEED_BASE, log=progress)
+    photo_names: list[str] = []
+    if photo_warps:
+        from appliance.models.runtime import OnnxSettings, load_models
+        from appliance.models.training.photo_warps import photo_samples, training_photos
+
+        photo_names = [n for n, _ in training_photos()]
+        progress(f"warping {photo_warps} real photos ({len(photo_names)} photos, none of GD-PH's or the check's)")
+        samples = samples + photo_samples(photo_warps, load_models(settings=OnnxSettings()), log=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(models_dir)
     extractors = {
@@ -87,6 +99,9 @@ def finetune_matcher(
                     "scene_seeds_from": TRAIN_SEED_BASE,
                     "source": "simulator.datasets, every level of GD-OT/ST/RT/CX in turn, at non-benchmark seeds",
                     "matcher_calls_per_scene": 2,
+                    "photo_warps": photo_warps,
+                    "photo_warp_photos": photo_names,
+                    "photo_warp_source": "appliance.models.training.photo_warps (whole images, never held out)",
                     "features_from": extractors,
                 },
                 "threads": threads,
