@@ -119,7 +119,7 @@ def test_unknown_matcher_is_refused_listing_the_shipped_ones() -> None:
     assert "valid matchers: lighterglue, lighterglue-d4, lighterglue-d3, lighterglue-belt-d4" in str(exc.value)
     with pytest.raises(LocatorError, match="no matcher model 'xfeat'"):  # a model, but not a matcher
         load_models(settings=OnnxSettings(matcher="xfeat"))
-    with pytest.raises(LocatorError, match="no matcher model 'lighterglue-d9'"):
+    with pytest.raises(LocatorError, match=r"fallback_matcher: .*no matcher model 'lighterglue-d9'"):
         load_models(settings=OnnxSettings(matcher="lighterglue-d4", fallback_matcher="lighterglue-d9"))
     with pytest.raises(LocatorError, match="fallback_matcher is the matcher itself"):
         load_models(settings=OnnxSettings(matcher="lighterglue", fallback_matcher="lighterglue"))

@@ -23,6 +23,7 @@ pytestmark = [
     ),
 ]
 
+from appliance.errors import LocatorError  # noqa: E402
 from appliance.models.runtime import SPSG_MODELS_DIR, OnnxSettings, load_models, read_manifest  # noqa: E402
 
 if not _MISSING:
@@ -144,7 +145,15 @@ def test_converter_reads_the_reference_layout_and_infers_the_configuration(tmp_p
     manifest = export_spsg(sp, sg, out, top_k=256, sinkhorn_iterations=10, progress=lambda _m: None)
     assert manifest["models"]["superpoint"]["export"]["check"]["min_descriptor_cos"] >= 0.999
     assert manifest["models"]["superglue"]["export"]["check"]["mutual_index_agreement"] >= 0.98
-    models = load_models(out, OnnxSettings(matcher="superglue", top_k_recognition=256, top_k_sorting=256))
+    with pytest.raises(
+        LocatorError, match=r"fallback_matcher: .*no matcher model 'lighterglue'; valid matchers: superglue"
+    ):
+        load_models(
+            out, OnnxSettings(matcher="superglue", top_k_recognition=256, top_k_sorting=256)
+        )  # fallback: LighterGlue
+    models = load_models(
+        out, OnnxSettings(matcher="superglue", fallback_matcher="", top_k_recognition=256, top_k_sorting=256)
+    )
     assert models.matcher.takes_scores and models.matcher.descriptor_dim == 256
     img = (np.random.default_rng(0).random((240, 320)) * 255).astype(np.uint8)
     f = models.extractor.extract(img, top_k=200)

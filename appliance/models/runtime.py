@@ -547,7 +547,11 @@ def load_models(models_dir: str | Path | None = None, settings: OnnxSettings | N
         )
     fallback = None
     if fallback_name:
-        fpath, _ = verify_model(root, manifest, matcher_name(root, manifest, fallback_name))
+        try:
+            fallback_model = matcher_name(root, manifest, fallback_name)
+        except LocatorError as exc:  # say which setting names it: the default fallback is easily forgotten
+            raise LocatorError(f'fallback_matcher: {exc} (fallback_matcher: "" runs none)') from None
+        fpath, _ = verify_model(root, manifest, fallback_model)
         if fpath == mpath:
             raise LocatorError(f"{root / MANIFEST_NAME}: fallback_matcher is the matcher itself ({fpath.name})")
         fallback = Matcher(fpath, threshold=settings.match_threshold, **sessions)
