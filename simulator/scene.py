@@ -1805,7 +1805,7 @@ def photographed(rock: Rock, photo: Float32Array, rng: np.random.Generator) -> R
     best: tuple[float, Float32Array] | None = None
     for _ in range(PHOTO_PLACEMENT_TRIES):
         ang = math.radians(rng.uniform(0.0, 360.0))
-        s = rng.uniform(0.5, 1.2)  # photo px per texture px: detail from 2.5 to 6 photo px per mm
+        s = rng.uniform(0.5, 1.2)  # photo px per texture px (3 px/mm): 1.5 to 3.6 photo px per mm of rock
         c, si = math.cos(ang) * s, math.sin(ang) * s
         cx, cy = rng.uniform(0, pw), rng.uniform(0, ph)
         m = np.array([[c, -si, cx - c * w / 2.0 + si * h / 2.0], [si, c, cy - si * w / 2.0 - c * h / 2.0]])
