@@ -11,6 +11,7 @@ import numpy as np
 from appliance.models.training.photo_warps import REC_H, REC_W, SORT_H, SORT_W
 from appliance.models.training.photo_warps import skimage_photo as _photo
 from appliance.models.training.photo_warps import warp_scene as _scene
+from simulator.photos import OPENCV_DOC_DATA
 
 __all__ = ["REC_H", "REC_W", "SORT_H", "SORT_W", "_photo", "_scene"]
 
@@ -22,7 +23,7 @@ def _corner_error(h_true: np.ndarray, h_est: np.ndarray) -> float:
     )
 
 
-OPENCV_DATA = "/usr/share/doc/opencv-doc/examples/data"
+OPENCV_DATA = str(OPENCV_DOC_DATA)
 
 
 def opencv_photo(name: str) -> np.ndarray | None:

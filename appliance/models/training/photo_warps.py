@@ -13,17 +13,16 @@ tools/matcher_photo_warps.py's.
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from appliance.models.runtime import Models
 from appliance.models.training.matcher_data import MatcherSample
+from simulator.photos import OPENCV_DOC_DATA  # one place says where Debian puts opencv-doc's images
 
 REC_W, REC_H = 455, 360  # recognition image
 SORT_W, SORT_H = 640, 480  # the sorting view
-OPENCV_DOC_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
 # Neither GD-PH's nor the photo-warp check's: what the fine-tuning may learn from.
 TRAINING_SKIMAGE = ("camera", "coins", "immunohistochemistry", "retina", "cell", "moon")
 TRAINING_OPENCV_DOC = (
