@@ -166,6 +166,12 @@ class ClassicalLocatorSettings:
     # OpenCV 5 moved AKAZE to contrib's xfeatures2d (hence the contrib build in the dependencies).
     detector: Literal["orb", "akaze", "sift"] = setting("orb", doc="Keypoint detector/descriptor: orb, akaze or sift")
     max_features: int = setting(3000, doc="Keypoint budget per image", min=16)
+    rescale: bool = setting(
+        True,
+        doc="Shrink the sorting crop to the recognition image's scale when the calibrations say it is finer "
+        "(never enlarged): the detectors are multi-scale, and a crop of a quarter the pixels is detected about "
+        "three times faster",
+    )
     ratio: float = setting(0.85, doc="Lowe ratio test threshold", min=0.1, max=1.0)
     fast_threshold: int = setting(10, doc="ORB: FAST corner threshold (lower finds more corners)", min=1, max=100)
     akaze_threshold: float = setting(0.0008, doc="AKAZE: detector response threshold", min=0)
@@ -193,6 +199,16 @@ class GeometrySettings:
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
     )
     mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
+    # 0.5: on the bench, found targets agree 0.88-1.00 (median 0.99), while absent targets that a similarity
+    # through 14-20 clustered matches "found" (recognition of one scene, sorting image of another) agree
+    # 0.01-0.21 (README, 'Appearance check').
+    min_appearance: float = setting(
+        0.5,
+        doc="Lowest band-passed texture correlation between the target in the recognition image and the found "
+        "place in the sorting image (reason 'appearance'); 0: not checked",
+        min=0,
+        max=1,
+    )
     similarity_fallback: bool = setting(
         True,
         doc="A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity "
@@ -248,6 +264,13 @@ class ImsspSettings:
         doc="Recognition features are extracted on the target's bounding box grown by this much (px); "
         "0 = the whole recognition image",
         min=0,
+    )
+    second_opinion: Literal["", "sift", "akaze", "orb"] = setting(
+        "sift",
+        doc="When the networks' matches give no verified target, match the same search region again with this "
+        "classical detector (locator.classical's budget and ratio test; the same geometry checks) and take its "
+        "result if it passes them; its recognition features are detected when the target arrives. Empty: none "
+        "(README, 'Second opinion')",
     )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)

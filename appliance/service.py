@@ -668,19 +668,21 @@ class Service:
             captured_at=time.time() - (time.monotonic() - frame.host_time),  # wall clock: survives restarts
         )
         log.info(
-            "target %s located x=%.1f y=%.1f angle=%.1f inliers=%d match_ms=%.1f",
+            "target %s located x=%.1f y=%.1f angle=%.1f inliers=%d match_ms=%.1f%s",
             target.target_id,
             pose.x_mm,
             pose.y_mm,
             pose.angle_deg,
             result.inliers,
             result.timings_ms.get("total", 0),
+            " by the second opinion" if result.second_opinion else "",
         )
         self._emit(
             "located",
             target.target_id,
             grasp=grasp,
             inliers=result.inliers,
+            second_opinion=result.second_opinion,
             timings_ms=result.timings_ms,
             predicted_xy=self.tracker.predicted_xy(tracked, count),
         )
@@ -822,6 +824,16 @@ class Service:
         self._m_inliers = m.add(
             HistogramMetric("gangue_match_inliers", "Verified homography inliers of located targets", INLIER_BUCKETS)
         )
+        # A rising share found by the second opinion says the images got harder for the networks (light, dust,
+        # a dirty lens) before targets start to be missed.
+        self._m_located_by = m.add(
+            CounterMetric(
+                "gangue_targets_located_total",
+                "Located targets by who found them: primary (the configured matching) or second_opinion",
+                ["by"],
+                [("primary",), ("second_opinion",)],
+            )
+        )
 
         def plc(attr: str) -> Callable[[], float]:
             return lambda: float(getattr(self.plc.stats(), attr))
@@ -880,3 +892,4 @@ class Service:
             self._m_dropped.inc(str(data.get("reason") or "unknown"))
         elif kind == "located":
             self._m_inliers.observe(float(data.get("inliers", 0)))
+            self._m_located_by.inc("second_opinion" if data.get("second_opinion") else "primary")

@@ -42,6 +42,18 @@ def test_classical_presets() -> None:
     assert set(CLASSICAL) <= {m.name for m in resolve_methods(None)}
 
 
+def test_the_second_opinion_presets() -> None:
+    assert get_method("imssp").settings().imssp.second_opinion == "sift"  # the default
+    assert get_method("imssp-nosecond").settings().imssp.second_opinion == ""
+    # Rows comparing matchers show the networks alone; the MSRCR / RANSAC / Eq. 4 ablations vary the default.
+    for name in ("imssp-lighterglue", "imssp-d4", "imssp-d3", "imssp-cascade", "imssp-belt-d4"):
+        assert get_method(name).settings().imssp.second_opinion == "", name
+    for name in ("imssp-nomsrcr", "imssp-ransac", "imssp-eq4"):
+        assert get_method(name).settings().imssp.second_opinion == "sift", name
+    with pytest.raises(ConfigError, match=r"imssp\.second_opinion"):
+        Method("bad", "imssp", "", {"imssp": {"second_opinion": "surf"}}).settings()
+
+
 def test_unknown_method_lists_the_valid_names() -> None:
     with pytest.raises(KeyError) as info:
         get_method("surf-prosac")

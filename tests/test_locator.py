@@ -22,10 +22,12 @@ from appliance.errors import (
     UnknownBackendError,
 )
 from appliance.locator import Locator, open_locator, registry
+from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import check_homography, fit_homography, project
 from drivers.camera import open_camera
 from drivers.camera.files import FileCamera
 from drivers.registry import BackendRegistry
+from simulator.datasets import make_pair
 
 REC_W, REC_H = 455, 360
 POLYGON = np.array([[60, 50], [395, 50], [395, 310], [60, 310]], np.float32)  # target outline, recognition px
@@ -42,6 +44,7 @@ NOT_FOUND = {
     "scale_out_of_range",
     "anisotropic",
     "outside_view",
+    "appearance",
     "empty_search_region",
 }
 
@@ -176,6 +179,36 @@ def test_featureless_recognition_image(locator: Locator, sorting: np.ndarray) ->
     result = locator.locate(flat, POLYGON, sorting, (0, 0, 400, 400))
     assert not result.found and result.reason == "few_matches"
     assert result.keypoints[0] == 0
+
+
+def test_recognition_features_are_detected_when_the_target_arrives(
+    locator: Locator, recognition: np.ndarray, sorting: np.ndarray, truth: np.ndarray
+) -> None:
+    prepared = locator.prepare(recognition, POLYGON)
+    assert isinstance(prepared.features, ClassicalFeatures)
+    assert len(prepared.features.keypoints) > 30
+    assert prepared.features.descriptors is not None
+    assert len(prepared.features.descriptors) == len(prepared.features.keypoints)
+    for _ in range(2):  # one preparation serves every capture of the target
+        result = locator.locate_prepared(prepared, sorting, None)
+        assert result.found and result.polygon is not None
+        assert np.linalg.norm(result.polygon.mean(axis=0) - project(truth, POLYGON).mean(axis=0)) < 2.0
+
+
+@pytest.mark.parametrize("rescale", [True, False])
+def test_a_finer_sorting_crop_is_shrunk_to_the_recognition_scale(rescale: bool) -> None:
+    pair = make_pair("GD-OT", "50cm", 0)
+    assert pair.scale_hint is not None and pair.scale_hint > 1.5  # sorting px per recognition px
+    base = settings_for("sift")
+    loc = open_locator(dataclasses.replace(base, classical=dataclasses.replace(base.classical, rescale=rescale)))
+    result = loc.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.found and result.polygon is not None, result.summary()
+    # The keypoints come back in sorting pixels: the outline lands on the rock either way.
+    assert np.abs(result.polygon - pair.sorting_outline).max() < 3.0
+    assert result.all_dst is not None
+    x0, y0, x1, y1 = pair.search_box
+    assert result.all_dst[:, 0].min() >= x0 - 1 and result.all_dst[:, 0].max() <= x1
+    assert result.all_dst[:, 1].min() >= y0 - 1 and result.all_dst[:, 1].max() <= y1
 
 
 def test_grayscale_inputs(recognition: np.ndarray, sorting: np.ndarray, truth: np.ndarray) -> None:

@@ -12,6 +12,7 @@ import pytest
 from appliance.bench.metrics import localization_errors, localized
 from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
+from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import METHODS
 from appliance.locator.imssp import (
     TURN_MIN_SIMILARITY,
@@ -148,6 +149,55 @@ def test_unrelated_pair_is_not_found(imssp: Locator, renderer: SceneRenderer) ->
     result = imssp.locate(rec, polygon, other, box_around(other_truth), SCALE_HINT)
     assert not result.found
     assert result.reason is not None
+    # The second opinion was asked too (the networks found nothing) and found nothing either.
+    assert "second_opinion" in result.timings_ms and not result.second_opinion
+    assert result.timings_ms["total"] >= result.timings_ms["second_opinion"] > 0
+
+
+def starved(second_opinion: str) -> Locator:
+    """The default imssp backend with 8 sorting keypoints: the networks can never give the 12 inliers a
+    verified target needs, so whatever is found is the second opinion's."""
+    base = LocatorSettings()
+    onnx = dataclasses.replace(base.imssp.onnx, top_k_sorting=8)
+    imssp = dataclasses.replace(base.imssp, onnx=onnx, second_opinion=second_opinion)
+    return open_locator(dataclasses.replace(base, imssp=imssp))
+
+
+def test_second_opinion_finds_what_the_networks_miss() -> None:
+    pair = make_pair("GD-OT", "80cm", 0)
+    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    alone = starved("").locate(*args)
+    assert not alone.found and alone.reason in {"few_matches", "few_inliers"}
+    assert "second_opinion" not in alone.timings_ms
+    result = starved("sift").locate(*args)
+    assert result.found and result.polygon is not None, result.summary()
+    assert result.second_opinion and result.summary()["second_opinion"] is True
+    assert result.inliers >= 12
+    assert np.abs(result.polygon - pair.sorting_outline).max() < 3.0
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+    # Its time is added to the networks' (it runs after them).
+    assert result.timings_ms["total"] > result.timings_ms["second_opinion"] > 0
+    assert {"features", "match"} <= set(result.timings_ms)
+
+
+# GD-CX mixed pairs (harsh light, gloss, dust, blur, JPEG) the networks missed in the 200-pair run (23:31):
+# too few of their matches agree on one homography. SIFT on the unenhanced images finds and localizes them.
+@pytest.mark.parametrize("index", [58, 150])
+def test_the_default_finds_rocks_the_networks_miss_under_harsh_conditions(imssp: Locator, index: int) -> None:
+    pair = make_pair("GD-CX", "mixed", index)
+    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.found and result.polygon is not None, result.summary()
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+
+
+def test_second_opinion_features_are_prepared_with_the_target(imssp: Locator, renderer: SceneRenderer) -> None:
+    rec, polygon, _, _ = render_pair(renderer, 9, 0)
+    prepared = imssp.prepare(rec, polygon)
+    assert prepared.second is not None
+    assert isinstance(prepared.second.features, ClassicalFeatures)
+    assert len(prepared.second.features.keypoints) > 50
+    assert imssp.second_opinion is not None and imssp.second_opinion.settings.classical.detector == "sift"
+    assert starved("").prepare(rec, polygon).second is None
 
 
 def test_preparation_yields_before_each_turned_extraction(imssp: Locator, renderer: SceneRenderer) -> None:
@@ -156,7 +206,9 @@ def test_preparation_yields_before_each_turned_extraction(imssp: Locator, render
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     calls: list[float] = []
     prepared = imssp.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
-    assert len(calls) == len(prepared.features) == 8
+    # Once before each of the 8 turned extractions, once before the second opinion's detection.
+    assert len(prepared.features) == 8
+    assert len(calls) == len(prepared.features) + 1
     plain = imssp.prepare(rec, polygon)
     for a, b in zip(prepared.features, plain.features, strict=True):
         assert np.array_equal(a.features.keypoints, b.features.keypoints)
@@ -267,8 +319,10 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
 
 
 def _imssp_with(**onnx: str) -> Locator:
+    """The imssp backend with these matcher settings and no second opinion: what the networks do alone."""
     settings = LocatorSettings()
-    imssp_settings = dataclasses.replace(settings.imssp, onnx=dataclasses.replace(settings.imssp.onnx, **onnx))
+    onnx_settings = dataclasses.replace(settings.imssp.onnx, **onnx)
+    imssp_settings = dataclasses.replace(settings.imssp, onnx=onnx_settings, second_opinion="")
     return open_locator(dataclasses.replace(settings, imssp=imssp_settings))
 
 

@@ -102,6 +102,8 @@ def test_unrelated_pair_is_not_found(spsg: Locator) -> None:
     _, _, other, truth = render_pair(renderer, 8, 0, "coal")
     r = spsg.locate(rec, polygon, other, box_around(truth), SCALE_HINT)
     assert not r.found and r.reason is not None
+    # The seed's networks are measured alone: locator.imssp.second_opinion does not apply to them.
+    assert spsg.second_opinion is None and "second_opinion" not in r.timings_ms
 
 
 def test_models_dir_is_the_shipped_one() -> None:

@@ -51,26 +51,33 @@ PRESETS: dict[str, Method] = {
         _preset(
             "imssp",
             "imssp",
-            "improved MSRCR + XFeat + LighterGlue (fine-tuned 4 layers, published 6 where weakly supported) + PROSAC "
-            "(default)",
+            "improved MSRCR + XFeat + LighterGlue (fine-tuned 4 layers, published 6 where weakly supported) + PROSAC, "
+            "SIFT where the networks find nothing (default)",
+        ),
+        _preset(
+            "imssp-nosecond",
+            "imssp",
+            "IMSSP without the SIFT second opinion: the networks alone",
+            imssp={"second_opinion": ""},
         ),
         _preset("imssp-nomsrcr", "imssp", "IMSSP without the improved MSRCR", imssp={"enhance": False}),
         _preset("imssp-ransac", "imssp", "IMSSP with RANSAC instead of PROSAC", geometry={"method": "ransac"}),
         _preset("imssp-eq4", "imssp", "IMSSP, Eq. 4 as written (beta_floor 0)", imssp={"msrcr": {"beta_floor": 0.0}}),
-        # The published LighterGlue alone, all 6 layers (the default until 2026-12-17), and stopped after 4 / 3
-        # of its 6 layers (its own trained heads there): the speed it buys.
+        # Matchers compared: the published LighterGlue alone, all 6 layers (the default until 2026-12-17), and
+        # stopped after 4 / 3 of its 6 layers (its own trained heads there): the speed it buys. These rows have no
+        # second opinion, so that the found rates compare the networks, not SIFT.
         _preset(
             "imssp-lighterglue",
             "imssp",
             "IMSSP with the published LighterGlue alone, all 6 layers",
-            imssp={"onnx": {"matcher": MATCHER_NAME, "fallback_matcher": ""}},
+            imssp={"onnx": {"matcher": MATCHER_NAME, "fallback_matcher": ""}, "second_opinion": ""},
         ),
         *(
             _preset(
                 f"imssp-d{d}",
                 "imssp",
                 f"IMSSP with LighterGlue stopped after layer {d} of 6",
-                imssp={"onnx": {"matcher": depth_name(d), "fallback_matcher": ""}},
+                imssp={"onnx": {"matcher": depth_name(d), "fallback_matcher": ""}, "second_opinion": ""},
             )
             for d in MATCHER_DEPTHS
         ),
@@ -78,7 +85,7 @@ PRESETS: dict[str, Method] = {
             "imssp-cascade",
             "imssp",
             "IMSSP with LighterGlue stopped after layer 4, all 6 layers where its matches are weakly supported",
-            imssp={"onnx": {"matcher": depth_name(4), "fallback_matcher": MATCHER_NAME}},
+            imssp={"onnx": {"matcher": depth_name(4), "fallback_matcher": MATCHER_NAME}, "second_opinion": ""},
         ),
         # The default's first matcher alone: LighterGlue stopped after layer 4 and fine-tuned here
         # (gangue models finetune), no fallback.
@@ -86,7 +93,7 @@ PRESETS: dict[str, Method] = {
             "imssp-belt-d4",
             "imssp",
             "IMSSP with LighterGlue stopped after layer 4, fine-tuned here, no fallback",
-            imssp={"onnx": {"matcher": finetuned_name(4), "fallback_matcher": ""}},
+            imssp={"onnx": {"matcher": finetuned_name(4), "fallback_matcher": ""}, "second_opinion": ""},
         ),
         # The seed's own networks, with weights trained in this project (gangue train).
         _preset(

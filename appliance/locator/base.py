@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -17,7 +17,14 @@ import numpy as np
 
 from appliance.belt import GraspPose, direction_deg, rect_pose
 from appliance.config import LocatorSettings, MatchRefineSettings
-from appliance.locator.geometry import HomographyFit, fit_homography, project, refine_matches_ncc, refit_homography
+from appliance.locator.geometry import (
+    HomographyFit,
+    appearance_agreement,
+    fit_homography,
+    project,
+    refine_matches_ncc,
+    refit_homography,
+)
 from drivers.registry import BackendRegistry
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
@@ -55,6 +62,8 @@ class LocateResult:
     all_src: np.ndarray | None = None  # every recognition keypoint (px)
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
     model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
+    second_opinion: bool = False  # the result is the second opinion's (the primary matching found nothing)
+    appearance: float | None = None  # geometry.appearance_agreement under the fit; None: not measured
     # The recognition rectangle's long side carried by the homography (2 sorting px: centre, a point along it):
     # the direction the grasp rectangle follows where two rectangles are nearly as small (belt.RECT_AREA_TIE).
     axis: np.ndarray | None = None
@@ -70,6 +79,8 @@ class LocateResult:
             "matches": self.matches,
             "inliers": self.inliers,
             "model": self.model,
+            "second_opinion": self.second_opinion,
+            "appearance": None if self.appearance is None else round(self.appearance, 3),
             "keypoints": list(self.keypoints),
             "ms": round(self.timings_ms.get("total", 0.0), 2),
             "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
@@ -93,6 +104,7 @@ class MatchStage:
     matches: MatchSet
     timings: dict[str, float]
     ms: float
+    scale_hint: float | None = None  # what the stage was given (the second opinion is given it too)
 
 
 @dataclass
@@ -108,6 +120,7 @@ class PreparedTarget:
     mask: np.ndarray
     features: Any = None
     prepare_ms: float = 0.0
+    second: PreparedTarget | None = None  # the second opinion's own preparation (Locator.second_opinion)
     axis: np.ndarray = field(init=False)  # recognition_axis(polygon): what LocateResult.axis carries
     grey32: np.ndarray = field(init=False, repr=False)  # float32 grey: the sub-pixel refinement's templates
 
@@ -121,6 +134,8 @@ class Locator(ABC):
 
     def __init__(self, settings: LocatorSettings) -> None:
         self.settings = settings
+        # Another locator asked when this one finds no verified target (set by a backend from its settings).
+        self.second_opinion: Locator | None = None
 
     def warm_up(self) -> None:
         """Run once on a synthetic pair so the first real target pays no start-up cost."""
@@ -143,6 +158,9 @@ class Locator(ABC):
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
         prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask)
         prepared.features = self._prepare_features(prepared, yield_to or _no_wait)
+        if self.second_opinion is not None:
+            (yield_to or _no_wait)()
+            prepared.second = self.second_opinion.prepare(recognition, polygon, yield_to)
         prepared.prepare_ms = _ms(t0)
         return prepared
 
@@ -190,10 +208,23 @@ class Locator(ABC):
         crop = sorting[y0:y1, x0:x1]
         timings: dict[str, float] = {}
         ms = self._match(prepared, crop, timings, scale_hint)
-        return MatchStage((x0, y0, x1, y1), ms, timings, _ms(t0))
+        return MatchStage((x0, y0, x1, y1), ms, timings, _ms(t0), scale_hint)
 
     def fit_stage(self, prepared: PreparedTarget, sorting: np.ndarray, stage: MatchStage) -> LocateResult:
-        """Robust fit, refinement, verification and the outline, with this locator's geometry settings."""
+        """Robust fit, refinement, verification and the outline, with this locator's geometry settings; when
+        that finds no verified target, the second opinion's result on the same search region if it finds one."""
+        result = self._fit(prepared, sorting, stage)
+        if result.found or self.second_opinion is None or prepared.second is None:
+            return result
+        other = self.second_opinion.locate_prepared(prepared.second, sorting, stage.box, stage.scale_hint)
+        spent = other.timings_ms.get("total", 0.0)
+        # The time is the sum: the second opinion runs only after the primary matching has failed.
+        timings = {**result.timings_ms, "second_opinion": spent, "total": result.timings_ms.get("total", 0.0) + spent}
+        if other.found:
+            return replace(other, timings_ms=timings, second_opinion=True)
+        return replace(result, timings_ms=timings)
+
+    def _fit(self, prepared: PreparedTarget, sorting: np.ndarray, stage: MatchStage) -> LocateResult:
         t1 = time.perf_counter()
         polygon = prepared.polygon
         h, w = sorting.shape[:2]
@@ -211,6 +242,11 @@ class Locator(ABC):
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
             _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine)
             timings["refine"] = _ms(t2)
+        appearance = None
+        if fit.reason is None and fit.homography is not None and self.settings.geometry.min_appearance > 0:
+            t3 = time.perf_counter()
+            appearance = appearance_agreement(prepared.grey32, polygon, sorting, fit.homography)
+            timings["appearance"] = _ms(t3)
         timings["total"] = stage.ms + _ms(t1)
         offset = np.array([x0, y0], dtype=np.float64)
         all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
@@ -239,6 +275,7 @@ class Locator(ABC):
                 all_dst=all_dst,
                 model=fit.model,
                 axis=axis,
+                appearance=appearance,
             )
 
         if fit.reason is not None or fit.homography is None:
@@ -247,6 +284,9 @@ class Locator(ABC):
         centre = outline.mean(axis=0)
         if not (0 <= centre[0] < w and 0 <= centre[1] < h):
             return result(False, "outside_view", outline)
+        if appearance is not None and appearance < self.settings.geometry.min_appearance:
+            # Matches that agree on a transform, on a rock that does not look like the target: another rock.
+            return result(False, "appearance", outline)
         return result(True, None, outline)
 
     def _refine_fit(

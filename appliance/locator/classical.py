@@ -6,12 +6,22 @@ The baseline the learned IMSSP backend is measured against, and a fallback that 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from appliance.config import LocatorSettings
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
+
+
+@dataclass(frozen=True)
+class ClassicalFeatures:
+    """The recognition target's keypoints and descriptors, detected once when the target arrives."""
+
+    keypoints: list[cv2.KeyPoint]
+    descriptors: np.ndarray | None
 
 
 class ClassicalLocator(Locator):
@@ -41,13 +51,24 @@ class ClassicalLocator(Locator):
             desc = desc[order]
         return list(kps), desc
 
+    def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> ClassicalFeatures:
+        # The recognition image is known before the rock reaches the camera: detect there, not at sorting time.
+        return ClassicalFeatures(*self._features(prepared.image, prepared.mask))
+
     def _match(
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
-        # Classical detectors are multi-scale themselves: the scale hint is not needed.
+        # Classical detectors are multi-scale themselves: the scale hint only saves pixels.
         t0 = time.perf_counter()
-        kp1, d1 = self._features(prepared.image, prepared.mask)
-        kp2, d2 = self._features(sorting_crop, None)
+        rec: ClassicalFeatures = prepared.features
+        kp1, d1 = rec.keypoints, rec.descriptors
+        crop, f = sorting_crop, np.ones(2)
+        if self.settings.classical.rescale and scale_hint is not None and scale_hint > 1.02:
+            ch, cw = sorting_crop.shape[:2]
+            size = (max(16, round(cw / scale_hint)), max(16, round(ch / scale_hint)))
+            crop = cv2.resize(sorting_crop, size, interpolation=cv2.INTER_AREA)
+            f = np.array([crop.shape[1] / cw, crop.shape[0] / ch])
+        kp2, d2 = self._features(crop, None)
         t1 = time.perf_counter()
         timings["features"] = (t1 - t0) * 1000.0
         empty = np.zeros((0, 2), np.float64)
@@ -61,10 +82,11 @@ class ClassicalLocator(Locator):
         good.sort(key=lambda g: g[2])  # best first: PROSAC samples from the top
         timings["match"] = (time.perf_counter() - t1) * 1000.0
         all1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
-        all2 = np.array([k.pt for k in kp2], np.float64).reshape(-1, 2)
+        # Back to crop pixels; pixel centres, not corners, scale: (x + 0.5) / f - 0.5.
+        all2 = (np.array([k.pt for k in kp2], np.float64).reshape(-1, 2) + 0.5) / f - 0.5
         if not good:
             return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2), all1, all2)
         src = np.array([kp1[q].pt for q, _, _ in good], np.float64)
-        dst = np.array([kp2[t].pt for _, t, _ in good], np.float64)
+        dst = all2[[t for _, t, _ in good]]
         scores = np.array([1.0 - r for _, _, r in good])
         return MatchSet(src, dst, scores, len(kp1), len(kp2), all1, all2)

@@ -192,6 +192,75 @@ def check_homography(h: np.ndarray, settings: GeometrySettings, target_polygon: 
     return None
 
 
+# Texture compared by the appearance check: detail finer than this is noise and aliasing (recognition px,
+# widened where the sorting image is the coarser), shading broader than the coarse scale is light, not rock.
+APPEARANCE_FINE_SIGMA_PX = 1.0
+APPEARANCE_COARSE_SIGMA_PX = 6.0
+APPEARANCE_MIN_PIXELS = 200  # fewer target pixels in view: nothing to compare, the check abstains
+
+
+def appearance_agreement(
+    recognition_grey: np.ndarray, polygon: np.ndarray, sorting: np.ndarray, h: np.ndarray
+) -> float | None:
+    """How alike the target looks in both images under ``h``: zero-mean normalised cross-correlation of the
+    band-passed texture inside the recognition outline (eroded by 3 px) and the sorting image taken back into
+    recognition pixels by ``h``. About 1 for the same rock, near 0 for another rock that some matches agree on
+    by chance; None when too little of the target is in view to tell. Band-passed, so gain, offset and
+    gradients of the light between the cameras do not count; costs about a millisecond (the target's box).
+    ``recognition_grey``: float32 single channel; ``sorting``: the sorting frame (BGR or grey)."""
+    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
+    rh, rw = recognition_grey.shape[:2]
+    x0, y0 = np.maximum(np.floor(poly.min(axis=0)).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(poly.max(axis=0)).astype(int) + 1, [rw, rh])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    # The sorting side: only the box around the projected outline is converted (the frame is 1.5 Mpx).
+    outline = project(h, poly)
+    sh, sw = sorting.shape[:2]
+    pad = 8
+    bx0, by0 = np.maximum(np.floor(outline.min(axis=0)).astype(int) - pad, 0)
+    bx1, by1 = np.minimum(np.ceil(outline.max(axis=0)).astype(int) + pad, [sw, sh])
+    if bx1 - bx0 < 8 or by1 - by0 < 8:
+        return None
+    region = sorting[by0:by1, bx0:bx1]
+    grey = cv2.cvtColor(region, cv2.COLOR_BGR2GRAY) if region.ndim == 3 else region
+    grey = np.ascontiguousarray(grey, np.float32)
+    # Recognition box pixel p -> sorting region pixel: shift(-bx0, -by0) . H . shift(x0, y0).
+    m = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64) @ h @ np.array(
+        [[1, 0, x0], [0, 1, y0], [0, 0, 1]], np.float64
+    )
+    size = (int(x1 - x0), int(y1 - y0))
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    back = cv2.warpPerspective(grey, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    seen = cv2.warpPerspective(np.ones_like(grey, np.uint8), m, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    cv2.fillPoly(mask, [np.round(poly - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)], 1)
+    inner = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    keep = (inner > 0) & (seen > 0)
+    if keep.sum() < APPEARANCE_MIN_PIXELS:
+        return None
+    # Sorting pixels per recognition pixel at the centre: where the sorting image is coarser, its finest detail
+    # is 1 / scale recognition pixels wide, so both images are compared at that detail.
+    c = poly.mean(axis=0)
+    p = project(h, c + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    scale = float(np.sqrt(abs(np.linalg.det(np.stack([p[1] - p[0], p[2] - p[0]])))))
+    fine = APPEARANCE_FINE_SIGMA_PX * max(1.0, 1.0 / max(scale, 1e-6))
+    coarse = max(APPEARANCE_COARSE_SIGMA_PX, 4.0 * fine)
+    rec = np.ascontiguousarray(recognition_grey[y0:y1, x0:x1], np.float32)
+
+    def band(img: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(img, (0, 0), fine) - cv2.GaussianBlur(img, (0, 0), coarse)
+
+    a = band(rec)[keep].astype(np.float64)
+    b = band(back)[keep].astype(np.float64)
+    a -= a.mean()
+    b -= b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    if den < 1e-6 * len(a):
+        return None  # featureless on one side: nothing to compare
+    return float((a * b).sum() / den)
+
+
 def project(h: np.ndarray, points: np.ndarray) -> np.ndarray:
     return cv2.perspectiveTransform(np.asarray(points, np.float64).reshape(-1, 1, 2), h).reshape(-1, 2)
 

@@ -8,14 +8,15 @@ recognition scale, enhanced and extracted, and matched against the turned copy n
 turn, estimated from the descriptors alone (see :func:`_turn_order`); the next (up to
 ``rotation_candidates``) only when one homography explains too few of the first copy's matches. With
 ``onnx.fallback_matcher`` set, a copy whose matches are too weakly supported is matched again by that
-(deeper) matcher before the next copy is tried.
+(deeper) matcher before the next copy is tried. When no copy gives a verified target, the classical
+``second_opinion`` (SIFT by default) matches the same search region.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ import numpy as np
 from appliance.config import GeometrySettings, LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
@@ -89,6 +91,17 @@ class ImsspLocator(Locator):
             raise ValueError(f"locator.imssp.rotations_deg: angles in [0, 360), at least one; got {bad}")
         self.onnx = self._onnx_settings(settings)
         self.models = load_models(settings=self.onnx)  # verifies sha256 of every model file
+        self.second_opinion = self._second_opinion(settings)
+
+    def _second_opinion(self, settings: LocatorSettings) -> Locator | None:
+        """The classical locator asked when the networks find nothing (``locator.imssp.second_opinion``): it
+        fails differently (gradient histograms of the unenhanced images, no learned attention), so it finds
+        some of the rocks that harsh light, gloss and dust hide from the networks (README, 'Second opinion')."""
+        detector = self.imssp.second_opinion
+        if not detector:
+            return None
+        classical = replace(settings.classical, detector=detector)
+        return ClassicalLocator(replace(settings, backend=ClassicalLocator.backend_name, classical=classical))
 
     def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
         """The models this backend runs (XFeat + LighterGlue here)."""
@@ -306,3 +319,6 @@ class SuperPointSuperGlueLocator(ImsspLocator):
 
     def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
         return settings.superpoint_superglue.onnx
+
+    def _second_opinion(self, settings: LocatorSettings) -> Locator | None:
+        return None  # this backend measures the seed's networks: nothing else decides for them

@@ -12,7 +12,7 @@ benchmark's 3 px.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,7 +61,7 @@ def pipeline_samples(
     if scenes < 1 or copies < 1:
         raise ValueError(f"scenes and copies must be >= 1, got {scenes} and {copies}")
     levels = [(d.name, lv) for d in DATASETS.values() for lv in d.level_names]
-    locator = ImsspLocator(settings or LocatorSettings())
+    locator = ImsspLocator(settings or _networks_only())
     out: list[MatcherSample] = []
     for n in range(scenes):
         ds, lv = levels[n % len(levels)]
@@ -97,3 +97,10 @@ def pipeline_samples(
         if log is not None and (n + 1) % 50 == 0:
             log(f"rendered and extracted {n + 1}/{scenes} scenes ({len(out)} matcher samples)")
     return out
+
+
+def _networks_only() -> LocatorSettings:
+    """The default settings without the classical second opinion: only the networks' inputs are sampled, so
+    its recognition features would be detected for nothing."""
+    base = LocatorSettings()
+    return replace(base, imssp=replace(base.imssp, second_opinion=""))
