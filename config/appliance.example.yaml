@@ -158,6 +158,11 @@ locator:
     # Recognition features are extracted on the target's bounding box grown by this much (px), not on
     # the whole frame (eight turned copies of it cost 3x more); 0 = the whole recognition image.
     recognition_context_px: 0
+    # When the networks' matches give no verified target, match the same search region again with this
+    # classical detector (the classical section's budget and ratio test, the same geometry checks) and
+    # take its result if it passes them: sift (default), akaze, orb, or "" for none. It finds rocks that
+    # harsh light, gloss and dust hide from the networks (README, 'Second opinion').
+    second_opinion: sift
     onnx:
       # Folder with manifest.json, xfeat.onnx, lighterglue.onnx (default: models/ of this release).
       models_dir: ../models
@@ -229,6 +234,9 @@ locator:
     detector: orb
     # Keypoint budget per image.
     max_features: 3000
+    # Shrink the sorting crop to the recognition image's scale when it is finer (never enlarged): the
+    # detectors are multi-scale, and a quarter of the pixels is about three times faster.
+    rescale: true
     # Lowe ratio test threshold.
     ratio: 0.85
     # ORB: FAST corner threshold (lower finds more corners).
@@ -286,6 +294,10 @@ locator:
     # (rotation, scale, shift) when that passes every check: a few clustered inliers can tilt a full
     # homography. The result's "model" says which one located the target.
     similarity_fallback: true
+    # Lowest band-passed texture correlation between the target in the recognition image and the found
+    # place in the sorting image (reason "appearance"; 0: not checked). Found targets agree 0.58-1.00,
+    # other rocks that a few matches agreed on 0.01-0.21 (README, 'Appearance check').
+    min_appearance: 0.5
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:

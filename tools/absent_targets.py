@@ -1,7 +1,10 @@
 """False finds on absent targets: each bench method given a recognition target and a sorting image in which
 that rock is not, and how often it "finds" it anyway (a grasp on the wrong rock).
 
-    python tools/absent_targets.py --pairs 25 --datasets GD-OT GD-ST GD-RT GD-CX --methods imssp imssp-nosecond
+    python tools/absent_targets.py --pairs 25 --datasets GD-OT GD-ST GD-RT GD-CX --methods imssp \
+        --variant 'unchecked={"geometry": {"min_appearance": 0}}'
+
+(--variant NAME=JSON: the imssp backend with those settings overrides, as in tools/bench_variants.py.)
 
 An absent pair is the recognition image and outline of bench pair (dataset, level, index) at seed 0 against the
 sorting image, search box and scale hint of the same (dataset, level, index) at seed 1: the same conditions, another
@@ -13,6 +16,7 @@ three levels); a find there matches real, identical texture, so GD-PH's count is
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections import Counter
@@ -23,7 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appliance.bench.methods import resolve_methods  # noqa: E402
+from appliance.bench.methods import Method, resolve_methods  # noqa: E402
 from appliance.bench.runner import open_methods  # noqa: E402
 from simulator.datasets import get_dataset, make_pair  # noqa: E402
 
@@ -33,11 +37,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=25, help="absent pairs per level (default 25)")
     ap.add_argument("--datasets", nargs="+", default=["GD-OT", "GD-ST", "GD-RT", "GD-CX"])
     ap.add_argument("--methods", nargs="+", default=["imssp"])
+    ap.add_argument("--variant", action="append", default=[], help="NAME=JSON: imssp with these overrides")
     ap.add_argument("--seed", type=int, default=1, help="seed of the sorting images (the targets are seed 0's)")
     args = ap.parse_args(argv)
     if args.seed == 0:
         ap.error("--seed 0 is the targets' own scenes: the target would be there")
-    opened, _ = open_methods(resolve_methods(args.methods), strict=True)
+    methods = resolve_methods(args.methods)
+    for item in args.variant:
+        name, _, overrides = item.partition("=")
+        methods.append(Method(name, "imssp", f"imssp with {overrides}", json.loads(overrides)))
+    opened, _ = open_methods(methods, strict=True)
     found: Counter[tuple[str, str, str]] = Counter()
     totals: Counter[tuple[str, str]] = Counter()
     times: dict[str, list[float]] = {m.name: [] for m, _ in opened}

@@ -206,7 +206,7 @@ def appearance_agreement(
     band-passed texture inside the recognition outline (eroded by 3 px) and the sorting image taken back into
     recognition pixels by ``h``. About 1 for the same rock, near 0 for another rock that some matches agree on
     by chance; None when too little of the target is in view to tell. Band-passed, so gain, offset and
-    gradients of the light between the cameras do not count; costs about a millisecond (the target's box).
+    gradients of the light between the cameras do not count; 1-3 ms on this 2-core VM (only the target's box).
     ``recognition_grey``: float32 single channel; ``sorting``: the sorting frame (BGR or grey)."""
     poly = np.asarray(polygon, np.float64).reshape(-1, 2)
     rh, rw = recognition_grey.shape[:2]
