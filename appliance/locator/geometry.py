@@ -226,8 +226,10 @@ def appearance_agreement(
     grey = cv2.cvtColor(region, cv2.COLOR_BGR2GRAY) if region.ndim == 3 else region
     grey = np.ascontiguousarray(grey, np.float32)
     # Recognition box pixel p -> sorting region pixel: shift(-bx0, -by0) . H . shift(x0, y0).
-    m = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64) @ h @ np.array(
-        [[1, 0, x0], [0, 1, y0], [0, 0, 1]], np.float64
+    m = (
+        np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64)
+        @ h
+        @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]], np.float64)
     )
     size = (int(x1 - x0), int(y1 - y0))
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
