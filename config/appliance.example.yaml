@@ -161,7 +161,8 @@ locator:
     # When the networks' matches give no verified target, match the same search region again with this
     # classical detector (the classical section's budget and ratio test, the same geometry checks) and
     # take its result if it passes them: sift (default), akaze, orb, or "" for none. It finds rocks that
-    # harsh light, gloss and dust hide from the networks (README, 'Second opinion').
+    # harsh light, gloss and dust hide from the networks (README, 'Second opinion and appearance
+    # check').
     second_opinion: sift
     onnx:
       # Folder with manifest.json, xfeat.onnx, lighterglue.onnx (default: models/ of this release).
@@ -296,7 +297,7 @@ locator:
     similarity_fallback: true
     # Lowest band-passed texture correlation between the target in the recognition image and the found
     # place in the sorting image (reason "appearance"; 0: not checked). Found targets agree 0.58-1.00,
-    # other rocks that a few matches agreed on 0.01-0.21 (README, 'Appearance check').
+    # other rocks that a few matches agreed on 0.01-0.21 (README, 'Second opinion and appearance check').
     min_appearance: 0.5
 
 # --- PLC link --------------------------------------------------------------------------------------

@@ -96,7 +96,8 @@ class ImsspLocator(Locator):
     def _second_opinion(self, settings: LocatorSettings) -> Locator | None:
         """The classical locator asked when the networks find nothing (``locator.imssp.second_opinion``): it
         fails differently (gradient histograms of the unenhanced images, no learned attention), so it finds
-        some of the rocks that harsh light, gloss and dust hide from the networks (README, 'Second opinion')."""
+        some of the rocks that harsh light, gloss and dust hide from the networks (README, 'Second opinion
+        and appearance check')."""
         detector = self.imssp.second_opinion
         if not detector:
             return None
