@@ -199,9 +199,10 @@ class GeometrySettings:
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
     )
     mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
-    # 0.5: on the bench, 239 found targets agreed 0.58-1.00 (median 0.98-0.99; the 0.58 a GD-PH pair found 5 mm
-    # off), while absent targets that a similarity through 14-20 clustered matches "found" (recognition of one
-    # scene, sorting image of another) agreed 0.01-0.21 (README, "Second opinion and appearance check").
+    # 0.5: on the bench, 239 found targets agreed 0.58-1.00 (median 0.98-0.99; the 0.58 a GD-PH pair found but
+    # not localized), while absent targets that a similarity through 14-20 clustered matches "found"
+    # (recognition of one scene, sorting image of another) agreed 0.01-0.21 (README, "Second opinion and
+    # appearance check").
     min_appearance: float = setting(
         0.5,
         doc="Lowest band-passed texture correlation between the target in the recognition image and the found "
