@@ -4,7 +4,7 @@ that rock is not, and how often it "finds" it anyway (a grasp on the wrong rock)
     python tools/absent_targets.py --pairs 25 --datasets GD-OT GD-ST GD-RT GD-CX --methods imssp \
         --variant 'unchecked={"geometry": {"min_appearance": 0}}'
 
-(--variant NAME=JSON: the imssp backend with those settings overrides, as in tools/bench_variants.py.)
+(--variant NAME=JSON: the imssp backend with those settings overrides, parsed by tools/bench_variants.py.)
 
 An absent pair is the recognition image and outline of bench pair (dataset, level, index) at seed 0 against the
 sorting image, search box and scale hint of the same (dataset, level, index) at seed 1: the same conditions, another
@@ -16,7 +16,6 @@ three levels); a find there matches real, identical texture, so GD-PH's count is
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections import Counter
@@ -26,8 +25,11 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tools"))
 
-from appliance.bench.methods import Method, resolve_methods  # noqa: E402
+from bench_variants import parse_variant  # noqa: E402
+
+from appliance.bench.methods import resolve_methods  # noqa: E402
 from appliance.bench.runner import open_methods  # noqa: E402
 from simulator.datasets import get_dataset, make_pair  # noqa: E402
 
@@ -43,9 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.seed == 0:
         ap.error("--seed 0 is the targets' own scenes: the target would be there")
     methods = resolve_methods(args.methods)
-    for item in args.variant:
-        name, _, overrides = item.partition("=")
-        methods.append(Method(name, "imssp", f"imssp with {overrides}", json.loads(overrides)))
+    methods += [parse_variant(item) for item in args.variant]
     opened, _ = open_methods(methods, strict=True)
     found: Counter[tuple[str, str, str]] = Counter()
     totals: Counter[tuple[str, str]] = Counter()

@@ -91,9 +91,9 @@ class ImsspLocator(Locator):
             raise ValueError(f"locator.imssp.rotations_deg: angles in [0, 360), at least one; got {bad}")
         self.onnx = self._onnx_settings(settings)
         self.models = load_models(settings=self.onnx)  # verifies sha256 of every model file
-        self.second_opinion = self._second_opinion(settings)
+        self.second_opinion = self._open_second_opinion(settings)
 
-    def _second_opinion(self, settings: LocatorSettings) -> Locator | None:
+    def _open_second_opinion(self, settings: LocatorSettings) -> Locator | None:
         """The classical locator asked when the networks find nothing (``locator.imssp.second_opinion``): it
         fails differently (gradient histograms of the unenhanced images, no learned attention), so it finds
         some of the rocks that harsh light, gloss and dust hide from the networks (README, 'Second opinion
@@ -321,5 +321,5 @@ class SuperPointSuperGlueLocator(ImsspLocator):
     def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
         return settings.superpoint_superglue.onnx
 
-    def _second_opinion(self, settings: LocatorSettings) -> Locator | None:
+    def _open_second_opinion(self, settings: LocatorSettings) -> Locator | None:
         return None  # this backend measures the seed's networks: nothing else decides for them
