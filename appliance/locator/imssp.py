@@ -175,10 +175,11 @@ class ImsspLocator(Locator):
         the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
         # Pre-select the turn from the descriptors alone (about a millisecond per turned copy instead of a
         # matcher run, 35 ms, per turn). 3 network pixels, in sorting pixels.
-        order = _turn_order(turned, fs, all_dst, 3.0 / f)
+        sims = _similarities(turned, fs)
+        order = _turn_order(turned, sims, all_dst, 3.0 / f)
         keep_n = self.imssp.sorting_preselect
         for i in order[: self.imssp.rotation_candidates]:
-            sub, idx = _preselect(turned[i].features, fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
+            sub, idx = _preselect(sims[i], fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
             yield i, sub, idx
 
     def _match(
@@ -234,10 +235,23 @@ def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geom
     return 0 if mask is None else int(mask.sum())
 
 
-def _preselect(rec: Features, sort: Features, n: int) -> tuple[Features, np.ndarray]:
-    """The ``n`` sorting keypoints most similar to any recognition descriptor (the rest are mostly
-    clutter around the target), in their original best-first order, and their indices."""
-    sim = (rec.descriptors @ sort.descriptors.T).max(axis=0) if len(rec) else np.zeros(len(sort))
+def _similarities(turned: list[TurnedFeatures], fs: Features) -> list[np.ndarray]:
+    """Descriptor similarities (recognition keypoints, sorting keypoints) of every turned copy, from one
+    matrix product: eight products of a few hundred rows each cost about three times one of all the rows
+    (numpy's BLAS on one thread, 512 x 512 keypoints: 13 ms against 4.5)."""
+    counts = [len(t.features) for t in turned]
+    stacked = np.concatenate([t.features.descriptors for t in turned]) if sum(counts) else None
+    if stacked is None or len(fs) == 0:
+        return [np.zeros((n, len(fs)), np.float32) for n in counts]
+    sim = stacked @ fs.descriptors.T
+    return np.split(sim, np.cumsum(counts)[:-1])
+
+
+def _preselect(sim: np.ndarray, sort: Features, n: int) -> tuple[Features, np.ndarray]:
+    """The ``n`` sorting keypoints most similar to any recognition descriptor (``sim``: recognition x sorting
+    similarities; the rest are mostly clutter around the target), in their original best-first order, and
+    their indices."""
+    sim = sim.max(axis=0) if len(sim) else np.zeros(len(sort))
     idx = np.sort(np.argpartition(-sim, n - 1)[:n])
     sub = Features(sort.keypoints[idx], sort.scores[idx], sort.descriptors[idx], sort.image_size)
     return sub, idx
@@ -259,13 +273,13 @@ def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]
     return x0, y0, x1, y1
 
 
-def _mutual_pairs(a: Features, b: Features, min_sim: float = TURN_MIN_SIMILARITY) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (into ``a``, into ``b``) of the mutual nearest neighbours with a similarity above ``min_sim``."""
-    if len(a) == 0 or len(b) == 0:
+def _mutual_pairs(sim: np.ndarray, min_sim: float = TURN_MIN_SIMILARITY) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (rows, columns of the similarities ``sim``) of the mutual nearest neighbours with a similarity
+    above ``min_sim``."""
+    if sim.shape[0] == 0 or sim.shape[1] == 0:
         return np.zeros(0, np.intp), np.zeros(0, np.intp)
-    sim = a.descriptors @ b.descriptors.T
     ab = sim.argmax(axis=1)
-    best = sim[np.arange(len(a)), ab]  # each row's best similarity
+    best = sim[np.arange(sim.shape[0]), ab]  # each row's best similarity
     # Mutual: the row's best is also its column's best. Column maxima, not an argmax down the columns
     # (strided: 15x slower, and this runs once per turned copy on the sorting-time path).
     keep = np.flatnonzero((best >= sim.max(axis=0)[ab]) & (best > min_sim))
@@ -290,7 +304,9 @@ def _turn_evidence(src: np.ndarray, dst: np.ndarray, threshold_px: float) -> tup
     return int(inliers.sum()), float(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360.0)
 
 
-def _turn_order(turned: list[TurnedFeatures], fs: Features, dst: np.ndarray, threshold_px: float) -> list[int]:
+def _turn_order(
+    turned: list[TurnedFeatures], sims: list[np.ndarray], dst: np.ndarray, threshold_px: float
+) -> list[int]:
     """Turned copies best first for the matcher. A copy's evidence is how many of its mutual nearest
     neighbours one similarity transform explains, not how many there are: a neighbouring turn (45 degrees
     off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches
@@ -299,8 +315,8 @@ def _turn_order(turned: list[TurnedFeatures], fs: Features, dst: np.ndarray, thr
     any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
     with more evidence first."""
     evidence = []
-    for t in turned:
-        i0, i1 = _mutual_pairs(t.features, fs)
+    for t, sim in zip(turned, sims, strict=True):
+        i0, i1 = _mutual_pairs(sim)
         evidence.append(_turn_evidence(t.keypoints_original[i0], dst[i1], threshold_px))
     order = sorted(range(len(turned)), key=lambda i: -evidence[i][0])
     count, angle = evidence[order[0]]

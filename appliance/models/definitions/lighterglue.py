@@ -13,6 +13,9 @@ Made for export:
   head after every layer (deep supervision, for its early stopping), so a shallower graph is the same
   trained network stopping at a fixed layer: less arithmetic, fewer matches;
 - attention written as plain MatMul/Softmax (no fused SDPA kernel; batch and keypoint counts stay dynamic);
+- both images' keypoints pass the layers as one token set (the per-token layers run once for both, only the
+  attention is split by image); q, k, v and the rotary halves of q and k come from one product, the
+  attention scales folded into the weights: the reference's arithmetic in about half its operators;
 - the cross-attention similarity is computed once and used in both directions (equal to the reference,
   which computes it twice);
 - the match filter runs in the graph: mutual nearest neighbours of the last layer's log assignment, with
@@ -66,9 +69,8 @@ class LearnableFourierPositionalEncoding(nn.Module):
 
 
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    scale = q.shape[-1] ** -0.5
-    sim = torch.matmul(q, k.transpose(-1, -2)) * scale
-    return torch.matmul(torch.softmax(sim, dim=-1), v)
+    """Softmax attention; the 1/sqrt(head dim) scale is already in ``q`` (folded into its weights)."""
+    return torch.matmul(torch.softmax(torch.matmul(q, k.transpose(-1, -2)), dim=-1), v)
 
 
 def _ffn(dim: int) -> nn.Sequential:
@@ -80,6 +82,24 @@ def _ffn(dim: int) -> nn.Sequential:
     )
 
 
+def _split_heads(t: torch.Tensor, heads: int) -> torch.Tensor:
+    """(B, N, heads * d) -> (B, heads, N, d)."""
+    b, n, d = t.shape
+    return t.reshape(b, n, heads, d // heads).transpose(1, 2)
+
+
+def _merge_heads(t: torch.Tensor) -> torch.Tensor:
+    """(B, heads, N, d) -> (B, N, heads * d)."""
+    b, h, n, d = t.shape
+    return t.transpose(1, 2).reshape(b, n, h * d)
+
+
+# Both images' keypoints travel through the layers as one token set, image 0's first (``n0`` of them):
+# every linear layer, layer norm and GELU acts on each token alone, so it runs once for both images, and
+# only the attention itself is split by image. The same arithmetic as the reference in half the graph
+# operators; at a few hundred keypoints the matcher's time is mostly per-operator overhead.
+
+
 class SelfBlock(nn.Module):
     def __init__(self, embed_dim: int, num_heads: int) -> None:
         super().__init__()
@@ -88,17 +108,44 @@ class SelfBlock(nn.Module):
         self.out_proj = nn.Linear(embed_dim, embed_dim, bias=True)
         self.ffn = _ffn(embed_dim)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        b, n, d = x.shape
+    def _projection(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """One weight for q, k, v and the rotary halves of q and k, so that a single product gives all five.
+        The checkpoint orders Wqkv's outputs (head, head_dim, {q, k, v}); rotate_half of a projection is the
+        projection by rotate_half of the weight's columns; the attention scale goes into q's rows."""
+        d = self.out_proj.in_features
+        w, b = self.Wqkv.weight, self.Wqkv.bias
+        scale = (d // self.num_heads) ** -0.5
+        wq, wk, wv = w[0::3] * scale, w[1::3], w[2::3]
+        bq, bk, bv = b[0::3] * scale, b[1::3], b[2::3]
+        weights = [wq, wk, wv, _rotate_rows(wq, self.num_heads), _rotate_rows(wk, self.num_heads)]
+        biases = [bq, bk, bv, _rotate_rows(bq, self.num_heads), _rotate_rows(bk, self.num_heads)]
+        return torch.cat(weights, 0), torch.cat(biases, 0)
+
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, n0: int) -> torch.Tensor:
+        """``x`` (B, N0 + N1, d) both images' tokens; ``cos``, ``sin`` (B, N0 + N1, d) their rotary encoding."""
+        weight, bias = self._projection()
+        q, k, v, q_half, k_half = F.linear(x, weight, bias).chunk(5, dim=-1)
+        q = q * cos + q_half * sin
+        k = k * cos + k_half * sin
         h = self.num_heads
-        # Reference layout: features ordered (head, head_dim, {q, k, v}).
-        qkv = self.Wqkv(x).reshape(b, n, h, d // h, 3).transpose(1, 2)
-        q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2]
-        q = q * cos + rotate_half(q) * sin
-        k = k * cos + rotate_half(k) * sin
-        context = _attention(q, k, v)  # (B, h, N, d/h)
-        message = self.out_proj(context.transpose(1, 2).reshape(b, n, d))
+        q, k, v = _split_heads(q, h), _split_heads(k, h), _split_heads(v, h)
+        context = torch.cat(
+            [
+                _attention(q[:, :, :n0], k[:, :, :n0], v[:, :, :n0]),
+                _attention(q[:, :, n0:], k[:, :, n0:], v[:, :, n0:]),
+            ],
+            dim=2,
+        )
+        message = self.out_proj(_merge_heads(context))
         return x + self.ffn(torch.cat([x, message], -1))
+
+
+def _rotate_rows(w: torch.Tensor, heads: int) -> torch.Tensor:
+    """Rows of a projection (heads * head_dim, ...) such that projecting by them is rotate_half of projecting
+    by ``w``, head by head."""
+    rows = w.shape[0]
+    t = w.reshape(heads, rows // heads, -1).transpose(1, 2)  # (heads, ..., head_dim)
+    return rotate_half(t).transpose(1, 2).reshape(w.shape)
 
 
 class CrossBlock(nn.Module):
@@ -110,24 +157,20 @@ class CrossBlock(nn.Module):
         self.to_out = nn.Linear(embed_dim, embed_dim, bias=True)
         self.ffn = _ffn(embed_dim)
 
-    def _heads(self, t: torch.Tensor) -> torch.Tensor:
-        b, n, d = t.shape
-        return t.reshape(b, n, self.heads, d // self.heads).transpose(1, 2)
-
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b, m, d = x0.shape
-        n = x1.shape[1]
-        qk0, qk1 = self._heads(self.to_qk(x0)), self._heads(self.to_qk(x1))
-        v0, v1 = self._heads(self.to_v(x0)), self._heads(self.to_v(x1))
-        scale = qk0.shape[-1] ** -0.5
-        sim = torch.matmul(qk0, qk1.transpose(-1, -2)) * scale  # (B, h, M, N)
-        m0 = torch.matmul(torch.softmax(sim, dim=-1), v1)
-        m1 = torch.matmul(torch.softmax(sim.transpose(-1, -2), dim=-1), v0)
-        m0 = self.to_out(m0.transpose(1, 2).reshape(b, m, d))
-        m1 = self.to_out(m1.transpose(1, 2).reshape(b, n, d))
-        x0 = x0 + self.ffn(torch.cat([x0, m0], -1))
-        x1 = x1 + self.ffn(torch.cat([x1, m1], -1))
-        return x0, x1
+    def forward(self, x: torch.Tensor, n0: int) -> torch.Tensor:
+        """``x`` (B, N0 + N1, d) both images' tokens; each image's attend to the other's."""
+        d = self.to_qk.out_features
+        # The similarity's 1/sqrt(head dim) split evenly between the two sides, inside to_qk's weight.
+        s = (d // self.heads) ** -0.25
+        weight = torch.cat([self.to_qk.weight * s, self.to_v.weight], 0)
+        bias = torch.cat([self.to_qk.bias * s, self.to_v.bias], 0)
+        qk, v = F.linear(x, weight, bias).chunk(2, dim=-1)
+        qk, v = _split_heads(qk, self.heads), _split_heads(v, self.heads)
+        sim = torch.matmul(qk[:, :, :n0], qk[:, :, n0:].transpose(-1, -2))  # (B, h, N0, N1), computed once
+        m0 = torch.matmul(torch.softmax(sim, dim=-1), v[:, :, n0:])
+        m1 = torch.matmul(torch.softmax(sim.transpose(-1, -2), dim=-1), v[:, :, :n0])
+        message = self.to_out(_merge_heads(torch.cat([m0, m1], dim=2)))
+        return x + self.ffn(torch.cat([x, message], -1))
 
 
 class TransformerLayer(nn.Module):
@@ -136,16 +179,8 @@ class TransformerLayer(nn.Module):
         self.self_attn = SelfBlock(embed_dim, num_heads)
         self.cross_attn = CrossBlock(embed_dim, num_heads)
 
-    def forward(
-        self,
-        desc0: torch.Tensor,
-        desc1: torch.Tensor,
-        enc0: tuple[torch.Tensor, torch.Tensor],
-        enc1: tuple[torch.Tensor, torch.Tensor],
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        desc0 = self.self_attn(desc0, *enc0)
-        desc1 = self.self_attn(desc1, *enc1)
-        return self.cross_attn(desc0, desc1)
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, n0: int) -> torch.Tensor:
+        return self.cross_attn(self.self_attn(x, cos, sin, n0), n0)
 
 
 class MatchAssignment(nn.Module):
@@ -156,13 +191,18 @@ class MatchAssignment(nn.Module):
 
     def forward(self, desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
         """Log assignment without the dustbin row/column: (B, M, N)."""
-        d = desc0.shape[-1]
-        mdesc0 = self.final_proj(desc0) / d**0.25
-        mdesc1 = self.final_proj(desc1) / d**0.25
-        sim = torch.matmul(mdesc0, mdesc1.transpose(-1, -2))
-        z0 = self.matchability(desc0)  # (B, M, 1)
-        z1 = self.matchability(desc1)  # (B, N, 1)
-        certainties = F.logsigmoid(z0) + F.logsigmoid(z1).transpose(1, 2)
+        return self.joint(torch.cat([desc0, desc1], 1), desc0.shape[1])
+
+    def joint(self, x: torch.Tensor, n0: int) -> torch.Tensor:
+        """The same from both images' tokens in one set, image 0's ``n0`` first."""
+        d = x.shape[-1]
+        # final_proj and matchability in one product (their outputs side by side).
+        weight = torch.cat([self.final_proj.weight / d**0.25, self.matchability.weight], 0)
+        bias = torch.cat([self.final_proj.bias / d**0.25, self.matchability.bias], 0)
+        out = F.linear(x, weight, bias)
+        mdesc, z = out[..., :d], out[..., d:]
+        sim = torch.matmul(mdesc[:, :n0], mdesc[:, n0:].transpose(-1, -2))
+        certainties = F.logsigmoid(z[:, :n0]) + F.logsigmoid(z[:, n0:]).transpose(1, 2)
         scores0 = F.log_softmax(sim, dim=2)
         scores1 = F.log_softmax(sim, dim=1)
         return scores0 + scores1 + certainties
@@ -245,15 +285,16 @@ class LighterGlue(nn.Module):
         size1: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Both images' descriptors after the ``depth`` layers run (what the match head reads)."""
-        k0 = normalize_keypoints(kpts0, size0)
-        k1 = normalize_keypoints(kpts1, size1)
-        d0 = self.input_proj(desc0)
-        d1 = self.input_proj(desc1)
-        enc0 = self.posenc(k0)
-        enc1 = self.posenc(k1)
+        n0 = desc0.shape[1]
+        k = torch.cat([normalize_keypoints(kpts0, size0), normalize_keypoints(kpts1, size1)], 1)
+        cos, sin = self.posenc(k)
+        heads = self.transformers[0].self_attn.num_heads
+        # (B, 1, N, head_dim) -> (B, N, d): the same encoding for every head.
+        cos, sin = cos.squeeze(1).repeat(1, 1, heads), sin.squeeze(1).repeat(1, 1, heads)
+        x = self.input_proj(torch.cat([desc0, desc1], 1))
         for layer in self.transformers[: self.depth]:
-            d0, d1 = layer(d0, d1, enc0, enc1)
-        return d0, d1
+            x = layer(x, cos, sin, n0)
+        return x[:, :n0], x[:, n0:]
 
 
 def map_reference_state_dict(
