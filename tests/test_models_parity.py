@@ -245,3 +245,56 @@ def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
     assert set(fresh["models"]) == set(manifest["models"])
     for name in manifest["models"]:  # the fine-tuned matcher too, from its committed checkpoint
         assert fresh["models"][name]["sha256"] == manifest["models"][name]["sha256"], name
+
+
+def test_bicubic_sampling_equals_grid_sample_on_a_batch_up_to_the_borders() -> None:
+    """The one-gather bicubic sampling against ``grid_sample(mode="bicubic")`` as the reference calls it
+    (grid 2p/(size-1) - 1, align_corners=False, zero padding), two images with different keypoints, some
+    on the first and last pixels (where taps fall outside the map)."""
+    import torch.nn.functional as F
+
+    from appliance.models.definitions.xfeat import _sample_bicubic
+
+    g = torch.Generator().manual_seed(0)
+    b, c, h, w = 2, 64, 96, 128
+    feats = torch.randn(b, c, h // 8, w // 8, generator=g)
+    kx = torch.cat([torch.tensor([[0.0, w - 1.0, 3.0]] * b), torch.randint(0, w, (b, 200), generator=g)], 1)
+    ky = torch.cat([torch.tensor([[0.0, h - 1.0, h - 1.0]] * b), torch.randint(0, h, (b, 200), generator=g)], 1)
+    grid = torch.stack([2 * kx / (w - 1) - 1, 2 * ky / (h - 1) - 1], -1).unsqueeze(1)  # (B, 1, K, 2)
+    ref = F.grid_sample(feats, grid, mode="bicubic", align_corners=False)[:, :, 0].transpose(1, 2)
+    got = _sample_bicubic(feats, kx.float(), ky.float(), w, h)
+    np.testing.assert_allclose(got.numpy(), ref.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_lighterglue_token_set_equals_each_image_alone_on_a_batch(glue_def: Any) -> None:
+    """Both images' keypoints pass the layers as one token set: the descriptors after the layers must be
+    what each image's tokens give when the attention is computed the reference's way, per image and per
+    batch item (two items with different content, the same counts)."""
+    import torch.nn.functional as F
+
+    from appliance.models.definitions import lighterglue as lg
+
+    g = torch.Generator().manual_seed(1)
+    k0, k1 = torch.rand(2, 70, 2, generator=g) * 300, torch.rand(2, 90, 2, generator=g) * 300
+    d0 = F.normalize(torch.randn(2, 70, 64, generator=g), dim=-1)
+    d1 = F.normalize(torch.randn(2, 90, 64, generator=g), dim=-1)
+    size = torch.tensor([[320.0, 300.0]] * 2)
+    got0, got1 = glue_def.transformed(k0, k1, d0, d1, size, size)
+    for i in range(2):
+        one = glue_def.transformed(k0[i : i + 1], k1[i : i + 1], d0[i : i + 1], d1[i : i + 1], size[:1], size[:1])
+        np.testing.assert_allclose(got0[i : i + 1].numpy(), one[0].numpy(), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got1[i : i + 1].numpy(), one[1].numpy(), rtol=1e-4, atol=1e-5)
+    # The first layer's self-attention by the reference's formula (q, k, v interleaved in Wqkv's output).
+    block = glue_def.transformers[0].self_attn
+    x0 = glue_def.input_proj(d0[:1])
+    cos, sin = glue_def.posenc(lg.normalize_keypoints(k0[:1], size[:1]))
+    qkv = block.Wqkv(x0).reshape(1, 70, 1, 96, 3).transpose(1, 2)
+    q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2]
+    q, k = q * cos + lg.rotate_half(q) * sin, k * cos + lg.rotate_half(k) * sin
+    attn = torch.softmax(q @ k.transpose(-1, -2) / 96**0.5, -1) @ v
+    expected = x0 + block.ffn(torch.cat([x0, block.out_proj(attn.transpose(1, 2).reshape(1, 70, 96))], -1))
+    x = glue_def.input_proj(torch.cat([d0[:1], d1[:1]], 1))
+    both = torch.cat([lg.normalize_keypoints(k0[:1], size[:1]), lg.normalize_keypoints(k1[:1], size[:1])], 1)
+    c, s = glue_def.posenc(both)
+    joint = block(x, c.squeeze(1), s.squeeze(1), 70)
+    np.testing.assert_allclose(joint[:, :70].numpy(), expected.numpy(), rtol=1e-4, atol=1e-5)
