@@ -173,8 +173,8 @@ class ImsspLocator(Locator):
     ) -> Iterator[tuple[int, Features, np.ndarray | None]]:
         """What the matcher is given, best turned copy first (up to ``rotation_candidates``): the copy's index,
         the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
-        # Pre-select the turn from the descriptors alone (about a millisecond per turned copy instead of a
-        # matcher run, 35 ms, per turn). 3 network pixels, in sorting pixels.
+        # Pre-select the turn from the descriptors alone (under a millisecond per turned copy instead of a
+        # matcher run, 15-35 ms, per turn). 3 network pixels, in sorting pixels.
         sims = _similarities(turned, fs)
         order = _turn_order(turned, sims, all_dst, 3.0 / f)
         keep_n = self.imssp.sorting_preselect
@@ -313,7 +313,8 @@ def _turn_order(
     (bench GD-RT +-45 deg: the nearest copy came first for 13 of 24 pairs by count, 21 by consistency).
     The best copy's fit also measures the rock's turn: the copies nearest to it go first (the nearest, and
     any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
-    with more evidence first."""
+    with more evidence first. ``sims``: each copy's descriptor similarities to the sorting keypoints
+    (:func:`_similarities`), ``dst`` those keypoints' positions."""
     evidence = []
     for t, sim in zip(turned, sims, strict=True):
         i0, i1 = _mutual_pairs(sim)
