@@ -19,7 +19,6 @@ from appliance.locator.imssp import (
     TurnedFeatures,
     _homography_support,
     _mutual_pairs,
-    _similarities,
     _turn_order,
     _unturn,
     turn_matrix,
@@ -278,21 +277,6 @@ def test_mutual_pairs_are_the_mutual_nearest_neighbours_above_the_similarity() -
     assert len(i0) == len(i1) == 0
 
 
-def test_similarities_of_all_turned_copies_are_each_copys_own_product() -> None:
-    rng = np.random.default_rng(4)
-    turned = [
-        TurnedFeatures(float(a), _unit_features(rng.standard_normal((n, 64))), np.zeros((n, 2)))
-        for a, n in ((0, 30), (90, 0), (180, 17))
-    ]
-    fs = _unit_features(rng.standard_normal((25, 64)))
-    sims = _similarities(turned, fs)
-    assert [s.shape for s in sims] == [(30, 25), (0, 25), (17, 25)]
-    for t, sim in zip(turned, sims, strict=True):
-        np.testing.assert_allclose(sim, t.features.descriptors @ fs.descriptors.T, rtol=1e-5, atol=1e-6)
-    empty = _unit_features(np.zeros((0, 64)))
-    assert [s.shape for s in _similarities(turned, empty)] == [(30, 0), (0, 0), (17, 0)]
-
-
 def _turn_scene(
     rng: np.random.Generator, turn_deg: float, consistent: dict[float, int], random: dict[float, int]
 ) -> tuple[list[TurnedFeatures], Features, np.ndarray]:
@@ -317,9 +301,11 @@ def test_turn_order_puts_the_geometrically_consistent_copy_first_not_the_one_wit
     rng = np.random.default_rng(5)
     # The 0-degree copy has twice the mutual neighbours, but only the 45-degree copy's fit one rotation.
     turned, fs, dst = _turn_scene(rng, 40.0, {45.0: 30, 90.0: 4}, {0.0: 60, 90.0: 10})
-    order = _turn_order(turned, _similarities(turned, fs), dst, 3.0)
+    order, sims = _turn_order(turned, fs, dst, 3.0)
     assert [turned[i].angle_deg for i in order][:1] == [45.0]
     assert sorted(order) == list(range(len(turned)))
+    for t, sim in zip(turned, sims, strict=True):  # each copy's similarities, for the pre-selection
+        np.testing.assert_allclose(sim, t.features.descriptors @ fs.descriptors.T, rtol=1e-6)
 
 
 def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() -> None:
@@ -327,11 +313,11 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
     # The rock turned 170 degrees; the best evidence is the 135-degree copy's, whose fit says 170: the
     # 180-degree copy (10 degrees off) goes first although its evidence is weaker.
     turned, fs, dst = _turn_scene(rng, 170.0, {135.0: 40, 180.0: 25}, {0.0: 10})
-    assert turned[_turn_order(turned, _similarities(turned, fs), dst, 3.0)[0]].angle_deg == 180.0
+    assert turned[_turn_order(turned, fs, dst, 3.0)[0][0]].angle_deg == 180.0
     # Turned 22 degrees: half-way between 0 and 45 (within TURN_TIE_DEG), so the evidence decides.
     for stronger, weaker in ((0.0, 45.0), (45.0, 0.0)):
         turned, fs, dst = _turn_scene(rng, 22.0, {stronger: 40, weaker: 25}, {})
-        order = _turn_order(turned, _similarities(turned, fs), dst, 3.0)
+        order = _turn_order(turned, fs, dst, 3.0)[0]
         assert [turned[i].angle_deg for i in order[:2]] == [stronger, weaker]
 
 

@@ -175,8 +175,7 @@ class ImsspLocator(Locator):
         the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
         # Pre-select the turn from the descriptors alone (under a millisecond per turned copy instead of a
         # matcher run, 15-35 ms, per turn). 3 network pixels, in sorting pixels.
-        sims = _similarities(turned, fs)
-        order = _turn_order(turned, sims, all_dst, 3.0 / f)
+        order, sims = _turn_order(turned, fs, all_dst, 3.0 / f)
         keep_n = self.imssp.sorting_preselect
         for i in order[: self.imssp.rotation_candidates]:
             sub, idx = _preselect(sims[i], fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
@@ -233,18 +232,6 @@ def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geom
     # Fewer iterations than the final fit: a count to compare turns by, not the answer.
     _, mask = robust_homography(src[order], dst[order], geometry, max_iters=2000, confidence=0.995)
     return 0 if mask is None else int(mask.sum())
-
-
-def _similarities(turned: list[TurnedFeatures], fs: Features) -> list[np.ndarray]:
-    """Descriptor similarities (recognition keypoints, sorting keypoints) of every turned copy, from one
-    matrix product: eight products of a few hundred rows each cost about three times one of all the rows
-    (numpy's BLAS on one thread, 512 x 512 keypoints: 13 ms against 4.5)."""
-    counts = [len(t.features) for t in turned]
-    stacked = np.concatenate([t.features.descriptors for t in turned]) if sum(counts) else None
-    if stacked is None or len(fs) == 0:
-        return [np.zeros((n, len(fs)), np.float32) for n in counts]
-    sim = stacked @ fs.descriptors.T
-    return np.split(sim, np.cumsum(counts)[:-1])
 
 
 def _preselect(sim: np.ndarray, sort: Features, n: int) -> tuple[Features, np.ndarray]:
@@ -305,27 +292,32 @@ def _turn_evidence(src: np.ndarray, dst: np.ndarray, threshold_px: float) -> tup
 
 
 def _turn_order(
-    turned: list[TurnedFeatures], sims: list[np.ndarray], dst: np.ndarray, threshold_px: float
-) -> list[int]:
+    turned: list[TurnedFeatures], fs: Features, dst: np.ndarray, threshold_px: float
+) -> tuple[list[int], list[np.ndarray]]:
     """Turned copies best first for the matcher. A copy's evidence is how many of its mutual nearest
     neighbours one similarity transform explains, not how many there are: a neighbouring turn (45 degrees
     off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches
     (bench GD-RT +-45 deg: the nearest copy came first for 13 of 24 pairs by count, 21 by consistency).
     The best copy's fit also measures the rock's turn: the copies nearest to it go first (the nearest, and
     any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
-    with more evidence first. ``sims``: each copy's descriptor similarities to the sorting keypoints
-    (:func:`_similarities`), ``dst`` those keypoints' positions."""
+    with more evidence first. ``dst``: the sorting keypoints' positions. Also returns each copy's descriptor
+    similarities to the sorting keypoints (recognition x sorting), for the pre-selection."""
     evidence = []
-    for t, sim in zip(turned, sims, strict=True):
+    sims = []
+    for t in turned:
+        # One product per copy, used while it is in the cache: one product of all copies' rows was slower
+        # on the bench's pairs (p50 3.9 against 3.5 ms for the eight, 448 x 512 keypoints each).
+        sim = t.features.descriptors @ fs.descriptors.T
         i0, i1 = _mutual_pairs(sim)
         evidence.append(_turn_evidence(t.keypoints_original[i0], dst[i1], threshold_px))
+        sims.append(sim)
     order = sorted(range(len(turned)), key=lambda i: -evidence[i][0])
     count, angle = evidence[order[0]]
     if count < 3 or angle is None:
-        return order
+        return order, sims
     off = [abs((t.angle_deg - angle + 180.0) % 360.0 - 180.0) for t in turned]
     near = [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
-    return near + [i for i in order if i not in near]
+    return near + [i for i in order if i not in near], sims
 
 
 class SuperPointSuperGlueLocator(ImsspLocator):
