@@ -42,14 +42,6 @@ class BasicLayer(nn.Module):
         return self.layer(x)
 
 
-def pixel_unshuffle8(x: torch.Tensor) -> torch.Tensor:
-    """(B, C, H, W) -> (B, 64*C, H/8, W/8), channel = c*64 + ky*8 + kx: the reference ``_unfold2d(ws=8)``."""
-    b, c, h, w = x.shape
-    x = x.reshape(b, c, h // 8, 8, w // 8, 8)
-    x = x.permute(0, 1, 3, 5, 2, 4)
-    return x.reshape(b, c * 64, h // 8, w // 8)
-
-
 class XFeatBackbone(nn.Module):
     """The XFeat network: (B, 1, H, W) grey, H and W multiples of 32 -> dense features, keypoint logits, reliability."""
 
@@ -125,9 +117,7 @@ class XFeatBackbone(nn.Module):
         """The keypoint head's first 1x1 convolution of the 8x8 pixel-unshuffled image, as one 8x8 stride-8
         convolution of the image (its 64 input channels are the cell's pixels, ky*8 + kx): the same products,
         without the full-resolution reshape/permute (a transpose of the whole image in the graph)."""
-        conv = self.keypoint_head[0].layer[0]
-        if x.shape[1] != 1:
-            return conv(pixel_unshuffle8(x))
+        conv = self.keypoint_head[0].layer[0]  # 64 in = 8 x 8 cells of the one grey channel
         weight = conv.weight.reshape(conv.out_channels, 1, 8, 8)
         return F.conv2d(x, weight, conv.bias, stride=8)
 
