@@ -251,6 +251,16 @@ class ImsspSettings:
         "descriptor (0: all of them)",
         min=0,
     )
+    preselect_radius_px: float = setting(
+        12.0,
+        doc="When the turn estimate's similarity fit has at least preselect_min_evidence pairs, pre-select "
+        "only sorting keypoints within this many network pixels of a recognition keypoint placed by that "
+        "fit (the most similar of them, up to sorting_preselect); 0: by similarity alone",
+        min=0.0,
+    )
+    preselect_min_evidence: int = setting(
+        10, doc="Pairs the turn estimate's fit needs before its placement gates the pre-selection", min=3
+    )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
     max_crop_side_px: int = setting(
         960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096

@@ -148,6 +148,12 @@ locator:
     # (0: all of them). 256 against all 512, 108 bench pairs (6 a level): P 99.5 / R 93.0 against
     # 98.7 / 93.3, every pair localized by both, sorting-time matching 15-25 ms faster.
     sorting_preselect: 256
+    # When the turn estimate's similarity fit explains at least preselect_min_evidence descriptor pairs,
+    # only sorting keypoints within this many network pixels of a recognition keypoint placed by that fit
+    # are candidates (0: by similarity alone). 280 bench pairs (GD-RT, GD-CX, GD-ST, 20 a level):
+    # R 94.2 -> 95.3 % (GD-RT full 92.5 -> 97.2, GD-CX mixed 80.0 -> 83.8), P 99.6 both, p50 59 -> 56 ms.
+    preselect_radius_px: 12.0
+    preselect_min_evidence: 10
     # Resample the sorting crop to the recognition image's scale before matching.
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.

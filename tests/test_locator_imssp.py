@@ -19,6 +19,8 @@ from appliance.locator.imssp import (
     TurnedFeatures,
     _homography_support,
     _mutual_pairs,
+    _near,
+    _preselect,
     _turn_order,
     _unturn,
     turn_matrix,
@@ -301,11 +303,52 @@ def test_turn_order_puts_the_geometrically_consistent_copy_first_not_the_one_wit
     rng = np.random.default_rng(5)
     # The 0-degree copy has twice the mutual neighbours, but only the 45-degree copy's fit one rotation.
     turned, fs, dst = _turn_scene(rng, 40.0, {45.0: 30, 90.0: 4}, {0.0: 60, 90.0: 10})
-    order, sims = _turn_order(turned, fs, dst, 3.0)
+    order, sims, fit = _turn_order(turned, fs, dst, 3.0)
     assert [turned[i].angle_deg for i in order][:1] == [45.0]
     assert sorted(order) == list(range(len(turned)))
     for t, sim in zip(turned, sims, strict=True):  # each copy's similarities, for the pre-selection
         np.testing.assert_allclose(sim, t.features.descriptors @ fs.descriptors.T, rtol=1e-6)
+    # The fit is the scene's: turned 40 degrees, scaled 2, shifted 40 px (and explains the 30 true pairs).
+    assert fit is not None and 28 <= fit[0] <= 30
+    a = np.deg2rad(40.0)
+    c, s = 2 * np.cos(a), 2 * np.sin(a)
+    np.testing.assert_allclose(fit[1], [[c, -s, 40.0], [s, c, 40.0]], atol=0.05)
+
+
+def test_turn_order_has_no_fit_without_evidence() -> None:
+    rng = np.random.default_rng(7)
+    turned, fs, dst = _turn_scene(rng, 0.0, {}, {0.0: 2, 45.0: 2})
+    assert _turn_order(turned, fs, dst, 3.0)[2] is None
+
+
+def test_near_marks_candidates_within_the_radius_of_any_point() -> None:
+    rng = np.random.default_rng(8)
+    points, cand = rng.uniform(0, 100, (40, 2)), rng.uniform(-20, 120, (300, 2))
+    expected = np.linalg.norm(cand[:, None, :] - points[None, :, :], axis=2).min(axis=1) <= 7.5
+    assert 0 < expected.sum() < len(cand)  # both kinds present: the check can fail
+    np.testing.assert_array_equal(_near(points, cand, 7.5), expected)
+    assert not _near(np.zeros((0, 2)), cand, 7.5).any()
+
+
+def test_preselect_puts_the_near_ones_first_and_fills_with_the_most_similar() -> None:
+    rng = np.random.default_rng(9)
+    fs = _unit_features(rng.standard_normal((50, 64)), rng.uniform(0, 100, (50, 2)))
+    sim = rng.uniform(-1, 1, (20, 50)).astype(np.float32)
+    best = sim.max(axis=0)
+    sub, idx = _preselect(sim, fs, 10)
+    assert sorted(idx.tolist()) == idx.tolist() and set(idx.tolist()) == set(np.argsort(-best)[:10].tolist())
+    np.testing.assert_array_equal(sub.keypoints, fs.keypoints[idx])
+    np.testing.assert_array_equal(sub.descriptors, fs.descriptors[idx])
+    near = np.zeros(50, bool)
+    near[::3] = True  # 17 marked
+    gated = np.flatnonzero(near)
+    idx = _preselect(sim, fs, 10, near)[1]  # the 10 most similar of the marked ones
+    assert set(idx.tolist()) == set(gated[np.argsort(-best[gated])[:10]].tolist())
+    # More budget than marked ones: all of them, then the most similar of the rest.
+    idx = _preselect(sim, fs, 30, near)[1]
+    rest = np.flatnonzero(~near)
+    assert set(idx.tolist()) == set(gated.tolist()) | set(rest[np.argsort(-best[rest])[:13]].tolist())
+    np.testing.assert_array_equal(_preselect(sim, fs, 0, near)[1], np.arange(50))  # no budget: all
 
 
 def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() -> None:
@@ -339,9 +382,10 @@ def cascade() -> Locator:
     return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue")
 
 
-# GD-CX mixed 162 and 174: LighterGlue stopped after layer 4 leaves too few supported matches to verify
-# a fit (not found; all 6 layers find and localize both). The cascade runs the full network there.
-@pytest.mark.parametrize("index", [162, 174])
+# GD-CX mixed 48 and 174: LighterGlue stopped after layer 4 leaves too few supported matches to verify
+# a fit (not found; all 6 layers find and localize both). The cascade runs the full network there. (162 was
+# one until the pre-selection put the sorting keypoints near the estimated placement first.)
+@pytest.mark.parametrize("index", [48, 174])
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
     pair = make_pair("GD-CX", "mixed", index)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)

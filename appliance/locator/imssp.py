@@ -175,10 +175,24 @@ class ImsspLocator(Locator):
         the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
         # Pre-select the turn from the descriptors alone (under a millisecond per turned copy instead of a
         # matcher run, 15-35 ms, per turn). 3 network pixels, in sorting pixels.
-        order, sims = _turn_order(turned, fs, all_dst, 3.0 / f)
+        order, sims, fit = _turn_order(turned, fs, all_dst, 3.0 / f)
         keep_n = self.imssp.sorting_preselect
+        radius = self.imssp.preselect_radius_px / f
+        strong = fit is not None and fit[0] >= self.imssp.preselect_min_evidence and radius > 0
+        placement = fit[1] if strong and fit is not None else None
         for i in order[: self.imssp.rotation_candidates]:
-            sub, idx = _preselect(sims[i], fs, keep_n) if 0 < keep_n < len(fs) else (fs, None)
+            if not 0 < keep_n < len(fs):
+                yield i, fs, None
+                continue
+            # Where the turn estimate's fit puts this copy's keypoints: only a sorting keypoint near one of them
+            # can be a true match. By similarity alone true partners whose descriptors the rock's turn and
+            # light had changed lost their place to clutter (bench GD-RT +-45 deg, GD-CX mixed). The clutter
+            # still fills the budget: the matcher's attention uses it as context (the near ones alone: GD-PH
+            # lost 3 of 160 finds).
+            near = None
+            if placement is not None:
+                near = _near(_place(turned[i].keypoints_original, placement), all_dst, radius)
+            sub, idx = _preselect(sims[i], fs, keep_n, near)
             yield i, sub, idx
 
     def _match(
@@ -234,12 +248,15 @@ def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geom
     return 0 if mask is None else int(mask.sum())
 
 
-def _preselect(sim: np.ndarray, sort: Features, n: int) -> tuple[Features, np.ndarray]:
+def _preselect(sim: np.ndarray, sort: Features, n: int, near: np.ndarray | None = None) -> tuple[Features, np.ndarray]:
     """The ``n`` sorting keypoints most similar to any recognition descriptor (``sim``: recognition x sorting
     similarities; the rest are mostly clutter around the target), in their original best-first order, and
-    their indices."""
-    sim = sim.max(axis=0) if len(sim) else np.zeros(len(sort))
-    idx = np.sort(np.argpartition(-sim, n - 1)[:n])
+    their indices. With ``near`` (a mask over the sorting keypoints) those it marks go first, the most similar
+    of the rest fill the budget."""
+    best = sim.max(axis=0) if len(sim) else np.zeros(len(sort), np.float32)
+    if near is not None:
+        best = best + 4.0 * near  # cosine similarities lie in [-1, 1]: every marked one outranks the rest
+    idx = np.sort(np.argpartition(-best, n - 1)[:n]) if 0 < n < len(sort) else np.arange(len(sort))
     sub = Features(sort.keypoints[idx], sort.scores[idx], sort.descriptors[idx], sort.image_size)
     return sub, idx
 
@@ -273,11 +290,30 @@ def _mutual_pairs(sim: np.ndarray, min_sim: float = TURN_MIN_SIMILARITY) -> tupl
     return keep, ab[keep]
 
 
-def _turn_evidence(src: np.ndarray, dst: np.ndarray, threshold_px: float) -> tuple[int, float | None]:
-    """How many of the pairs one rotation + scale + shift explains (RANSAC), and that rotation (degrees,
-    clockwise on screen, in [0, 360)); (count, None) when there is no fit."""
+def _place(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Points through a 2x3 affine transform."""
+    return np.asarray(points, np.float64).reshape(-1, 2) @ m[:, :2].T + m[:, 2]
+
+
+def _near(points: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
+    """Mask over ``candidates``: within ``radius`` of any of ``points``."""
+    if not len(points) or not len(candidates):
+        return np.zeros(len(candidates), bool)
+    # |p - q|^2 by one product: (N x 2) @ (2 x M), not an N x M x 2 difference array.
+    d2 = (points * points).sum(1)[:, None] + (candidates * candidates).sum(1)[None, :] - 2.0 * points @ candidates.T
+    return np.asarray(d2.min(axis=0) <= radius * radius)
+
+
+Fit = tuple[int, np.ndarray]  # pairs explained, 2x3 similarity transform (recognition px -> sorting px)
+
+
+def _turn_evidence(
+    src: np.ndarray, dst: np.ndarray, threshold_px: float
+) -> tuple[int, float | None, np.ndarray | None]:
+    """How many of the pairs one rotation + scale + shift explains (RANSAC), that rotation (degrees,
+    clockwise on screen, in [0, 360)) and the 2x3 transform; (count, None, None) when there is no fit."""
     if len(src) < 3:
-        return 0, None
+        return 0, None, None
     m, inliers = cv2.estimateAffinePartial2D(
         src.astype(np.float32),
         dst.astype(np.float32),
@@ -287,13 +323,13 @@ def _turn_evidence(src: np.ndarray, dst: np.ndarray, threshold_px: float) -> tup
         refineIters=0,
     )
     if m is None or inliers is None:
-        return 0, None
-    return int(inliers.sum()), float(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360.0)
+        return 0, None, None
+    return int(inliers.sum()), float(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360.0), m
 
 
 def _turn_order(
     turned: list[TurnedFeatures], fs: Features, dst: np.ndarray, threshold_px: float
-) -> tuple[list[int], list[np.ndarray]]:
+) -> tuple[list[int], list[np.ndarray], Fit | None]:
     """Turned copies best first for the matcher. A copy's evidence is how many of its mutual nearest
     neighbours one similarity transform explains, not how many there are: a neighbouring turn (45 degrees
     off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches
@@ -301,7 +337,8 @@ def _turn_order(
     The best copy's fit also measures the rock's turn: the copies nearest to it go first (the nearest, and
     any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
     with more evidence first. ``dst``: the sorting keypoints' positions. Also returns each copy's descriptor
-    similarities to the sorting keypoints (recognition x sorting), for the pre-selection."""
+    similarities to the sorting keypoints (recognition x sorting), for the pre-selection, and the best
+    copy's fit (None without one)."""
     evidence = []
     sims = []
     for t in turned:
@@ -312,12 +349,12 @@ def _turn_order(
         evidence.append(_turn_evidence(t.keypoints_original[i0], dst[i1], threshold_px))
         sims.append(sim)
     order = sorted(range(len(turned)), key=lambda i: -evidence[i][0])
-    count, angle = evidence[order[0]]
-    if count < 3 or angle is None:
-        return order, sims
+    count, angle, m = evidence[order[0]]
+    if count < 3 or angle is None or m is None:
+        return order, sims, None
     off = [abs((t.angle_deg - angle + 180.0) % 360.0 - 180.0) for t in turned]
     near = [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
-    return near + [i for i in order if i not in near], sims
+    return near + [i for i in order if i not in near], sims, (count, m)
 
 
 class SuperPointSuperGlueLocator(ImsspLocator):
