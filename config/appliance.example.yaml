@@ -186,8 +186,10 @@ locator:
       # 2 x geometry.min_inliers of the first matcher's matches: the published network where the
       # fine-tuned one is weakly supported (empty: none; fastest, a few more rocks missed).
       fallback_matcher: lighterglue
-      # Keypoint budget of the recognition image (extracted before the rock reaches the camera).
-      top_k_recognition: 512
+      # Keypoint budget of the recognition image (extracted before the rock reaches the camera; the
+      # matcher's attention, on the time-critical path, grows with it). 384 against 512 (README, 'IMSSP
+      # speed'): p50 -5 %, the same precision and localization on GD-CX mixed at 200 pairs.
+      top_k_recognition: 384
       # Keypoint budget of the sorting crop (on the time-critical path).
       top_k_sorting: 512
       # Matches with a lower confidence are dropped.

@@ -81,7 +81,10 @@ class OnnxSettings:
         "empty: none",
     )
     top_k_recognition: int = setting(
-        512, doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera)", min=8
+        384,
+        doc="Keypoint budget of the recognition image (extracted before the rock reaches the camera; the "
+        "matcher's attention, on the time-critical path, grows with it)",
+        min=8,
     )
     top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
@@ -119,6 +122,9 @@ class SpsgOnnxSettings(OnnxSettings):
     models_dir: Path = setting(SPSG_MODELS_DIR, doc="Folder holding manifest.json, superpoint.onnx and superglue.onnx")
     matcher: str = setting("superglue", doc="Matcher model of the manifest (superglue)")
     fallback_matcher: str = setting("", doc="A second matcher model for weakly supported matches (empty: none)")
+    top_k_recognition: int = setting(
+        512, doc="Keypoint budget of the recognition image (the budget its benchmark rows were measured at)", min=8
+    )
     match_threshold: float = setting(
         0.05,
         doc="SuperGlue matches with a lower probability are dropped (the paper's 0.2 suits its full-size "
