@@ -5,7 +5,8 @@ Speed by design: everything that depends on the recognition image alone (enhance
 image turned by ``rotations_deg``, 45-degree steps by default) is computed once in ``prepare``, when the
 target arrives. At sorting time only the crop around the tracker's prediction is resampled to the
 recognition scale, enhanced and extracted, and matched against the turned copy nearest to the rock's
-turn, estimated from the descriptors alone (see :func:`_turn_order`); the next (up to
+turn, estimated from the descriptors alone (see :func:`_turn_order`; its fit also places the copy in the crop,
+and the sorting keypoints near that placement go to the matcher first); the next (up to
 ``rotation_candidates``) only when one homography explains too few of the first copy's matches. With
 ``onnx.fallback_matcher`` set, a copy whose matches are too weakly supported is matched again by that
 (deeper) matcher before the next copy is tried. When no copy gives a verified target, the classical
@@ -178,8 +179,9 @@ class ImsspLocator(Locator):
         order, sims, fit = _turn_order(turned, fs, all_dst, 3.0 / f)
         keep_n = self.imssp.sorting_preselect
         radius = self.imssp.preselect_radius_px / f
-        strong = fit is not None and fit[0] >= self.imssp.preselect_min_evidence and radius > 0
-        placement = fit[1] if strong and fit is not None else None
+        placement = None  # recognition px -> sorting px, when the turn estimate's fit is strong enough
+        if fit is not None and fit[0] >= self.imssp.preselect_min_evidence and radius > 0:
+            placement = fit[1]
         for i in order[: self.imssp.rotation_candidates]:
             if not 0 < keep_n < len(fs):
                 yield i, fs, None
@@ -299,9 +301,14 @@ def _near(points: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarr
     """Mask over ``candidates``: within ``radius`` of any of ``points``."""
     if not len(points) or not len(candidates):
         return np.zeros(len(candidates), bool)
-    # |p - q|^2 by one product: (N x 2) @ (2 x M), not an N x M x 2 difference array.
-    d2 = (points * points).sum(1)[:, None] + (candidates * candidates).sum(1)[None, :] - 2.0 * points @ candidates.T
-    return np.asarray(d2.min(axis=0) <= radius * radius)
+    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2, minimised over p before |q|^2 is added: one float32 N x M array (0.3 ms
+    # at 384 x 512; 2.7 ms with three float64 ones). Centred first, so float32 keeps sub-pixel precision.
+    o = candidates.mean(axis=0)
+    p = (points - o).astype(np.float32)
+    q = (candidates - o).astype(np.float32)
+    g = p @ (-2.0 * q.T)
+    g += (p * p).sum(axis=1)[:, None]
+    return np.asarray(g.min(axis=0) + (q * q).sum(axis=1) <= radius * radius)
 
 
 Fit = tuple[int, np.ndarray]  # pairs explained, 2x3 similarity transform (recognition px -> sorting px)
