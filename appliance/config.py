@@ -253,13 +253,13 @@ class ImsspSettings:
     )
     preselect_radius_px: float = setting(
         12.0,
-        doc="When the turn estimate's similarity fit has at least preselect_min_evidence pairs, pre-select "
-        "only sorting keypoints within this many network pixels of a recognition keypoint placed by that "
-        "fit (the most similar of them, up to sorting_preselect); 0: by similarity alone",
+        doc="When the turn estimate's similarity fit explains at least preselect_min_evidence pairs, the "
+        "sorting keypoints within this many network pixels of a recognition keypoint placed by that fit are "
+        "pre-selected first, the most similar of the rest fill sorting_preselect; 0: by similarity alone",
         min=0.0,
     )
     preselect_min_evidence: int = setting(
-        10, doc="Pairs the turn estimate's fit needs before its placement gates the pre-selection", min=3
+        10, doc="Pairs the turn estimate's fit needs before its placement orders the pre-selection", min=3
     )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
     max_crop_side_px: int = setting(

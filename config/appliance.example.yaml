@@ -149,9 +149,10 @@ locator:
     # 98.7 / 93.3, every pair localized by both, sorting-time matching 15-25 ms faster.
     sorting_preselect: 256
     # When the turn estimate's similarity fit explains at least preselect_min_evidence descriptor pairs,
-    # only sorting keypoints within this many network pixels of a recognition keypoint placed by that fit
-    # are candidates (0: by similarity alone). 280 bench pairs (GD-RT, GD-CX, GD-ST, 20 a level):
-    # R 94.2 -> 95.3 % (GD-RT full 92.5 -> 97.2, GD-CX mixed 80.0 -> 83.8), P 99.6 both, p50 59 -> 56 ms.
+    # the sorting keypoints within this many network pixels of a recognition keypoint placed by that fit
+    # are pre-selected first, the most similar of the rest fill the budget (0: by similarity alone).
+    # 280 bench pairs (GD-RT, GD-CX, GD-ST, 20 a level): R 94.2 -> 95.4 % (GD-RT full 92.5 -> 96.9,
+    # GD-CX mixed 80.0 -> 82.7), P 99.6 % both, every pair localized (README, 'Matching: IMSSP').
     preselect_radius_px: 12.0
     preselect_min_evidence: 10
     # Resample the sorting crop to the recognition image's scale before matching.

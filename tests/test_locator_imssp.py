@@ -9,13 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.bench.metrics import localization_errors, localized
+from appliance.bench.metrics import localization_errors, localized, project
 from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import METHODS
 from appliance.locator.imssp import (
     TURN_MIN_SIMILARITY,
+    ImsspLocator,
     TurnedFeatures,
     _homography_support,
     _mutual_pairs,
@@ -26,6 +27,7 @@ from appliance.locator.imssp import (
     turn_matrix,
 )
 from appliance.models.runtime import Features
+from appliance.models.training.data import TRAIN_SEED_BASE
 from simulator.datasets import make_pair
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view
@@ -403,3 +405,29 @@ def test_the_fallback_matcher_stays_idle_where_the_shallow_one_suffices(shallow:
     assert a.found and b.found and a.inliers >= 24  # plenty: the deeper matcher has nothing to add
     assert a.src is not None and b.src is not None
     np.testing.assert_array_equal(a.src, b.src)  # the shallow matcher's matches, not the full network's
+
+
+def test_the_placement_gives_the_matcher_more_true_partners_than_similarity_alone() -> None:
+    """On turned rocks (GD-RT full, training seeds), the sorting keypoints pre-selected for the first turned
+    copy hold more keypoints at a true projection of one of its keypoints with the placement than without."""
+    settings = LocatorSettings()
+    placed = ImsspLocator(settings)
+    plain = ImsspLocator(
+        dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, preselect_radius_px=0))
+    )
+    counts = []
+    for index in range(4):
+        pair = make_pair("GD-RT", "full", index, TRAIN_SEED_BASE)
+        prepared = placed.prepare(pair.recognition, pair.recognition_outline)
+        x0, y0, x1, y1 = pair.search_box
+        fs, all_dst, f = placed._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint)
+        row = []
+        for loc in (placed, plain):
+            copy, _, idx = next(loc._matcher_inputs(prepared.features, fs, all_dst, f))
+            assert idx is not None and len(idx) == settings.imssp.sorting_preselect
+            truth = project(pair.homography, prepared.features[copy].keypoints_original) - np.array([x0, y0])
+            dist = np.linalg.norm(all_dst[idx][:, None, :] - truth[None, :, :], axis=2).min(axis=1)
+            row.append(int((dist <= 3.0).sum()))
+        counts.append(row)
+    assert all(a >= b for a, b in counts), counts
+    assert sum(a for a, _ in counts) >= sum(b for _, b in counts) + 15, counts
