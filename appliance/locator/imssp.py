@@ -71,14 +71,17 @@ def turn_image(image: np.ndarray, angle_deg: float, interpolation: int = cv2.INT
     return cv2.warpAffine(image, m, size, flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def _place(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Points through a 2x3 affine transform."""
+    return np.asarray(points, np.float64).reshape(-1, 2) @ m[:, :2].T + m[:, 2]
+
+
 def _unturn(points: np.ndarray, angle: float, w: int, h: int) -> np.ndarray:
     """Map pixel coordinates of the turned canvas back to the original w x h image."""
     if angle % 360 == 0:
         return np.asarray(points, np.float64).reshape(-1, 2)
     m, _ = turn_matrix(angle, w, h)
-    inv = cv2.invertAffineTransform(m)
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    return pts @ inv[:, :2].T + inv[:, 2]
+    return _place(points, cv2.invertAffineTransform(m))
 
 
 class ImsspLocator(Locator):
@@ -290,11 +293,6 @@ def _mutual_pairs(sim: np.ndarray, min_sim: float = TURN_MIN_SIMILARITY) -> tupl
     # (strided: 15x slower, and this runs once per turned copy on the sorting-time path).
     keep = np.flatnonzero((best >= sim.max(axis=0)[ab]) & (best > min_sim))
     return keep, ab[keep]
-
-
-def _place(points: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """Points through a 2x3 affine transform."""
-    return np.asarray(points, np.float64).reshape(-1, 2) @ m[:, :2].T + m[:, 2]
 
 
 def _near(points: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarray:
