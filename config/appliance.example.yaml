@@ -193,8 +193,9 @@ locator:
       top_k_recognition: 384
       # Keypoint budget of the sorting crop (on the time-critical path).
       top_k_sorting: 512
-      # Matches with a lower confidence are dropped.
-      match_threshold: 0.1
+      # Matches with a lower confidence are dropped (upstream 0.1; at 0.05 the fine-tuned matcher's extra
+      # matches are nearly all right: GD-CX mixed recall +1.2 points at the same precision, 50 pairs).
+      match_threshold: 0.05
       # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
       # thousand small operators: waking a sleeping thread for each costs more).
       allow_spinning: true

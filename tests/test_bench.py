@@ -262,7 +262,7 @@ def test_bench_variants_tool_runs_settings_side_by_side() -> None:
     orb = '{"backend": "classical", "classical": {"detector": "orb"}}'
     few = '{"backend": "classical", "classical": {"detector": "orb", "max_features": 16}}'
     out = subprocess.run(
-        [sys.executable, tool, f"orb={orb}", f"orb16={few}", "--pairs", "1", "--datasets", "GD-ST"],
+        [sys.executable, tool, f"orb={orb}", f"orb16={few}", "--pairs", "1", "--datasets", "GD-ST", "--levels"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -272,5 +272,10 @@ def test_bench_variants_tool_runs_settings_side_by_side() -> None:
     assert set(rows) == {"orb", "orb16"}
     assert all("|     4 |" in row for row in rows.values())  # 4 GD-ST levels x 1 pair
     assert "orb16: prepare" in out.stdout and "total" in out.stdout
+    levels = [line.split() for line in out.stdout.splitlines() if line.startswith("GD-ST ")]
+    assert [(w[1], w[2]) for w in levels] == [
+        (lv, m) for lv in ("0.3alpha", "0.5alpha", "0.7alpha", "0.9alpha") for m in ("orb:", "orb16:")
+    ]
+    assert all(w[-2:] == ["of", "1"] and int(w[-3]) <= int(w[-5]) <= 1 for w in levels)  # localized <= found
     bad = subprocess.run([sys.executable, tool, "x={"], capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "variant x: bad JSON" in bad.stderr

@@ -384,10 +384,11 @@ def cascade() -> Locator:
     return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue")
 
 
-# GD-CX mixed 48 and 174: LighterGlue stopped after layer 4 leaves too few supported matches to verify
+# GD-CX mixed 48 and 96: LighterGlue stopped after layer 4 leaves too few supported matches to verify
 # a fit (not found; all 6 layers find and localize both). The cascade runs the full network there. (162 was
-# one until the pre-selection put the sorting keypoints near the estimated placement first.)
-@pytest.mark.parametrize("index", [48, 174])
+# one until the pre-selection put the sorting keypoints near the estimated placement first, 174 until the
+# match threshold went from 0.1 to 0.05; of the 200 mixed pairs 7 are not found by 4 layers alone now.)
+@pytest.mark.parametrize("index", [48, 96])
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
     pair = make_pair("GD-CX", "mixed", index)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)

@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=2, help="pairs per level (default 2)")
     ap.add_argument("--datasets", nargs="+", default=list(DATASETS), help="default: all")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--levels", action="store_true", help="also each level's P, R, found and localized per variant")
     args = ap.parse_args(argv)
     methods = [parse_variant(v) for v in args.variants]
     stages: dict[str, dict[str, list[float]]] = {m.name: {} for m in methods}
@@ -66,6 +67,16 @@ def main(argv: list[str] | None = None) -> int:
         prepare = [r.prepare_ms for r in run.select(method=m.name)]
         parts = " ".join(f"{k} {statistics.median(v):.1f}" for k, v in stages[m.name].items())
         print(f"{m.name}: prepare {statistics.median(prepare):.1f}, {parts} (p50 ms)")
+    if args.levels:
+        for dataset, level in dict.fromkeys((r.dataset, r.level) for r in run.records):
+            for m in methods:
+                got = [r.metrics for r in run.records if (r.dataset, r.level, r.method) == (dataset, level, m.name)]
+                recall = [x.recall for x in got if x.recall is not None]
+                print(
+                    f"{dataset} {level} {m.name}: P {100 * statistics.fmean(x.precision for x in got):.2f} "
+                    f"R {100 * statistics.fmean(recall) if recall else float('nan'):.2f} "
+                    f"found {sum(x.found for x in got)} localized {sum(x.success for x in got)} of {len(got)}"
+                )
     return 0
 
 

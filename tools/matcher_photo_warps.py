@@ -43,7 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--matchers", nargs="+", default=["lighterglue", "lighterglue-belt-d4"])
     ap.add_argument("--trials", type=int, default=6, help="warps per photo (default 6)")
     ap.add_argument("--photos", nargs="+", help="a subset of the photos (default: all 15)")
+    ap.add_argument(
+        "--models-dir", type=Path, help="a models folder other than the shipped one (a candidate before it ships)"
+    )
     args = ap.parse_args(argv)
+    where = {} if args.models_dir is None else {"models_dir": args.models_dir}
     names = list(args.photos or (*SKIMAGE, *OPENCV_DOC))
     photos = {}
     for name in names:
@@ -54,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| matcher | within 3 px | " + " | ".join(names) + " |")
     print("|---|--:|" + "--:|" * len(names))
     for matcher in args.matchers:
-        models = load_models(settings=OnnxSettings(matcher=matcher, fallback_matcher=""))
+        models = load_models(settings=OnnxSettings(matcher=matcher, fallback_matcher="", **where))
         models.warm_up()
         per = []
         for name in names:

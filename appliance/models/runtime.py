@@ -88,7 +88,11 @@ class OnnxSettings:
     )
     top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
-        0.1, doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1)", min=0, max=1
+        0.05,
+        doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1; at 0.05 the fine-tuned "
+        "matcher's extra matches are nearly all right: README, 'Fine-tuning the matcher')",
+        min=0,
+        max=1,
     )
     allow_spinning: bool = setting(
         True,

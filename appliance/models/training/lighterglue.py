@@ -29,7 +29,9 @@ from appliance.models.training.matcher_data import MatcherSample
 from appliance.models.training.superglue import ground_truth, nll_loss
 
 LogFn = Callable[[dict[str, object]], None]
-EVAL_THRESHOLD = 0.1  # the runtime's default match threshold (locator.imssp.onnx.match_threshold)
+# The held-out evaluation's match threshold: the runtime's default until session 16 (now 0.05), kept so that the
+# shipped summaries' held-out numbers stay comparable and reproducible.
+EVAL_THRESHOLD = 0.1
 
 
 @dataclass(frozen=True)
