@@ -487,16 +487,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="layers run, then that layer's match head; one fine-tuning per depth on the same scenes (default 4)",
     )
-    m_tune.add_argument("--scenes", type=int, default=900, help="scenes rendered (2 matcher calls each; default 900)")
+    # The defaults are the shipped model's recipe (session 16): the bare command reproduces it.
+    m_tune.add_argument("--scenes", type=int, default=1800, help="scenes rendered (2 matcher calls each; default 1800)")
     m_tune.add_argument("--held-out-scenes", type=int, default=90, help="the last N scenes, for the evaluation")
     m_tune.add_argument(
         "--photo-warps",
         type=int,
-        default=900,
+        default=1800,
         help="real photos under random homographies mixed into the training samples, so the network keeps "
-        "what it learned from photographs (default 900; 0: belt scenes only; needs opencv-doc)",
+        "what it learned from photographs (default 1800; 0: belt scenes only; needs opencv-doc)",
     )
-    m_tune.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    m_tune.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
     m_tune.add_argument("--batch", type=int, default=4, help="matcher calls per step (default 4)")
     m_tune.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
     m_tune.add_argument("--eval-every", type=int, default=500, help="evaluate the held-out scenes every N steps")

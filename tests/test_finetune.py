@@ -130,17 +130,24 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
 
 
 def test_command_parser_defaults() -> None:
+    """The bare command is the shipped matcher's recipe (its summary's settings and data)."""
     from appliance.cli import build_parser
 
     args = build_parser().parse_args(["models", "finetune"])
-    assert isinstance(args, argparse.Namespace) and args.photo_warps == 900
-    assert (args.depths, args.scenes, args.held_out_scenes, args.steps, args.batch, args.lr) == (
-        [4],
-        900,
-        90,
-        1500,
-        4,
-        1e-4,
+    assert isinstance(args, argparse.Namespace)
+    shipped = json.loads((MODELS_DIR / "lighterglue-belt" / "lighterglue-belt-d4.json").read_text())
+    recipe = shipped["settings"] | shipped["data"]
+    assert (args.depths, args.scenes, args.photo_warps, args.held_out_scenes) == (
+        [recipe["depth"]],
+        recipe["scenes"],
+        recipe["photo_warps"],
+        recipe["held_out_scenes"],
+    )
+    assert (args.steps, args.batch, args.lr, args.seed) == (
+        recipe["steps"],
+        recipe["batch"],
+        recipe["lr"],
+        recipe["seed"],
     )
     assert args.checkpoints == MODELS_DIR / "lighterglue-belt" and args.out == MODELS_DIR
     assert np.isclose(args.lr, FinetuneSettings().lr)
