@@ -7,7 +7,6 @@ that ``gangue run`` starts. Ground truth comes from the simulator.
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 from collections import Counter
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 
 from simulator.demo import run_demo
+from simulator.recognition import write_atomic
 
 pytestmark = pytest.mark.slow
 
@@ -48,8 +48,8 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object
             # As the spool protocol asks: under a dot name, then renamed, so that a file that exists is
             # complete (written in place, the service could claim a JSON still empty: "malformed JSON").
             if image is not None:
-                _write_atomically(spool / f"{tid}.png", image)
-            _write_atomically(spool / f"{tid}.json", doc)
+                write_atomic(spool / f"{tid}.png", image)
+            write_atomic(spool / f"{tid}.json", doc)
             bad_ids.append(tid)
 
     th = threading.Thread(target=inject, daemon=True)
@@ -57,12 +57,6 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object
     summary = run_demo(targets=10, seed=3, state_dir=state, quiet=True)
     th.join(timeout=5)
     return summary, state, bad_ids
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.rename(tmp, path)
 
 
 def _doc(tid: str, cls: str = "gangue", count: int = 1000) -> dict[str, object]:

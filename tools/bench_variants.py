@@ -68,15 +68,13 @@ def main(argv: list[str] | None = None) -> int:
         parts = " ".join(f"{k} {statistics.median(v):.1f}" for k, v in stages[m.name].items())
         print(f"{m.name}: prepare {statistics.median(prepare):.1f}, {parts} (p50 ms)")
     if args.levels:
-        for dataset, level in dict.fromkeys((r.dataset, r.level) for r in run.records):
-            for m in methods:
-                got = [r.metrics for r in run.records if (r.dataset, r.level, r.method) == (dataset, level, m.name)]
-                recall = [x.recall for x in got if x.recall is not None]
-                print(
-                    f"{dataset} {level} {m.name}: P {100 * statistics.fmean(x.precision for x in got):.2f} "
-                    f"R {100 * statistics.fmean(recall) if recall else float('nan'):.2f} "
-                    f"found {sum(x.found for x in got)} localized {sum(x.success for x in got)} of {len(got)}"
-                )
+        for row in report.level_rows(run):  # the summaries `gangue bench` prints per level, to two decimals
+            v = row.summary
+            pct = " ".join(
+                f"{k} {'-' if x is None else f'{100 * x:.2f}'}" for k, x in (("P", v.precision), ("R", v.recall))
+            )
+            found, localized = (round((x or 0.0) * v.pairs) for x in (v.found_rate, v.success_rate))
+            print(f"{row.dataset} {row.level} {row.method}: {pct} found {found} localized {localized} of {v.pairs}")
     return 0
 
 
