@@ -262,6 +262,19 @@ class ImsspSettings:
         10, doc="Pairs the turn estimate's fit needs before its placement orders the pre-selection", min=3
     )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
+    network_scale: float = setting(
+        1.0,
+        doc="Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster "
+        "extraction, coarser keypoints (the refinement still works at the sorting camera's full resolution)",
+        min=0.25,
+        max=2.0,
+    )
+    recognition_lowpass: bool = setting(
+        True,
+        doc="Where the sorting camera resolves the target more coarsely than the recognition image (scale hint "
+        "< 1), the recognition image is reduced to that resolution and enlarged back before its features are "
+        "extracted, so that both images carry the same detail",
+    )
     max_crop_side_px: int = setting(
         960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
     )

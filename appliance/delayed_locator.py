@@ -52,9 +52,13 @@ class DelayedLocator(Locator):
         self.inner.warm_up()
 
     def prepare(
-        self, recognition: np.ndarray, polygon: np.ndarray, yield_to: Callable[[], None] | None = None
+        self,
+        recognition: np.ndarray,
+        polygon: np.ndarray,
+        yield_to: Callable[[], None] | None = None,
+        scale_hint: float | None = None,
     ) -> PreparedTarget:
-        return self.inner.prepare(recognition, polygon, yield_to)
+        return self.inner.prepare(recognition, polygon, yield_to, scale_hint)
 
     def locate_prepared(
         self,

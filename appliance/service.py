@@ -563,7 +563,10 @@ class Service:
             self._busy["prepare"] = tracked.target.target_id
             try:
                 tracked.prepared = self.locator.prepare(
-                    tracked.target.image, tracked.target.polygon, self._yield_to_sorting
+                    tracked.target.image,
+                    tracked.target.polygon,
+                    self._yield_to_sorting,
+                    self.capture_scale_hint(tracked),
                 )
             except Exception:  # the capture will try again and fail the target with the reason
                 log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
@@ -595,7 +598,9 @@ class Service:
             if isinstance(job, TrackedTarget):
                 if job.prepared is None:  # not already done inline by an early capture
                     try:
-                        job.prepared = self.locator.prepare(job.target.image, job.target.polygon)
+                        job.prepared = self.locator.prepare(
+                            job.target.image, job.target.polygon, scale_hint=self.capture_scale_hint(job)
+                        )
                     except Exception:  # the capture will try again and fail the target with the reason
                         log.exception("target %s: preparing recognition features failed", job.target.target_id)
                 continue
@@ -637,19 +642,28 @@ class Service:
 
     def scale_hint(self, tracked: TrackedTarget, count: float) -> float | None:
         """Expected sorting pixels per recognition pixel: the JSON's mm_per_px, else the calibration's."""
+        return self._scale_hint_at(tracked, self.tracker.predicted_xy(tracked, count))
+
+    def capture_scale_hint(self, tracked: TrackedTarget) -> float | None:
+        """The scale hint where the target will be captured (its predicted centre on the trigger line): what
+        its recognition features are prepared for, before the rock reaches the camera."""
+        return self._scale_hint_at(tracked, (self.tracker.trigger_line_mm, tracked.target.belt_xy_mm[1]))
+
+    def _scale_hint_at(self, tracked: TrackedTarget, belt_xy_mm: tuple[float, float]) -> float | None:
         rec = tracked.target.extra.get("mm_per_px", self.calibration.recognition_mm_per_px)
         if not isinstance(rec, int | float) or rec <= 0:
             return None
-        return float(rec) / self.geometry.mm_per_px_at(self.tracker.predicted_xy(tracked, count))
+        return float(rec) / self.geometry.mm_per_px_at(belt_xy_mm)
 
     def _locate_one(self, frame: Frame, tracked: TrackedTarget) -> None:
         target = tracked.target
         count = self._capture_count(frame)
         h, w = frame.image.shape[:2]
         box = self.search_box(tracked, count, (w, h))
-        prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon)
+        hint = self.scale_hint(tracked, count)
+        prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon, scale_hint=hint)
         t_match = time.monotonic()
-        result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, self.scale_hint(tracked, count))
+        result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, hint)
         self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
             self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)

@@ -159,6 +159,14 @@ locator:
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.
     max_crop_side_px: 960
+    # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
+    # extraction, coarser keypoints (the refinement still works at full sorting resolution). 0.8 against 1.0,
+    # 180 bench pairs: sorting-time p50 -20 %, P 99.5 -> 99.1 %, R 96.9 -> 95.2 % (README, 'IMSSP speed').
+    network_scale: 1.0
+    # Where the sorting camera resolves the rock more coarsely than the recognition image (scale hint < 1), the
+    # recognition image is reduced to that resolution and enlarged back before its features are extracted,
+    # so that both images carry the same detail (GD-ST 0.3 alpha, 20 pairs: R 84.8 -> 88.7 %).
+    recognition_lowpass: true
     # Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them (a scale
     # change of up to 31 px per side).
     pad: false

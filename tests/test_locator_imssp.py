@@ -19,6 +19,7 @@ from appliance.locator.imssp import (
     ImsspLocator,
     TurnedFeatures,
     _homography_support,
+    _lowpass,
     _mutual_pairs,
     _near,
     _preselect,
@@ -421,7 +422,7 @@ def test_the_placement_gives_the_matcher_more_true_partners_than_similarity_alon
         pair = make_pair("GD-RT", "full", index, TRAIN_SEED_BASE)
         prepared = placed.prepare(pair.recognition, pair.recognition_outline)
         x0, y0, x1, y1 = pair.search_box
-        fs, all_dst, f = placed._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint)
+        fs, all_dst, f = placed._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, 1.0)
         row = []
         for loc in (placed, plain):
             copy, _, idx = next(loc._matcher_inputs(prepared.features, fs, all_dst, f))
@@ -432,3 +433,62 @@ def test_the_placement_gives_the_matcher_more_true_partners_than_similarity_alon
         counts.append(row)
     assert all(a >= b for a, b in counts), counts
     assert sum(a for a, _ in counts) >= sum(b for _, b in counts) + 15, counts
+
+
+def test_lowpass_keeps_coarse_structure_and_drops_what_a_coarser_camera_cannot_resolve() -> None:
+    fine = np.indices((64, 80)).sum(axis=0) % 2 * 255  # a one-pixel checkerboard
+    coarse = (np.indices((64, 80)) // 16).sum(axis=0) % 2 * 255  # 16-pixel squares
+    for image in (fine, coarse):
+        assert _lowpass(image.astype(np.uint8), 0.5).shape == image.shape
+    assert _lowpass(fine.astype(np.uint8), 0.5).std() < 0.1 * fine.std()
+    kept = _lowpass(coarse.astype(np.uint8), 0.5).astype(np.float64)
+    assert np.abs(kept - coarse).mean() < 0.1 * coarse.std()
+
+
+def test_recognition_features_are_low_passed_only_for_a_coarser_sorting_camera() -> None:
+    """GD-ST 0.3 alpha: the sorting camera resolves the rock 0.58 times as finely as the recognition image. The
+    recognition features prepared for that scale come from the low-passed image (other descriptors, still on
+    the target) and find more of the true correspondences; for a finer camera, or switched off, the hint
+    changes nothing."""
+    settings = LocatorSettings()
+    on = ImsspLocator(settings)
+    off = ImsspLocator(
+        dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, recognition_lowpass=False))
+    )
+    tp = {"on": 0, "off": 0}
+    for index in range(3):
+        pair = make_pair("GD-ST", "0.3alpha", index, TRAIN_SEED_BASE)
+        assert pair.scale_hint is not None and pair.scale_hint < 0.7
+        low = on.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
+        plain = on.prepare(pair.recognition, pair.recognition_outline)
+        unchanged = off.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
+        finer = on.prepare(pair.recognition, pair.recognition_outline, scale_hint=1.5)
+        assert not np.array_equal(low.features[0].features.descriptors, plain.features[0].features.descriptors)
+        for same in (unchanged, finer):
+            np.testing.assert_array_equal(same.features[0].features.descriptors, plain.features[0].features.descriptors)
+        for name, prepared in (("on", low), ("off", plain)):
+            result = on.locate_prepared(prepared, pair.sorting, pair.search_box, pair.scale_hint)
+            assert result.found and result.polygon is not None, (index, name, result.reason)
+            pose = pair.geometry.grasp_from_polygon(result.polygon, result.axis)
+            assert localized(*localization_errors(pose, pair.truth)), (index, name)
+            assert result.inlier_mask is not None
+            src, dst = result.src[result.inlier_mask], result.dst[result.inlier_mask]
+            tp[name] += int((np.linalg.norm(project(pair.homography, src) - dst, axis=1) <= 3.0).sum())
+    assert tp["on"] > tp["off"], tp
+
+
+def test_a_reduced_network_scale_maps_its_keypoints_back_and_still_finds_the_rock(renderer: SceneRenderer) -> None:
+    settings = LocatorSettings()
+    reduced = ImsspLocator(dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, network_scale=0.8)))
+    rec, polygon, sort, truth = render_pair(renderer, 1, 30)
+    prepared = reduced.prepare(rec, polygon, scale_hint=SCALE_HINT)
+    for t in prepared.features:
+        assert t.network_scale == pytest.approx(0.8, abs=0.01)
+        pts = np.rint(t.keypoints_original).astype(int)  # recognition pixels, not network pixels
+        assert (prepared.mask[pts[:, 1], pts[:, 0]] > 0).mean() > 0.97
+        # Spread over the target as at full scale (left in network pixels they would shrink towards the corner).
+        extent = np.ptp(t.keypoints_original, axis=0)
+        assert np.all(extent >= 0.8 * np.ptp(polygon, axis=0)), (t.angle_deg, extent)
+    result = reduced.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
+    assert result.found and result.polygon is not None, result.reason
+    assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0

@@ -14,6 +14,7 @@ from plc_support import make_target
 
 from appliance.config import PlcSettings, config_from_dict
 from appliance.service import Service
+from appliance.spool import RecognitionTarget
 from appliance.status import FaultLatch
 from calibration.model import SortingCalibration
 from drivers.encoder.base import EncoderSample
@@ -174,3 +175,37 @@ def test_demo_with_every_fault_loses_and_duplicates_nothing(tmp_path: Path) -> N
     assert summary["fault_bits_after_reset"] == []
     journal = tmp_path / "state" / "plc-modbus-journal.jsonl"
     assert journal.exists()
+
+
+def test_recognition_features_are_prepared_for_the_scale_at_the_trigger_line(tmp_path: Path) -> None:
+    """The prepare thread has no capture count yet: it asks for the scale hint where the target will be
+    captured, its predicted centre on the trigger line, which is what locating at that count uses."""
+    config = config_from_dict(
+        {
+            "spool": {"directory": str(tmp_path / "spool")},
+            "calibration": {"file": str(tmp_path / "unused.yaml")},
+            "state_dir": str(tmp_path / "state"),
+            "locator": {"backend": "classical"},
+            "tracking": {"trigger_line_mm": 120.0},
+        },
+        file="test",
+    )
+    # A tilted camera: the belt's scale in the image changes along the belt, so the position matters.
+    tilt = np.array([[0.5, 0.0, -160.0], [0.0, 0.5, -120.0], [0.0004, 0.0, 1.0]])
+    cal = SortingCalibration(
+        image_size=(640, 480),
+        homography=tilt,
+        counts_per_mm=20.0,
+        recognition_offset_mm=1500.0,
+        recognition_mm_per_px=0.8,
+    )
+    svc = Service(config, calibration=cal, plc=FakeLink())
+    target = RecognitionTarget("r1", "gangue", 1, 5000, (900.0, 35.0), np.zeros((4, 2)), np.zeros((8, 8, 3)), 0.0)
+    svc.track.add(EncoderSample(time.monotonic(), 4000))
+    tracked = svc.tracker.add(target, time.monotonic())
+    at_trigger = tracked.recognition_count + (120.0 - (900.0 - 1500.0)) * 20.0
+    assert svc.tracker.predicted_xy(tracked, at_trigger) == pytest.approx((120.0, 35.0))
+    hint = svc.capture_scale_hint(tracked)
+    assert hint == pytest.approx(svc.scale_hint(tracked, at_trigger))
+    assert hint == pytest.approx(0.8 / svc.geometry.mm_per_px_at((120.0, 35.0)))
+    assert abs(hint - svc.scale_hint(tracked, at_trigger - 20.0 * 200)) > 0.01  # 200 mm earlier: another scale

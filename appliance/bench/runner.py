@@ -105,7 +105,7 @@ def _locate_group(group: Sequence[tuple[Method, Locator]], pair: Pair) -> list[t
     """Prepare and match with the group's first locator, then fit with each; as in the service, the
     matching time of each method is the shared match stage plus its own fit."""
     lead = group[0][1]
-    prepared = lead.prepare(pair.recognition, pair.recognition_outline)
+    prepared = lead.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
     stage = lead.match_stage(prepared, pair.sorting, pair.search_box, pair.scale_hint)
     out = []
     for _, loc in group:

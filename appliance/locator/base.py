@@ -121,6 +121,7 @@ class PreparedTarget:
     features: Any = None
     prepare_ms: float = 0.0
     second: PreparedTarget | None = None  # the second opinion's own preparation (Locator.second_opinion)
+    scale_hint: float | None = None  # expected sorting px per recognition px it was prepared for (None: unknown)
     axis: np.ndarray = field(init=False)  # recognition_axis(polygon): what LocateResult.axis carries
     grey32: np.ndarray = field(init=False, repr=False)  # float32 grey: the sub-pixel refinement's templates
 
@@ -145,22 +146,28 @@ class Locator(ABC):
         self.locate(img, poly, img, None)
 
     def prepare(
-        self, recognition: np.ndarray, polygon: np.ndarray, yield_to: Callable[[], None] | None = None
+        self,
+        recognition: np.ndarray,
+        polygon: np.ndarray,
+        yield_to: Callable[[], None] | None = None,
+        scale_hint: float | None = None,
     ) -> PreparedTarget:
         """Target mask (outline grown by ``mask_dilate_px``) and whatever the backend can compute ahead.
         ``yield_to``: called between the backend's units of work (the service's prepare thread waits there
-        while sorting-time matching runs, so that a capture never shares the CPU with a preparation)."""
+        while sorting-time matching runs, so that a capture never shares the CPU with a preparation).
+        ``scale_hint``: the sorting pixels per recognition pixel expected where the target will be captured
+        (as for ``locate_prepared``; None when unknown)."""
         t0 = time.perf_counter()
         mask: np.ndarray = np.zeros(recognition.shape[:2], np.uint8)
         cv2.fillPoly(mask, [np.round(polygon).astype(np.int32).reshape(-1, 1, 2)], 255)
         grow = self.settings.geometry.mask_dilate_px
         if grow > 0:
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
-        prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask)
+        prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask, scale_hint=scale_hint)
         prepared.features = self._prepare_features(prepared, yield_to or _no_wait)
         if self.second_opinion is not None:
             (yield_to or _no_wait)()
-            prepared.second = self.second_opinion.prepare(recognition, polygon, yield_to)
+            prepared.second = self.second_opinion.prepare(recognition, polygon, yield_to, scale_hint)
         prepared.prepare_ms = _ms(t0)
         return prepared
 
@@ -173,7 +180,8 @@ class Locator(ABC):
         scale_hint: float | None = None,
     ) -> LocateResult:
         """Prepare and locate in one call (``gangue match``, the benchmark's cold path)."""
-        return self.locate_prepared(self.prepare(recognition, polygon), sorting, search_box, scale_hint)
+        prepared = self.prepare(recognition, polygon, scale_hint=scale_hint)
+        return self.locate_prepared(prepared, sorting, search_box, scale_hint)
 
     def locate_prepared(
         self,

@@ -48,6 +48,7 @@ class TurnedFeatures:
     angle_deg: float
     features: Features  # keypoints in turned-image pixels (what the matcher needs)
     keypoints_original: np.ndarray  # the same keypoints in recognition-image pixels
+    network_scale: float = 1.0  # network pixels per recognition pixel of the image they were extracted from
 
 
 def turn_matrix(angle_deg: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -125,11 +126,24 @@ class ImsspLocator(Locator):
     def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> list[TurnedFeatures]:
         # Enhance the whole image (the MSRCR normalisation is global), then extract only around the target:
         # keypoints off the mask are dropped anyway, and eight turned copies of the full frame cost 3x more.
-        enhanced = self._enhance(prepared.image)
+        # Where the sorting camera resolves the rock more coarsely than the recognition image (scale hint < 1),
+        # its crop reaches the network enlarged, without the finer detail: the recognition image is low-passed
+        # to the same detail first, so that both descriptors describe the same thing (GD-ST 0.3 alpha, 20
+        # pairs: recall 84.8 -> 88.7 %; README, 'Matching: IMSSP').
+        source, s = prepared.image, self.imssp.network_scale
+        hint = prepared.scale_hint
+        if self.imssp.recognition_lowpass and hint is not None and 0 < hint < 1.0:
+            source = _lowpass(source, hint)
+        enhanced = self._enhance(source)
         x0, y0, x1, y1 = _context_box(prepared.mask, self.imssp.recognition_context_px)
         image, target_mask = enhanced[y0:y1, x0:x1], prepared.mask[y0:y1, x0:x1]
-        h, w = image.shape[:2]
         origin = np.array([x0, y0], np.float64)
+        if abs(s - 1.0) > 1e-6:
+            size = (max(32, round(image.shape[1] * s)), max(32, round(image.shape[0] * s)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            target_mask = cv2.resize(target_mask, size, interpolation=cv2.INTER_NEAREST)
+        h, w = image.shape[:2]
+        sx, sy = w / (x1 - x0), h / (y1 - y0)
         k = self.onnx.top_k_recognition
         out = []
         for angle in self.imssp.rotations_deg:
@@ -138,21 +152,24 @@ class ImsspLocator(Locator):
             # Outside the turned image the canvas is black: the turned mask keeps keypoints off it.
             mask = turn_image(target_mask, angle, cv2.INTER_NEAREST)
             f = self.models.extractor.extract(img, top_k=k, mask=mask, pad=self.imssp.pad)
-            out.append(TurnedFeatures(angle, f, _unturn(f.keypoints.astype(np.float64), angle, w, h) + origin))
+            # Pixel centres scale, not corners (see _sorting_features).
+            unturned = (_unturn(f.keypoints.astype(np.float64), angle, w, h) + 0.5) / np.array([sx, sy]) - 0.5
+            out.append(TurnedFeatures(angle, f, unturned + origin, min(sx, sy)))
         return out
 
     def _sorting_features(
-        self, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
+        self, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None, network_scale: float
     ) -> tuple[Features, np.ndarray, float]:
-        """XFeat features of the crop resampled to the recognition scale and enhanced; their keypoints in
-        crop pixels; and the resampling factor (network pixels per crop pixel, the smaller axis's)."""
+        """XFeat features of the crop resampled to the recognition features' scale (``network_scale`` network
+        pixels per recognition pixel) and enhanced; their keypoints in crop pixels; and the resampling factor
+        (network pixels per crop pixel, the smaller axis's)."""
         t0 = time.perf_counter()
         # Resample the crop to the recognition scale: the network then sees the rock at the size it was
         # recognised at, and a smaller crop is faster.
         ch, cw = sorting_crop.shape[:2]
-        f = 1.0
+        f = network_scale  # the recognition features' scale
         if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
-            f = 1.0 / scale_hint
+            f /= scale_hint
         f = min(f, self.imssp.max_crop_side_px / max(ch, cw))
         crop = sorting_crop
         if abs(f - 1.0) > 0.02:
@@ -204,7 +221,8 @@ class ImsspLocator(Locator):
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
         turned: list[TurnedFeatures] = prepared.features
-        fs, all_dst, f = self._sorting_features(sorting_crop, timings, scale_hint)
+        net = turned[0].network_scale if turned else 1.0
+        fs, all_dst, f = self._sorting_features(sorting_crop, timings, scale_hint, net)
         t3 = time.perf_counter()
         empty = np.zeros((0, 2), np.float64)
         all_src = turned[0].keypoints_original if turned else empty
@@ -241,6 +259,14 @@ class ImsspLocator(Locator):
         src = t.keypoints_original[pairs[:, 0]]
         dst = all_dst[pairs[:, 1]]
         return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+
+
+def _lowpass(image: np.ndarray, factor: float) -> np.ndarray:
+    """``image`` reduced by ``factor`` (< 1) and enlarged back: the detail a camera that resolves it ``factor``
+    times as finely would keep, at the image's own size and geometry."""
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (max(8, round(w * factor)), max(8, round(h * factor))), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _homography_support(src: np.ndarray, dst: np.ndarray, conf: np.ndarray, geometry: GeometrySettings) -> int:

@@ -66,11 +66,12 @@ def pipeline_samples(
     for n in range(scenes):
         ds, lv = levels[n % len(levels)]
         pair = make_pair(ds, lv, n // len(levels), seed + n // len(levels))
-        prepared = locator.prepare(pair.recognition, pair.recognition_outline)
+        prepared = locator.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
         h, w = pair.sorting.shape[:2]
         x0, y0, x1, y1 = pair.search_box
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        fs, all_dst, f = locator._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint)
+        net = prepared.features[0].network_scale
+        fs, all_dst, f = locator._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, net)
         all_dst = all_dst + np.array([x0, y0], np.float64)
         for k, (i, sub, idx) in enumerate(locator._matcher_inputs(prepared.features, fs, all_dst, f)):
             if k >= copies:
