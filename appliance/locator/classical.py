@@ -14,6 +14,7 @@ import numpy as np
 
 from appliance.config import LocatorSettings
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.locator.geometry import unscale_points
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,7 @@ class ClassicalLocator(Locator):
         good.sort(key=lambda g: g[2])  # best first: PROSAC samples from the top
         timings["match"] = (time.perf_counter() - t1) * 1000.0
         all1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
-        # Back to crop pixels; pixel centres, not corners, scale: (x + 0.5) / f - 0.5.
-        all2 = (np.array([k.pt for k in kp2], np.float64).reshape(-1, 2) + 0.5) / f - 0.5
+        all2 = unscale_points(np.array([k.pt for k in kp2], np.float64), f[0], f[1])  # back to crop pixels
         if not good:
             return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2), all1, all2)
         src = np.array([kp1[q].pt for q, _, _ in good], np.float64)

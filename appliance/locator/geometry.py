@@ -263,6 +263,13 @@ def appearance_agreement(
     return float((a * b).sum() / den)
 
 
+def unscale_points(points: np.ndarray, fx: float, fy: float | None = None) -> np.ndarray:
+    """Pixel coordinates of an image resized by (fx, fy) taken back to the original image: pixel centres, not
+    corners, scale, so (x + 0.5) / f - 0.5 (half a pixel off otherwise)."""
+    f = np.array([fx, fx if fy is None else fy], np.float64)
+    return np.asarray((np.asarray(points, np.float64).reshape(-1, 2) + 0.5) / f - 0.5, np.float64)
+
+
 def project(h: np.ndarray, points: np.ndarray) -> np.ndarray:
     return cv2.perspectiveTransform(np.asarray(points, np.float64).reshape(-1, 1, 2), h).reshape(-1, 2)
 

@@ -26,7 +26,7 @@ from appliance.config import GeometrySettings, LocatorSettings, MatchRefineSetti
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.locator.classical import ClassicalLocator
-from appliance.locator.geometry import robust_homography
+from appliance.locator.geometry import robust_homography, unscale_points
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
 # Copies whose turn is within this much of the nearest one's (to the rock's estimated turn) are ranked by
@@ -152,8 +152,7 @@ class ImsspLocator(Locator):
             # Outside the turned image the canvas is black: the turned mask keeps keypoints off it.
             mask = turn_image(target_mask, angle, cv2.INTER_NEAREST)
             f = self.models.extractor.extract(img, top_k=k, mask=mask, pad=self.imssp.pad)
-            # Pixel centres scale, not corners (see _sorting_features).
-            unturned = (_unturn(f.keypoints.astype(np.float64), angle, w, h) + 0.5) / np.array([sx, sy]) - 0.5
+            unturned = unscale_points(_unturn(f.keypoints.astype(np.float64), angle, w, h), sx, sy)
             out.append(TurnedFeatures(angle, f, unturned + origin, min(sx, sy)))
         return out
 
@@ -185,8 +184,7 @@ class ImsspLocator(Locator):
         timings["resample"] = (t1 - t0) * 1e3
         timings["enhance"] = (t2 - t1) * 1e3
         timings["features"] = (time.perf_counter() - t2) * 1e3
-        # Pixel centres, not corners, scale: (x + 0.5) / f - 0.5 (half a sorting pixel off otherwise).
-        all_dst = (fs.keypoints.astype(np.float64) + 0.5) / np.array([fx, fy]) - 0.5
+        all_dst = unscale_points(fs.keypoints, fx, fy)
         return fs, all_dst, min(fx, fy)
 
     def _matcher_inputs(
