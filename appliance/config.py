@@ -183,6 +183,17 @@ class GeometrySettings:
         "prosac", doc="Robust homography estimator; PROSAC needs matches sorted best-first"
     )
     reproj_threshold_px: float = setting(3.0, doc="Inlier threshold in sorting pixels", min=0.1)
+    # A robust estimator stops when the best model so far would have been drawn with this confidence, an
+    # estimate that assumes uniform samples; PROSAC draws from the best-ranked matches first, where a run of
+    # confident near-misses (3-5 px off) can support a model 4-5 px wrong, so it stopped before drawing the
+    # right one (README, "Matching: IMSSP", PROSAC).
+    confidence: float = setting(
+        0.9999999,
+        doc="Stopping confidence of the robust fit (higher: more samples before it stops; OpenCV refuses 1)",
+        min=0.5,
+        max=0.999999999,
+    )
+    max_iters: int = setting(5000, doc="Most samples the robust fit draws", min=10)
     refine: bool = setting(True, doc="Least-squares refit on the robust inliers, then re-select the inliers")
     min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
     min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)

@@ -201,9 +201,11 @@ locator:
       top_k_recognition: 384
       # Keypoint budget of the sorting crop (on the time-critical path).
       top_k_sorting: 512
-      # Matches with a lower confidence are dropped (upstream 0.1; at 0.05 the fine-tuned matcher's extra
-      # matches are nearly all right: GD-CX mixed recall +1.2 points at the same precision, 50 pairs).
-      match_threshold: 0.05
+      # Matches with a lower confidence are dropped (upstream 0.1). The fine-tuned matcher is less sure of
+      # right matches than the published one; PROSAC's verification rejects the wrong ones that pass. 0.05
+      # -> 0.02 (180 bench pairs): R 97.2 -> 97.6 %, P 99.5 -> 99.6 % with geometry.confidence below; GD-PH
+      # (80 pairs) R 86.3 -> 86.7 %, localized 77 -> 78.
+      match_threshold: 0.02
       # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
       # thousand small operators: waking a sleeping thread for each costs more).
       allow_spinning: true
@@ -294,6 +296,12 @@ locator:
     method: prosac
     # Inlier threshold in sorting pixels.
     reproj_threshold_px: 3.0
+    # Stopping confidence of the robust fit. PROSAC draws from the most confident matches first; where
+    # confident 3-5 px near-misses support a wrong model, 0.999 stopped before it drew the right one (GD-PH
+    # plain pair 5: 6 px off at the outline); 0.9999999 costs no measurable time (geometry p50 0.8 ms).
+    confidence: 0.9999999
+    # Most samples the robust fit draws.
+    max_iters: 5000
     # Least-squares refit on the robust estimator's inliers, then re-select the inliers.
     refine: true
     # Fewer inliers: the target counts as not found (reason few_inliers).

@@ -144,6 +144,14 @@ def test_out_of_bounds(tmp_path: Path) -> None:
     assert "<= 65535" in err.message
 
 
+def test_robust_fit_confidence_of_one_is_refused_before_opencv_sees_it(tmp_path: Path) -> None:
+    # cv2.estimateAffinePartial2D asserts confidence < 1 (the similarity fallback): a service with 1 would
+    # start and fail at its first refused homography.
+    path = write_yaml(tmp_path, with_key(MINIMAL, "locator.geometry.confidence", 1.0))
+    err = raises_config_error(path, "locator.geometry.confidence")
+    assert "<= 0.999999999" in err.message
+
+
 def test_bounds_accept_the_limits(tmp_path: Path) -> None:
     data = with_key(with_key(MINIMAL, "encoder.poll_hz", 1), "plc.modbus.port", 65535)
     cfg = load_config(write_yaml(tmp_path, data))

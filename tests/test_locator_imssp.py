@@ -129,11 +129,13 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
 
 # GD-CX mixed pairs whose inliers lie on one part of the rock: the homography through them tilts (w ratio
 # 1.2-1.3 across the outline, against at most 1.02 for the true one) and put the centre 8 / 5 mm off. Refused
-# for its perspective, it gives way to the similarity fit, which localizes the rock.
-@pytest.mark.parametrize("index", [62, 96])
-def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: int) -> None:
+# for its perspective, it gives way to the similarity fit, which localizes the rock. Pair 62's tilted fit came
+# from PROSAC stopping early (geometry.confidence 0.999, the setting before 2026-12-18); drawing on, it finds an
+# untilted homography, so 62 is checked at the old confidence.
+@pytest.mark.parametrize(("index", "confidence"), [(62, 0.999), (96, None)])
+def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: int, confidence: float | None) -> None:
     # The published network's matches (the fit the geometry check is about; other matchers pick other inliers).
-    published = _imssp_with(matcher="lighterglue", fallback_matcher="")
+    published = _imssp_with(matcher="lighterglue", fallback_matcher="", confidence=confidence)
     pair = make_pair("GD-CX", "mixed", index)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     result = published.locate(*args)
@@ -367,28 +369,38 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
         assert [turned[i].angle_deg for i in order[:2]] == [stronger, weaker]
 
 
-def _imssp_with(**onnx: str) -> Locator:
-    """The imssp backend with these matcher settings and no second opinion: what the networks do alone."""
+def _imssp_with(confidence: float | None = None, **onnx: str | float) -> Locator:
+    """The imssp backend with these matcher settings and no second opinion: what the networks do alone;
+    ``confidence``: the robust fit's stopping confidence (default: the configured one)."""
     settings = LocatorSettings()
     onnx_settings = dataclasses.replace(settings.imssp.onnx, **onnx)
     imssp_settings = dataclasses.replace(settings.imssp, onnx=onnx_settings, second_opinion="")
-    return open_locator(dataclasses.replace(settings, imssp=imssp_settings))
+    geometry = settings.geometry
+    if confidence is not None:
+        geometry = dataclasses.replace(geometry, confidence=confidence)
+    return open_locator(dataclasses.replace(settings, imssp=imssp_settings, geometry=geometry))
+
+
+# The cascade's pairs are found by 4 layers alone at the match threshold 0.02 with the robust fit drawing
+# to confidence 0.9999999 (the defaults since 2026-12-18; of the 200 GD-CX mixed pairs 6 are not found by 4
+# layers alone and the cascade finds none of those), so the cascade is checked at the settings before.
+CASCADE_CHECK = {"match_threshold": 0.05, "confidence": 0.999}
 
 
 @pytest.fixture(scope="module")
 def shallow() -> Locator:
-    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="")
+    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="", **CASCADE_CHECK)
 
 
 @pytest.fixture(scope="module")
 def cascade() -> Locator:
-    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue")
+    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue", **CASCADE_CHECK)
 
 
 # GD-CX mixed 48 and 96: LighterGlue stopped after layer 4 leaves too few supported matches to verify
 # a fit (not found; all 6 layers find and localize both). The cascade runs the full network there. (162 was
 # one until the pre-selection put the sorting keypoints near the estimated placement first, 174 until the
-# match threshold went from 0.1 to 0.05; of the 200 mixed pairs 7 are not found by 4 layers alone now.)
+# match threshold went from 0.1 to 0.05; of the 200 mixed pairs 7 were not found by 4 layers alone then.)
 @pytest.mark.parametrize("index", [48, 96])
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
     pair = make_pair("GD-CX", "mixed", index)

@@ -51,7 +51,7 @@ def fit_homography(
     none = np.zeros(n, dtype=bool)
     if n < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
-    h, mask = robust_homography(src, dst, settings)
+    h, mask = robust_homography(src, dst, settings, settings.max_iters, settings.confidence)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography")
     inliers = mask.ravel().astype(bool)
@@ -101,8 +101,8 @@ def fit_similarity(
         dst.reshape(-1, 1, 2).astype(np.float32),
         method=cv2.RANSAC,
         ransacReprojThreshold=settings.reproj_threshold_px,
-        maxIters=5000,
-        confidence=0.999,
+        maxIters=settings.max_iters,
+        confidence=settings.confidence,
     )
     h = _as_homography(m)
     if h is None or mask is None:

@@ -88,9 +88,10 @@ class OnnxSettings:
     )
     top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
-        0.05,
-        doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1; at 0.05 the fine-tuned "
-        "matcher's extra matches are nearly all right: README, 'Fine-tuning the matcher')",
+        0.02,
+        doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1). The fine-tuned matcher "
+        "is less sure of right matches: at 0.02 they reach PROSAC, whose verification rejects the wrong ones "
+        "(README, 'Matching: IMSSP')",
         min=0,
         max=1,
     )
