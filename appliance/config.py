@@ -286,6 +286,17 @@ class ImsspSettings:
         "< 1), the recognition image is reduced to that resolution and enlarged back before its features are "
         "extracted, so that both images carry the same detail",
     )
+    # The matcher's output threshold (onnx.match_threshold) is lower: its least confident right matches are
+    # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
+    # (GD-CX mixed P 98.4 -> 97.8 % over 200 pairs at 0.02). They join the result only where the model that
+    # the confident ones fitted agrees with them (README, "Match threshold 0.02").
+    fit_min_confidence: float = setting(
+        0.05,
+        doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "
+        "fitted homography's refit then takes in every match it agrees with. 0: all matches fit",
+        min=0,
+        max=1,
+    )
     max_crop_side_px: int = setting(
         960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
     )

@@ -159,6 +159,11 @@ locator:
     rescale: true
     # Longest side of the (rescaled) sorting crop given to the network.
     max_crop_side_px: 960
+    # Matches below this matcher confidence take no part in the robust fit (samples or votes); the refit
+    # takes in those the fitted homography agrees with. The matcher outputs down to onnx.match_threshold
+    # (0.02): all voting, its least confident wrong matches carried wrong fits under harsh conditions
+    # (GD-CX mixed precision 98.4 -> 97.8 % over 200 pairs). 0: every match fits.
+    fit_min_confidence: 0.05
     # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
     # extraction, coarser keypoints (the refinement still works at full sorting resolution). 0.8 against 1.0,
     # 180 bench pairs: sorting-time p50 -20 %, P 99.5 -> 99.1 %, R 96.9 -> 95.2 % (README, 'IMSSP speed').

@@ -311,6 +311,51 @@ def test_similarity_fallback_keeps_the_support_checks() -> None:
     assert (fit.reason, fit.model) == ("few_inliers", "homography")
 
 
+def _fit_sample_scene(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """40 sampled matches (30 under H, 10 outliers) and 53 outside the sample: 8 under H and 45 that agree on
+    a shift of 25 px (more than H's 38: counted, they would win)."""
+    rng = np.random.default_rng(seed)
+    polygon = np.array([[0, 0], [300, 0], [300, 240], [0, 240]], float)
+    h = np.array([[0.9, -0.2, 300], [0.2, 0.9, 150], [0, 0, 1.0]])
+    src = rng.uniform([0, 0], [300, 240], (93, 2))
+    dst = project(h, src) + rng.normal(0, 0.5, (93, 2))
+    dst[30:40] = rng.uniform(0, 900, (10, 2))
+    dst[48:] += 25.0
+    sample = np.arange(93) < 40
+    return src, dst, polygon, h, sample
+
+
+def test_matches_outside_the_fit_sample_join_only_where_the_fit_agrees() -> None:
+    src, dst, polygon, h, sample = _fit_sample_scene(3)
+    # Counted (RANSAC draws from all of them alike), the 45 shifted matches carry the fit.
+    everyone = fit_homography(src, dst, dataclasses.replace(GeometrySettings(), method="ransac"), polygon)
+    assert everyone.inlier_mask[48:].all() and not everyone.inlier_mask[:30].any()
+    expected = np.zeros(93, dtype=bool)
+    expected[:30] = expected[40:48] = True  # the refit takes in the unsampled 8 it agrees with, not the 45
+    for method in ("prosac", "ransac"):
+        fit = fit_homography(src, dst, dataclasses.replace(GeometrySettings(), method=method), polygon, sample)
+        assert fit.reason is None and fit.homography is not None
+        assert np.abs(project(fit.homography, polygon) - project(h, polygon)).max() < 1.0
+        np.testing.assert_array_equal(fit.inlier_mask, expected)
+    # Unsampled matches do not count for the minimum either.
+    few = fit_homography(src, dst, dataclasses.replace(GeometrySettings(), min_inliers=12), polygon, np.arange(93) < 8)
+    assert few.reason == "few_matches"
+    with pytest.raises(ValueError, match="sample has 92 entries for 93 matches"):
+        fit_homography(src, dst, GeometrySettings(), polygon, sample[:92])
+
+
+def test_similarity_fit_sample_selects_inliers_among_all_matches() -> None:
+    src, dst, polygon, sim = _clustered_matches(5, outliers=8)
+    # 10 more under the similarity and outside the sample: inliers of the fit all the same.
+    rng = np.random.default_rng(9)
+    extra = rng.uniform([140, 110], [160, 130], (10, 2))
+    src2, dst2 = np.vstack([src, extra]), np.vstack([dst, project(sim, extra) + rng.normal(0, 0.5, (10, 2))])
+    sample = np.arange(len(src2)) < len(src)
+    fit = fit_homography(src2, dst2, GeometrySettings(), polygon, sample)
+    assert fit.reason is None and fit.model == "similarity"
+    assert fit.inlier_mask[38:].all() and not fit.inlier_mask[30:38].any()
+
+
 # -- registries --------------------------------------------------------------------------------
 
 

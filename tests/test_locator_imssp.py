@@ -144,6 +144,24 @@ def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: in
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
 
 
+def test_unconfident_matches_do_not_vote_in_the_fit() -> None:
+    # GD-CX mixed pair 167 at the match threshold 0.02: with every match voting, the least confident wrong ones
+    # carried a homography refused for its shape, and its similarity kept 12 inliers (9 right), 3.8 px off at
+    # the outline. The confident ones alone fit it (28 inliers, all right).
+    pair = make_pair("GD-CX", "mixed", 167)
+    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    results = {}
+    for floor in (LocatorSettings().imssp.fit_min_confidence, 0.0):
+        settings = LocatorSettings()
+        settings = dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, fit_min_confidence=floor))
+        result = open_locator(settings).locate(*args)
+        assert result.found and result.polygon is not None, result.summary()
+        results[floor] = (result.inliers, float(np.abs(result.polygon - pair.sorting_outline).max()))
+    (confident, err), (everyone, err_all) = results.values()
+    assert err < 1.5 and confident >= 25, results
+    assert err_all > 3.0 and everyone < 15, results  # why the floor: all voting, the fit went astray
+
+
 def test_prosac_is_what_runs_by_default() -> None:
     settings = LocatorSettings()
     assert settings.geometry.method == "prosac"

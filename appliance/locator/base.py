@@ -241,7 +241,7 @@ class Locator(ABC):
         timings = dict(stage.timings)
         dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
         src = ms.src
-        fit = fit_homography(src, dst, self.settings.geometry, polygon)
+        fit = fit_homography(src, dst, self.settings.geometry, polygon, self._fit_sample(ms))
         timings["geometry"] = _ms(t1)
         refine = self._refine_settings()
         if refine is not None and refine.enabled and fit.reason is None and fit.homography is not None:
@@ -339,6 +339,10 @@ class Locator(ABC):
 
     def _refine_settings(self) -> MatchRefineSettings | None:
         """Backend hook: sub-pixel match refinement settings (default: none)."""
+        return None
+
+    def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
+        """Backend hook: the matches the robust fit draws from and counts (default: all)."""
         return None
 
     @staticmethod

@@ -44,22 +44,32 @@ def robust_homography(
 
 
 def fit_homography(
-    src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, target_polygon: np.ndarray
+    src: np.ndarray,
+    dst: np.ndarray,
+    settings: GeometrySettings,
+    target_polygon: np.ndarray,
+    sample: np.ndarray | None = None,
 ) -> HomographyFit:
-    """Robust fit of dst ~ H src. ``src``/``dst`` must be sorted best match first (PROSAC relies on it)."""
+    """Robust fit of dst ~ H src. ``src``/``dst`` must be sorted best match first (PROSAC relies on it).
+    ``sample`` (bool per match, default all): the matches the robust estimator draws from and counts; with
+    ``settings.refine`` the least-squares refit then re-selects the inliers among all matches."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    if n < max(4, settings.min_inliers):
+    use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
+    if len(use) != n:
+        raise ValueError(f"sample has {len(use)} entries for {n} matches")
+    if use.sum() < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
-    h, mask = robust_homography(src, dst, settings, settings.max_iters, settings.confidence)
+    h, mask = robust_homography(src[use], dst[use], settings, settings.max_iters, settings.confidence)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography")
-    inliers = mask.ravel().astype(bool)
+    inliers = none.copy()
+    inliers[use] = mask.ravel().astype(bool)
     if settings.refine and inliers.sum() >= 8:
         h, inliers = _refine(src, dst, h, inliers, settings.reproj_threshold_px)
     fit = _verified(h, inliers, n, settings, target_polygon, "homography")
     if fit.reason in SHAPE_REASONS and settings.similarity_fallback:
-        similar = fit_similarity(src, dst, settings, target_polygon)
+        similar = fit_similarity(src, dst, settings, target_polygon, use)
         if similar.reason is None:
             return similar
     return fit
@@ -87,18 +97,24 @@ def _as_homography(m: np.ndarray | None) -> np.ndarray | None:
 
 
 def fit_similarity(
-    src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, target_polygon: np.ndarray
+    src: np.ndarray,
+    dst: np.ndarray,
+    settings: GeometrySettings,
+    target_polygon: np.ndarray,
+    sample: np.ndarray | None = None,
 ) -> HomographyFit:
     """Robust rotation + uniform scale + shift, dst ~ S src, as a 3x3 homography, with the same checks.
     A flat rock seen from above moves like this; when a few clustered inliers tilt a full homography
-    out of the allowed shape, four degrees of freedom still locate the target."""
+    out of the allowed shape, four degrees of freedom still locate the target. ``sample``: as for
+    :func:`fit_homography` (the inliers are then every match within the threshold of the fit)."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    if n < max(3, settings.min_inliers):
+    use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
+    if use.sum() < max(3, settings.min_inliers):
         return HomographyFit(None, none, "few_matches", "similarity")
     m, mask = cv2.estimateAffinePartial2D(
-        src.reshape(-1, 1, 2).astype(np.float32),
-        dst.reshape(-1, 1, 2).astype(np.float32),
+        src[use].reshape(-1, 1, 2).astype(np.float32),
+        dst[use].reshape(-1, 1, 2).astype(np.float32),
         method=cv2.RANSAC,
         ransacReprojThreshold=settings.reproj_threshold_px,
         maxIters=settings.max_iters,
@@ -107,7 +123,11 @@ def fit_similarity(
     h = _as_homography(m)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography", "similarity")
-    return _verified(h, mask.ravel().astype(bool), n, settings, target_polygon, "similarity")
+    inliers = none.copy()
+    inliers[use] = mask.ravel().astype(bool)
+    if not use.all():
+        inliers = np.linalg.norm(project(h, src) - dst, axis=1) < settings.reproj_threshold_px
+    return _verified(h, inliers, n, settings, target_polygon, "similarity")
 
 
 def _least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray | None:

@@ -120,6 +120,11 @@ class ImsspLocator(Locator):
     def _refine_settings(self) -> MatchRefineSettings:
         return self.imssp.refine
 
+    def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
+        if self.imssp.fit_min_confidence <= 0 or len(matches.scores) != len(matches.src):
+            return None
+        return np.asarray(matches.scores >= self.imssp.fit_min_confidence, dtype=bool)
+
     def _enhance(self, image: np.ndarray) -> np.ndarray:
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
 
