@@ -8,6 +8,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from locator_support import locate_pair_with
 
 from appliance.bench.metrics import localization_errors, localized, project
 from appliance.config import GeometrySettings, LocatorSettings
@@ -149,17 +150,10 @@ def test_unconfident_matches_do_not_vote_in_the_fit() -> None:
     # carried a homography refused for its shape, and its similarity kept 12 inliers (9 right), 3.8 px off at
     # the outline. The confident ones alone fit it (28 inliers, all right).
     pair = make_pair("GD-CX", "mixed", 167)
-    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
-    results = {}
-    for floor in (LocatorSettings().imssp.fit_min_confidence, 0.0):
-        settings = LocatorSettings()
-        settings = dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, fit_min_confidence=floor))
-        result = open_locator(settings).locate(*args)
-        assert result.found and result.polygon is not None, result.summary()
-        results[floor] = (result.inliers, float(np.abs(result.polygon - pair.sorting_outline).max()))
-    (confident, err), (everyone, err_all) = results.values()
-    assert err < 1.5 and confident >= 25, results
-    assert err_all > 3.0 and everyone < 15, results  # why the floor: all voting, the fit went astray
+    confident, err = locate_pair_with(pair)
+    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0})
+    assert err < 1.5 and confident.inliers >= 25, (confident.summary(), err)
+    assert err_all > 3.0 and everyone.inliers < 15, (everyone.summary(), err_all)  # why: all voting, it went astray
 
 
 def test_prosac_is_what_runs_by_default() -> None:

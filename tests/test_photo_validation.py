@@ -4,7 +4,6 @@ and scikit-image; without them these tests skip outside CI and fail in CI."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -13,14 +12,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from locator_support import locate_pair_with
 
 from appliance.bench import report
 from appliance.bench.command import _datasets
 from appliance.bench.methods import get_method
 from appliance.bench.runner import run_bench
-from appliance.config import REPO_ROOT, LocatorSettings
+from appliance.config import REPO_ROOT
 from appliance.errors import GangueError
-from appliance.locator import open_locator
 from simulator import datasets
 from simulator.datasets import DATASETS, VALIDATION_DATASETS, build_scene, get_dataset, make_pair
 from simulator.photos import OPENCV_DOC_ENV, OPENCV_DOC_PHOTOS, SKIMAGE_PHOTOS, PhotosMissing, validation_photos
@@ -165,17 +164,11 @@ def test_matcher_photo_warps_tool_scores_a_matcher() -> None:
 def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     photos: tuple[tuple[str, np.ndarray], ...],
 ) -> None:
-    # GD-PH plain pair 5: among the matcher's most confident matches are 3-5 px near-misses (a blurred edge
-    # of the photo). Stopping at confidence 0.999, PROSAC kept a model they support with 35 inliers, 6 px off at
-    # the outline; drawing on (the default) finds the right one, 40 inliers.
+    # GD-PH plain pair 5, every match down to the threshold 0.02 in the fit: among the most confident are 3-5 px
+    # near-misses (a blurred edge of the photo). Stopping at confidence 0.999, PROSAC kept a model they support
+    # with 35 inliers, 6 px off at the outline; drawing on (the default) finds the right one, 40 inliers.
     pair = make_pair("GD-PH", "plain", 5)
-    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
-    errors = {}
-    for confidence in (LocatorSettings().geometry.confidence, 0.999):
-        settings = LocatorSettings()
-        settings = dataclasses.replace(settings, geometry=dataclasses.replace(settings.geometry, confidence=confidence))
-        result = open_locator(settings).locate(*args)
-        assert result.found and result.polygon is not None, result.summary()
-        errors[confidence] = float(np.abs(result.polygon - pair.sorting_outline).max())
-    default, early = errors.values()
-    assert default < 1.0 and early > 3.0, errors
+    everyone = {"fit_min_confidence": 0.0}
+    _, default = locate_pair_with(pair, imssp=everyone)
+    _, early = locate_pair_with(pair, imssp=everyone, geometry={"confidence": 0.999})
+    assert default < 1.0 and early > 3.0, (default, early)
