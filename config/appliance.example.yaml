@@ -162,7 +162,7 @@ locator:
     # Matches below this matcher confidence take no part in the robust fit (samples or votes); the refit
     # takes in those the fitted homography agrees with. The matcher outputs down to onnx.match_threshold
     # (0.02): all voting, its least confident wrong matches carried wrong fits under harsh conditions
-    # (GD-CX mixed precision 98.4 -> 97.8 % over 200 pairs). 0: every match fits.
+    # (GD-CX mixed precision 98.37 -> 97.84 % over 200 pairs; with this floor 98.17 %). 0: every match fits.
     fit_min_confidence: 0.05
     # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
     # extraction, coarser keypoints (the refinement still works at full sorting resolution). 0.8 against 1.0,
@@ -207,9 +207,9 @@ locator:
       # Keypoint budget of the sorting crop (on the time-critical path).
       top_k_sorting: 512
       # Matches with a lower confidence are dropped (upstream 0.1). The fine-tuned matcher is less sure of
-      # right matches than the published one; PROSAC's verification rejects the wrong ones that pass. 0.05
-      # -> 0.02 (180 bench pairs): R 97.2 -> 97.6 %, P 99.5 -> 99.6 % with geometry.confidence below; GD-PH
-      # (80 pairs) R 86.3 -> 86.7 %, localized 77 -> 78.
+      # right matches than the published one: 0.05 -> 0.02, with imssp.fit_min_confidence keeping the ones
+      # below 0.05 out of the fit, raised recall on all 18 levels over the full datasets (R 97.2 -> 97.6 %;
+      # P 99.5 % both, GD-CX mixed 98.37 -> 98.17 %); GD-PH (80 pairs) R 86.3 -> 86.7 %.
       match_threshold: 0.02
       # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
       # thousand small operators: waking a sleeping thread for each costs more).
