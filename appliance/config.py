@@ -288,8 +288,9 @@ class ImsspSettings:
     )
     # The matcher's output threshold (onnx.match_threshold) is lower: its least confident right matches are
     # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
-    # (GD-CX mixed P 98.4 -> 97.8 % over 200 pairs at 0.02). They join the result only where the model that
-    # the confident ones fitted agrees with them (README, "Match threshold 0.02").
+    # (GD-CX mixed P 98.37 -> 97.84 % over 200 pairs at 0.02; 98.17 with this floor). They join the result only
+    # where the model that the confident ones fitted agrees with them (README, "Match threshold 0.02, fit
+    # floor 0.05").
     fit_min_confidence: float = setting(
         0.05,
         doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "

@@ -55,9 +55,7 @@ def fit_homography(
     ``settings.refine`` the least-squares refit then re-selects the inliers among all matches."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
-    if len(use) != n:
-        raise ValueError(f"sample has {len(use)} entries for {n} matches")
+    use = _sample_mask(sample, n)
     if use.sum() < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
     h, mask = robust_homography(src[use], dst[use], settings, settings.max_iters, settings.confidence)
@@ -73,6 +71,14 @@ def fit_homography(
         if similar.reason is None:
             return similar
     return fit
+
+
+def _sample_mask(sample: np.ndarray | None, n: int) -> np.ndarray:
+    """The robust fit's sample as a bool mask over the ``n`` matches (None: all of them)."""
+    use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
+    if len(use) != n:
+        raise ValueError(f"sample has {len(use)} entries for {n} matches")
+    return use
 
 
 # Refusals for the shape of the homography, not for a lack of support: its inliers may still be right.
@@ -109,7 +115,7 @@ def fit_similarity(
     :func:`fit_homography` (the inliers are then every match within the threshold of the fit)."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
+    use = _sample_mask(sample, n)
     if use.sum() < max(3, settings.min_inliers):
         return HomographyFit(None, none, "few_matches", "similarity")
     m, mask = cv2.estimateAffinePartial2D(
@@ -123,9 +129,9 @@ def fit_similarity(
     h = _as_homography(m)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography", "similarity")
-    inliers = none.copy()
-    inliers[use] = mask.ravel().astype(bool)
-    if not use.all():
+    if use.all():
+        inliers = mask.ravel().astype(bool)
+    else:  # the unsampled matches join where the fit agrees with them
         inliers = np.linalg.norm(project(h, src) - dst, axis=1) < settings.reproj_threshold_px
     return _verified(h, inliers, n, settings, target_polygon, "similarity")
 
