@@ -28,19 +28,29 @@ class HomographyFit:
 
 
 def robust_homography(
-    src: np.ndarray, dst: np.ndarray, settings: GeometrySettings, max_iters: int = 5000, confidence: float = 0.999
+    src: np.ndarray,
+    dst: np.ndarray,
+    settings: GeometrySettings,
+    max_iters: int | None = None,
+    confidence: float | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """``cv2.findHomography`` with the configured estimator and threshold; (H, inlier mask), None on failure.
+    """``cv2.findHomography`` with the configured estimator, threshold, sample budget and stopping confidence
+    (``max_iters`` / ``confidence`` override the last two); (H, inlier mask), None on failure.
     ``src``/``dst`` best match first (PROSAC relies on it)."""
     h, mask = cv2.findHomography(
         src.reshape(-1, 1, 2).astype(np.float32),
         dst.reshape(-1, 1, 2).astype(np.float32),
         METHODS[settings.method],
         settings.reproj_threshold_px,
-        maxIters=max_iters,
-        confidence=confidence,
+        maxIters=settings.max_iters if max_iters is None else max_iters,
+        confidence=settings.confidence if confidence is None else confidence,
     )
     return h, mask
+
+
+def agreeing(h: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold_px: float) -> np.ndarray:
+    """Per match, whether ``h`` takes its recognition point within ``threshold_px`` of its sorting point."""
+    return np.asarray(np.linalg.norm(project(h, src) - dst, axis=1) < threshold_px, dtype=bool)
 
 
 def fit_homography(
@@ -58,7 +68,7 @@ def fit_homography(
     use = _sample_mask(sample, n)
     if use.sum() < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
-    h, mask = robust_homography(src[use], dst[use], settings, settings.max_iters, settings.confidence)
+    h, mask = robust_homography(src[use], dst[use], settings)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography")
     inliers = none.copy()
@@ -129,10 +139,8 @@ def fit_similarity(
     h = _as_homography(m)
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography", "similarity")
-    if use.all():
-        inliers = mask.ravel().astype(bool)
-    else:  # the unsampled matches join where the fit agrees with them
-        inliers = np.linalg.norm(project(h, src) - dst, axis=1) < settings.reproj_threshold_px
+    # With a sample, the unsampled matches join where the fit agrees with them.
+    inliers = mask.ravel().astype(bool) if use.all() else agreeing(h, src, dst, settings.reproj_threshold_px)
     return _verified(h, inliers, n, settings, target_polygon, "similarity")
 
 
@@ -167,7 +175,7 @@ def refit_homography(
     if h is None:
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
-    again = np.linalg.norm(project(h, sel_src) - sel_dst, axis=1) < settings.reproj_threshold_px
+    again = agreeing(h, sel_src, sel_dst, settings.reproj_threshold_px)
     return _verified(h, again, len(src), settings, target_polygon, model)
 
 
@@ -179,8 +187,7 @@ def _refine(
     h2, _ = cv2.findHomography(src[inliers].astype(np.float32), dst[inliers].astype(np.float32), 0)
     if h2 is None or not np.all(np.isfinite(h2)):
         return h, inliers
-    residual = np.linalg.norm(project(h2, src) - dst, axis=1)
-    again = residual < threshold
+    again = agreeing(h2, src, dst, threshold)
     if again.sum() < 8:
         return h, inliers
     return h2, again
