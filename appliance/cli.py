@@ -233,6 +233,9 @@ def cmd_models_finetune(args: argparse.Namespace) -> int:
         settings=settings,
         photo_warps=args.photo_warps,
         threads=args.threads,
+        levels=args.levels,
+        init=args.init,
+        scene_seed=args.scene_seed,
         progress=_models_progress,
     )
     if args.no_export:
@@ -244,6 +247,19 @@ def cmd_models_finetune(args: argparse.Namespace) -> int:
     _print_models(args.out, manifest)
     print(f"use one: locator.imssp.onnx.matcher: {written[0].stem}")
     return 0
+
+
+def _level_arg(text: str) -> tuple[str, str]:
+    """``DATASET/LEVEL`` (e.g. ``GD-CX/mixed``) as a checked (dataset, level) pair."""
+    from appliance.models.training.matcher_data import check_level
+
+    dataset, sep, level = text.partition("/")
+    try:
+        if not sep:
+            raise ValueError(f"{text!r}: expected DATASET/LEVEL, e.g. GD-CX/mixed")
+        return check_level(dataset, level)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def _models_progress(msg: str) -> None:
@@ -503,6 +519,26 @@ def build_parser() -> argparse.ArgumentParser:
     m_tune.add_argument("--eval-every", type=int, default=500, help="evaluate the held-out scenes every N steps")
     m_tune.add_argument("--seed", type=int, default=0, help="sample order and initialisation seed (default 0)")
     m_tune.add_argument("--threads", type=int, default=2)
+    m_tune.add_argument(
+        "--levels",
+        type=_level_arg,
+        nargs="+",
+        metavar="DATASET/LEVEL",
+        help="the levels the scenes cycle through, e.g. GD-CX/mixed GD-ST/0.3alpha (default every level of the "
+        "four datasets once; name a level twice to give it twice the scenes)",
+    )
+    m_tune.add_argument(
+        "--init",
+        type=Path,
+        help="go on from this fine-tuned checkpoint (lighterglue-belt-d<N>.pt, one depth) instead of the published "
+        "weights",
+    )
+    m_tune.add_argument(
+        "--scene-seed",
+        type=int,
+        help="first scene seed (default 1000, the shipped recipe's; >= 1000: below are the benchmark's); the k-th "
+        "scene of a level renders at this + k",
+    )
     m_tune.add_argument(
         "--checkpoints", type=Path, default=FINETUNED_DIR, help=f"checkpoint folder (default {FINETUNED_DIR})"
     )

@@ -74,11 +74,46 @@ def test_finetuning_lowers_the_loss_and_is_deterministic(samples: list[Any], ref
     )
 
 
+def test_going_on_from_a_checkpoint_starts_at_its_weights(samples: list[Any], reference: dict[str, Any]) -> None:
+    """``init_state``: the run starts where that checkpoint ended (at learning rate 0 it stays there exactly),
+    and the evaluation before is the checkpoint's, not the published network's."""
+    trained, _ = finetune(
+        reference, samples, FinetuneSettings(depth=2, steps=5, batch=2, eval_every=5), held_out_scenes=1
+    )
+    state = {k: v.detach().clone() for k, v in trained.state_dict().items()}
+    still, summary = finetune(
+        reference, samples, FinetuneSettings(depth=2, steps=2, batch=1, lr=0.0, eval_every=2), held_out_scenes=1,
+        init_state=state,
+    )  # fmt: skip
+    for name, x in still.state_dict().items():
+        assert torch.equal(x, state[name]), name
+    held = [to_tensors(s) for s in samples if s.scene == 3]
+    assert summary["held_out_before"] == evaluate(trained, held)
+    _, fresh = finetune(
+        reference, samples, FinetuneSettings(depth=2, steps=1, batch=1, lr=0.0, eval_every=1), held_out_scenes=1
+    )
+    assert fresh["held_out_before"] != summary["held_out_before"]
+
+
 def test_bad_settings_are_refused(samples: list[Any], reference: dict[str, Any]) -> None:
     with pytest.raises(ValueError, match="depth must be in"):
         finetune(reference, samples, FinetuneSettings(depth=7), held_out_scenes=1)
     with pytest.raises(ValueError, match="no training samples left"):
         finetune(reference, samples, FinetuneSettings(depth=2, steps=1), held_out_scenes=4)
+
+
+def test_finetune_command_refuses_a_missing_checkpoint_and_two_depths_to_go_on_from(tmp_path: Path) -> None:
+    """Refused before any scene is rendered."""
+    from appliance.models.training.finetune import finetune_matcher
+
+    one, two = [FinetuneSettings(depth=4)], [FinetuneSettings(depth=3), FinetuneSettings(depth=4)]
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        finetune_matcher(tmp_path, scenes=2, held_out_scenes=1, settings=one, init=tmp_path / "nope.pt")
+    with pytest.raises(ValueError, match="one depth, got 2"):
+        finetune_matcher(tmp_path, scenes=2, held_out_scenes=1, settings=two, init=tmp_path / "nope.pt")
+    with pytest.raises(ValueError, match="no level GD-CX/mix"):
+        finetune_matcher(tmp_path, scenes=2, held_out_scenes=1, settings=one, levels=[("GD-CX", "mix")])
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.slow
@@ -113,6 +148,19 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     export_models(models, sorting_top_k=512, matcher_depths=(), finetuned=[])
     assert not (models / f"{finetuned_name(2)}.onnx").exists()
     assert finetuned_name(2) not in read_manifest(models)["models"]
+
+    # Going on from it on chosen levels at other seeds: the summary says from what and on which scenes.
+    more = tmp_path / "more"
+    args = build_parser().parse_args(
+        ["models", "finetune", "--depths", "2", "--scenes", "2", "--held-out-scenes", "1", "--steps", "1",
+         "--photo-warps", "0", "--init", str(ckpt), "--levels", "GD-CX/mixed", "--scene-seed", "5000",
+         "--checkpoints", str(more), "--no-export"]
+    )  # fmt: skip
+    assert args.func(args) == 0
+    again = json.loads((more / f"{finetuned_name(2)}.json").read_text())
+    assert again["init_checkpoint"] == {"file": ckpt.name, "sha256": summary["checkpoint_sha256"]}
+    assert again["data"]["levels"] == ["GD-CX/mixed"] and again["data"]["scene_seeds_from"] == 5000
+    assert summary["init_checkpoint"] is None and summary["data"]["levels"] is None
 
     # A checkpoint that is not the one its summary describes, or has none, is refused before anything is written.
     bad = tmp_path / "bad"

@@ -75,6 +75,49 @@ def test_benchmark_seeds_and_empty_requests_are_refused() -> None:
         pipeline_samples(0)
 
 
+def test_a_level_named_twice_gets_its_next_scenes() -> None:
+    """``levels`` weights the training: the k-th scene of a level renders at index k, seed base + k."""
+    cycle = [("GD-CX", "mixed"), ("GD-CX", "mixed"), ("GD-ST", "0.3alpha")]
+    got = pipeline_samples(3, copies=1, levels=cycle)
+    assert [s.level for s in got] == cycle and [s.scene for s in got] == [0, 1, 2]
+    for s, (ds, lv, k) in zip(
+        got, [("GD-CX", "mixed", 0), ("GD-CX", "mixed", 1), ("GD-ST", "0.3alpha", 0)], strict=True
+    ):
+        np.testing.assert_array_equal(s.homography, make_pair(ds, lv, k, TRAIN_SEED_BASE + k).homography)
+    assert not np.array_equal(got[0].homography, got[1].homography)
+    # Another first seed, other scenes.
+    other = pipeline_samples(1, copies=1, levels=cycle[:1], seed=TRAIN_SEED_BASE + 4000)
+    np.testing.assert_array_equal(
+        other[0].homography, make_pair("GD-CX", "mixed", 0, TRAIN_SEED_BASE + 4000).homography
+    )
+    assert not np.array_equal(other[0].homography, got[0].homography)
+
+
+def test_unknown_levels_are_refused_with_the_valid_names() -> None:
+    with pytest.raises(ValueError, match=r"no level GD-CX/mix; the levels are: GD-OT/80cm, .*GD-CX/mixed"):
+        pipeline_samples(1, levels=[("GD-CX", "mix")])
+    with pytest.raises(ValueError, match="no levels"):
+        pipeline_samples(1, levels=[])
+
+
+def test_finetune_command_takes_levels_a_checkpoint_and_a_scene_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    """Parsed without torch: the options reach the command checked (an unknown level stops the parser)."""
+    from appliance.cli import build_parser
+
+    args = build_parser().parse_args(
+        ["models", "finetune", "--levels", "GD-CX/mixed", "GD-ST/0.3alpha", "GD-CX/mixed", "--init", "a.pt",
+         "--scene-seed", "5000"]
+    )  # fmt: skip
+    assert args.levels == [("GD-CX", "mixed"), ("GD-ST", "0.3alpha"), ("GD-CX", "mixed")]
+    assert str(args.init) == "a.pt" and args.scene_seed == 5000
+    bare = build_parser().parse_args(["models", "finetune"])
+    assert bare.levels is None and bare.init is None and bare.scene_seed is None
+    for bad, says in (("GD-CX/mix", "no level GD-CX/mix; the levels are"), ("mixed", "expected DATASET/LEVEL")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["models", "finetune", "--levels", bad])
+        assert says in capsys.readouterr().err
+
+
 # --- photo-warp samples: the rehearsal on real photographs --------------------------------------------------
 
 

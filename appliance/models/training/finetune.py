@@ -31,20 +31,30 @@ def finetune_matcher(
     settings: Sequence[FinetuneSettings],
     photo_warps: int = 0,
     threads: int = 2,
+    levels: Sequence[tuple[str, str]] | None = None,
+    init: Path | None = None,
+    scene_seed: int | None = None,
     models_dir: Path = MODELS_DIR,
     progress: Callable[[str], None] = print,
 ) -> list[Path]:
     """Render and extract the scenes once (and ``photo_warps`` warped real photos, mixed into the training
     samples so the network keeps what it learned from photographs), then fine-tune once per entry of
     ``settings`` (one per depth); write each checkpoint, its summary (``.json``) and log (``.jsonl``); return
-    the checkpoints."""
+    the checkpoints. ``levels``: the (dataset, level) cycle the scenes follow (default every level once; a
+    level named twice gets twice the scenes). ``init``: a fine-tuned checkpoint to go on from (one depth).
+    ``scene_seed``: the first scene seed (default TRAIN_SEED_BASE; going on from a checkpoint, pick seeds
+    its own run did not render, so that the held-out scenes are new to it)."""
     import torch
 
     from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
     from appliance.models.training.data import TRAIN_SEED_BASE
     from appliance.models.training.lighterglue import finetune
-    from appliance.models.training.matcher_data import pipeline_samples
+    from appliance.models.training.matcher_data import all_levels, check_level, pipeline_samples
 
+    first_seed = TRAIN_SEED_BASE if scene_seed is None else scene_seed
+    cycle = all_levels() if levels is None else [check_level(d, lv) for d, lv in levels]
+    if init is not None and len(settings) != 1:
+        raise ValueError(f"--init goes on from one checkpoint: one depth, got {len(settings)}")
     if held_out_scenes >= scenes:
         raise ValueError(f"--held-out-scenes {held_out_scenes} must be below --scenes {scenes}")
     depths = [s.depth for s in settings]
@@ -52,8 +62,14 @@ def finetune_matcher(
         raise ValueError(f"one fine-tuning per depth, got depths {depths}")
     dist, files, _ = _source_files()
     reference = torch.load(files[LIGHTERGLUE_WEIGHTS], map_location="cpu", weights_only=True)
-    progress(f"rendering {scenes} belt scenes at seeds {TRAIN_SEED_BASE}+ and extracting them as the pipeline does")
-    samples = pipeline_samples(scenes, seed=TRAIN_SEED_BASE, log=progress)
+    init_state, init_info = None, None
+    if init is not None:
+        if not init.is_file():
+            raise ValueError(f"--init {init}: no such checkpoint")
+        init_info = {"file": init.name, "sha256": sha256_file(init)}  # before the run may overwrite it
+        init_state = torch.load(init, map_location="cpu", weights_only=True)
+    progress(f"rendering {scenes} belt scenes at seeds {first_seed}+ and extracting them as the pipeline does")
+    samples = pipeline_samples(scenes, seed=first_seed, levels=None if levels is None else cycle, log=progress)
     photo_names: list[str] = []
     if photo_warps:
         from appliance.models.runtime import OnnxSettings, load_models
@@ -83,7 +99,15 @@ def finetune_matcher(
                 progress(f"step {entry['step']}: loss {float(entry['loss']):.4f}{extra}")  # type: ignore[arg-type]
 
             progress(f"fine-tuning {name}: {one.steps} steps of {one.batch} matcher calls")
-            glue, summary = finetune(reference, samples, one, held_out_scenes=held_out_scenes, threads=threads, log=log)
+            glue, summary = finetune(
+                reference,
+                samples,
+                one,
+                held_out_scenes=held_out_scenes,
+                threads=threads,
+                init_state=init_state,
+                log=log,
+            )
         summary.update(
             {
                 "name": name,
@@ -96,8 +120,11 @@ def finetune_matcher(
                 "data": {
                     "scenes": scenes,
                     "held_out_scenes": held_out_scenes,
-                    "scene_seeds_from": TRAIN_SEED_BASE,
-                    "source": "simulator.datasets, every level of GD-OT/ST/RT/CX in turn, at non-benchmark seeds",
+                    "scene_seeds_from": first_seed,
+                    "source": "simulator.datasets, every level of GD-OT/ST/RT/CX in turn, at non-benchmark seeds"
+                    if levels is None
+                    else "simulator.datasets, the levels of 'levels' in turn, at non-benchmark seeds",
+                    "levels": None if levels is None else [f"{d}/{lv}" for d, lv in cycle],
                     "matcher_calls_per_scene": 2,
                     "photo_warps": photo_warps,
                     "photo_warp_photos": photo_names,
@@ -105,6 +132,7 @@ def finetune_matcher(
                     "features_from": extractors,
                 },
                 "threads": threads,
+                "init_checkpoint": init_info,
                 "torch": torch.__version__,
             }
         )

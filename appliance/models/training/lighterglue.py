@@ -129,10 +129,12 @@ def finetune(
     *,
     held_out_scenes: int,
     threads: int = 2,
+    init_state: dict[str, torch.Tensor] | None = None,
     log: LogFn | None = None,
 ) -> tuple[LighterGlue, dict[str, Any]]:
     """The fine-tuned network and a summary (settings, sample counts, the held-out evaluation before and
-    after). ``reference_state``: the published checkpoint (``xfeat-lighterglue.pt``, all keys)."""
+    after). ``reference_state``: the published checkpoint (``xfeat-lighterglue.pt``, all keys);
+    ``init_state``: a fine-tuned checkpoint (``lighterglue-belt-d<N>.pt``) to go on from instead."""
     if not 1 <= settings.depth <= N_LAYERS:
         raise ValueError(f"depth must be in [1, {N_LAYERS}], got {settings.depth}")
     if settings.steps < 1 or settings.batch < 1:
@@ -146,6 +148,8 @@ def finetune(
     held = [data[i] for i in held_idx]
     glue = LighterGlue(depth=settings.depth)
     glue.load_reference_state_dict(reference_state)
+    if init_state is not None:
+        glue.load_state_dict(init_state, strict=True)  # the same module layout: every key, every shape
     before = evaluate(glue, held) if held else {}
     glue.train()
     # Only what the depth runs is trained (the later layers and heads keep the published weights).

@@ -11,7 +11,7 @@ benchmark's 3 px.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -50,22 +50,29 @@ def pipeline_samples(
     seed: int = TRAIN_SEED_BASE,
     copies: int = 2,
     settings: LocatorSettings | None = None,
+    levels: Sequence[tuple[str, str]] | None = None,
     log: LogFn | None = None,
 ) -> list[MatcherSample]:
-    """``scenes`` scenes, cycling through every level of every benchmark dataset, at seeds ``seed`` +
-    scene // levels (``seed`` >= TRAIN_SEED_BASE, so that no benchmark scene is trained on)."""
-    from simulator.datasets import DATASETS, make_pair  # the simulator renders the scenes
+    """``scenes`` scenes, cycling through ``levels`` ((dataset, level) pairs; default every level of every
+    benchmark dataset once; a level named twice gets twice the scenes), the k-th scene of a level at index k
+    and seed ``seed`` + k (``seed`` >= TRAIN_SEED_BASE, so that no benchmark scene is trained on)."""
+    from simulator.datasets import make_pair  # the simulator renders the scenes
 
     if seed < TRAIN_SEED_BASE:
         raise ValueError(f"seed {seed}: below {TRAIN_SEED_BASE} are the benchmark's own scenes; train on others")
     if scenes < 1 or copies < 1:
         raise ValueError(f"scenes and copies must be >= 1, got {scenes} and {copies}")
-    levels = [(d.name, lv) for d in DATASETS.values() for lv in d.level_names]
+    cycle = all_levels() if levels is None else [check_level(ds, lv) for ds, lv in levels]
+    if not cycle:
+        raise ValueError("no levels to render scenes of")
     locator = ImsspLocator(settings or _networks_only())
     out: list[MatcherSample] = []
+    rendered: dict[tuple[str, str], int] = {}  # scenes of each level so far: the next one's index
     for n in range(scenes):
-        ds, lv = levels[n % len(levels)]
-        pair = make_pair(ds, lv, n // len(levels), seed + n // len(levels))
+        ds, lv = cycle[n % len(cycle)]
+        k = rendered.get((ds, lv), 0)
+        rendered[(ds, lv)] = k + 1
+        pair = make_pair(ds, lv, k, seed + k)
         prepared = locator.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
         h, w = pair.sorting.shape[:2]
         x0, y0, x1, y1 = pair.search_box
@@ -98,6 +105,22 @@ def pipeline_samples(
         if log is not None and (n + 1) % 50 == 0:
             log(f"rendered and extracted {n + 1}/{scenes} scenes ({len(out)} matcher samples)")
     return out
+
+
+def all_levels() -> list[tuple[str, str]]:
+    """Every (dataset, level) of the benchmark's simulated datasets, in the benchmark's order."""
+    from simulator.datasets import DATASETS
+
+    return [(d.name, lv) for d in DATASETS.values() for lv in d.level_names]
+
+
+def check_level(dataset: str, level: str) -> tuple[str, str]:
+    """``(dataset, level)`` when the simulator has it, else a ValueError that lists the valid ones."""
+    valid = all_levels()
+    if (dataset, level) not in valid:
+        names = ", ".join(f"{d}/{lv}" for d, lv in valid)
+        raise ValueError(f"no level {dataset}/{level}; the levels are: {names}")
+    return dataset, level
 
 
 def _networks_only() -> LocatorSettings:
