@@ -161,6 +161,11 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     assert again["init_checkpoint"] == {"file": ckpt.name, "sha256": summary["checkpoint_sha256"]}
     assert again["data"]["levels"] == ["GD-CX/mixed"] and again["data"]["scene_seeds_from"] == 5000
     assert summary["init_checkpoint"] is None and summary["data"]["levels"] is None
+    assert "init_checkpoint" not in entry["source"]["fine_tuned"]
+    continued = export_models(
+        tmp_path / "continued", sorting_top_k=512, matcher_depths=(), finetuned=[more / f"{finetuned_name(2)}.pt"]
+    )
+    assert continued["models"][finetuned_name(2)]["source"]["fine_tuned"]["init_checkpoint"] == again["init_checkpoint"]
 
     # A checkpoint that is not the one its summary describes, or has none, is refused before anything is written.
     bad = tmp_path / "bad"
@@ -177,14 +182,16 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     assert not (tmp_path / "out").exists()
 
 
-def test_command_parser_defaults() -> None:
-    """The bare command is the shipped matcher's recipe (its summary's settings and data)."""
+def test_command_parser_defaults_and_the_shipped_recipe() -> None:
+    """The bare command is the session-16 recipe (its summary is kept in ``previous/``); the shipped matcher
+    went on from that checkpoint (its sha256) with the options its summary records, which the parser takes."""
     from appliance.cli import build_parser
 
+    folder = MODELS_DIR / "lighterglue-belt"
     args = build_parser().parse_args(["models", "finetune"])
     assert isinstance(args, argparse.Namespace)
-    shipped = json.loads((MODELS_DIR / "lighterglue-belt" / "lighterglue-belt-d4.json").read_text())
-    recipe = shipped["settings"] | shipped["data"]
+    base = json.loads((folder / "previous" / "lighterglue-belt-d4-s16.json").read_text())
+    recipe = base["settings"] | base["data"]
     assert (args.depths, args.scenes, args.photo_warps, args.held_out_scenes) == (
         [recipe["depth"]],
         recipe["scenes"],
@@ -197,5 +204,18 @@ def test_command_parser_defaults() -> None:
         recipe["lr"],
         recipe["seed"],
     )
+    assert args.levels is None and args.init is None and args.scene_seed is None and recipe["scene_seeds_from"] == 1000
     assert args.checkpoints == MODELS_DIR / "lighterglue-belt" and args.out == MODELS_DIR
     assert np.isclose(args.lr, FinetuneSettings().lr)
+
+    shipped = json.loads((folder / "lighterglue-belt-d4.json").read_text())
+    assert shipped["init_checkpoint"]["sha256"] == base["checkpoint_sha256"]
+    tuned = shipped["settings"] | shipped["data"]
+    again = build_parser().parse_args(
+        ["models", "finetune", "--init", "s16.pt", "--levels", *tuned["levels"], "--scene-seed",
+         str(tuned["scene_seeds_from"]), "--scenes", str(tuned["scenes"]), "--held-out-scenes",
+         str(tuned["held_out_scenes"]), "--photo-warps", str(tuned["photo_warps"]), "--steps", str(tuned["steps"]),
+         "--lr", str(tuned["lr"])]
+    )  # fmt: skip
+    assert [f"{d}/{lv}" for d, lv in again.levels] == tuned["levels"]
+    assert (again.batch, again.seed, again.depths) == (tuned["batch"], tuned["seed"], [tuned["depth"]])

@@ -368,6 +368,8 @@ def export_models(
                 "data": summary["data"],
                 "held_out_before": summary["held_out_before"],
                 "held_out_after": summary["held_out_after"],
+                # A run that went on from another fine-tuned checkpoint (--init) names it by sha256.
+                **({"init_checkpoint": summary["init_checkpoint"]} if summary.get("init_checkpoint") else {}),
             },
         }
         depth = int(summary["settings"]["depth"])
