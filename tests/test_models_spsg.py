@@ -24,7 +24,13 @@ pytestmark = [
 ]
 
 from appliance.errors import LocatorError  # noqa: E402
-from appliance.models.runtime import SPSG_MODELS_DIR, OnnxSettings, load_models, read_manifest  # noqa: E402
+from appliance.models.runtime import (  # noqa: E402
+    SPSG_MODELS_DIR,
+    OnnxSettings,
+    SpsgOnnxSettings,
+    load_models,
+    read_manifest,
+)
 
 if not _MISSING:
     import torch
@@ -197,7 +203,8 @@ def test_shipped_onnx_files_match_their_checkpoints() -> None:
         top_k=sp_entry["export"]["top_k"],
         sinkhorn_iterations=manifest["models"]["superglue"]["export"]["architecture"]["sinkhorn_iterations"],
     )
-    models = load_models(SPSG_MODELS_DIR)
+    # The backend's own settings (threshold 0.05): the imssp defaults (0.02 since session 18) let in more weak ones.
+    models = load_models(SPSG_MODELS_DIR, SpsgOnnxSettings())
     cam = skimage.data.camera()
     img, img1 = cam[:384, :448], cam[10:394, 20:468]  # the second shifted by (20, 10) px
     feats = []
