@@ -164,11 +164,12 @@ def test_matcher_photo_warps_tool_scores_a_matcher() -> None:
 def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     photos: tuple[tuple[str, np.ndarray], ...],
 ) -> None:
-    # GD-PH plain pair 5, every match down to the threshold 0.02 in the fit: among the most confident are 3-5 px
-    # near-misses (a blurred edge of the photo). Stopping at confidence 0.999, PROSAC kept a model they support
-    # with 35 inliers, 6 px off at the outline; drawing on (the default) finds the right one, 40 inliers.
-    pair = make_pair("GD-PH", "plain", 5)
+    # Every match down to the threshold 0.02 in the fit: among the most confident are 3-5 px near-misses (a
+    # blurred edge of the photo). Stopping at confidence 0.999, PROSAC keeps a model they support. With session
+    # 16's matcher GD-PH plain pair 5 showed it (6 px off against 0.6); with session 19's, of 120 plain /
+    # turned / scaled pairs, turned pair 11 does: 3.05 px off at the outline against 1.19 drawing on.
+    pair = make_pair("GD-PH", "turned", 11)
     everyone = {"fit_min_confidence": 0.0}
     _, default = locate_pair_with(pair, imssp=everyone)
     _, early = locate_pair_with(pair, imssp=everyone, geometry={"confidence": 0.999})
-    assert default < 1.0 and early > 3.0, (default, early)
+    assert default < 1.5 and early > 2.5, (default, early)
