@@ -98,6 +98,8 @@ def test_unknown_levels_are_refused_with_the_valid_names() -> None:
         pipeline_samples(1, levels=[("GD-CX", "mix")])
     with pytest.raises(ValueError, match="no levels"):
         pipeline_samples(1, levels=[])
+    with pytest.raises(ValueError, match="no level GD-PH/plain"):  # the held-out photo surfaces: never trained on
+        pipeline_samples(1, levels=[("GD-PH", "plain")])
 
 
 def test_finetune_command_takes_levels_a_checkpoint_and_a_scene_seed(capsys: pytest.CaptureFixture[str]) -> None:

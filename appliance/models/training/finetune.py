@@ -69,7 +69,7 @@ def finetune_matcher(
         init_info = {"file": init.name, "sha256": sha256_file(init)}  # before the run may overwrite it
         init_state = torch.load(init, map_location="cpu", weights_only=True)
     progress(f"rendering {scenes} belt scenes at seeds {first_seed}+ and extracting them as the pipeline does")
-    samples = pipeline_samples(scenes, seed=first_seed, levels=None if levels is None else cycle, log=progress)
+    samples = pipeline_samples(scenes, seed=first_seed, levels=cycle, log=progress)
     photo_names: list[str] = []
     if photo_warps:
         from appliance.models.runtime import OnnxSettings, load_models

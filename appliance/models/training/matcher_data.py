@@ -115,7 +115,9 @@ def all_levels() -> list[tuple[str, str]]:
 
 
 def check_level(dataset: str, level: str) -> tuple[str, str]:
-    """``(dataset, level)`` when the simulator has it, else a ValueError that lists the valid ones."""
+    """``(dataset, level)`` when it is a level of the benchmark's simulated datasets, else a ValueError that
+    lists them. Not ``simulator.datasets.get_dataset``: that also knows GD-PH, which is held out and never
+    trained on."""
     valid = all_levels()
     if (dataset, level) not in valid:
         names = ", ".join(f"{d}/{lv}" for d, lv in valid)
