@@ -154,7 +154,7 @@ def photometric(rng: np.random.Generator, image: FloatArray, config: Photometric
         if op == 0:
             img = img + np.float32(rng.uniform(-c.brightness, c.brightness))
         elif op == 1:
-            m = float(img.mean())
+            m = np.float32(img.mean())  # float32, as the image (numpy 2.4 stubs take a float for float64)
             img = (img - m) * np.float32(rng.uniform(*c.contrast)) + m
         elif op == 2:
             img = np.clip(img, 0, 1) ** np.float32(rng.uniform(*c.gamma))
