@@ -115,7 +115,7 @@ def render_board(
     hi = cv2.remap(
         printed.image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=int(background)
     )
-    img: np.ndarray = np.asarray(cv2.resize(hi.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA), np.float32)
+    img: np.ndarray = cv2.resize(hi.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)  # cv2 stub: integer
     # A print is never pure black/white under real light: keep some contrast headroom for noise.
     img = 30.0 + img * (200.0 / 255.0)
     if noise_sigma > 0:
