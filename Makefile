@@ -4,19 +4,22 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Exact versions of every dependency (tools/write_constraints.py, `make lock`): CI and the sorter install
+# the set the tests last passed with; an upgrade is a commit of this file.
+CONSTRAINTS := constraints.txt
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator).
 # aravis-tools: the GigE Vision simulator arv-fake-gv-camera-0.8; gir1.2-aravis-0.8: the GenICam
 # camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv.
 APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config
 
-.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table install
+.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table install lock
 
 # Order-only on system-packages: PyGObject (the aravis extra) builds against Debian's headers. Without
 # them (not root, no apt) the rest installs and the Aravis tests skip, or fail under CI.
-$(STAMP): pyproject.toml | system-packages
+$(STAMP): pyproject.toml $(CONSTRAINTS) | system-packages
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,aravis]' || { echo "note: the aravis extra (PyGObject) did not install; GenICam cameras unavailable"; $(PY) -m pip install -q -e '.[dev]'; }
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev,aravis]' || { echo "note: the aravis extra (PyGObject) did not install; GenICam cameras unavailable"; $(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev]'; }
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -55,11 +58,25 @@ readme-table: $(STAMP)
 
 # Model tooling (torch CPU build from this machine's disk, never imported by the service).
 EXPORT_VENV := .venv-export
-$(EXPORT_VENV)/.installed: pyproject.toml
+$(EXPORT_VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 	test -x $(EXPORT_VENV)/bin/python || $(PYTHON) -m venv $(EXPORT_VENV)
-	$(EXPORT_VENV)/bin/pip install -q torch==2.13.0
-	$(EXPORT_VENV)/bin/pip install -q -e '.[export,dev]' torch==2.13.0
+	$(EXPORT_VENV)/bin/pip install -q -c $(CONSTRAINTS) torch==2.13.0
+	$(EXPORT_VENV)/bin/pip install -q -c $(CONSTRAINTS) -e '.[export,dev]' torch==2.13.0
 	touch $@
 
 test-export: $(EXPORT_VENV)/.installed
 	$(EXPORT_VENV)/bin/python -m pytest -q -m export
+
+# Re-resolve every dependency (runtime, dev, aravis, export) in one fresh environment, unconstrained, and
+# write the exact versions to constraints.txt. A deliberate upgrade: run make test and make test-export
+# on the result before committing it.
+LOCK_VENV := .venv-lock
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/pip install -q --upgrade pip
+	$(LOCK_VENV)/bin/pip install -q torch==2.13.0
+	$(LOCK_VENV)/bin/pip install -q -e '.[dev,aravis,export]' torch==2.13.0
+	$(LOCK_VENV)/bin/python tools/write_constraints.py > $(CONSTRAINTS).new
+	mv $(CONSTRAINTS).new $(CONSTRAINTS)
+	rm -rf $(LOCK_VENV)

@@ -14,6 +14,7 @@
 #                                      new default goes next to it as appliance.yaml.new)
 #   /etc/gangue/modbus_map.yaml, gangue.dbc   the PLC contract files the configuration refers to
 #   /usr/share/gangue/models/          ONNX models, manifest and licence (checked at every start)
+#   /usr/share/gangue/constraints.txt  the exact dependency versions the tests passed with (pip -c)
 #   /usr/share/doc/gangue/README.md
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
@@ -47,6 +48,7 @@ for f in "$SRC"/models/superpoint-superglue/manifest.json "$SRC"/models/superpoi
     [ -e "$f" ] && inst 0644 "$f" "$SHARE/models/superpoint-superglue/$(basename "$f")"
 done
 inst 0644 "$SRC/README.md" /usr/share/doc/gangue/README.md
+inst 0644 "$SRC/constraints.txt" "$SHARE/constraints.txt"
 
 conf_tmp=$(mktemp)
 sed "s#^\( *models_dir:\) \.\./models#\1 $SHARE/models#" "$SRC/config/appliance.example.yaml" >"$conf_tmp"
@@ -60,12 +62,13 @@ rm -f "$conf_tmp"
 
 if [ -n "$DESTDIR" ] || [ -n "$NO_VENV" ]; then
     echo "staged only: install the application on the target with"
-    echo "  $PYTHON -m venv $PREFIX && $PREFIX/bin/pip install gangue-appliance (wheel of this tree: pip wheel $SRC)"
+    echo "  $PYTHON -m venv $PREFIX && $PREFIX/bin/pip install -c $SHARE/constraints.txt gangue-appliance (wheel of this tree: pip wheel $SRC)"
     exit 0
 fi
 test -x "$PREFIX/bin/python" || "$PYTHON" -m venv "$PREFIX"
 "$PREFIX/bin/pip" install -q --upgrade pip
-"$PREFIX/bin/pip" install -q "$SRC"
+# The exact versions the tests passed with (constraints.txt, `make lock`), not whatever is newest today.
+"$PREFIX/bin/pip" install -q -c "$SRC/constraints.txt" "$SRC"
 echo "installed the application into $PREFIX"
 if command -v systemd-sysusers >/dev/null 2>&1; then systemd-sysusers /usr/lib/sysusers.d/gangue.conf; fi
 if command -v systemd-tmpfiles >/dev/null 2>&1; then systemd-tmpfiles --create /usr/lib/tmpfiles.d/gangue.conf; fi

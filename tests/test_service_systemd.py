@@ -197,8 +197,11 @@ def test_make_install_stages_a_package_tree(tmp_path: Path) -> None:
         "etc/gangue/modbus_map.yaml",
         "etc/gangue/gangue.dbc",
         "usr/share/gangue/models/manifest.json",
+        "usr/share/gangue/constraints.txt",
     ):
         assert (stage / rel).is_file(), rel
+    # The staged tree carries the exact dependency versions the tests passed with, for the target's pip.
+    assert (stage / "usr/share/gangue/constraints.txt").read_bytes() == (REPO_ROOT / "constraints.txt").read_bytes()
     conf = (stage / "etc/gangue/appliance.yaml").read_text(encoding="utf-8")
     assert "models_dir: /usr/share/gangue/models" in conf
     assert "u gangue" in (stage / "usr/lib/sysusers.d/gangue.conf").read_text(encoding="utf-8")
