@@ -25,8 +25,54 @@ def cpu_model() -> str:
     return platform.processor()
 
 
+# The vector instruction sets ONNX Runtime's and OpenCV's kernels choose between at run time. The model
+# name does not tell them apart: the same "AMD EPYC" VM had AVX2 alone on 2026-12-18 and 2026-12-20 (session
+# 21) and AVX-512 with VNNI on 2026-12-20 (session 20), and imssp's sorting-time p50 was 37 ms with AVX-512
+# against 51-65 ms without (README, "IMSSP speed"). x86 names as /proc/cpuinfo spells them, then Arm's.
+VECTOR_FLAGS = (
+    "sse4_2",
+    "avx",
+    "avx2",
+    "fma",
+    "f16c",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx512_fp16",
+    "avx_vnni",
+    "amx_tile",
+    "amx_int8",
+    "amx_bf16",
+    "asimd",
+    "asimddp",
+    "sve",
+    "sve2",
+    "i8mm",
+    "bf16",
+)
+
+
+def vector_extensions(cpuinfo: str | None = None) -> list[str]:
+    """Those of :data:`VECTOR_FLAGS` the CPU has, in that order, from the first ``flags`` (x86) or
+    ``Features`` (Arm) line of ``cpuinfo`` (default: ``/proc/cpuinfo``); empty where there is none."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(encoding="utf-8")
+        except OSError:
+            return []
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() in ("flags", "Features"):
+            have = set(value.split())
+            return [f for f in VECTOR_FLAGS if f in have]
+    return []
+
+
 def machine_info() -> dict[str, Any]:
-    """Cores usable by this process, CPU model, platform, Python, OpenCV and NumPy versions."""
+    """Cores usable by this process, CPU model and vector extensions, platform, Python, OpenCV, NumPy and
+    ONNX Runtime versions."""
     import cv2
 
     try:
@@ -36,8 +82,18 @@ def machine_info() -> dict[str, Any]:
     return {
         "nproc": cores,
         "cpu": cpu_model(),
+        "vector_extensions": vector_extensions(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "opencv": cv2.__version__,
         "numpy": np.__version__,
+        "onnxruntime": _onnxruntime_version(),
     }
+
+
+def _onnxruntime_version() -> str:
+    try:
+        import onnxruntime
+    except ImportError:  # the training environment may lack it; the record says so
+        return "not installed"
+    return str(onnxruntime.__version__)

@@ -22,6 +22,7 @@ from appliance.config import REPO_ROOT
 from appliance.errors import ConfigError, GangueError
 from appliance.locator import LocateResult, registry
 from appliance.locator.classical import ClassicalLocator
+from appliance.machine import VECTOR_FLAGS, vector_extensions
 from simulator.datasets import Pair
 
 CLASSICAL = ["orb-ransac", "orb-prosac", "akaze-ransac", "akaze-prosac", "sift-ransac", "sift-prosac"]
@@ -196,6 +197,11 @@ def test_bench_stages_only(tmp_path: Path) -> None:
     assert "improved MSRCR" in out.stdout and "### GD" not in out.stdout  # no matching benchmark
     data = json.loads((tmp_path / "s.json").read_text())
     assert len(data["stage_speed"]) == 2 and data["meta"]["machine"]["nproc"] >= 1
+    # A new sorter's CPU: which vector extensions its kernels get is printed and recorded (it decides imssp's
+    # speed more than the model name does).
+    machine = data["meta"]["machine"]
+    assert machine["vector_extensions"] == vector_extensions()
+    assert f"machine: {machine['nproc']} cores (nproc), {machine['cpu']}, vector extensions: " in out.stdout
 
 
 def test_bench_command_refuses_unknown_names() -> None:
@@ -279,3 +285,26 @@ def test_bench_variants_tool_runs_settings_side_by_side() -> None:
     assert all(w[-2:] == ["of", "1"] and int(w[-3]) <= int(w[-5]) <= 1 for w in levels)  # localized <= found
     bad = subprocess.run([sys.executable, tool, "x={"], capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "variant x: bad JSON" in bad.stderr
+
+
+def test_vector_extensions_read_from_cpuinfo() -> None:
+    """x86 ``flags`` and Arm ``Features`` lines, in VECTOR_FLAGS order; the first CPU's line only; none: empty."""
+    x86 = (
+        "processor\t: 0\nmodel name\t: AMD EPYC\n"
+        "flags\t\t: fpu sse4_2 avx2 fma avx avx512f avx512bw avx512vl avx512_vnni avx_vnni avx512_bf16\n"
+        "processor\t: 1\nflags\t\t: fpu sse4_2\n"
+    )
+    assert vector_extensions(x86) == [
+        "sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16", "avx_vnni"
+    ]  # fmt: skip
+    assert vector_extensions("processor\t: 0\nflags\t\t: fpu sse4_2 avx avx2 fma f16c\n") == [
+        "sse4_2", "avx", "avx2", "fma", "f16c"
+    ]  # fmt: skip
+    arm = "processor\t: 0\nFeatures\t: fp asimd evtstrm aes asimddp sve i8mm bf16\nCPU implementer\t: 0x41\n"
+    assert vector_extensions(arm) == ["asimd", "asimddp", "sve", "i8mm", "bf16"]
+    assert vector_extensions("processor\t: 0\nvendor_id\t: Unknown\n") == []
+    here = Path("/proc/cpuinfo")
+    if here.is_file():  # this machine: the same answer as reading the file by hand
+        flags = next(ln for ln in here.read_text().splitlines() if ln.startswith(("flags", "Features")))
+        have = set(flags.split(":", 1)[1].split())
+        assert vector_extensions() == [f for f in VECTOR_FLAGS if f in have]

@@ -217,6 +217,7 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
         f"({len(result.datasets)} datasets, {result.pairs_per_level} pairs per level, {len(result.methods)} "
         f"methods; {meta['elapsed_s']:.0f} s, of which pair generation {meta['generation_s']:.0f} s)"
     )
+    print(f"machine: {report.machine_line(meta['machine'])}")
     if options.json_path is not None:
         report.write_json(options.json_path, report.to_json(result, meta))
         print(f"wrote {options.json_path}")
@@ -241,11 +242,13 @@ def _stages_only(options: BenchOptions, argv: Sequence[str] | None) -> int:
     rows = stages.to_json(stages.measure_enhance())
     print(stages.format_table(rows), end="")
     print(STAGE_NOTE)
+    machine = machine_info()
+    print(f"machine: {report.machine_line(machine)}")
     if options.json_path is not None:
         meta = {
             "command": report.command_line(argv),
             "date": started.isoformat(timespec="seconds"),
-            "machine": machine_info(),
+            "machine": machine,
             "load_average_end": report.load_average(),
         }
         report.write_json(options.json_path, {"meta": meta, "stage_speed": rows})

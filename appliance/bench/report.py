@@ -280,6 +280,14 @@ def run_meta(run: BenchRun, command: str, started: _dt.datetime, load_start: lis
     }
 
 
+def machine_line(m: dict[str, Any]) -> str:
+    """Cores, CPU model and (in runs since session 21) its vector extensions, which decide the speed."""
+    line = f"{m['nproc']} cores (nproc), {m['cpu']}"
+    if "vector_extensions" in m:
+        line += f", vector extensions: {', '.join(m['vector_extensions']) or 'none listed'}"
+    return line
+
+
 def markdown_results(report_text: str, meta: dict[str, Any], summary: str) -> str:
     """The committed results file: machine, date, command, then the tables; the summary between markers."""
     m = meta["machine"]
@@ -292,8 +300,9 @@ def markdown_results(report_text: str, meta: dict[str, Any], summary: str) -> st
         f"- command: `{meta['command']}`"
         + "".join(f"; interrupted and resumed with `{c}`" for c in meta.get("resumed_by", [])),
         f"- date: {meta['date']}",
-        f"- machine: {m['nproc']} cores (nproc), {m['cpu']}; {m['platform']}",
-        f"- software: Python {m['python']}, OpenCV {m['opencv']}, NumPy {m['numpy']}",
+        f"- machine: {machine_line(m)}; {m['platform']}",
+        f"- software: Python {m['python']}, OpenCV {m['opencv']}, NumPy {m['numpy']}"
+        + (f", ONNX Runtime {m['onnxruntime']}" if "onnxruntime" in m else ""),
         f"- load average (1/5/15 min) at start {meta['load_average_start']}, at end {meta['load_average_end']}"
         + _load_line(meta.get("load_during_run"))
         + " (the CPU was shared with other work; times are wall-clock per call)",
