@@ -6,9 +6,11 @@ Run as ``nice -n 19 .venv-export/bin/python -m pytest tests/test_finetune.py``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import json
 import shutil
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +122,7 @@ def test_finetune_command_refuses_a_missing_checkpoint_and_two_depths_to_go_on_f
 def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -> None:
     from appliance.cli import build_parser
     from appliance.models.export import export_models
+    from appliance.models.training.finetune import checkpoint_label
 
     ckpts, models = tmp_path / "ckpt", tmp_path / "models"
     args = build_parser().parse_args(
@@ -158,7 +161,10 @@ def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -
     )  # fmt: skip
     assert args.func(args) == 0
     again = json.loads((more / f"{finetuned_name(2)}.json").read_text())
-    assert again["init_checkpoint"] == {"file": ckpt.name, "sha256": summary["checkpoint_sha256"]}
+    assert again["init_checkpoint"] == {"file": str(ckpt.resolve()), "sha256": summary["checkpoint_sha256"]}
+    assert checkpoint_label(MODELS_DIR / "lighterglue-belt" / "lighterglue-belt-d4.pt") == (
+        "models/lighterglue-belt/lighterglue-belt-d4.pt"
+    )
     assert again["data"]["levels"] == ["GD-CX/mixed"] and again["data"]["scene_seeds_from"] == 5000
     assert summary["init_checkpoint"] is None and summary["data"]["levels"] is None
     assert "init_checkpoint" not in entry["source"]["fine_tuned"]
@@ -210,6 +216,13 @@ def test_command_parser_defaults_and_the_shipped_recipe() -> None:
 
     shipped = json.loads((folder / "lighterglue-belt-d4.json").read_text())
     assert shipped["init_checkpoint"]["sha256"] == base["checkpoint_sha256"]
+    # ... and names where that checkpoint is found again: the shipped path at the commit that shipped it.
+    init = shipped["init_checkpoint"]
+    blob = subprocess.run(
+        ["git", "-C", str(MODELS_DIR.parent), "show", f"{init['git_commit']}:{init['file']}"], capture_output=True
+    )
+    assert blob.returncode == 0, blob.stderr.decode(errors="replace")
+    assert hashlib.sha256(blob.stdout).hexdigest() == init["sha256"]
     tuned = shipped["settings"] | shipped["data"]
     again = build_parser().parse_args(
         ["models", "finetune", "--init", "s16.pt", "--levels", *tuned["levels"], "--scene-seed",

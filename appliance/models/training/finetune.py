@@ -16,11 +16,23 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from appliance.config import REPO_ROOT
 from appliance.models import MODELS_DIR, finetuned_name
 from appliance.models.runtime import read_manifest, sha256_file
 
 if TYPE_CHECKING:
     from appliance.models.training.lighterglue import FinetuneSettings
+
+
+def checkpoint_label(path: Path) -> str:
+    """How a summary names the checkpoint a run went on from: its path in this repository where it lies in
+    it (a shipped checkpoint, found again in git by that path and its sha256), else its absolute path; a
+    bare file name (session 17 recorded "init-s16.pt", a copy outside the tree) finds nothing later."""
+    full = path.resolve()
+    try:
+        return full.relative_to(REPO_ROOT.resolve()).as_posix()
+    except ValueError:
+        return str(full)
 
 
 def finetune_matcher(
@@ -66,7 +78,7 @@ def finetune_matcher(
     if init is not None:
         if not init.is_file():
             raise ValueError(f"--init {init}: no such checkpoint")
-        init_info = {"file": init.name, "sha256": sha256_file(init)}  # before the run may overwrite it
+        init_info = {"file": checkpoint_label(init), "sha256": sha256_file(init)}  # before the run may overwrite it
         init_state = torch.load(init, map_location="cpu", weights_only=True)
     progress(f"rendering {scenes} belt scenes at seeds {first_seed}+ and extracting them as the pipeline does")
     samples = pipeline_samples(scenes, seed=first_seed, levels=cycle, log=progress)
