@@ -194,6 +194,16 @@ class GeometrySettings:
         max=0.999999999,
     )
     max_iters: int = setting(5000, doc="Most samples the robust fit draws", min=10)
+    # 2.5: the least confident matches (imssp outputs all down to 0 since session 21) are right more often
+    # than not where the sorting camera resolves the rock coarsely (GD-ST 0.3 alpha recall +3 points), but
+    # under harsh light their near-misses, taken in at 3 px, cost GD-CX mixed precision (97.99 -> 97.42 %
+    # over 40 pairs); at 2.5 px precision holds (97.99) and recall still rises (README, "Matching: IMSSP").
+    weak_match_threshold_px: float = setting(
+        2.5,
+        doc="Inlier threshold in sorting pixels for the matches outside the robust fit's sample (below "
+        "locator.imssp.fit_min_confidence): they join a fit only this close to it (0: reproj_threshold_px)",
+        min=0,
+    )
     refine: bool = setting(True, doc="Least-squares refit on the robust inliers, then re-select the inliers")
     min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
     min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)
@@ -289,8 +299,8 @@ class ImsspSettings:
     # The matcher's output threshold (onnx.match_threshold) is lower: its least confident right matches are
     # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
     # (GD-CX mixed P 98.37 -> 97.84 % over 200 pairs at 0.02; 98.17 with this floor). They join the result only
-    # where the model that the confident ones fitted agrees with them (README, "Match threshold 0.02, fit
-    # floor 0.05").
+    # where the model that the confident ones fitted agrees with them, within geometry.weak_match_threshold_px
+    # (README, "Match threshold 0.02, fit floor 0.05" and "Weak matches").
     fit_min_confidence: float = setting(
         0.05,
         doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "

@@ -160,8 +160,8 @@ locator:
     # Longest side of the (rescaled) sorting crop given to the network.
     max_crop_side_px: 960
     # Matches below this matcher confidence take no part in the robust fit (samples or votes); the refit
-    # takes in those the fitted homography agrees with. The matcher outputs down to onnx.match_threshold
-    # (0.02): all voting, its least confident wrong matches carried wrong fits under harsh conditions
+    # takes in those the fitted homography agrees with (within geometry.weak_match_threshold_px). The
+    # matcher outputs down to onnx.match_threshold (0.02 then, 0 now): all voting, its least confident wrong matches carried wrong fits under harsh conditions
     # (GD-CX mixed precision 98.37 -> 97.84 % over 200 pairs; with this floor 98.17 %). 0: every match fits.
     fit_min_confidence: 0.05
     # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
@@ -209,8 +209,10 @@ locator:
       # Matches with a lower confidence are dropped (upstream 0.1). The fine-tuned matcher is less sure of
       # right matches than the published one: 0.05 -> 0.02, with imssp.fit_min_confidence keeping the ones
       # below 0.05 out of the fit, raised recall on all 18 levels over the full datasets (R 97.2 -> 97.6 %;
-      # P 99.5 % both, GD-CX mixed 98.37 -> 98.17 %); GD-PH (80 pairs) R 86.3 -> 86.7 %.
-      match_threshold: 0.02
+      # P 99.5 % both, GD-CX mixed 98.37 -> 98.17 %); GD-PH (80 pairs) R 86.3 -> 86.7 %. Since session 21
+      # 0: every mutual match, those below 0.05 joining the fit within geometry.weak_match_threshold_px
+      # (360 bench pairs: R 98.1 -> 98.4 %, GD-ST 0.3 alpha 90.7 -> 93.9 %, GD-CX mixed P 98.25 -> 98.37 %).
+      match_threshold: 0.0
       # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
       # thousand small operators: waking a sleeping thread for each costs more).
       allow_spinning: true
@@ -307,6 +309,10 @@ locator:
     confidence: 0.9999999
     # Most samples the robust fit draws.
     max_iters: 5000
+    # Inlier threshold for the matches outside the robust fit's sample (imssp: below fit_min_confidence),
+    # which join a fit only this close to it; 0: reproj_threshold_px. At 3 px their near-misses cost
+    # GD-CX mixed precision; at 2.5 it holds and recall rises (GD-ST 0.3 alpha +3 points).
+    weak_match_threshold_px: 2.5
     # Least-squares refit on the robust estimator's inliers, then re-select the inliers.
     refine: true
     # Fewer inliers: the target counts as not found (reason few_inliers).

@@ -51,7 +51,11 @@ def test_a_featureless_place_abstains() -> None:
 
 def _locator(**geometry: float) -> Locator:
     base = LocatorSettings()
-    imssp = dataclasses.replace(base.imssp, second_opinion="")  # the networks' own fits
+    # The networks' own fits, at the match threshold of session 20 (0.02): since session 21 (threshold 0, weak
+    # matches within 2.5 px) the fits of both absent pairs below fail before the check (perspective on GD-ST,
+    # few_inliers on GD-OT), so the check is shown where a fit passes everything else.
+    onnx = dataclasses.replace(base.imssp.onnx, match_threshold=0.02)
+    imssp = dataclasses.replace(base.imssp, second_opinion="", onnx=onnx)
     return open_locator(dataclasses.replace(base, imssp=imssp, geometry=dataclasses.replace(base.geometry, **geometry)))
 
 

@@ -23,7 +23,13 @@ from appliance.errors import (
 )
 from appliance.locator import Locator, open_locator, registry
 from appliance.locator.classical import ClassicalFeatures
-from appliance.locator.geometry import check_homography, fit_homography, project
+from appliance.locator.geometry import (
+    check_homography,
+    fit_homography,
+    inlier_thresholds,
+    project,
+    refit_homography,
+)
 from drivers.camera import open_camera
 from drivers.camera.files import FileCamera
 from drivers.registry import BackendRegistry
@@ -342,6 +348,31 @@ def test_matches_outside_the_fit_sample_join_only_where_the_fit_agrees() -> None
     assert few.reason == "few_matches"
     with pytest.raises(ValueError, match="sample has 92 entries for 93 matches"):
         fit_homography(src, dst, GeometrySettings(), polygon, sample[:92])
+
+
+def test_weak_matches_join_a_fit_only_within_their_own_threshold() -> None:
+    """geometry.weak_match_threshold_px: an unsampled match 2.7 px off the true homography (2.15 px off the
+    fit) joins at 0 (the 3 px of every match) but not at 1.5 px; a sampled one as far off joins
+    either way; the refit of the refinement step re-selects by the same rule."""
+    src, dst, polygon, h, sample = _fit_sample_scene(3)
+    off = np.array([0.0, 2.7])
+    dst = dst.copy()
+    dst[0] = project(h, src[:1])[0] + off  # sampled
+    dst[40] = project(h, src[40:41])[0] + off  # unsampled, otherwise agreeing
+    default = fit_homography(
+        src, dst, dataclasses.replace(GeometrySettings(), weak_match_threshold_px=0.0), polygon, sample
+    )
+    assert default.inlier_mask[0] and default.inlier_mask[40] and default.inlier_mask[41:48].all()
+    weak = dataclasses.replace(GeometrySettings(), weak_match_threshold_px=1.5)
+    fit = fit_homography(src, dst, weak, polygon, sample)
+    assert fit.reason is None and fit.inlier_mask[0] and not fit.inlier_mask[40] and fit.inlier_mask[41:48].all()
+    np.testing.assert_array_equal(inlier_thresholds(weak, sample), np.where(sample, 3.0, 1.5))
+    off = dataclasses.replace(GeometrySettings(), weak_match_threshold_px=0.0)
+    assert inlier_thresholds(weak, np.ones(93, bool)) == 3.0 and inlier_thresholds(off, sample) == 3.0
+    refit = refit_homography(src, dst, fit.inlier_mask, weak, polygon, sample=sample)
+    assert refit is not None and refit.inlier_mask[0] and not refit.inlier_mask[40]
+    everyone = refit_homography(src, dst, fit.inlier_mask, weak, polygon)  # no sample: every match is sampled
+    assert everyone is not None and everyone.inlier_mask[40]
 
 
 def test_similarity_fit_sample_selects_inliers_among_all_matches() -> None:

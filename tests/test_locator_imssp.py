@@ -149,11 +149,16 @@ def test_unconfident_matches_do_not_vote_in_the_fit() -> None:
     # GD-CX mixed pair 128 at the match threshold 0.02 (session 19's matcher; with session 16's it was pair 167):
     # with every match voting, the least confident wrong ones carry a fit 7.3 px off at the outline; the
     # confident ones alone fit it within 1 px (29 inliers).
+    # Since session 21 the matcher outputs every mutual match (threshold 0), and all voting no longer go astray
+    # on this pair; the floor's case is shown at the threshold it was found at.
     pair = make_pair("GD-CX", "mixed", 128)
-    confident, err = locate_pair_with(pair)
-    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0})
+    at_002 = dataclasses.replace(LocatorSettings().imssp.onnx, match_threshold=0.02)
+    confident, err = locate_pair_with(pair, imssp={"onnx": at_002})
+    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0, "onnx": at_002})
     assert err < 1.5 and confident.inliers >= 25, (confident.summary(), err)
     assert err_all > 3.0, (everyone.summary(), err_all)  # why: all voting, it went astray
+    default, err_default = locate_pair_with(pair)
+    assert err_default < 1.5 and default.inliers >= 25, (default.summary(), err_default)
 
 
 def test_prosac_is_what_runs_by_default() -> None:

@@ -4,6 +4,7 @@ and scikit-image; without them these tests skip outside CI and fail in CI."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from appliance.bench import report
 from appliance.bench.command import _datasets
 from appliance.bench.methods import get_method
 from appliance.bench.runner import run_bench
-from appliance.config import REPO_ROOT
+from appliance.config import REPO_ROOT, LocatorSettings
 from appliance.errors import GangueError
 from simulator import datasets
 from simulator.datasets import DATASETS, VALIDATION_DATASETS, build_scene, get_dataset, make_pair
@@ -168,8 +169,15 @@ def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     # blurred edge of the photo). Stopping at confidence 0.999, PROSAC keeps a model they support. With session
     # 16's matcher GD-PH plain pair 5 showed it (6 px off against 0.6); with session 19's, of 120 plain /
     # turned / scaled pairs, turned pair 11 does: 3.05 px off at the outline against 1.19 drawing on.
+    # (At the threshold of then: since session 21 the matcher outputs every mutual match, and with all of
+    # those voting both stopping rules land 3 px off; the default, with the fit floor, is checked below.)
     pair = make_pair("GD-PH", "turned", 11)
-    everyone = {"fit_min_confidence": 0.0}
+    everyone = {
+        "fit_min_confidence": 0.0,
+        "onnx": dataclasses.replace(LocatorSettings().imssp.onnx, match_threshold=0.02),
+    }
     _, default = locate_pair_with(pair, imssp=everyone)
     _, early = locate_pair_with(pair, imssp=everyone, geometry={"confidence": 0.999})
     assert default < 1.5 and early > 2.5, (default, early)
+    _, now = locate_pair_with(pair)  # the defaults: the fit floor keeps the least confident out of the votes
+    assert now < 1.5, now

@@ -241,14 +241,15 @@ class Locator(ABC):
         timings = dict(stage.timings)
         dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
         src = ms.src
-        fit = fit_homography(src, dst, self.settings.geometry, polygon, self._fit_sample(ms))
+        sample = self._fit_sample(ms)
+        fit = fit_homography(src, dst, self.settings.geometry, polygon, sample)
         timings["geometry"] = _ms(t1)
         refine = self._refine_settings()
         if refine is not None and refine.enabled and fit.reason is None and fit.homography is not None:
             t2 = time.perf_counter()
             # The result keeps the matcher's keypoint pairs (what the benchmark's P/R are defined on); only the
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
-            _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine)
+            _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine, sample)
             timings["refine"] = _ms(t2)
         appearance = None
         if fit.reason is None and fit.homography is not None and self.settings.geometry.min_appearance > 0:
@@ -306,6 +307,7 @@ class Locator(ABC):
         dst: np.ndarray,
         fit: HomographyFit,
         refine: MatchRefineSettings,
+        sample: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, HomographyFit]:
         """Sub-pixel refinement of the inliers at full sorting resolution, then a least-squares refit on the
         refined points; the inliers are the matched keypoint pairs that the refit homography agrees with.
@@ -331,7 +333,14 @@ class Locator(ABC):
         )
         src2, dst2 = got.src, got.dst + offset
         again = refit_homography(
-            src2, dst2, fit.inlier_mask, self.settings.geometry, prepared.polygon, select=(src, dst), model=fit.model
+            src2,
+            dst2,
+            fit.inlier_mask,
+            self.settings.geometry,
+            prepared.polygon,
+            select=(src, dst),
+            model=fit.model,
+            sample=sample,
         )
         if again is None or again.reason is not None:
             return src, dst, fit

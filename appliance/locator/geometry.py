@@ -48,9 +48,20 @@ def robust_homography(
     return h, mask
 
 
-def agreeing(h: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold_px: float) -> np.ndarray:
-    """Per match, whether ``h`` takes its recognition point within ``threshold_px`` of its sorting point."""
+def agreeing(h: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold_px: float | np.ndarray) -> np.ndarray:
+    """Per match, whether ``h`` takes its recognition point within ``threshold_px`` (one for all, or one per
+    match) of its sorting point."""
     return np.asarray(np.linalg.norm(project(h, src) - dst, axis=1) < threshold_px, dtype=bool)
+
+
+def inlier_thresholds(settings: GeometrySettings, use: np.ndarray) -> np.ndarray | float:
+    """Per match, how close a fit must take it to count as an inlier: ``reproj_threshold_px`` for the
+    matches the robust fit drew from (``use``), ``weak_match_threshold_px`` (when set) for the rest, whose
+    only evidence is that the fit agrees with them."""
+    weak = settings.weak_match_threshold_px
+    if weak <= 0 or use.all():
+        return settings.reproj_threshold_px
+    return np.where(use, settings.reproj_threshold_px, weak)
 
 
 def fit_homography(
@@ -74,7 +85,7 @@ def fit_homography(
     inliers = none.copy()
     inliers[use] = mask.ravel().astype(bool)
     if settings.refine and inliers.sum() >= 8:
-        h, inliers = _refine(src, dst, h, inliers, settings.reproj_threshold_px)
+        h, inliers = _refine(src, dst, h, inliers, inlier_thresholds(settings, use))
     fit = _verified(h, inliers, n, settings, target_polygon, "homography")
     if fit.reason in SHAPE_REASONS and settings.similarity_fallback:
         similar = fit_similarity(src, dst, settings, target_polygon, use)
@@ -140,7 +151,7 @@ def fit_similarity(
     if h is None or mask is None:
         return HomographyFit(None, none, "no_homography", "similarity")
     # With a sample, the unsampled matches join where the fit agrees with them.
-    inliers = mask.ravel().astype(bool) if use.all() else agreeing(h, src, dst, settings.reproj_threshold_px)
+    inliers = mask.ravel().astype(bool) if use.all() else agreeing(h, src, dst, inlier_thresholds(settings, use))
     return _verified(h, inliers, n, settings, target_polygon, "similarity")
 
 
@@ -164,23 +175,25 @@ def refit_homography(
     target_polygon: np.ndarray,
     select: tuple[np.ndarray, np.ndarray] | None = None,
     model: str = "homography",
+    sample: np.ndarray | None = None,
 ) -> HomographyFit | None:
     """Least-squares fit on ``inliers`` of (refined) matches, the checks run again; None when the refit is
     degenerate (the caller keeps the earlier fit). The inliers are re-selected among ``select`` (the
     matches as matched, before refinement; default ``src``/``dst``): a match is an inlier when the refit
-    homography takes its recognition point within the threshold of its sorting point."""
+    homography takes its recognition point within the threshold of its sorting point (``sample``: as for
+    :func:`fit_homography`, which decides each match's threshold)."""
     if inliers.sum() < max(8, settings.min_inliers):
         return None
     h = _least_squares(src[inliers], dst[inliers], model)
     if h is None:
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
-    again = agreeing(h, sel_src, sel_dst, settings.reproj_threshold_px)
+    again = agreeing(h, sel_src, sel_dst, inlier_thresholds(settings, _sample_mask(sample, len(src))))
     return _verified(h, again, len(src), settings, target_polygon, model)
 
 
 def _refine(
-    src: np.ndarray, dst: np.ndarray, h: np.ndarray, inliers: np.ndarray, threshold: float
+    src: np.ndarray, dst: np.ndarray, h: np.ndarray, inliers: np.ndarray, threshold: float | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares refit on the inliers, then the inlier set again under the refit: the robust
     estimate comes from a minimal sample, the refit from every consistent match."""

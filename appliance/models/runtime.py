@@ -88,10 +88,11 @@ class OnnxSettings:
     )
     top_k_sorting: int = setting(512, doc="Keypoint budget of the sorting crop (on the time-critical path)", min=8)
     match_threshold: float = setting(
-        0.02,
+        0.0,
         doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1). The fine-tuned matcher "
-        "is less sure of right matches: at 0.02 they reach PROSAC, whose verification rejects the wrong ones "
-        "(README, 'Matching: IMSSP')",
+        "is less sure of right matches, most of all where the sorting camera resolves the rock coarsely: at 0 "
+        "every mutual match reaches the fit, where only those above locator.imssp.fit_min_confidence vote and "
+        "the rest join within geometry.weak_match_threshold_px (README, 'Matching: IMSSP')",
         min=0,
         max=1,
     )
