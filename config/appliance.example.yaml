@@ -161,8 +161,9 @@ locator:
     max_crop_side_px: 960
     # Matches below this matcher confidence take no part in the robust fit (samples or votes); the refit
     # takes in those the fitted homography agrees with (within geometry.weak_match_threshold_px). The
-    # matcher outputs down to onnx.match_threshold (0.02 then, 0 now): all voting, its least confident wrong matches carried wrong fits under harsh conditions
-    # (GD-CX mixed precision 98.37 -> 97.84 % over 200 pairs; with this floor 98.17 %). 0: every match fits.
+    # matcher outputs down to onnx.match_threshold (0.02 then, 0 now): all voting, its least confident
+    # wrong matches carried wrong fits under harsh conditions (GD-CX mixed precision 98.37 -> 97.84 % over
+    # 200 pairs at 0.02; with this floor 98.17 %). 0: every match fits.
     fit_min_confidence: 0.05
     # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
     # extraction, coarser keypoints (the refinement still works at full sorting resolution). 0.8 against 1.0,

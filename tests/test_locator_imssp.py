@@ -418,6 +418,18 @@ def cascade() -> Locator:
 # a fit (not found; all 6 layers find and localize both). The cascade runs the full network there. (162 was
 # one until the pre-selection put the sorting keypoints near the estimated placement first, 174 until the
 # match threshold went from 0.1 to 0.05; of the 200 mixed pairs 7 were not found by 4 layers alone then.)
+def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None:
+    """GD-CX mixed pair 96 needs the fallback matcher (below). With every mutual match output (threshold 0,
+    session 21) the unconfident ones made the first matcher's matches look supported when they counted in the
+    support, the fallback did not run, and the fit had fewer than 12 confident matches (few_matches); counted
+    as the fit counts them (at or above fit_min_confidence), it runs and the rock is found and localized."""
+    pair = make_pair("GD-CX", "mixed", 96)
+    result, err = locate_pair_with(pair)
+    assert LocatorSettings().imssp.onnx.match_threshold == 0.0
+    assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
+    assert err < 3.0, (result.summary(), err)
+
+
 @pytest.mark.parametrize("index", [48, 96])
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
     pair = make_pair("GD-CX", "mixed", index)

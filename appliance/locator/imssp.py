@@ -245,9 +245,16 @@ class ImsspLocator(Locator):
                 m = matcher.match_features(turned[i].features, sub)
                 pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
                 # Judge a turn by how many of its matches one homography explains, not by how many matches
-                # it has: a wrong turn can still give dozens of (inconsistent) matches.
+                # it has: a wrong turn can still give dozens of (inconsistent) matches. Only the matches the
+                # fit will draw on count (at or above fit_min_confidence): with every mutual match output, the
+                # unconfident ones made a weak first matcher look supported, the fallback did not run and the
+                # fit then had too few confident matches (GD-CX mixed pair 96, session 21).
+                voting = m.confidences >= self.imssp.fit_min_confidence
                 support = _homography_support(
-                    turned[i].keypoints_original[pairs[:, 0]], all_dst[pairs[:, 1]], m.confidences, geometry
+                    turned[i].keypoints_original[pairs[voting, 0]],
+                    all_dst[pairs[voting, 1]],
+                    m.confidences[voting],
+                    geometry,
                 )
                 if support > best_support:
                     best, best_support = (i, pairs, m.confidences), support
