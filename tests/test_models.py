@@ -17,6 +17,7 @@ from photo_scenes import locate_homography as _locate
 from skimage import data
 
 from appliance.cli import main as gangue_main
+from appliance.config import LocatorSettings
 from appliance.errors import LocatorError
 from appliance.models import DEFAULT_MATCHER, MANIFEST_NAME, MODELS_DIR
 from appliance.models.runtime import (
@@ -324,6 +325,9 @@ def test_homography_on_a_periodic_texture(models: Models) -> None:
     assert sum(e <= 3.0 for e in errors) >= 4, f"brick: mean corner errors {np.round(errors, 2)} px"
 
 
+FIT_FLOOR = LocatorSettings().imssp.fit_min_confidence
+
+
 def test_unrelated_pair_yields_few_matches(models: Models) -> None:
     rng = np.random.default_rng(5)
     pairs = [
@@ -338,7 +342,9 @@ def test_unrelated_pair_yields_few_matches(models: Models) -> None:
         _, sort, _ = _scene(_photo(b), rng)
         f0 = models.extractor.extract(rec, top_k=SETTINGS.top_k_recognition)
         f1 = models.extractor.extract(sort, top_k=SETTINGS.top_k_sorting)
-        m = models.matcher.match_features(f0, f1)
+        # The matches that can carry a fit: since session 21 the matcher outputs every mutual match (threshold
+        # 0), and only those at or above the fit floor draw PROSAC's samples and vote.
+        m = models.matcher.match_features(f0, f1, threshold=FIT_FLOOR)
         assert len(m) < 20, f"{a} vs {b}: {len(m)} matches"
         if len(m) >= 4:
             _, inliers = cv2.findHomography(
