@@ -300,7 +300,7 @@ class ImsspSettings:
     # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
     # (GD-CX mixed P 98.37 -> 97.84 % over 200 pairs at 0.02; 98.17 with this floor). They join the result only
     # where the model that the confident ones fitted agrees with them, within geometry.weak_match_threshold_px
-    # (README, "Match threshold 0.02, fit floor 0.05" and "Weak matches").
+    # (README, "Match threshold 0.02, fit floor 0.05" and "Every mutual match, the weak ones within 2.5 px").
     fit_min_confidence: float = setting(
         0.05,
         doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "
