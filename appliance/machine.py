@@ -14,14 +14,19 @@ from typing import Any
 import numpy as np
 
 
+def _cpuinfo() -> str:
+    """``/proc/cpuinfo``; empty where there is none (not Linux)."""
+    try:
+        return Path("/proc/cpuinfo").read_text(encoding="utf-8")
+    except OSError:
+        return ""
+
+
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), or what ``platform`` knows elsewhere."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    for line in _cpuinfo().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
     return platform.processor()
 
 
@@ -57,12 +62,7 @@ VECTOR_FLAGS = (
 def vector_extensions(cpuinfo: str | None = None) -> list[str]:
     """Those of :data:`VECTOR_FLAGS` the CPU has, in that order, from the first ``flags`` (x86) or
     ``Features`` (Arm) line of ``cpuinfo`` (default: ``/proc/cpuinfo``); empty where there is none."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text(encoding="utf-8")
-        except OSError:
-            return []
-    for line in cpuinfo.splitlines():
+    for line in (_cpuinfo() if cpuinfo is None else cpuinfo).splitlines():
         key, sep, value = line.partition(":")
         if sep and key.strip() in ("flags", "Features"):
             have = set(value.split())

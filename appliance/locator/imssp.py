@@ -123,7 +123,11 @@ class ImsspLocator(Locator):
     def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
         if self.imssp.fit_min_confidence <= 0 or len(matches.scores) != len(matches.src):
             return None
-        return np.asarray(matches.scores >= self.imssp.fit_min_confidence, dtype=bool)
+        return self._voting(matches.scores)
+
+    def _voting(self, confidences: np.ndarray) -> np.ndarray:
+        """The matches confident enough to draw the robust fit's samples and vote (``fit_min_confidence``)."""
+        return np.asarray(confidences >= self.imssp.fit_min_confidence, dtype=bool)
 
     def _enhance(self, image: np.ndarray) -> np.ndarray:
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
@@ -249,7 +253,7 @@ class ImsspLocator(Locator):
                 # fit will draw on count (at or above fit_min_confidence): with every mutual match output, the
                 # unconfident ones made a weak first matcher look supported, the fallback did not run and the
                 # fit then had too few confident matches (GD-CX mixed pair 96, session 21).
-                voting = m.confidences >= self.imssp.fit_min_confidence
+                voting = self._voting(m.confidences)
                 support = _homography_support(
                     turned[i].keypoints_original[pairs[voting, 0]],
                     all_dst[pairs[voting, 1]],
