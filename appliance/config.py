@@ -219,7 +219,10 @@ class GeometrySettings:
     max_anisotropy: float = setting(
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
     )
-    mask_dilate_px: int = setting(6, doc="Target outline grown by this much before keypoints are taken", min=0)
+    # 0 since session 22 (6 before): a keypoint outside the outline lies on the belt or on a neighbour, which do
+    # not move with a rock that slides or turns; the fit took such points in as near-miss inliers (GD-CX mixed,
+    # 20 pairs: P 98.4 -> 99.5 %, R 92.8 -> 93.7 %; README, "The target as drawn, and guided matching").
+    mask_dilate_px: int = setting(0, doc="Target outline grown by this much before keypoints are taken", min=0)
     # 0.5: on the bench, 239 found targets agreed 0.58-1.00 (median 0.98-0.99; the 0.58 a GD-PH pair found but
     # not localized), while absent targets that a similarity through 14-20 clustered matches "found"
     # (recognition of one scene, sorting image of another) agreed 0.01-0.21 (README, "Second opinion and
@@ -247,6 +250,22 @@ class MatchRefineSettings:
     patch_px: int = setting(15, doc="Side of the patch searched for, in sorting pixels (odd)", min=5, max=63)
     search_px: int = setting(4, doc="Search radius around the fitted position, in sorting pixels", min=1, max=16)
     min_ncc: float = setting(0.6, doc="Weaker correlation peaks keep the match unrefined", min=-1, max=1)
+
+
+@dataclass(frozen=True)
+class GuidedMatchSettings:
+    # After the fit is verified (never before: these matches exist because the fit predicts them), each
+    # recognition keypoint the matcher left unmatched is looked for where the homography puts it; an unmatched
+    # sorting keypoint there whose descriptor is the mutual best joins the result (appliance.locator.guided).
+    # The radius is geometry.weak_match_threshold_px's: the refit keeps a match that close (README, "Guided
+    # matching").
+    enabled: bool = setting(True, doc="Add the keypoint pairs the verified homography and the descriptors agree on")
+    radius_px: float = setting(
+        2.5, doc="How near the homography's prediction a sorting keypoint must lie, in sorting pixels", min=0.5, max=8
+    )
+    min_similarity: float = setting(
+        0.5, doc="Lowest cosine similarity of the two descriptors (L2-normalised, 1 = the same)", min=-1, max=1
+    )
 
 
 @dataclass(frozen=True)
@@ -332,6 +351,7 @@ class ImsspSettings:
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
     refine: MatchRefineSettings = field(default_factory=MatchRefineSettings)
+    guided: GuidedMatchSettings = field(default_factory=GuidedMatchSettings)
 
 
 @dataclass(frozen=True)

@@ -258,6 +258,15 @@ locator:
       search_px: 4
       # Weaker correlation peaks keep the match unrefined.
       min_ncc: 0.6
+    guided:
+      # After the fit is verified, the recognition keypoints the matcher left unmatched are looked for
+      # where the homography puts them; an unmatched sorting keypoint there whose descriptor is the
+      # mutual best joins the result (never evidence for the fit: it runs after the verification).
+      enabled: true
+      # How near the homography's prediction a sorting keypoint must lie, in sorting pixels.
+      radius_px: 2.5
+      # Lowest cosine similarity of the two descriptors (L2-normalised, 1 = the same).
+      min_similarity: 0.5
   classical:
     # Keypoint detector/descriptor: orb, akaze or sift.
     detector: orb
@@ -327,8 +336,9 @@ locator:
     max_perspective_ratio: 1.1
     # Largest ratio of the singular values of the linear part (shear/stretch).
     max_anisotropy: 1.6
-    # Target outline grown by this many pixels before recognition keypoints are taken.
-    mask_dilate_px: 6
+    # Target outline grown by this many pixels before recognition keypoints are taken. 0: the
+    # outline as drawn (the belt and the neighbours around it do not move with the rock).
+    mask_dilate_px: 0
     # A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity
     # (rotation, scale, shift) when that passes every check: a few clustered inliers can tilt a full
     # homography. The result's "model" says which one located the target.

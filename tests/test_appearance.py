@@ -53,10 +53,12 @@ def _locator(**geometry: float) -> Locator:
     base = LocatorSettings()
     # The networks' own fits, at the match threshold of session 20 (0.02): since session 21 (threshold 0, weak
     # matches within 2.5 px) the fits of both absent pairs below fail before the check (perspective on GD-ST,
-    # few_inliers on GD-OT), so the check is shown where a fit passes everything else.
+    # few_inliers on GD-OT), so the check is shown where a fit passes everything else: there, and with the
+    # recognition mask grown by 6 px as until session 22 (inside the outline only, both fail: few_inliers).
     onnx = dataclasses.replace(base.imssp.onnx, match_threshold=0.02)
     imssp = dataclasses.replace(base.imssp, second_opinion="", onnx=onnx)
-    return open_locator(dataclasses.replace(base, imssp=imssp, geometry=dataclasses.replace(base.geometry, **geometry)))
+    grown = dataclasses.replace(base.geometry, **{"mask_dilate_px": 6, **geometry})
+    return open_locator(dataclasses.replace(base, imssp=imssp, geometry=grown))
 
 
 @pytest.fixture(scope="module")

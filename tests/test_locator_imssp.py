@@ -86,8 +86,8 @@ def test_finds_a_rock_any_way_up(imssp: Locator, renderer: SceneRenderer, seed: 
     err = np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0))
     assert err < 3.0, err
     assert result.inliers >= 30
-    # Matches are handed to PROSAC best first.
-    assert result.scores is not None and np.all(np.diff(result.scores) <= 0)
+    # Matches are handed to PROSAC best first (the guided ones, appended after the fit, are not the matcher's).
+    assert result.scores is not None and np.all(np.diff(result.scores[: result.matches]) <= 0)
 
 
 def test_homography_support_counts_the_matches_one_homography_explains() -> None:
@@ -132,11 +132,12 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
 # 1.2-1.3 across the outline, against at most 1.02 for the true one) and put the centre 8 / 5 mm off. Refused
 # for its perspective, it gives way to the similarity fit, which localizes the rock. Pair 62's tilted fit came
 # from PROSAC stopping early (geometry.confidence 0.999, the setting before 2026-12-18); drawing on, it finds an
-# untilted homography, so 62 is checked at the old confidence.
+# untilted homography, so 62 is checked at the old confidence. Both with the recognition mask grown by 6 px (the
+# setting until session 22): with the keypoints inside the outline only, 62's fit is not tilted.
 @pytest.mark.parametrize(("index", "confidence"), [(62, 0.999), (96, None)])
 def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: int, confidence: float | None) -> None:
     # The published network's matches (the fit the geometry check is about; other matchers pick other inliers).
-    published = _imssp_with(matcher="lighterglue", fallback_matcher="", confidence=confidence)
+    published = _imssp_with(matcher="lighterglue", fallback_matcher="", confidence=confidence, mask_dilate_px=6)
     pair = make_pair("GD-CX", "mixed", index)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     result = published.locate(*args)
@@ -150,11 +151,13 @@ def test_unconfident_matches_do_not_vote_in_the_fit() -> None:
     # with every match voting, the least confident wrong ones carry a fit 7.3 px off at the outline; the
     # confident ones alone fit it within 1 px (29 inliers).
     # Since session 21 the matcher outputs every mutual match (threshold 0), and all voting no longer go astray
-    # on this pair; the floor's case is shown at the threshold it was found at.
+    # on this pair; the floor's case is shown at the threshold (and the recognition mask, grown by 6 px until
+    # session 22) it was found at.
     pair = make_pair("GD-CX", "mixed", 128)
     at_002 = dataclasses.replace(LocatorSettings().imssp.onnx, match_threshold=0.02)
-    confident, err = locate_pair_with(pair, imssp={"onnx": at_002})
-    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0, "onnx": at_002})
+    grown = {"mask_dilate_px": 6}
+    confident, err = locate_pair_with(pair, imssp={"onnx": at_002}, geometry=grown)
+    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0, "onnx": at_002}, geometry=grown)
     assert err < 1.5 and confident.inliers >= 25, (confident.summary(), err)
     assert err_all > 3.0, (everyone.summary(), err_all)  # why: all voting, it went astray
     default, err_default = locate_pair_with(pair)
@@ -386,22 +389,26 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
         assert [turned[i].angle_deg for i in order[:2]] == [stronger, weaker]
 
 
-def _imssp_with(confidence: float | None = None, **onnx: str | float) -> Locator:
+def _imssp_with(confidence: float | None = None, mask_dilate_px: int | None = None, **onnx: str | float) -> Locator:
     """The imssp backend with these matcher settings and no second opinion: what the networks do alone;
-    ``confidence``: the robust fit's stopping confidence (default: the configured one)."""
+    ``confidence``: the robust fit's stopping confidence, ``mask_dilate_px``: the recognition mask's growth
+    (default: the configured ones)."""
     settings = LocatorSettings()
     onnx_settings = dataclasses.replace(settings.imssp.onnx, **onnx)
     imssp_settings = dataclasses.replace(settings.imssp, onnx=onnx_settings, second_opinion="")
     geometry = settings.geometry
     if confidence is not None:
         geometry = dataclasses.replace(geometry, confidence=confidence)
+    if mask_dilate_px is not None:
+        geometry = dataclasses.replace(geometry, mask_dilate_px=mask_dilate_px)
     return open_locator(dataclasses.replace(settings, imssp=imssp_settings, geometry=geometry))
 
 
 # The cascade's pairs are found by 4 layers alone at the match threshold 0.02 with the robust fit drawing
 # to confidence 0.9999999 (the defaults since 2026-12-18; of the 200 GD-CX mixed pairs 6 are not found by 4
-# layers alone and the cascade finds none of those), so the cascade is checked at the settings before.
-CASCADE_CHECK = {"match_threshold": 0.05, "confidence": 0.999}
+# layers alone and the cascade finds none of those), so the cascade is checked at the settings before, with the
+# recognition mask grown by 6 px as until session 22 (inside the outline only, 4 layers alone find pair 96).
+CASCADE_CHECK = {"match_threshold": 0.05, "confidence": 0.999, "mask_dilate_px": 6}
 
 
 @pytest.fixture(scope="module")

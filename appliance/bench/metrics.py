@@ -248,6 +248,9 @@ def score_pair(
     dst = empty if result.dst is None else np.asarray(result.dst, dtype=np.float64).reshape(-1, 2)
     correct = correct_matches(homography, src, dst, threshold_px)
     on_target = inside_polygon(src, outline_src) if len(src) else np.zeros(0, dtype=bool)
+    # Guided matches (the last result.guided) are final matches, not putative ones: P_put and the P-R curve,
+    # which sweep the matcher's confidence, leave them out.
+    n_put = len(src) - max(0, min(result.guided, len(src)))
     final = np.zeros(len(src), dtype=bool)
     if result.found and result.inlier_mask is not None and len(result.inlier_mask) == len(src):
         final = np.asarray(result.inlier_mask, dtype=bool).ravel()
@@ -261,11 +264,11 @@ def score_pair(
     metrics = PairMetrics(
         found=result.found,
         reason=result.reason,
-        matches=len(src),
+        matches=n_put,
         final=int(final.sum()),
         tp=int((correct & final).sum()),
         tp_on_target=int((correct & final & on_target).sum()),
-        tp_putative=int(correct.sum()),
+        tp_putative=int(correct[:n_put].sum()),
         n_p=n_p,
         centre_error_mm=centre_err,
         angle_error_deg=angle_err,
@@ -276,7 +279,7 @@ def score_pair(
         if result.scores is None or len(result.scores) != len(src)
         else np.asarray(result.scores, dtype=np.float32).ravel()
     )
-    return metrics, ScoredMatches(scores, correct, correct & on_target, n_p or 0)
+    return metrics, ScoredMatches(scores[:n_put], correct[:n_put], (correct & on_target)[:n_put], n_p or 0)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from appliance.belt import GraspPose, direction_deg, rect_pose
-from appliance.config import LocatorSettings, MatchRefineSettings
+from appliance.config import GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.locator.geometry import (
     HomographyFit,
     appearance_agreement,
@@ -25,6 +25,7 @@ from appliance.locator.geometry import (
     refine_matches_ncc,
     refit_homography,
 )
+from appliance.locator.guided import guided_pairs
 from drivers.registry import BackendRegistry
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
@@ -42,6 +43,23 @@ class MatchSet:
     # Every detected keypoint (not only the matched ones): the benchmark's recall needs them.
     all_src: np.ndarray | None = None
     all_dst: np.ndarray | None = None
+    # For guided matching (None when the backend has no descriptors): each match's keypoints as indices into
+    # all_src/all_dst, and every keypoint's L2-normalised descriptor.
+    src_index: np.ndarray | None = None
+    dst_index: np.ndarray | None = None
+    descriptors_src: np.ndarray | None = None
+    descriptors_dst: np.ndarray | None = None
+
+    def guidable(self) -> bool:
+        """Whether the set carries what guided matching needs."""
+        return (
+            self.all_src is not None
+            and self.all_dst is not None
+            and self.src_index is not None
+            and self.dst_index is not None
+            and self.descriptors_src is not None
+            and self.descriptors_dst is not None
+        )
 
 
 @dataclass(frozen=True)
@@ -59,6 +77,9 @@ class LocateResult:
     dst: np.ndarray | None = None  # matched points (sorting px)
     inlier_mask: np.ndarray | None = None
     scores: np.ndarray | None = None  # match confidences, best first, aligned with src/dst
+    # The last ``guided`` of src/dst are guided matches (appliance.locator.guided), not the matcher's: they
+    # are inliers, not putative matches (``matches`` does not count them; their score is their similarity).
+    guided: int = 0
     all_src: np.ndarray | None = None  # every recognition keypoint (px)
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
     model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
@@ -78,6 +99,7 @@ class LocateResult:
             "rect": None,
             "matches": self.matches,
             "inliers": self.inliers,
+            "guided": self.guided,
             "model": self.model,
             "second_opinion": self.second_opinion,
             "appearance": None if self.appearance is None else round(self.appearance, 3),
@@ -244,6 +266,13 @@ class Locator(ABC):
         sample = self._fit_sample(ms)
         fit = fit_homography(src, dst, self.settings.geometry, polygon, sample)
         timings["geometry"] = _ms(t1)
+        scores, n_guided = ms.scores, 0
+        guided = self._guided_settings()
+        if guided is not None and guided.enabled and fit.reason is None and fit.homography is not None:
+            tg = time.perf_counter()
+            src, dst, scores, sample, fit, extra = self._add_guided(ms, src, dst, sample, fit, guided, stage.box)
+            n_guided = len(extra)
+            timings["guided"] = _ms(tg)
         refine = self._refine_settings()
         if refine is not None and refine.enabled and fit.reason is None and fit.homography is not None:
             t2 = time.perf_counter()
@@ -251,6 +280,9 @@ class Locator(ABC):
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
             _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine, sample)
             timings["refine"] = _ms(t2)
+        if n_guided:
+            assert ms.src_index is not None and ms.dst_index is not None
+            fit = _one_to_one(fit, np.vstack([np.stack([ms.src_index, ms.dst_index], axis=1), extra]))
         appearance = None
         if fit.reason is None and fit.homography is not None and self.settings.geometry.min_appearance > 0:
             t3 = time.perf_counter()
@@ -279,7 +311,8 @@ class Locator(ABC):
                 src=src,
                 dst=dst,
                 inlier_mask=fit.inlier_mask,
-                scores=ms.scores,
+                scores=scores,
+                guided=n_guided,
                 all_src=ms.all_src,
                 all_dst=all_dst,
                 model=fit.model,
@@ -350,6 +383,59 @@ class Locator(ABC):
         """Backend hook: sub-pixel match refinement settings (default: none)."""
         return None
 
+    def _guided_settings(self) -> GuidedMatchSettings | None:
+        """Backend hook: guided matching settings (default: none; it also needs descriptors in the MatchSet)."""
+        return None
+
+    def _add_guided(
+        self,
+        ms: MatchSet,
+        src: np.ndarray,
+        dst: np.ndarray,
+        sample: np.ndarray | None,
+        fit: HomographyFit,
+        guided: GuidedMatchSettings,
+        box: Box,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, HomographyFit, np.ndarray]:
+        """The verified fit's guided matches appended to the matches (src, dst in sorting pixels), their scores
+        and the fit's sample (they neither sample nor vote: they join at weak_match_threshold_px), and marked
+        inliers of ``fit``. Keypoints in an inlier are no candidates; those only in a rejected match are (its
+        matcher paired them wrongly). Last, the guided matches' keypoint index pairs, (K, 2)."""
+        none = np.zeros((0, 2), np.intp)
+        if not ms.guidable():
+            return src, dst, ms.scores, sample, fit, none
+        assert ms.all_src is not None and ms.all_dst is not None and fit.homography is not None
+        assert ms.src_index is not None and ms.dst_index is not None
+        assert ms.descriptors_src is not None and ms.descriptors_dst is not None
+        src_used = np.zeros(len(ms.all_src), bool)
+        dst_used = np.zeros(len(ms.all_dst), bool)
+        src_used[ms.src_index[fit.inlier_mask]] = True
+        dst_used[ms.dst_index[fit.inlier_mask]] = True
+        offset = np.array(box[:2], np.float64)
+        found = guided_pairs(
+            fit.homography,
+            ms.all_src,
+            ms.all_dst + offset,
+            ms.descriptors_src,
+            ms.descriptors_dst,
+            src_used,
+            dst_used,
+            guided.radius_px,
+            guided.min_similarity,
+        )
+        k = len(found)
+        if not k:
+            return src, dst, ms.scores, sample, fit, none
+        src = np.vstack([src, ms.all_src[found.src_index]])
+        dst = np.vstack([dst, ms.all_dst[found.dst_index] + offset])
+        scores = np.concatenate([ms.scores, found.similarity.astype(np.float64)])
+        n = len(ms.src)
+        use = np.ones(n, bool) if sample is None else np.asarray(sample, bool)
+        sample = np.concatenate([use, np.zeros(k, bool)])
+        inliers = np.concatenate([fit.inlier_mask, np.ones(k, bool)])
+        extra = np.stack([found.src_index, found.dst_index], axis=1)
+        return src, dst, scores, sample, replace(fit, inlier_mask=inliers), extra
+
     def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
         """Backend hook: the matches the robust fit draws from and counts (default: all)."""
         return None
@@ -403,3 +489,20 @@ registry: BackendRegistry[Locator] = BackendRegistry(
 
 def open_locator(settings: LocatorSettings) -> Locator:
     return registry.load(settings.backend)(settings)
+
+
+def _one_to_one(fit: HomographyFit, pairs: np.ndarray) -> HomographyFit:
+    """``fit`` without the final inliers that share a keypoint (``pairs``: each match's recognition and sorting
+    keypoint index) with an earlier one, the matcher's first: the refit may take back a match the fit had
+    rejected whose keypoint a guided match has taken since."""
+    keep = fit.inlier_mask.copy()
+    seen_src: set[int] = set()
+    seen_dst: set[int] = set()
+    for i in np.flatnonzero(keep):
+        a, b = int(pairs[i, 0]), int(pairs[i, 1])
+        if a in seen_src or b in seen_dst:
+            keep[i] = False
+        else:
+            seen_src.add(a)
+            seen_dst.add(b)
+    return fit if keep.sum() == fit.inliers else replace(fit, inlier_mask=keep)

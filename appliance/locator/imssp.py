@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from appliance.config import GeometrySettings, LocatorSettings, MatchRefineSettings
+from appliance.config import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.locator.classical import ClassicalLocator
@@ -119,6 +119,9 @@ class ImsspLocator(Locator):
 
     def _refine_settings(self) -> MatchRefineSettings:
         return self.imssp.refine
+
+    def _guided_settings(self) -> GuidedMatchSettings:
+        return self.imssp.guided
 
     def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
         if self.imssp.fit_min_confidence <= 0 or len(matches.scores) != len(matches.src):
@@ -272,7 +275,19 @@ class ImsspLocator(Locator):
             return MatchSet(empty, empty, np.zeros(0), len(t.features), len(fs), t.keypoints_original, all_dst)
         src = t.keypoints_original[pairs[:, 0]]
         dst = all_dst[pairs[:, 1]]
-        return MatchSet(src, dst, conf.astype(np.float64), len(t.features), len(fs), t.keypoints_original, all_dst)
+        return MatchSet(
+            src,
+            dst,
+            conf.astype(np.float64),
+            len(t.features),
+            len(fs),
+            t.keypoints_original,
+            all_dst,
+            src_index=pairs[:, 0],
+            dst_index=pairs[:, 1],
+            descriptors_src=t.features.descriptors,
+            descriptors_dst=fs.descriptors,
+        )
 
 
 def _lowpass(image: np.ndarray, factor: float) -> np.ndarray:
