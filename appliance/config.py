@@ -255,10 +255,10 @@ class MatchRefineSettings:
 @dataclass(frozen=True)
 class GuidedMatchSettings:
     # After the fit is verified (never before: these matches exist because the fit predicts them), each
-    # recognition keypoint the matcher left unmatched is looked for where the homography puts it; an unmatched
-    # sorting keypoint there whose descriptor is the mutual best joins the result (appliance.locator.guided).
-    # The radius is geometry.weak_match_threshold_px's: the refit keeps a match that close (README, "Guided
-    # matching").
+    # recognition keypoint in no inlier (unmatched, or in a match the fit rejected) is looked for where the
+    # homography puts it; a sorting keypoint there, in no inlier, whose descriptor is the mutual best joins the
+    # result (appliance.locator.guided). The radius is geometry.weak_match_threshold_px's: the refit keeps a
+    # match that close (README, "The target as drawn, and guided matching").
     enabled: bool = setting(True, doc="Add the keypoint pairs the verified homography and the descriptors agree on")
     radius_px: float = setting(
         2.5, doc="How near the homography's prediction a sorting keypoint must lie, in sorting pixels", min=0.5, max=8

@@ -259,9 +259,9 @@ locator:
       # Weaker correlation peaks keep the match unrefined.
       min_ncc: 0.6
     guided:
-      # After the fit is verified, the recognition keypoints the matcher left unmatched are looked for
-      # where the homography puts them; an unmatched sorting keypoint there whose descriptor is the
-      # mutual best joins the result (never evidence for the fit: it runs after the verification).
+      # After the fit is verified, the recognition keypoints in no inlier are looked for where the
+      # homography puts them; a sorting keypoint there, in no inlier, whose descriptor is the mutual
+      # best joins the result (never evidence for the fit: it runs after the verification).
       enabled: true
       # How near the homography's prediction a sorting keypoint must lie, in sorting pixels.
       radius_px: 2.5

@@ -1,10 +1,10 @@
 """Guided matching: after a verified fit, the keypoint pairs that the homography and the descriptors agree on.
 
 The matcher leaves some true correspondences unmatched (its dustbin takes a keypoint whose descriptor the
-light or the blur has changed). Once a homography is verified, each unmatched recognition keypoint has a
-predicted place in the sorting image; a sorting keypoint there, itself unmatched, whose descriptor is the
-mutual best among the candidates within the radius, is the same point of the rock (Hartley & Zisserman's
-guided matching; COLMAP's ``guided_matching``). Run after the verification, never before: matches found
+light or the blur has changed) or pairs them wrongly. Once a homography is verified, each recognition keypoint
+in no inlier has a predicted place in the sorting image; a sorting keypoint there, in no inlier, whose
+descriptor is the mutual best among the candidates within the radius, is the same point of the rock (Hartley
+& Zisserman's guided matching; COLMAP's ``guided_matching``). Run after the verification, never before: matches found
 because the fit predicts them cannot be evidence for the fit.
 """
 
