@@ -24,6 +24,7 @@ from appliance.locator.geometry import (
     project,
     refine_matches_ncc,
     refit_homography,
+    sample_mask,
 )
 from appliance.locator.guided import guided_pairs
 from drivers.registry import BackendRegistry
@@ -261,17 +262,26 @@ class Locator(ABC):
         x0, y0, x1, y1 = stage.box
         ms = stage.matches
         timings = dict(stage.timings)
-        dst = ms.dst + np.array([x0, y0], dtype=np.float64) if len(ms.dst) else ms.dst.reshape(-1, 2)
-        src = ms.src
+        offset = np.array([x0, y0], dtype=np.float64)
+        dst = ms.dst + offset if len(ms.dst) else ms.dst.reshape(-1, 2)
+        all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
+        src, scores = ms.src, ms.scores
         sample = self._fit_sample(ms)
         fit = fit_homography(src, dst, self.settings.geometry, polygon, sample)
         timings["geometry"] = _ms(t1)
-        scores, n_guided = ms.scores, 0
+        with_guided: _WithGuided | None = None
         guided = self._guided_settings()
         if guided is not None and guided.enabled and fit.reason is None and fit.homography is not None:
             tg = time.perf_counter()
-            src, dst, scores, sample, fit, extra = self._add_guided(ms, src, dst, sample, fit, guided, stage.box)
-            n_guided = len(extra)
+            with_guided = _add_guided(ms, all_dst, dst, sample, fit, guided)
+            if with_guided is not None:
+                src, dst, scores, sample, fit = (
+                    with_guided.src,
+                    with_guided.dst,
+                    with_guided.scores,
+                    with_guided.sample,
+                    with_guided.fit,
+                )
             timings["guided"] = _ms(tg)
         refine = self._refine_settings()
         if refine is not None and refine.enabled and fit.reason is None and fit.homography is not None:
@@ -280,17 +290,14 @@ class Locator(ABC):
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
             _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine, sample)
             timings["refine"] = _ms(t2)
-        if n_guided:
-            assert ms.src_index is not None and ms.dst_index is not None
-            fit = _one_to_one(fit, np.vstack([np.stack([ms.src_index, ms.dst_index], axis=1), extra]))
+        if with_guided is not None:
+            fit = _one_to_one(fit, with_guided.pairs)
         appearance = None
         if fit.reason is None and fit.homography is not None and self.settings.geometry.min_appearance > 0:
             t3 = time.perf_counter()
             appearance = appearance_agreement(prepared.grey32, polygon, sorting, fit.homography)
             timings["appearance"] = _ms(t3)
         timings["total"] = stage.ms + _ms(t1)
-        offset = np.array([x0, y0], dtype=np.float64)
-        all_dst = ms.all_dst + offset if ms.all_dst is not None and len(ms.all_dst) else ms.all_dst
 
         axis = None if fit.homography is None else project(fit.homography, prepared.axis)
 
@@ -312,7 +319,7 @@ class Locator(ABC):
                 dst=dst,
                 inlier_mask=fit.inlier_mask,
                 scores=scores,
-                guided=n_guided,
+                guided=0 if with_guided is None else with_guided.count,
                 all_src=ms.all_src,
                 all_dst=all_dst,
                 model=fit.model,
@@ -387,55 +394,6 @@ class Locator(ABC):
         """Backend hook: guided matching settings (default: none; it also needs descriptors in the MatchSet)."""
         return None
 
-    def _add_guided(
-        self,
-        ms: MatchSet,
-        src: np.ndarray,
-        dst: np.ndarray,
-        sample: np.ndarray | None,
-        fit: HomographyFit,
-        guided: GuidedMatchSettings,
-        box: Box,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, HomographyFit, np.ndarray]:
-        """The verified fit's guided matches appended to the matches (src, dst in sorting pixels), their scores
-        and the fit's sample (they neither sample nor vote: they join at weak_match_threshold_px), and marked
-        inliers of ``fit``. Keypoints in an inlier are no candidates; those only in a rejected match are (its
-        matcher paired them wrongly). Last, the guided matches' keypoint index pairs, (K, 2)."""
-        none = np.zeros((0, 2), np.intp)
-        if not ms.guidable():
-            return src, dst, ms.scores, sample, fit, none
-        assert ms.all_src is not None and ms.all_dst is not None and fit.homography is not None
-        assert ms.src_index is not None and ms.dst_index is not None
-        assert ms.descriptors_src is not None and ms.descriptors_dst is not None
-        src_used = np.zeros(len(ms.all_src), bool)
-        dst_used = np.zeros(len(ms.all_dst), bool)
-        src_used[ms.src_index[fit.inlier_mask]] = True
-        dst_used[ms.dst_index[fit.inlier_mask]] = True
-        offset = np.array(box[:2], np.float64)
-        found = guided_pairs(
-            fit.homography,
-            ms.all_src,
-            ms.all_dst + offset,
-            ms.descriptors_src,
-            ms.descriptors_dst,
-            src_used,
-            dst_used,
-            guided.radius_px,
-            guided.min_similarity,
-        )
-        k = len(found)
-        if not k:
-            return src, dst, ms.scores, sample, fit, none
-        src = np.vstack([src, ms.all_src[found.src_index]])
-        dst = np.vstack([dst, ms.all_dst[found.dst_index] + offset])
-        scores = np.concatenate([ms.scores, found.similarity.astype(np.float64)])
-        n = len(ms.src)
-        use = np.ones(n, bool) if sample is None else np.asarray(sample, bool)
-        sample = np.concatenate([use, np.zeros(k, bool)])
-        inliers = np.concatenate([fit.inlier_mask, np.ones(k, bool)])
-        extra = np.stack([found.src_index, found.dst_index], axis=1)
-        return src, dst, scores, sample, replace(fit, inlier_mask=inliers), extra
-
     def _fit_sample(self, matches: MatchSet) -> np.ndarray | None:
         """Backend hook: the matches the robust fit draws from and counts (default: all)."""
         return None
@@ -506,3 +464,62 @@ def _one_to_one(fit: HomographyFit, pairs: np.ndarray) -> HomographyFit:
             seen_src.add(a)
             seen_dst.add(b)
     return fit if keep.sum() == fit.inliers else replace(fit, inlier_mask=keep)
+
+
+@dataclass(frozen=True)
+class _WithGuided:
+    """The matches with a verified fit's guided matches appended, as the fit's later steps take them."""
+
+    src: np.ndarray  # recognition px
+    dst: np.ndarray  # sorting px
+    scores: np.ndarray  # the matcher's confidences, then the guided matches' descriptor similarities
+    sample: np.ndarray  # the fit's sample: the guided matches neither sample nor vote (weak_match_threshold_px)
+    fit: HomographyFit  # with the guided matches as inliers
+    pairs: np.ndarray  # (N + K, 2) each match's recognition and sorting keypoint index
+    count: int  # K
+
+
+def _add_guided(
+    ms: MatchSet,
+    all_dst: np.ndarray | None,
+    dst: np.ndarray,
+    sample: np.ndarray | None,
+    fit: HomographyFit,
+    guided: GuidedMatchSettings,
+) -> _WithGuided | None:
+    """``fit``'s guided matches appended to ``ms`` (``dst``, ``all_dst``: its matched and all sorting keypoints
+    in sorting pixels); None when the backend gave no descriptors or there are none. Keypoints in an inlier are
+    no candidates; those only in a rejected match are (its matcher paired them wrongly)."""
+    if not ms.guidable() or all_dst is None or fit.homography is None:
+        return None
+    assert ms.all_src is not None and ms.src_index is not None and ms.dst_index is not None
+    assert ms.descriptors_src is not None and ms.descriptors_dst is not None
+    src_used = np.zeros(len(ms.all_src), bool)
+    dst_used = np.zeros(len(all_dst), bool)
+    src_used[ms.src_index[fit.inlier_mask]] = True
+    dst_used[ms.dst_index[fit.inlier_mask]] = True
+    found = guided_pairs(
+        fit.homography,
+        ms.all_src,
+        all_dst,
+        ms.descriptors_src,
+        ms.descriptors_dst,
+        src_used,
+        dst_used,
+        guided.radius_px,
+        guided.min_similarity,
+    )
+    k = len(found)
+    if not k:
+        return None
+    return _WithGuided(
+        src=np.vstack([ms.src, ms.all_src[found.src_index]]),
+        dst=np.vstack([dst, all_dst[found.dst_index]]),
+        scores=np.concatenate([ms.scores, found.similarity.astype(np.float64)]),
+        sample=np.concatenate([sample_mask(sample, len(ms.src)), np.zeros(k, bool)]),
+        fit=replace(fit, inlier_mask=np.concatenate([fit.inlier_mask, np.ones(k, bool)])),
+        pairs=np.vstack(
+            [np.stack([ms.src_index, ms.dst_index], axis=1), np.stack([found.src_index, found.dst_index], axis=1)]
+        ),
+        count=k,
+    )

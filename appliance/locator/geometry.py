@@ -76,7 +76,7 @@ def fit_homography(
     ``settings.refine`` the least-squares refit then re-selects the inliers among all matches."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    use = _sample_mask(sample, n)
+    use = sample_mask(sample, n)
     if use.sum() < max(4, settings.min_inliers):
         return HomographyFit(None, none, "few_matches")
     h, mask = robust_homography(src[use], dst[use], settings)
@@ -94,7 +94,7 @@ def fit_homography(
     return fit
 
 
-def _sample_mask(sample: np.ndarray | None, n: int) -> np.ndarray:
+def sample_mask(sample: np.ndarray | None, n: int) -> np.ndarray:
     """The robust fit's sample as a bool mask over the ``n`` matches (None: all of them)."""
     use = np.ones(n, dtype=bool) if sample is None else np.asarray(sample, dtype=bool).ravel()
     if len(use) != n:
@@ -136,7 +136,7 @@ def fit_similarity(
     :func:`fit_homography` (the inliers are then every match within the threshold of the fit)."""
     n = len(src)
     none = np.zeros(n, dtype=bool)
-    use = _sample_mask(sample, n)
+    use = sample_mask(sample, n)
     if use.sum() < max(3, settings.min_inliers):
         return HomographyFit(None, none, "few_matches", "similarity")
     m, mask = cv2.estimateAffinePartial2D(
@@ -188,7 +188,7 @@ def refit_homography(
     if h is None:
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
-    again = agreeing(h, sel_src, sel_dst, inlier_thresholds(settings, _sample_mask(sample, len(src))))
+    again = agreeing(h, sel_src, sel_dst, inlier_thresholds(settings, sample_mask(sample, len(src))))
     return _verified(h, again, len(src), settings, target_polygon, model)
 
 
