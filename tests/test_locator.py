@@ -375,6 +375,27 @@ def test_weak_matches_join_a_fit_only_within_their_own_threshold() -> None:
     assert everyone is not None and everyone.inlier_mask[40]
 
 
+def test_refit_takes_the_inlier_ratio_over_the_matchers_matches_only() -> None:
+    """Matches appended after a fit (guided ones) are inliers by construction: counted in the ratio they
+    would carry a refit past geometry.min_inlier_ratio that the matcher's own matches do not reach."""
+    src, dst, polygon, h, sample = _fit_sample_scene(3)
+    strict = dataclasses.replace(GeometrySettings(), min_inlier_ratio=0.5)
+    fit = fit_homography(src, dst, dataclasses.replace(strict, min_inlier_ratio=0.2), polygon, sample)
+    assert fit.reason is None and fit.inliers == 38  # 38 of 93: ratio 0.41
+    rng = np.random.default_rng(4)
+    extra = rng.uniform([0, 0], [300, 240], (30, 2))
+    src2, dst2 = np.vstack([src, extra]), np.vstack([dst, project(h, extra)])
+    inliers = np.concatenate([fit.inlier_mask, np.ones(30, bool)])
+    sample2 = np.concatenate([sample, np.zeros(30, bool)])
+    everyone = refit_homography(src2, dst2, inliers, strict, polygon, sample=sample2)
+    assert everyone is not None and everyone.reason is None  # 68 of 123: 0.55
+    putative = refit_homography(src2, dst2, inliers, strict, polygon, sample=sample2, putative=93)
+    assert putative is not None and putative.reason == "low_inlier_ratio"
+    assert putative.inliers == 68  # the appended matches stay inliers; only the ratio leaves them out
+    with pytest.raises(ValueError, match=r"putative must be in 1\.\.123, got 124"):
+        refit_homography(src2, dst2, inliers, strict, polygon, putative=124)
+
+
 def test_similarity_fit_sample_selects_inliers_among_all_matches() -> None:
     src, dst, polygon, sim = _clustered_matches(5, outliers=8)
     # 10 more under the similarity and outside the sample: inliers of the fit all the same.

@@ -288,7 +288,9 @@ class Locator(ABC):
             t2 = time.perf_counter()
             # The result keeps the matcher's keypoint pairs (what the benchmark's P/R are defined on); only the
             # fit, hence the outline and the grasp pose, comes from the refined coordinates.
-            _, _, fit = self._refine_fit(prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine, sample)
+            _, _, fit = self._refine_fit(
+                prepared, sorting, (x0, y0, x1, y1), src, dst, fit, refine, sample, putative=len(ms.src)
+            )
             timings["refine"] = _ms(t2)
         if with_guided is not None:
             fit = _one_to_one(fit, with_guided.pairs)
@@ -348,10 +350,12 @@ class Locator(ABC):
         fit: HomographyFit,
         refine: MatchRefineSettings,
         sample: np.ndarray | None = None,
+        putative: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray, HomographyFit]:
         """Sub-pixel refinement of the inliers at full sorting resolution, then a least-squares refit on the
         refined points; the inliers are the matched keypoint pairs that the refit homography agrees with.
-        The refit replaces the fit only when it passes every check."""
+        The refit replaces the fit only when it passes every check (``putative``: the leading matches the
+        inlier ratio is taken over, see :func:`refit_homography`)."""
         assert fit.homography is not None
         x0, y0, x1, y1 = box
         pad = refine.patch_px // 2 + refine.search_px + 2
@@ -381,6 +385,7 @@ class Locator(ABC):
             select=(src, dst),
             model=fit.model,
             sample=sample,
+            putative=putative,
         )
         if again is None or again.reason is not None:
             return src, dst, fit

@@ -109,11 +109,11 @@ SHAPE_REASONS = ("perspective", "anisotropic")
 def _verified(
     h: np.ndarray, inliers: np.ndarray, n: int, settings: GeometrySettings, target_polygon: np.ndarray, model: str
 ) -> HomographyFit:
-    """The checks every fit passes, in order: enough inliers, a high enough inlier ratio (of ``n``
-    matches), a shape a flat rock seen from above can have."""
+    """The checks every fit passes, in order: enough inliers, a high enough inlier ratio (among the first
+    ``n`` matches, the matcher's), a shape a flat rock seen from above can have."""
     if inliers.sum() < settings.min_inliers:
         return HomographyFit(h, inliers, "few_inliers", model)
-    if inliers.sum() / n < settings.min_inlier_ratio:
+    if inliers[:n].sum() / n < settings.min_inlier_ratio:
         return HomographyFit(h, inliers, "low_inlier_ratio", model)
     return HomographyFit(h, inliers, check_homography(h, settings, target_polygon), model)
 
@@ -176,12 +176,15 @@ def refit_homography(
     select: tuple[np.ndarray, np.ndarray] | None = None,
     model: str = "homography",
     sample: np.ndarray | None = None,
+    putative: int | None = None,
 ) -> HomographyFit | None:
     """Least-squares fit on ``inliers`` of (refined) matches, the checks run again; None when the refit is
     degenerate (the caller keeps the earlier fit). The inliers are re-selected among ``select`` (the
     matches as matched, before refinement; default ``src``/``dst``): a match is an inlier when the refit
     homography takes its recognition point within the threshold of its sorting point (``sample``: as for
-    :func:`fit_homography`, which decides each match's threshold)."""
+    :func:`fit_homography`, which decides each match's threshold). ``putative``: how many leading matches
+    are the matcher's (default all); the inlier ratio is taken over them, since matches appended after a
+    fit (guided ones) are inliers by construction and would inflate it."""
     if inliers.sum() < max(8, settings.min_inliers):
         return None
     h = _least_squares(src[inliers], dst[inliers], model)
@@ -189,7 +192,10 @@ def refit_homography(
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
     again = agreeing(h, sel_src, sel_dst, inlier_thresholds(settings, sample_mask(sample, len(src))))
-    return _verified(h, again, len(src), settings, target_polygon, model)
+    n = len(src) if putative is None else putative
+    if not 0 < n <= len(src):
+        raise ValueError(f"putative must be in 1..{len(src)}, got {putative}")
+    return _verified(h, again, n, settings, target_polygon, model)
 
 
 def _refine(
