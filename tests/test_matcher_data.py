@@ -9,7 +9,7 @@ from appliance.bench.metrics import project
 from appliance.config import LocatorSettings
 from appliance.locator.imssp import ImsspLocator
 from appliance.models.training.data import TRAIN_SEED_BASE
-from appliance.models.training.matcher_data import pipeline_samples
+from appliance.models.training.matcher_data import networks_locator, pipeline_samples
 from simulator.datasets import make_pair
 
 
@@ -91,6 +91,19 @@ def test_a_level_named_twice_gets_its_next_scenes() -> None:
         other[0].homography, make_pair("GD-CX", "mixed", 0, TRAIN_SEED_BASE + 4000).homography
     )
     assert not np.array_equal(other[0].homography, got[0].homography)
+
+
+def test_an_open_locator_gives_the_same_samples(samples: list) -> None:
+    """finetune opens one locator for the scenes and the photo warps; its samples are those of one opened
+    inside, and a locator with settings besides is refused."""
+    locator = networks_locator()
+    got = pipeline_samples(1, locator=locator)
+    assert len(got) == 2
+    for a, b in zip(got, samples[:2], strict=True):
+        for name in ("kpts0", "desc0", "kpts1", "desc1", "src", "dst", "homography"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError, match="settings or an open locator, not both"):
+        pipeline_samples(1, settings=LocatorSettings(), locator=locator)
 
 
 def test_unknown_levels_are_refused_with_the_valid_names() -> None:

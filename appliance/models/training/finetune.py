@@ -61,7 +61,7 @@ def finetune_matcher(
     from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
     from appliance.models.training.data import TRAIN_SEED_BASE
     from appliance.models.training.lighterglue import finetune
-    from appliance.models.training.matcher_data import all_levels, check_level, pipeline_samples
+    from appliance.models.training.matcher_data import all_levels, check_level, networks_locator, pipeline_samples
 
     first_seed = TRAIN_SEED_BASE if scene_seed is None else scene_seed
     cycle = all_levels() if levels is None else [check_level(d, lv) for d, lv in levels]
@@ -81,15 +81,15 @@ def finetune_matcher(
         init_info = {"file": checkpoint_label(init), "sha256": sha256_file(init)}  # before the run may overwrite it
         init_state = torch.load(init, map_location="cpu", weights_only=True)
     progress(f"rendering {scenes} belt scenes at seeds {first_seed}+ and extracting them as the pipeline does")
-    samples = pipeline_samples(scenes, seed=first_seed, levels=cycle, log=progress)
+    locator = networks_locator()  # one set of ONNX sessions for the scenes and the photo warps
+    samples = pipeline_samples(scenes, seed=first_seed, levels=cycle, log=progress, locator=locator)
     photo_names: list[str] = []
     if photo_warps:
-        from appliance.models.runtime import OnnxSettings, load_models
         from appliance.models.training.photo_warps import photo_samples, training_photos
 
         photo_names = [n for n, _ in training_photos()]
         progress(f"warping {photo_warps} real photos ({len(photo_names)} photos, none of GD-PH's or the check's)")
-        samples = samples + photo_samples(photo_warps, load_models(settings=OnnxSettings()), log=progress)
+        samples = samples + photo_samples(photo_warps, locator.models, log=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(models_dir)
     extractors = {

@@ -52,10 +52,13 @@ def pipeline_samples(
     settings: LocatorSettings | None = None,
     levels: Sequence[tuple[str, str]] | None = None,
     log: LogFn | None = None,
+    locator: ImsspLocator | None = None,
 ) -> list[MatcherSample]:
     """``scenes`` scenes, cycling through ``levels`` ((dataset, level) pairs; default every level of every
     benchmark dataset once; a level named twice gets twice the scenes), the k-th scene of a level at index k
-    and seed ``seed`` + k (``seed`` >= TRAIN_SEED_BASE, so that no benchmark scene is trained on)."""
+    and seed ``seed`` + k (``seed`` >= TRAIN_SEED_BASE, so that no benchmark scene is trained on).
+    ``locator``: one already open (its models then serve the caller's other samples too), instead of one
+    opened here with ``settings`` (default :func:`networks_locator`'s)."""
     from simulator.datasets import make_pair  # the simulator renders the scenes
 
     if seed < TRAIN_SEED_BASE:
@@ -65,7 +68,9 @@ def pipeline_samples(
     cycle = all_levels() if levels is None else [check_level(ds, lv) for ds, lv in levels]
     if not cycle:
         raise ValueError("no levels to render scenes of")
-    locator = ImsspLocator(settings or _networks_only())
+    if locator is not None and settings is not None:
+        raise ValueError("pass settings or an open locator, not both")
+    locator = locator or ImsspLocator(settings or _networks_only())
     out: list[MatcherSample] = []
     rendered: dict[tuple[str, str], int] = {}  # scenes of each level so far: the next one's index
     for n in range(scenes):
@@ -123,6 +128,11 @@ def check_level(dataset: str, level: str) -> tuple[str, str]:
         names = ", ".join(f"{d}/{lv}" for d, lv in valid)
         raise ValueError(f"no level {dataset}/{level}; the levels are: {names}")
     return dataset, level
+
+
+def networks_locator() -> ImsspLocator:
+    """The locator the training samples are extracted with: the default settings, networks only."""
+    return ImsspLocator(_networks_only())
 
 
 def _networks_only() -> LocatorSettings:
