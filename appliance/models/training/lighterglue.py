@@ -16,7 +16,7 @@ the sample order, torch's deterministic algorithms, no worker processes).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,10 +25,10 @@ import torch
 import torch.nn.functional as F
 
 from appliance.models.definitions.lighterglue import N_LAYERS, LighterGlue, mutual_matches
+from appliance.models.training.loop import LogFn
 from appliance.models.training.matcher_data import MatcherSample
 from appliance.models.training.superglue import ground_truth, nll_loss
 
-LogFn = Callable[[dict[str, object]], None]
 # The held-out evaluation's match threshold: the runtime's default until session 16 (now 0.05), kept so that the
 # shipped summaries' held-out numbers stay comparable and reproducible.
 EVAL_THRESHOLD = 0.1

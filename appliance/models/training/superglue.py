@@ -13,7 +13,7 @@ Batches hold pairs with equal keypoint counts (the smallest valid count of the b
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -22,8 +22,8 @@ from appliance.models.definitions.superglue import SuperGlue
 from appliance.models.definitions.superpoint import SuperPointExtractor
 from appliance.models.training.data import ImagePool
 from appliance.models.training.homography import PAIRS, inside, photometric, sample_homography, warp_image, warp_points
+from appliance.models.training.loop import LogFn, LossTrace, optimiser_step
 
-LogFn = Callable[[dict[str, object]], None]
 MATCH_PX = 3.0
 UNMATCHED_PX = 5.0
 IGNORE = -2  # neither matched nor dustbin
@@ -158,8 +158,7 @@ def train_superglue(
         p.requires_grad_(False)
     opt = torch.optim.Adam(sg.parameters(), lr=lr)
     t0 = time.monotonic()
-    ema = None
-    loss_v = float("nan")
+    trace = LossTrace()
     step = 0
     skipped = 0
     while step < steps:
@@ -170,20 +169,16 @@ def train_superglue(
                 raise RuntimeError("SuperGlue training: the extractor finds too few keypoints on the training crops")
             continue
         inputs, m0, m1 = got
-        loss = nll_loss(sg.log_assignment(**inputs), m0, m1)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        loss_v = optimiser_step(opt, nll_loss(sg.log_assignment(**inputs), m0, m1))
         step += 1
-        loss_v = float(loss.detach())
-        ema = loss_v if ema is None else 0.95 * ema + 0.05 * loss_v
+        ema = trace.add(loss_v)
         if log is not None and (step % log_every == 0 or step == steps):
             log({
                 "stage": "superglue", "step": step, "loss": loss_v, "loss_ema": ema,
                 "keypoints": int(inputs["kpts0"].shape[1]), "gt_matches": int((m0 >= 0).sum()),
                 "elapsed_s": time.monotonic() - t0,
             })  # fmt: skip
-    return {"loss": loss_v, "loss_ema": float(ema if ema is not None else loss_v), "seconds": time.monotonic() - t0}
+    return trace.summary(time.monotonic() - t0)
 
 
 @torch.no_grad()

@@ -20,7 +20,7 @@ nothing for the descriptor; this recipe weighs it 1 (``lambda_loss``), as public
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -40,9 +40,9 @@ from appliance.models.training.homography import (
     warp_image,
     warp_points,
 )
+from appliance.models.training.loop import LogFn, LossTrace, optimiser_step
 from appliance.models.training.shapes import render_shapes
 
-LogFn = Callable[[dict[str, object]], None]
 F64 = np.ndarray
 
 
@@ -147,17 +147,12 @@ def train_magicpoint(
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     t0 = time.monotonic()
-    ema = None
-    loss_v = float("nan")
+    trace = LossTrace()
     for step in range(1, steps + 1):
         x, y = shapes_batch(rng, batch, shape)
         logits, _ = net(x)
-        loss = detector_loss(logits, y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        loss_v = float(loss.detach())
-        ema = loss_v if ema is None else 0.95 * ema + 0.05 * loss_v
+        loss_v = optimiser_step(opt, detector_loss(logits, y))
+        ema = trace.add(loss_v)
         if log is not None and (step % log_every == 0 or step == steps):
             log(
                 {
@@ -168,7 +163,7 @@ def train_magicpoint(
                     "elapsed_s": time.monotonic() - t0,
                 }
             )
-    return {"loss": loss_v, "loss_ema": float(ema if ema is not None else loss_v), "seconds": time.monotonic() - t0}
+    return trace.summary(time.monotonic() - t0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -317,9 +312,7 @@ def train_joint(
     parts: dict[str, float] = {}
     for step in range(1, steps + 1):
         loss, parts = joint_loss(net, pair_batch(rng, labelled, batch), cfg)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        optimiser_step(opt, loss)
         if log is not None and (step % log_every == 0 or step == steps):
             log({"stage": "joint", "step": step, **parts, "elapsed_s": time.monotonic() - t0})
     return {**parts, "seconds": time.monotonic() - t0}
