@@ -194,12 +194,13 @@ class GeometrySettings:
         max=0.999999999,
     )
     max_iters: int = setting(5000, doc="Most samples the robust fit draws", min=10)
-    # 2.5: the least confident matches (imssp outputs all down to 0 since session 21) are right more often
-    # than not where the sorting camera resolves the rock coarsely (GD-ST 0.3 alpha recall +3 points), but
-    # under harsh light their near-misses, taken in at 3 px, cost GD-CX mixed precision (97.99 -> 97.42 %
-    # over 40 pairs); at 2.5 px precision holds (97.99) and recall still rises (README, "Matching: IMSSP").
+    # 3.0, the confident matches' threshold, since session 23 (2.5 in session 22, session 21's answer to
+    # near-misses under harsh light: GD-CX mixed P 97.99 -> 97.42 % at 3 px over 40 pairs). Those near-misses
+    # came with the recognition mask grown onto the belt; with the outline alone the least confident matches
+    # (imssp outputs all down to 0) at 2.5-3 px from the fit are right: GD-ST 0.3 alpha R 95.4 -> 97.6 %, GD-CX
+    # mixed P 99.72 -> 99.56 %, R 97.6 -> 98.3 % (20 pairs each; README, "Every mutual match").
     weak_match_threshold_px: float = setting(
-        2.5,
+        3.0,
         doc="Inlier threshold in sorting pixels for the matches outside the robust fit's sample (below "
         "locator.imssp.fit_min_confidence): they join a fit only this close to it (0: reproj_threshold_px)",
         min=0,
@@ -257,8 +258,10 @@ class GuidedMatchSettings:
     # After the fit is verified (never before: these matches exist because the fit predicts them), each
     # recognition keypoint in no inlier (unmatched, or in a match the fit rejected) is looked for where the
     # homography puts it; a sorting keypoint there, in no inlier, whose descriptor is the mutual best joins the
-    # result (appliance.locator.guided). The radius is geometry.weak_match_threshold_px's: the refit keeps a
-    # match that close (README, "The target as drawn, and guided matching").
+    # result (appliance.locator.guided). The radius is tighter than the refit's 3 px (which would keep a guided
+    # match up to that far): these matches exist only because the fit predicts them; at 3 px the held-out
+    # photographs lost precision (GD-PH, 80 pairs: P 93.2 -> 92.9 %; README, "The target as drawn, and guided
+    # matching").
     enabled: bool = setting(True, doc="Add the keypoint pairs the verified homography and the descriptors agree on")
     radius_px: float = setting(
         2.5, doc="How near the homography's prediction a sorting keypoint must lie, in sorting pixels", min=0.5, max=8

@@ -263,7 +263,9 @@ locator:
       # homography puts them; a sorting keypoint there, in no inlier, whose descriptor is the mutual
       # best joins the result (never evidence for the fit: it runs after the verification).
       enabled: true
-      # How near the homography's prediction a sorting keypoint must lie, in sorting pixels.
+      # How near the homography's prediction a sorting keypoint must lie, in sorting pixels. Tighter
+      # than the fit's 3 px: these matches exist only because the fit predicts them (3 px cost the held-out
+      # photographs precision).
       radius_px: 2.5
       # Lowest cosine similarity of the two descriptors (L2-normalised, 1 = the same).
       min_similarity: 0.5
@@ -320,9 +322,10 @@ locator:
     # Most samples the robust fit draws.
     max_iters: 5000
     # Inlier threshold for the matches outside the robust fit's sample (imssp: below fit_min_confidence),
-    # which join a fit only this close to it; 0: reproj_threshold_px. At 3 px their near-misses cost
-    # GD-CX mixed precision; at 2.5 it holds and recall rises (GD-ST 0.3 alpha +3 points).
-    weak_match_threshold_px: 2.5
+    # which join a fit only this close to it; 0: reproj_threshold_px. 3 since session 23 (2.5 before, when
+    # the recognition mask reached onto the belt and their near-misses cost GD-CX mixed precision): with
+    # the outline alone GD-ST 0.3 alpha recall +2 points, GD-CX mixed precision 99.7 -> 99.6 %.
+    weak_match_threshold_px: 3.0
     # Least-squares refit on the robust estimator's inliers, then re-select the inliers.
     refine: true
     # Fewer inliers: the target counts as not found (reason few_inliers).
