@@ -262,6 +262,49 @@ def test_saved_run_gz_is_compressed_and_loads_back(tmp_path: Path) -> None:
     assert "orb-prosac" in again.stdout and "### Summary" in again.stdout
 
 
+def test_compare_runs_tool_reports_each_level_and_the_changed_pairs(tmp_path: Path) -> None:
+    """tools/compare_runs.py: two saved runs of the same pairs, level by level; a pair whose outcome differs is
+    listed. The second run is the first with one pair's result taken away (not found, no final matches)."""
+    import dataclasses
+    import gzip
+    import pickle
+
+    before = tmp_path / "before.pkl.gz"
+    out = gangue(
+        "bench", "--pairs", "2", "--methods", "orb-prosac", "--datasets", "GD-OT", "--quiet", "--save-run", str(before)
+    )
+    assert out.returncode == 0, out.stderr
+    saved = pickle.loads(gzip.decompress(before.read_bytes()))
+    run = saved["run"]
+    first = next(i for i, r in enumerate(run.records) if r.metrics.found)
+    lost = run.records[first]
+    run.records[first] = dataclasses.replace(
+        lost,
+        metrics=dataclasses.replace(lost.metrics, found=False, reason="few_inliers", final=0, tp=0, tp_on_target=0),
+    )
+    after = tmp_path / "after.pkl.gz"
+    after.write_bytes(gzip.compress(pickle.dumps(saved)))
+    tool = str(REPO_ROOT / "tools" / "compare_runs.py")
+    got = subprocess.run(
+        [sys.executable, tool, str(before), str(after), "--method", "orb-prosac", "--changed"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert got.returncode == 0, got.stderr[-2000:]
+    rows = [line for line in got.stdout.splitlines() if line.startswith("| GD-OT")]
+    assert [r.split("|")[2].strip() for r in rows] == ["80cm", "70cm", "60cm", "50cm"]
+    changed = next(r for r in rows if r.split("|")[2].strip() == lost.level)
+    found_before = sum(r.metrics.found for r in run.records if r.level == lost.level)  # after the change
+    assert f"{found_before + 1} -> {found_before}" in changed
+    assert f"GD-OT {lost.level} pair {lost.index}: found True -> False (None -> few_inliers)" in got.stdout
+    assert "1 of 8 pairs changed found / localized" in got.stdout
+    wrong = subprocess.run(
+        [sys.executable, tool, str(before), str(after), "--method", "sift"], capture_output=True, text=True, timeout=120
+    )
+    assert wrong.returncode != 0 and "no pairs of method 'sift'" in wrong.stderr
+
+
 def test_bench_variants_tool_runs_settings_side_by_side() -> None:
     """tools/bench_variants.py: named settings overrides benchmarked like methods; a bad variant is refused."""
     tool = str(REPO_ROOT / "tools" / "bench_variants.py")
