@@ -197,8 +197,8 @@ class GeometrySettings:
     # 3.0, the confident matches' threshold, since session 23 (2.5 in session 22, session 21's answer to
     # near-misses under harsh light: GD-CX mixed P 97.99 -> 97.42 % at 3 px over 40 pairs). Those near-misses
     # came with the recognition mask grown onto the belt; with the outline alone the least confident matches
-    # (imssp outputs all down to 0) at 2.5-3 px from the fit are right: GD-ST 0.3 alpha R 95.4 -> 97.6 %, GD-CX
-    # mixed P 99.72 -> 99.56 %, R 97.6 -> 98.3 % (20 pairs each; README, "Every mutual match").
+    # (imssp outputs all down to 0) at 2.5-3 px from the fit are right: full datasets GD-ST 0.3 alpha R 95.5 ->
+    # 97.8 %, GD-CX mixed R 95.9 -> 96.9 %, P 98.9 -> 98.7 % (README, "The weak ones within 3 px again").
     weak_match_threshold_px: float = setting(
         3.0,
         doc="Inlier threshold in sorting pixels for the matches outside the robust fit's sample (below "

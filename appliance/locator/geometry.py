@@ -185,6 +185,9 @@ def refit_homography(
     :func:`fit_homography`, which decides each match's threshold). ``putative``: how many leading matches
     are the matcher's (default all); the inlier ratio is taken over them, since matches appended after a
     fit (guided ones) are inliers by construction and would inflate it."""
+    n = len(src) if putative is None else putative
+    if not 0 < n <= len(src):
+        raise ValueError(f"putative must be in 1..{len(src)}, got {putative}")
     if inliers.sum() < max(8, settings.min_inliers):
         return None
     h = _least_squares(src[inliers], dst[inliers], model)
@@ -192,9 +195,6 @@ def refit_homography(
         return None
     sel_src, sel_dst = (src, dst) if select is None else select
     again = agreeing(h, sel_src, sel_dst, inlier_thresholds(settings, sample_mask(sample, len(src))))
-    n = len(src) if putative is None else putative
-    if not 0 < n <= len(src):
-        raise ValueError(f"putative must be in 1..{len(src)}, got {putative}")
     return _verified(h, again, n, settings, target_polygon, model)
 
 
