@@ -38,8 +38,8 @@ demo: $(STAMP)
 	$(VENV)/bin/gangue demo
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check appliance drivers calibration simulator tests tools
-	$(VENV)/bin/ruff format --check appliance drivers calibration simulator tests tools
+	$(VENV)/bin/ruff check appliance drivers calibration simulator lab tests tools
+	$(VENV)/bin/ruff format --check appliance drivers calibration simulator lab tests tools
 	$(VENV)/bin/mypy
 
 test: $(STAMP) system-packages lint

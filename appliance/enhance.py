@@ -68,8 +68,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from appliance.errors import GangueError
-from appliance.settings import setting
+from appliance.base.errors import GangueError
+from appliance.base.settings import setting
 
 _BORDER = cv2.BORDER_REFLECT  # the same edge rule at every scale, so the reduced blur matches the full one
 # A retinex range below this many units of G beta_c (roughly units of R, a log ratio) is float32 rounding on

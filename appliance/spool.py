@@ -25,13 +25,23 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.config import SpoolSettings
-from appliance.errors import RecognitionInputError
+from appliance.base.errors import RecognitionInputError
+from appliance.base.settings import setting
 
 log = logging.getLogger("appliance.spool")
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 SUBDIRS = ("claimed", "done", "failed")
+
+
+@dataclass(frozen=True)
+class SpoolSettings:
+    directory: Path = setting(doc="Spool directory the recognition system drops <id>.png then <id>.json into")
+    poll_interval_s: float = setting(0.02, doc="How often the spool is scanned for new pairs", min=0.001, max=5)
+    max_json_bytes: int = setting(1_000_000, doc="Larger recognition JSON files are refused", min=256)
+    image_wait_s: float = setting(
+        2.0, doc="A JSON whose image has not appeared after this long fails as 'missing image'", min=0
+    )
 
 
 @dataclass(frozen=True)

@@ -13,17 +13,34 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from appliance.base.counter import wrap_delta
+from appliance.base.settings import setting
 from appliance.spool import RecognitionTarget
 from drivers.encoder.base import EncoderSample
 
 BeltState = Literal["no_data", "stale", "stopped", "running"]
 
 
-def wrap_delta(new: int, old: int, bits: int = 32) -> int:
-    """Signed shortest difference ``new - old`` of two wrapping counter values."""
-    mod = 1 << bits
-    d = (new - old) % mod
-    return d - mod if d >= mod // 2 else d
+@dataclass(frozen=True)
+class TrackingSettings:
+    trigger_line_mm: float = setting(
+        0.0, doc="Belt x (sorting frame, mm) at which the predicted target centre triggers the camera"
+    )
+    encoder_bits: int = setting(32, doc="Width of the encoder counter; counts wrap modulo 2**bits", min=8, max=64)
+    speed_window_s: float = setting(0.5, doc="Time window of samples used for the belt speed estimate", min=0.01)
+    stopped_below_mm_s: float = setting(2.0, doc="Belt speeds below this count as a stopped belt", min=0)
+    encoder_stale_s: float = setting(
+        0.5, doc="No encoder sample for this long means the encoder link is dead", min=0.01
+    )
+    default_target_size_mm: float = setting(
+        220.0, doc="Target size assumed when the recognition JSON gives no size_mm", min=10
+    )
+    max_target_age_s: float = setting(
+        120.0, doc="A target that has not reached the trigger line after this long fails as 'expired'", min=1
+    )
+    search_margin_mm: float = setting(
+        90.0, doc="Margin around the predicted target box searched in the sorting image", min=0
+    )
 
 
 class EncoderTrack:

@@ -15,7 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 from calibration.belt_plane import BeltResult
 from calibration.encoder_scale import EncoderScale
 from calibration.intrinsics import IntrinsicsFile

@@ -28,8 +28,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.belt import BeltGeometry
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
+from calibration.belt_geometry import BeltGeometry
 from calibration.boards import BoardSpec
 from calibration.model import Intrinsics, SortingCalibration
 

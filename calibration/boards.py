@@ -20,7 +20,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 
 BoardKind = Literal["chessboard", "charuco"]
 _SPEC = re.compile(r"^(chessboard|charuco):(\d+)x(\d+)$")

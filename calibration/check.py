@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from appliance.belt import BeltGeometry
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
+from calibration.belt_geometry import BeltGeometry
 from calibration.model import SortingCalibration
 
 # Scale of the undistorted image changing more than this between the centre and a corner: a strongly tilted camera.

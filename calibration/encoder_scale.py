@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from appliance.errors import CalibrationError
-from appliance.tracker import wrap_delta
+from appliance.base.counter import wrap_delta
+from appliance.base.errors import CalibrationError
 
 # Typical conveyor encoders give a few to ~30 counts/mm; far outside this, suspect the units.
 PLAUSIBLE_COUNTS_PER_MM = (0.5, 500.0)

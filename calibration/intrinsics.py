@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import yaml
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 from calibration.boards import BoardSpec, Detection, check_image
 from calibration.model import FORMAT_VERSION, Intrinsics
 

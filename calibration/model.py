@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 
 FORMAT_VERSION = 1
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 from calibration.belt_plane import BeltResult
 from calibration.intrinsics import IntrinsicsResult
 

@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from appliance.config import CameraSettings
-from appliance.errors import CameraTimeoutError
+from appliance.base.errors import CameraTimeoutError
 from drivers.camera.base import Camera, Frame, SoftwareTriggers
+from drivers.camera.settings import CameraSettings
 from simulator.scene import CameraModel, Lighting, SceneRenderer
 from simulator.world import SimWorld
 

@@ -27,7 +27,6 @@ from typing import Any
 
 import can
 
-from appliance.config import BUILTIN_DBC
 from drivers.plc.dbc import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CRTL,
@@ -38,6 +37,7 @@ from drivers.plc.dbc import (
     assemble_target,
     load_dbc,
 )
+from drivers.plc.settings import BUILTIN_DBC
 from simulator.robot import Receipt, SimulatedRobot
 
 RETAINED_SEQS = 256

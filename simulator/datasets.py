@@ -58,8 +58,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from appliance.belt import BeltGeometry, GraspPose, rect_pose
-from appliance.config import TrackingSettings
+from appliance.tracker import TrackingSettings
+from calibration.belt_geometry import BeltGeometry, GraspPose, rect_pose
 from calibration.model import SortingCalibration
 from simulator.photos import clear_cache as clear_photo_cache
 from simulator.photos import validation_photos
@@ -210,7 +210,7 @@ DATASETS: dict[str, Dataset] = {
 
 
 # Held out: not in DATASETS, so neither the default benchmark nor any training data generator
-# (appliance.models.training iterates DATASETS) ever renders it; `gangue bench --datasets GD-PH` does.
+# (lab.models.training iterates DATASETS) ever renders it; `gangue bench --datasets GD-PH` does.
 VALIDATION_DATASETS: dict[str, Dataset] = {
     d.name: d
     for d in (

@@ -54,13 +54,14 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from appliance.config import REPO_ROOT, ApplianceConfig, deep_merge, load_config
-from appliance.delayed_locator import DelayedLocator
-from appliance.errors import GangueError
-from appliance.service import Service, TargetEvent
+from appliance.base.errors import GangueError
+from appliance.base.paths import REPO_ROOT
+from appliance.config import ApplianceConfig, deep_merge, load_config
+from appliance.service.pipeline import Service, TargetEvent
 from calibration.model import SortingCalibration, save_calibration
 from simulator.belt import BeltProfile, SimBelt
 from simulator.camera import SimCamera
+from simulator.delayed_locator import DelayedLocator
 from simulator.plc import SimulatedPlc
 from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem, write_atomic
 from simulator.scene import BeltTexture, CameraModel, SceneRenderer

@@ -33,7 +33,6 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from appliance.config import BUILTIN_REGISTER_MAP, WordOrder
 from drivers.plc.register_map import (
     RegisterMap,
     SlotState,
@@ -41,6 +40,7 @@ from drivers.plc.register_map import (
     load_register_map,
     to_registers,
 )
+from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
 from simulator.robot import Receipt, SimulatedRobot
 
 T = TypeVar("T")

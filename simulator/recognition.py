@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from appliance.belt import rect_pose
+from calibration.belt_geometry import rect_pose
 from simulator.scene import CameraModel, Lighting, Pose2D, SceneRenderer, recognition_view
 from simulator.world import SimRock, SimWorld
 

@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from appliance.errors import GangueError
-from appliance.service import Service, TargetEvent, failure_kind
+from appliance.base.errors import GangueError
+from appliance.service.pipeline import Service, TargetEvent, failure_kind
 from calibration.model import save_calibration
 from simulator.belt import BeltProfile
 from simulator.camera import SimCamera

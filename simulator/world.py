@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from appliance.belt import GraspPose, rect_pose
+from calibration.belt_geometry import GraspPose, rect_pose
 from simulator.belt import SimBelt
 from simulator.scene import CameraModel, Pose2D, Rock, RockFactory
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from appliance.belt import BeltGeometry
+from calibration.belt_geometry import BeltGeometry
 from calibration.boards import BoardSpec
 from calibration.model import Intrinsics, SortingCalibration
 from simulator.calibration_targets import (

@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from appliance.config import LocatorSettings
 from appliance.locator import open_locator
 from appliance.locator.base import LocateResult
+from appliance.locator.settings import LocatorSettings
 from simulator.datasets import Pair
 
 

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 
 # The scenes are the package's (the fine-tuning rehearses on the same kind of warp, of other photos).
-from appliance.models.training.photo_warps import REC_H, REC_W, SORT_H, SORT_W
-from appliance.models.training.photo_warps import skimage_photo as _photo
-from appliance.models.training.photo_warps import warp_scene as _scene
+from lab.models.training.photo_warps import REC_H, REC_W, SORT_H, SORT_W
+from lab.models.training.photo_warps import skimage_photo as _photo
+from lab.models.training.photo_warps import warp_scene as _scene
 from simulator.photos import OPENCV_DOC_DATA
 
 __all__ = ["REC_H", "REC_W", "SORT_H", "SORT_W", "_photo", "_scene"]

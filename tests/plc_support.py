@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from appliance.config import CanPlcSettings, ModbusPlcSettings, PlcSettings, WordOrder
 from drivers.plc.base import DeliveryEvent, GraspTarget
 from drivers.plc.modbus import ModbusPlcLink
+from drivers.plc.settings import CanPlcSettings, ModbusPlcSettings, PlcSettings, WordOrder
 from simulator.plc import SimulatedPlc
 from simulator.robot import Receipt
 

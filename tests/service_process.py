@@ -33,8 +33,8 @@ import cv2
 import numpy as np
 import yaml
 
-from appliance.belt import rect_pose
-from appliance.config import REPO_ROOT
+from appliance.base.paths import REPO_ROOT
+from calibration.belt_geometry import rect_pose
 from calibration.model import SortingCalibration, save_calibration
 from simulator.belt import BeltProfile, SimBelt
 from simulator.plc import SimulatedPlc

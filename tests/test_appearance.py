@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.config import LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.geometry import appearance_agreement
+from appliance.locator.settings import LocatorSettings
 from simulator.datasets import make_pair
 
 

@@ -1,4 +1,4 @@
-"""appliance.belt (pixels <-> belt mm, grasp pose) and calibration.model (the calibration file)."""
+"""calibration.belt_geometry (pixels <-> belt mm, grasp pose) and calibration.model (the calibration file)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import yaml
 
-from appliance.belt import RECT_AREA_TIE, BeltGeometry, rect_pose
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
+from calibration.belt_geometry import RECT_AREA_TIE, BeltGeometry, rect_pose
 from calibration.model import (
     Intrinsics,
     SortingCalibration,

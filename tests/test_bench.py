@@ -14,15 +14,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from appliance.bench import report, stages
-from appliance.bench.methods import PRESETS, Method, available_methods, get_method, resolve_methods
-from appliance.bench.metrics import PairMetrics
-from appliance.bench.runner import BenchRun, run_bench
-from appliance.config import REPO_ROOT
-from appliance.errors import ConfigError, GangueError
+from appliance.base.errors import ConfigError, GangueError
+from appliance.base.machine import VECTOR_FLAGS, vector_extensions
+from appliance.base.paths import REPO_ROOT
 from appliance.locator import LocateResult, registry
 from appliance.locator.classical import ClassicalLocator
-from appliance.machine import VECTOR_FLAGS, vector_extensions
+from lab.bench import report, stages
+from lab.bench.methods import PRESETS, Method, available_methods, get_method, resolve_methods
+from lab.bench.metrics import PairMetrics
+from lab.bench.runner import BenchRun, run_bench
 from simulator.datasets import Pair
 
 CLASSICAL = ["orb-ransac", "orb-prosac", "akaze-ransac", "akaze-prosac", "sift-ransac", "sift-prosac"]
@@ -226,7 +226,7 @@ def test_readme_summary_matches_the_results_file() -> None:
 
 
 def test_methods_differing_only_in_the_estimator_share_one_match_stage() -> None:
-    from appliance.bench.runner import open_methods, share_key
+    from lab.bench.runner import open_methods, share_key
 
     methods = [get_method(n) for n in ("orb-ransac", "orb-prosac", "akaze-prosac", "imssp", "imssp-ransac")]
     opened, _ = open_methods(methods, strict=True)

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from appliance.bench import report
-from appliance.bench.command import load_runs
-from appliance.bench.methods import get_method
-from appliance.bench.runner import run_bench
-from appliance.errors import GangueError
+from appliance.base.errors import GangueError
+from lab.bench import report
+from lab.bench.command import load_runs
+from lab.bench.methods import get_method
+from lab.bench.runner import run_bench
 
 
 def _save(path: Path, methods: list[str], pairs: int = 1) -> None:

@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from appliance.belt import BeltGeometry, GraspPose, rect_pose
-from appliance.bench.metrics import (
+from appliance.locator import LocateResult
+from calibration.belt_geometry import BeltGeometry, GraspPose, rect_pose
+from calibration.model import SortingCalibration
+from lab.bench.metrics import (
     PairMetrics,
     ScoredMatches,
     angle_difference_deg,
@@ -24,8 +26,6 @@ from appliance.bench.metrics import (
     score_pair,
     summarise,
 )
-from appliance.locator import LocateResult
-from calibration.model import SortingCalibration
 
 SQUARE = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
 OFFSET = np.array([50.0, 20.0])

@@ -31,7 +31,7 @@ from calibration_scenes import (
     true_geometry,
 )
 
-from appliance.errors import CalibrationError
+from appliance.base.errors import CalibrationError
 from calibration.belt_plane import belt_from_board, belt_from_points, read_points_csv, validate_correspondences
 from calibration.boards import BoardSpec, parse_board_spec
 from calibration.check import check_calibration

@@ -28,9 +28,9 @@ from typing import Any
 import cv2
 import pytest
 
-from appliance.config import AravisCameraSettings, CameraSettings
-from appliance.errors import CameraDisconnectedError, CameraError, CameraNotFoundError, CameraTimeoutError
+from appliance.base.errors import CameraDisconnectedError, CameraError, CameraNotFoundError, CameraTimeoutError
 from drivers.camera import registry
+from drivers.camera.settings import AravisCameraSettings, CameraSettings
 
 SIMULATOR = "arv-fake-gv-camera-0.8"
 SERIAL = "GANGUE-SIM1"
@@ -332,8 +332,8 @@ def test_backend_missing_pygobject_is_unavailable_not_a_crash() -> None:
     # A Python without gi: a None entry in sys.modules makes `import gi` raise ImportError.
     code = (
         "import sys; sys.modules['gi'] = None\n"
-        "import appliance.service\n"
-        "from appliance.errors import BackendUnavailableError\n"
+        "import appliance.service.pipeline\n"
+        "from appliance.base.errors import BackendUnavailableError\n"
         "from drivers.camera import registry\n"
         "registry.load('files'); registry.load('v4l2')\n"
         "try:\n    registry.load('aravis')\n"

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
+from appliance.base.errors import CameraError, CameraNotFoundError, CameraTimeoutError
 from appliance.cli import main
-from appliance.config import CameraSettings, FileCameraSettings
-from appliance.errors import CameraError, CameraNotFoundError, CameraTimeoutError
 from drivers.camera import open_camera
+from drivers.camera.settings import CameraSettings, FileCameraSettings
 
 
 def write_images(folder: Path, n: int) -> None:

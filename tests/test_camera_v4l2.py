@@ -11,9 +11,10 @@ from typing import Any
 
 import pytest
 
-from appliance.config import CameraSettings, V4l2CameraSettings, config_from_dict
-from appliance.errors import CameraError, CameraNotFoundError, ConfigError
+from appliance.base.errors import CameraError, CameraNotFoundError, ConfigError
+from appliance.config import config_from_dict
 from drivers.camera import registry
+from drivers.camera.settings import CameraSettings, V4l2CameraSettings
 from drivers.camera.v4l2 import fourcc_text, list_devices, request_from_settings
 
 MINIMAL = {"spool": {"directory": "/srv/spool"}, "calibration": {"file": "/srv/cal.yaml"}}

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.config import REPO_ROOT
+from appliance.base.paths import REPO_ROOT
 from drivers.plc.register_map import load_register_map, markdown_table
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view

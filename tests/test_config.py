@@ -1,4 +1,4 @@
-"""appliance.config / appliance.settings: the example file, validation errors, paths, overrides, immutability."""
+"""appliance.config / appliance.base.settings: the example file, validation errors, paths, overrides, immutability."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ from typing import Any
 import pytest
 import yaml
 
-from appliance.config import REPO_ROOT, ApplianceConfig, load_config
-from appliance.errors import ConfigError
-from appliance.settings import describe
+from appliance.base.errors import ConfigError
+from appliance.base.paths import REPO_ROOT
+from appliance.base.settings import describe
+from appliance.config import ApplianceConfig, load_config
 
 EXAMPLE = REPO_ROOT / "config" / "appliance.example.yaml"
 REGISTER_MAP = REPO_ROOT / "config" / "modbus_map.yaml"

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.belt import rect_pose
+from calibration.belt_geometry import rect_pose
 from simulator.datasets import (
     DATASETS,
     QUICK_PAIRS,

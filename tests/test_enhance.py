@@ -16,6 +16,7 @@ import pytest
 from skimage import data
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+from appliance.base.errors import GangueError
 from appliance.enhance import (
     MsrcrSettings,
     brightness_eq4,
@@ -28,7 +29,6 @@ from appliance.enhance import (
     retinex,
     ssim,
 )
-from appliance.errors import GangueError
 
 RECOGNITION = (455, 360)  # the seed's recognition image size (w, h)
 

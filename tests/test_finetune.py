@@ -27,16 +27,16 @@ pytestmark = [
     ),
 ]
 
-from appliance.errors import GangueError  # noqa: E402
+from appliance.base.errors import GangueError  # noqa: E402
 from appliance.models import MODELS_DIR, finetuned_name  # noqa: E402
 from appliance.models.runtime import OnnxSettings, load_models, read_manifest  # noqa: E402
-from appliance.models.training.matcher_data import pipeline_samples  # noqa: E402
+from lab.models.training.matcher_data import pipeline_samples  # noqa: E402
 
 if not _MISSING:
     import torch
 
-    from appliance.models.export import LIGHTERGLUE_WEIGHTS, _source_files
-    from appliance.models.training.lighterglue import FinetuneSettings, evaluate, finetune, to_tensors
+    from lab.models.export import LIGHTERGLUE_WEIGHTS, _source_files
+    from lab.models.training.lighterglue import FinetuneSettings, evaluate, finetune, to_tensors
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_finetuning_lowers_the_loss_and_is_deterministic(samples: list[Any], ref
     for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(x, y), name
     train = [to_tensors(s) for s in samples if s.scene < 3]
-    from appliance.models.definitions.lighterglue import LighterGlue
+    from lab.models.definitions.lighterglue import LighterGlue
 
     start = LighterGlue(depth=2)
     start.load_reference_state_dict(reference)
@@ -106,7 +106,7 @@ def test_bad_settings_are_refused(samples: list[Any], reference: dict[str, Any])
 
 def test_finetune_command_refuses_a_missing_checkpoint_and_two_depths_to_go_on_from(tmp_path: Path) -> None:
     """Refused before any scene is rendered."""
-    from appliance.models.training.finetune import finetune_matcher
+    from lab.models.training.finetune import finetune_matcher
 
     one, two = [FinetuneSettings(depth=4)], [FinetuneSettings(depth=3), FinetuneSettings(depth=4)]
     with pytest.raises(ValueError, match="no such checkpoint"):
@@ -121,8 +121,8 @@ def test_finetune_command_refuses_a_missing_checkpoint_and_two_depths_to_go_on_f
 @pytest.mark.slow
 def test_command_writes_a_checkpoint_that_exports_as_a_matcher(tmp_path: Path) -> None:
     from appliance.cli import build_parser
-    from appliance.models.export import export_models
-    from appliance.models.training.finetune import checkpoint_label
+    from lab.models.export import export_models
+    from lab.models.training.finetune import checkpoint_label
 
     ckpts, models = tmp_path / "ckpt", tmp_path / "models"
     args = build_parser().parse_args(

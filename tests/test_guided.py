@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from locator_support import locate_pair_with
 
-from appliance.bench.metrics import correct_matches, localization_errors, localized, score_pair
-from appliance.config import GuidedMatchSettings
 from appliance.locator.base import _one_to_one
 from appliance.locator.geometry import HomographyFit
 from appliance.locator.guided import _within, guided_pairs
+from appliance.locator.settings import GuidedMatchSettings
+from lab.bench.metrics import correct_matches, localization_errors, localized, score_pair
 from simulator.datasets import make_pair
 
 H = np.array([[1.5, 0.0, 10.0], [0.0, 1.5, -4.0], [0.0, 0.0, 1.0]])

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import skimage.data
 
-from appliance.config import CameraSettings, FileCameraSettings, GeometrySettings, LocatorSettings
-from appliance.errors import (
+from appliance.base.errors import (
     BackendUnavailableError,
     CameraError,
     CameraNotFoundError,
     CameraTimeoutError,
     UnknownBackendError,
 )
+from appliance.base.registry import BackendRegistry
 from appliance.locator import Locator, open_locator, registry
 from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import (
@@ -30,9 +30,10 @@ from appliance.locator.geometry import (
     project,
     refit_homography,
 )
+from appliance.locator.settings import GeometrySettings, LocatorSettings
 from drivers.camera import open_camera
 from drivers.camera.files import FileCamera
-from drivers.registry import BackendRegistry
+from drivers.camera.settings import CameraSettings, FileCameraSettings
 from simulator.datasets import make_pair
 
 REC_W, REC_H = 455, 360

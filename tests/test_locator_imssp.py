@@ -10,8 +10,6 @@ import numpy as np
 import pytest
 from locator_support import locate_pair_with
 
-from appliance.bench.metrics import localization_errors, localized, project
-from appliance.config import GeometrySettings, LocatorSettings
 from appliance.locator import Locator, open_locator
 from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import METHODS
@@ -28,8 +26,10 @@ from appliance.locator.imssp import (
     _unturn,
     turn_matrix,
 )
+from appliance.locator.settings import GeometrySettings, LocatorSettings
 from appliance.models.runtime import Features
-from appliance.models.training.data import TRAIN_SEED_BASE
+from lab.bench.metrics import localization_errors, localized, project
+from lab.models.training.data import TRAIN_SEED_BASE
 from simulator.datasets import make_pair
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
 from simulator.scene import BeltTexture, CameraModel, Lighting, Pose2D, RockFactory, SceneRenderer, recognition_view

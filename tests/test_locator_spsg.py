@@ -13,8 +13,8 @@ from photo_scenes import _corner_error, _scene, opencv_photo
 from photo_scenes import locate_homography as _locate
 from test_locator_imssp import SCALE_HINT, box_around, render_pair
 
-from appliance.config import LocatorSettings
 from appliance.locator import Locator, open_locator
+from appliance.locator.settings import LocatorSettings
 from appliance.models.runtime import SPSG_MODELS_DIR, Models, SpsgOnnxSettings, load_models, read_manifest
 from simulator.scene import BeltTexture, SceneRenderer
 

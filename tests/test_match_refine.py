@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import skimage.data
 
-from appliance.config import LocatorSettings
+from appliance.base.settings import build
 from appliance.locator import open_locator
 from appliance.locator.geometry import _parabola, ncc_maps, project, refine_matches_ncc
-from appliance.settings import build
+from appliance.locator.settings import LocatorSettings
 
 # Recognition -> sorting: about 2 sorting pixels per recognition pixel, turned 20 degrees, shifted.
 ANGLE = np.deg2rad(20.0)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from appliance.bench.metrics import project
-from appliance.config import LocatorSettings
 from appliance.locator.imssp import ImsspLocator
-from appliance.models.training.data import TRAIN_SEED_BASE
-from appliance.models.training.matcher_data import networks_locator, pipeline_samples
+from appliance.locator.settings import LocatorSettings
+from lab.bench.metrics import project
+from lab.models.training.data import TRAIN_SEED_BASE
+from lab.models.training.matcher_data import networks_locator, pipeline_samples
 from simulator.datasets import make_pair
 
 
@@ -138,7 +138,7 @@ def test_finetune_command_takes_levels_a_checkpoint_and_a_scene_seed(capsys: pyt
 
 def test_photo_warp_samples_hold_true_correspondences_and_are_never_held_out() -> None:
     from appliance.models.runtime import OnnxSettings, load_models
-    from appliance.models.training.photo_warps import PHOTO_SCENE_BASE, photo_samples, training_photos
+    from lab.models.training.photo_warps import PHOTO_SCENE_BASE, photo_samples, training_photos
 
     photos = training_photos()
     got = photo_samples(len(photos) + 1, load_models(settings=OnnxSettings()))
@@ -163,8 +163,8 @@ def test_training_photos_are_none_of_the_checks() -> None:
     """The rehearsal photos, GD-PH's surfaces and tools/matcher_photo_warps.py's check are three disjoint sets."""
     import importlib.util
 
-    from appliance.config import REPO_ROOT
-    from appliance.models.training.photo_warps import TRAINING_OPENCV_DOC, TRAINING_SKIMAGE
+    from appliance.base.paths import REPO_ROOT
+    from lab.models.training.photo_warps import TRAINING_OPENCV_DOC, TRAINING_SKIMAGE
     from simulator.photos import OPENCV_DOC_PHOTOS, SKIMAGE_PHOTOS
 
     spec = importlib.util.spec_from_file_location("check", REPO_ROOT / "tools" / "matcher_photo_warps.py")

@@ -18,9 +18,9 @@ from typing import Any
 import pytest
 from plc_support import Recorder, make_target, modbus_settings, wait_until
 
-from appliance.config import WordOrder
 from drivers.plc.modbus import ModbusPlcLink
 from drivers.plc.register_map import PAYLOAD_FIELDS, from_registers
+from drivers.plc.settings import WordOrder
 from simulator.plc import SimulatedPlc
 
 # "[6]: \t35243 (-30293)": unsigned 16-bit value, mbpoll adds the signed reading above 32767.

@@ -16,9 +16,9 @@ from photo_scenes import SORT_H, SORT_W, _corner_error, _photo, _scene
 from photo_scenes import locate_homography as _locate
 from skimage import data
 
+from appliance.base.errors import LocatorError
 from appliance.cli import main as gangue_main
-from appliance.config import LocatorSettings
-from appliance.errors import LocatorError
+from appliance.locator.settings import LocatorSettings
 from appliance.models import DEFAULT_MATCHER, MANIFEST_NAME, MODELS_DIR
 from appliance.models.runtime import (
     SPSG_MODELS_DIR,

@@ -59,7 +59,7 @@ def _weights(name: str) -> Path:
 
 @pytest.fixture(scope="module")
 def xfeat_def() -> Any:
-    from appliance.models.definitions.xfeat import XFeatExtractor
+    from lab.models.definitions.xfeat import XFeatExtractor
 
     top_k = read_manifest(MODELS_DIR)["models"]["xfeat"]["export"]["top_k"]
     m = XFeatExtractor(top_k=top_k).eval()
@@ -69,7 +69,7 @@ def xfeat_def() -> Any:
 
 @pytest.fixture(scope="module")
 def glue_def() -> Any:
-    from appliance.models.definitions.lighterglue import LighterGlue
+    from lab.models.definitions.lighterglue import LighterGlue
 
     m = LighterGlue().eval()
     m.load_reference_state_dict(torch.load(_weights("xfeat-lighterglue.pt"), map_location="cpu", weights_only=True))
@@ -99,8 +99,8 @@ PHOTOS = [("astronaut", None), ("coffee", (360, 455)), ("gravel", (360, 455)), (
 
 
 def test_published_weights_load_strictly() -> None:
-    from appliance.models.definitions.lighterglue import LighterGlue
-    from appliance.models.definitions.xfeat import XFeatExtractor
+    from lab.models.definitions.lighterglue import LighterGlue
+    from lab.models.definitions.xfeat import XFeatExtractor
 
     XFeatExtractor().load_reference_state_dict(torch.load(_weights("xfeat.pt"), weights_only=True))  # strict=True
     dropped = LighterGlue().load_reference_state_dict(torch.load(_weights("xfeat-lighterglue.pt"), weights_only=True))
@@ -110,7 +110,7 @@ def test_published_weights_load_strictly() -> None:
 def test_shipped_manifest_names_the_installed_weights() -> None:
     from importlib import metadata
 
-    from appliance.models.export import sha256_file
+    from lab.models.export import sha256_file
 
     manifest = read_manifest(MODELS_DIR)
     for name, weights in (("xfeat", "xfeat.pt"), ("lighterglue", "xfeat-lighterglue.pt")):
@@ -195,7 +195,7 @@ def test_onnx_extractor_matches_pytorch(xfeat_def: Any, name: str, crop: Any) ->
 
 @pytest.mark.parametrize(("name", "depth"), [("lighterglue", 6), ("lighterglue-d4", 4), ("lighterglue-d3", 3)])
 def test_onnx_matcher_matches_pytorch(xfeat_def: Any, glue_def: Any, name: str, depth: int) -> None:
-    from appliance.models.definitions.lighterglue import LighterGlue
+    from lab.models.definitions.lighterglue import LighterGlue
 
     k0, k1, d0, d1, s0, s1 = _pair(xfeat_def)
     glue = LighterGlue(depth=depth).eval()
@@ -214,7 +214,7 @@ def test_onnx_matcher_matches_pytorch(xfeat_def: Any, glue_def: Any, name: str, 
 def test_onnx_finetuned_matcher_matches_its_checkpoint(xfeat_def: Any) -> None:
     """The shipped fine-tuned graph is the committed checkpoint (gangue models finetune), exported."""
     from appliance.models import FINETUNED_DIR, finetuned_name
-    from appliance.models.definitions.lighterglue import LighterGlue
+    from lab.models.definitions.lighterglue import LighterGlue
 
     entry = read_manifest(MODELS_DIR)["models"][finetuned_name(4)]
     ckpt = MODELS_DIR / entry["source"]["fine_tuned"]["checkpoint"]
@@ -233,7 +233,7 @@ def test_onnx_finetuned_matcher_matches_its_checkpoint(xfeat_def: Any) -> None:
 
 @pytest.mark.slow
 def test_export_reproduces_the_shipped_files(tmp_path: Path) -> None:
-    from appliance.models.export import export_models
+    from lab.models.export import export_models
 
     manifest = read_manifest(MODELS_DIR)
     if manifest["models"]["xfeat"]["export"]["torch"] != torch.__version__:
@@ -253,7 +253,7 @@ def test_bicubic_sampling_equals_grid_sample_on_a_batch_up_to_the_borders() -> N
     on the first and last pixels (where taps fall outside the map)."""
     import torch.nn.functional as F
 
-    from appliance.models.definitions.xfeat import _sample_bicubic
+    from lab.models.definitions.xfeat import _sample_bicubic
 
     g = torch.Generator().manual_seed(0)
     b, c, h, w = 2, 64, 96, 128
@@ -272,7 +272,7 @@ def test_lighterglue_token_set_equals_each_image_alone_on_a_batch(glue_def: Any)
     batch item (two items with different content, the same counts)."""
     import torch.nn.functional as F
 
-    from appliance.models.definitions import lighterglue as lg
+    from lab.models.definitions import lighterglue as lg
 
     g = torch.Generator().manual_seed(1)
     k0, k1 = torch.rand(2, 70, 2, generator=g) * 300, torch.rand(2, 90, 2, generator=g) * 300

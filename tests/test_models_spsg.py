@@ -23,7 +23,7 @@ pytestmark = [
     ),
 ]
 
-from appliance.errors import LocatorError  # noqa: E402
+from appliance.base.errors import LocatorError  # noqa: E402
 from appliance.models.runtime import (  # noqa: E402
     SPSG_MODELS_DIR,
     OnnxSettings,
@@ -36,10 +36,10 @@ if not _MISSING:
     import torch
     import torch.nn.functional as F
 
-    from appliance.models.convert import ConversionError, convert_checkpoints, superglue_state_dict
-    from appliance.models.definitions.superglue import SuperGlue, SuperGlueConfig, attention, log_optimal_transport
-    from appliance.models.definitions.superpoint import SuperPoint, sample_descriptors, simple_nms
-    from appliance.models.export_spsg import export_spsg, load_networks
+    from lab.models.convert import ConversionError, convert_checkpoints, superglue_state_dict
+    from lab.models.definitions.superglue import SuperGlue, SuperGlueConfig, attention, log_optimal_transport
+    from lab.models.definitions.superpoint import SuperPoint, sample_descriptors, simple_nms
+    from lab.models.export_spsg import export_spsg, load_networks
 
 
 def _reference_superpoint(widths: tuple[int, ...] = (64, 64, 128, 128), c5: int = 256, dim: int = 256) -> dict:
@@ -239,7 +239,7 @@ def test_shipped_onnx_files_match_their_checkpoints() -> None:
 
 
 def test_batch_norm_folds_into_the_release_layout() -> None:
-    from appliance.models.definitions.superpoint import PRESETS
+    from lab.models.definitions.superpoint import PRESETS
 
     torch.manual_seed(0)
     net = SuperPoint(PRESETS["small"], batch_norm=True).eval()

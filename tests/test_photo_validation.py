@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from locator_support import locate_pair_with
 
-from appliance.bench import report
-from appliance.bench.command import _datasets
-from appliance.bench.methods import get_method
-from appliance.bench.runner import run_bench
-from appliance.config import REPO_ROOT, LocatorSettings
-from appliance.errors import GangueError
+from appliance.base.errors import GangueError
+from appliance.base.paths import REPO_ROOT
+from appliance.locator.settings import LocatorSettings
+from lab.bench import report
+from lab.bench.command import _datasets
+from lab.bench.methods import get_method
+from lab.bench.runner import run_bench
 from simulator import datasets
 from simulator.datasets import DATASETS, VALIDATION_DATASETS, build_scene, get_dataset, make_pair
 from simulator.photos import OPENCV_DOC_ENV, OPENCV_DOC_PHOTOS, SKIMAGE_PHOTOS, PhotosMissing, validation_photos

@@ -15,15 +15,17 @@ import can
 import pytest
 from plc_support import Recorder, assert_delivered_once, can_settings, make_target, wait_until
 
-from appliance.config import REPO_ROOT, CanEncoderSettings, EncoderSettings, PlcSettings
-from appliance.errors import BackendUnavailableError, ConfigError, EncoderStaleError, PlcProtocolError
+from appliance.base.errors import BackendUnavailableError, ConfigError, EncoderStaleError, PlcProtocolError
+from appliance.base.paths import REPO_ROOT
 from appliance.tracker import EncoderTrack
 from drivers.encoder.base import open_encoder
 from drivers.encoder.can import CanEncoder
+from drivers.encoder.settings import CanEncoderSettings, EncoderSettings
 from drivers.plc.base import open_plc_link
 from drivers.plc.can import CanPlcLink, open_bus
 from drivers.plc.dbc import FrameRangeError, assemble_target, load_dbc, markdown_table
 from drivers.plc.register_map import load_register_map
+from drivers.plc.settings import PlcSettings
 from simulator.can_plc import SimulatedCanPlc
 
 DBC = REPO_ROOT / "config" / "gangue.dbc"

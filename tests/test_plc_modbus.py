@@ -23,18 +23,14 @@ from plc_support import (
 from plc_support import modbus_settings as plc_settings
 from pymodbus.client import ModbusTcpClient
 
-from appliance.config import (
-    BUILTIN_REGISTER_MAP,
-    EncoderSettings,
-    ModbusEndpoint,
-    WordOrder,
-)
-from appliance.errors import EncoderError, PlcProtocolError
+from appliance.base.errors import EncoderError, PlcProtocolError
 from drivers.encoder.base import open_encoder
 from drivers.encoder.modbus import ModbusEncoder
+from drivers.encoder.settings import EncoderSettings
 from drivers.plc.base import GraspTarget, PlcLinkStats, open_plc_link
 from drivers.plc.modbus import ModbusPlcLink, next_seq
 from drivers.plc.register_map import RegisterRangeError, decode_u32, from_registers
+from drivers.plc.settings import BUILTIN_REGISTER_MAP, ModbusEndpoint, WordOrder
 from simulator.plc import SimulatedPlc
 from simulator.robot import Receipt
 

@@ -11,8 +11,7 @@ from typing import Any
 import pytest
 import yaml
 
-from appliance.config import BUILTIN_REGISTER_MAP
-from appliance.errors import ConfigError, PlcProtocolError
+from appliance.base.errors import ConfigError, PlcProtocolError
 from drivers.plc.base import GraspTarget
 from drivers.plc.register_map import (
     REQUIRED_REGISTERS,
@@ -24,6 +23,7 @@ from drivers.plc.register_map import (
     load_register_map,
     to_registers,
 )
+from drivers.plc.settings import BUILTIN_REGISTER_MAP
 
 
 def test_builtin_map_loads_and_documents_every_register() -> None:

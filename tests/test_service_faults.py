@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 from plc_support import make_target
 
-from appliance.config import PlcSettings, config_from_dict
-from appliance.service import Service
+from appliance.config import config_from_dict
+from appliance.service.pipeline import Service
+from appliance.service.status_words import FaultLatch
 from appliance.spool import RecognitionTarget
-from appliance.status import FaultLatch
 from calibration.model import SortingCalibration
 from drivers.encoder.base import EncoderSample
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
 from drivers.plc.register_map import load_register_map
+from drivers.plc.settings import PlcSettings
 from simulator.demo import FAULTS, parse_faults, run_demo
 
 RMAP = load_register_map()

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from appliance.config import LocatorSettings
-from appliance.metrics import CounterMetric, GaugeMetric, HealthServer, HistogramMetric, MetricsRegistry
-from appliance.sdnotify import Notifier
-from appliance.service import failure_kind
+from appliance.locator.settings import LocatorSettings
+from appliance.service.metrics import CounterMetric, GaugeMetric, HealthServer, HistogramMetric, MetricsRegistry
+from appliance.service.pipeline import failure_kind
+from appliance.service.sdnotify import Notifier
 
 
 def test_notify_sends_one_datagram_per_message(tmp_path: Path) -> None:
@@ -96,11 +96,11 @@ def test_failure_kinds() -> None:
 
 def test_delayed_locator_is_a_selectable_backend() -> None:
     from appliance.locator import open_locator
-    from appliance.service import Service  # noqa: F401 - registers the backend
+    from appliance.locator.settings import DelayedLocatorSettings
+    from simulator.delayed_locator import DelayedLocator  # noqa: F401 - registers the backend
 
-    settings = LocatorSettings(backend="delayed")
     settings = LocatorSettings(
-        backend="delayed", delayed=type(settings.delayed)(inner="classical", delay_s=5.0, every=1)
+        backend="delayed", delayed=DelayedLocatorSettings(inner="classical", delay_s=5.0, every=1)
     )
     loc = open_locator(settings)
     assert loc.backend_name == "delayed(classical)"

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 from service_process import GANGUE, GangueRun, Notifications, StaticSorter, free_port, http_get
 
-from appliance.config import REPO_ROOT
+from appliance.base.paths import REPO_ROOT
 
 pytestmark = pytest.mark.slow
 

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import skimage.data
 
-from appliance.config import SpoolSettings
-from appliance.spool import RecognitionTarget, SpoolDirectory
+from appliance.spool import RecognitionTarget, SpoolDirectory, SpoolSettings
 
 CLASSES = {"gangue": 1, "coal": 2}
 W, H = 455, 360

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from appliance.base.counter import wrap_delta
 from appliance.spool import RecognitionTarget
-from appliance.tracker import EncoderTrack, Tracker, wrap_delta
+from appliance.tracker import EncoderTrack, Tracker
 from drivers.encoder.base import EncoderSample
 
 M32 = 1 << 32

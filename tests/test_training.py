@@ -23,7 +23,7 @@ pytestmark = [
     ),
 ]
 
-from appliance.models.training.homography import (  # noqa: E402
+from lab.models.training.homography import (  # noqa: E402
     ADAPTATION,
     PAIRS,
     inside,
@@ -31,7 +31,7 @@ from appliance.models.training.homography import (  # noqa: E402
     sample_homography,
     warp_points,
 )
-from appliance.models.training.shapes import PRIMITIVES, render_shapes  # noqa: E402
+from lab.models.training.shapes import PRIMITIVES, render_shapes  # noqa: E402
 
 
 def _neighbourhood_range(img: np.ndarray, p: np.ndarray, r: int = 2) -> float:
@@ -117,7 +117,7 @@ def test_photometric_is_deterministic_and_bounded() -> None:
 
 
 def test_ground_truth_on_a_hand_built_case() -> None:
-    from appliance.models.training.superglue import DUSTBIN, IGNORE, ground_truth
+    from lab.models.training.superglue import DUSTBIN, IGNORE, ground_truth
 
     hom = np.array([[1.0, 0, 10.0], [0, 1.0, 0.0], [0, 0, 1.0]])  # shift right by 10 px
     k0 = np.array([[20.0, 20.0], [50.0, 50.0], [80.0, 30.0], [95.0, 60.0], [40.0, 80.0]])
@@ -137,10 +137,10 @@ def test_ground_truth_on_a_hand_built_case() -> None:
 def test_losses_decrease_on_a_tiny_problem() -> None:
     import torch
 
-    from appliance.models.definitions.superglue import SuperGlue, SuperGlueConfig
-    from appliance.models.definitions.superpoint import SuperPoint, SuperPointConfig
-    from appliance.models.training import superglue as tsg
-    from appliance.models.training import superpoint as tsp
+    from lab.models.definitions.superglue import SuperGlue, SuperGlueConfig
+    from lab.models.definitions.superpoint import SuperPoint, SuperPointConfig
+    from lab.models.training import superglue as tsg
+    from lab.models.training import superpoint as tsp
 
     torch.manual_seed(0)
     torch.set_num_threads(2)
@@ -189,7 +189,7 @@ def test_losses_decrease_on_a_tiny_problem() -> None:
 
 
 def _tiny(out: Path) -> dict[str, object]:
-    from appliance.models.training.recipe import train
+    from lab.models.training.recipe import train
 
     return train(
         out, seed=3, magicpoint_steps=2, magicpoint_batch=2, shapes_size=(64, 80), adaptation_images=2,
@@ -210,7 +210,7 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
         extra = set() if name == "superglue.pt" else {"training_state_dict"}
         assert set(a) == {"model", "config", "state_dict", "recipe"} | extra
         if extra:
-            from appliance.models.definitions.superpoint import SuperPoint
+            from lab.models.definitions.superpoint import SuperPoint
 
             assert not any(k.startswith("bn.") for k in a["state_dict"])  # loads into the release layout
             assert any(k.startswith("bn.") for k in a["training_state_dict"])
@@ -229,13 +229,13 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
     machine = json.loads((tmp_path / "a" / "summary.json").read_text())["machine"]
     assert machine["torch"] == torch.__version__ and "cpu" in machine and machine["nproc"] >= 1
     # the checkpoints load into the definitions
-    from appliance.models.training.recipe import load_superglue, load_superpoint
+    from lab.models.training.recipe import load_superglue, load_superpoint
 
     load_superpoint(tmp_path / "a" / "superpoint.pt")
     load_superglue(tmp_path / "a" / "superglue.pt")
 
     # the reproduction check used for the shipped weights: identical runs pass, a changed tensor fails
-    from appliance.models.training.compare import compare_folders, main
+    from lab.models.training.compare import compare_folders, main
 
     assert all(d.within(0.0) and d.identical == d.tensors > 0 for d in compare_folders(tmp_path / "a", tmp_path / "b"))
     assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
@@ -255,8 +255,8 @@ def test_train_writes_checkpoints_and_is_deterministic(tmp_path: Path) -> None:
 def test_fine_tune_from_init_skips_magicpoint_and_moves_the_weights(tmp_path: Path) -> None:
     import torch
 
-    from appliance.models.training.compare import compare_folders
-    from appliance.models.training.recipe import load_superglue, load_superpoint, train
+    from lab.models.training.compare import compare_folders
+    from lab.models.training.recipe import load_superglue, load_superpoint, train
 
     _tiny(tmp_path / "base")
     images = tmp_path / "belt"
@@ -283,7 +283,7 @@ def test_fine_tune_from_init_skips_magicpoint_and_moves_the_weights(tmp_path: Pa
 
 
 def test_command_parser() -> None:
-    from appliance.models.training.command import _stages, add_train_parser, run_train
+    from lab.models.training.command import _stages, add_train_parser, run_train
 
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers()

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from appliance.models.training.loop import LossTrace
+from lab.models.training.loop import LossTrace
 
 
 def test_the_trace_starts_at_the_first_loss_and_averages_by_a_twentieth() -> None:

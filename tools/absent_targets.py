@@ -29,8 +29,8 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from bench_variants import parse_variant  # noqa: E402
 
-from appliance.bench.methods import resolve_methods  # noqa: E402
-from appliance.bench.runner import open_methods  # noqa: E402
+from lab.bench.methods import resolve_methods  # noqa: E402
+from lab.bench.runner import open_methods  # noqa: E402
 from simulator.datasets import get_dataset, make_pair  # noqa: E402
 
 

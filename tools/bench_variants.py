@@ -22,11 +22,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appliance.bench import report  # noqa: E402
-from appliance.bench.methods import Method  # noqa: E402
-from appliance.bench.metrics import PairMetrics  # noqa: E402
-from appliance.bench.runner import run_bench  # noqa: E402
 from appliance.locator import LocateResult  # noqa: E402
+from lab.bench import report  # noqa: E402
+from lab.bench.methods import Method  # noqa: E402
+from lab.bench.metrics import PairMetrics  # noqa: E402
+from lab.bench.runner import run_bench  # noqa: E402
 from simulator.datasets import DATASETS, Pair  # noqa: E402
 
 

@@ -15,9 +15,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appliance.bench.command import load_runs  # noqa: E402
-from appliance.bench.metrics import PairMetrics, summarise  # noqa: E402
-from appliance.bench.runner import BenchRun  # noqa: E402
+from lab.bench.command import load_runs  # noqa: E402
+from lab.bench.metrics import PairMetrics, summarise  # noqa: E402
+from lab.bench.runner import BenchRun  # noqa: E402
 
 Key = tuple[str, str, int]  # dataset, level, pair index
 

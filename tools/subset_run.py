@@ -20,7 +20,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appliance.bench.command import load_runs  # noqa: E402
+from lab.bench.command import load_runs  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

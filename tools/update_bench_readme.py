@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from appliance.bench.report import SUMMARY_BEGIN, SUMMARY_END, summary_block
+from lab.bench.report import SUMMARY_BEGIN, SUMMARY_END, summary_block
 
 root = Path(__file__).resolve().parents[1]
 table = summary_block((root / "docs" / "bench-results.md").read_text(encoding="utf-8"))

@@ -15,8 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.belt import GraspPose, direction_deg, rect_pose
-from appliance.config import GuidedMatchSettings, LocatorSettings, MatchRefineSettings
+from appliance.base.registry import BackendRegistry
 from appliance.locator.geometry import (
     HomographyFit,
     appearance_agreement,
@@ -27,7 +26,8 @@ from appliance.locator.geometry import (
     sample_mask,
 )
 from appliance.locator.guided import guided_pairs
-from drivers.registry import BackendRegistry
+from appliance.locator.settings import GuidedMatchSettings, LocatorSettings, MatchRefineSettings
+from calibration.belt_geometry import GraspPose, direction_deg, rect_pose
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.config import LocatorSettings
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.locator.geometry import unscale_points
+from appliance.locator.settings import LocatorSettings
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.config import GeometrySettings
+from appliance.locator.settings import GeometrySettings
 
 METHODS = {"prosac": cv2.USAC_PROSAC, "ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 

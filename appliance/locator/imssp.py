@@ -22,11 +22,11 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from appliance.config import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.enhance import improved_msrcr
 from appliance.locator.base import Locator, MatchSet, PreparedTarget
 from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography, unscale_points
+from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
 # Copies whose turn is within this much of the nearest one's (to the rock's estimated turn) are ranked by

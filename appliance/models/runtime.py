@@ -26,7 +26,8 @@ from typing import Any, TypedDict
 import cv2
 import numpy as np
 
-from appliance.errors import LocatorError
+from appliance.base.errors import LocatorError
+from appliance.base.settings import setting
 from appliance.models import (
     DEFAULT_MATCHER,
     DESCRIPTOR_DIM,
@@ -42,7 +43,6 @@ from appliance.models import (
     MODELS_DIR,
     SORTING_EXTRACTOR_NAME,
 )
-from appliance.settings import setting
 
 # Short names accepted in ``OnnxSettings.providers``; full ONNX Runtime names are accepted too.
 PROVIDER_ALIASES = {

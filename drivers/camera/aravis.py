@@ -19,9 +19,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.config import CameraSettings
-from appliance.errors import CameraDisconnectedError, CameraError, CameraNotFoundError, CameraTimeoutError
+from appliance.base.errors import CameraDisconnectedError, CameraError, CameraNotFoundError, CameraTimeoutError
 from drivers.camera.base import Camera, Frame
+from drivers.camera.settings import CameraSettings
 
 try:
     import gi

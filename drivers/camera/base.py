@@ -20,9 +20,9 @@ from typing import TypeVar
 
 import numpy as np
 
-from appliance.config import CameraSettings
-from appliance.errors import CameraDisconnectedError, CameraError, CameraTimeoutError
-from drivers.registry import BackendRegistry
+from appliance.base.errors import CameraDisconnectedError, CameraError, CameraTimeoutError
+from appliance.base.registry import BackendRegistry
+from drivers.camera.settings import CameraSettings
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ import os
 
 import cv2
 
-from appliance.errors import CameraError, CameraNotFoundError
+from appliance.base.errors import CameraError, CameraNotFoundError
 from drivers.camera.base import Camera, Frame, SoftwareTriggers
 
 # What a folder pattern serves (a glob picks its own files).

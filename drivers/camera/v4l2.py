@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.config import CameraSettings
-from appliance.errors import CameraDisconnectedError, CameraError, CameraNotFoundError
+from appliance.base.errors import CameraDisconnectedError, CameraError, CameraNotFoundError
 from drivers.camera.base import Camera, Frame
+from drivers.camera.settings import CameraSettings
 
 BACKEND = "v4l2"
 

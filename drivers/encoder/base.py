@@ -6,9 +6,9 @@ import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
-from appliance.config import EncoderSettings
-from appliance.errors import EncoderError, GangueError
-from drivers.registry import BackendRegistry
+from appliance.base.errors import EncoderError, GangueError
+from appliance.base.registry import BackendRegistry
+from drivers.encoder.settings import EncoderSettings
 
 
 @dataclass(frozen=True)

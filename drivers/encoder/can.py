@@ -21,9 +21,9 @@ from typing import Any
 
 import can
 
-from appliance.config import EncoderSettings
-from appliance.errors import EncoderStaleError
+from appliance.base.errors import EncoderStaleError
 from drivers.encoder.base import EncoderSample, EncoderSource
+from drivers.encoder.settings import EncoderSettings
 from drivers.plc.can import BusDown, BusFactory, RateLimitedLog, check_interface, describe_error_frame, open_bus
 from drivers.plc.dbc import CAN_ERR_BUSOFF, EncoderCount, GangueDbc, MalformedFrameError, load_dbc
 

@@ -14,9 +14,9 @@ import time
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from appliance.config import EncoderSettings
-from appliance.errors import EncoderError
+from appliance.base.errors import EncoderError
 from drivers.encoder.base import EncoderSample, EncoderSource
+from drivers.encoder.settings import EncoderSettings
 from drivers.plc.modbus import connect_client
 from drivers.plc.register_map import from_registers, load_register_map
 

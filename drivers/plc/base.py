@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from appliance.config import PlcSettings
-from drivers.registry import BackendRegistry
+from appliance.base.registry import BackendRegistry
+from drivers.plc.settings import PlcSettings
 
 
 @dataclass(frozen=True)

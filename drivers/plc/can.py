@@ -37,8 +37,7 @@ from typing import Any
 
 import can
 
-from appliance.config import CanBusSettings, PlcSettings
-from appliance.errors import BackendUnavailableError
+from appliance.base.errors import BackendUnavailableError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.dbc import (
     CAN_ERR_BUSOFF,
@@ -50,6 +49,7 @@ from drivers.plc.dbc import (
 )
 from drivers.plc.delivery import DeliveryLink, next_seq
 from drivers.plc.outbox import OutboxEntry
+from drivers.plc.settings import CanBusSettings, PlcSettings
 
 log = logging.getLogger("drivers.plc.can")
 

@@ -30,10 +30,10 @@ from typing import Any
 
 import cantools
 
-from appliance.config import BUILTIN_DBC, BUILTIN_REGISTER_MAP
-from appliance.errors import ConfigError, PlcProtocolError
+from appliance.base.errors import ConfigError, PlcProtocolError
 from drivers.plc.base import GraspTarget
 from drivers.plc.register_map import DecodedTarget, RegisterMap, load_register_map
+from drivers.plc.settings import BUILTIN_DBC, BUILTIN_REGISTER_MAP
 
 TARGET_FRAMES = ("GRASP_POSITION", "GRASP_SHAPE", "GRASP_COMMIT")  # in sending order; COMMIT last
 REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {

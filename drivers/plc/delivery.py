@@ -18,10 +18,10 @@ from abc import abstractmethod
 from collections import deque
 from pathlib import Path
 
-from appliance.config import PlcSettings
-from appliance.errors import PlcConnectionError
+from appliance.base.errors import PlcConnectionError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
 from drivers.plc.outbox import Dropped, Outbox
+from drivers.plc.settings import PlcSettings
 
 SEQ_MAX = 0xFFFF
 

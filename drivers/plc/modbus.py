@@ -32,8 +32,7 @@ from pathlib import Path
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from appliance.config import PlcSettings
-from appliance.errors import PlcProtocolError
+from appliance.base.errors import PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.delivery import DeliveryLink, next_seq
 from drivers.plc.outbox import OutboxEntry
@@ -45,6 +44,7 @@ from drivers.plc.register_map import (
     load_register_map,
     to_registers,
 )
+from drivers.plc.settings import PlcSettings
 
 log = logging.getLogger("drivers.plc.modbus")
 

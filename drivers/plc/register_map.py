@@ -21,9 +21,9 @@ from typing import Any, Literal, cast, get_args
 
 import yaml
 
-from appliance.config import BUILTIN_REGISTER_MAP, WordOrder
-from appliance.errors import ConfigError, PlcProtocolError
+from appliance.base.errors import ConfigError, PlcProtocolError
 from drivers.plc.base import GraspTarget
+from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
 
 RegType = Literal["u16", "i16", "u32", "i32"]
 Writer = Literal["appliance", "plc"]

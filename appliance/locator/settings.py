@@ -1,0 +1,235 @@
+"""Settings of the locator backends and of the verification they share (geometry, refinement, guided matching)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from appliance.base.settings import setting
+from appliance.enhance import MsrcrSettings
+from appliance.models.runtime import OnnxSettings, SpsgOnnxSettings
+
+
+@dataclass(frozen=True)
+class ClassicalLocatorSettings:
+    # OpenCV 5 moved AKAZE to contrib's xfeatures2d (hence the contrib build in the dependencies).
+    detector: Literal["orb", "akaze", "sift"] = setting("orb", doc="Keypoint detector/descriptor: orb, akaze or sift")
+    max_features: int = setting(3000, doc="Keypoint budget per image", min=16)
+    rescale: bool = setting(
+        True,
+        doc="Shrink the sorting crop to the recognition image's scale when the calibrations say it is finer "
+        "(never enlarged): the detectors are multi-scale, and a crop of a quarter the pixels is detected about "
+        "three times faster",
+    )
+    ratio: float = setting(0.85, doc="Lowe ratio test threshold", min=0.1, max=1.0)
+    fast_threshold: int = setting(10, doc="ORB: FAST corner threshold (lower finds more corners)", min=1, max=100)
+    akaze_threshold: float = setting(0.0008, doc="AKAZE: detector response threshold", min=0)
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    method: Literal["prosac", "ransac", "magsac"] = setting(
+        "prosac", doc="Robust homography estimator; PROSAC needs matches sorted best-first"
+    )
+    reproj_threshold_px: float = setting(3.0, doc="Inlier threshold in sorting pixels", min=0.1)
+    # A robust estimator stops when the best model so far would have been drawn with this confidence, an
+    # estimate that assumes uniform samples; PROSAC draws from the best-ranked matches first, where a run of
+    # confident near-misses (3-5 px off) can support a model 4-5 px wrong, so it stopped before drawing the
+    # right one (README, "Matching: IMSSP", PROSAC).
+    confidence: float = setting(
+        0.9999999,
+        doc="Stopping confidence of the robust fit (higher: more samples before it stops; OpenCV refuses 1)",
+        min=0.5,
+        max=0.999999999,
+    )
+    max_iters: int = setting(5000, doc="Most samples the robust fit draws", min=10)
+    # 3.0, the confident matches' threshold, since session 23 (2.5 in session 22, session 21's answer to
+    # near-misses under harsh light: GD-CX mixed P 97.99 -> 97.42 % at 3 px over 40 pairs). Those near-misses
+    # came with the recognition mask grown onto the belt; with the outline alone the least confident matches
+    # (imssp outputs all down to 0) at 2.5-3 px from the fit are right: full datasets GD-ST 0.3 alpha R 95.5 ->
+    # 97.8 %, GD-CX mixed R 95.9 -> 96.9 %, P 98.9 -> 98.7 % (README, "The weak ones within 3 px again").
+    weak_match_threshold_px: float = setting(
+        3.0,
+        doc="Inlier threshold in sorting pixels for the matches outside the robust fit's sample (below "
+        "locator.imssp.fit_min_confidence): they join a fit only this close to it (0: reproj_threshold_px)",
+        min=0,
+    )
+    refine: bool = setting(True, doc="Least-squares refit on the robust inliers, then re-select the inliers")
+    min_inliers: int = setting(12, doc="Fewer inliers: not found (reason 'few_inliers')", min=4)
+    min_inlier_ratio: float = setting(0.2, doc="Lower inlier ratio: not found", min=0, max=1)
+    scale_range: tuple[float, float] = setting(
+        (0.25, 6.0), doc="Allowed linear scale recognition -> sorting pixels, sqrt(det)"
+    )
+    # 1.1: both cameras look down on a flat belt, so the true ratio is near 1 (at most 1.017 on 320 bench
+    # pairs of four levels); fits tilted up to 1.3 came from inliers on one part of the rock and put the
+    # centre 5-8 mm off (GD-CX mixed pairs 62, 96), while the similarity that then replaces them localizes both.
+    max_perspective_ratio: float = setting(
+        1.1, doc="Largest ratio of the homogeneous scale w across the target outline (1 = affine)", min=1
+    )
+    max_anisotropy: float = setting(
+        1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
+    )
+    # 0 since session 22 (6 before): a keypoint outside the outline lies on the belt or on a neighbour, which do
+    # not move with a rock that slides or turns; the fit took such points in as near-miss inliers (GD-CX mixed,
+    # 20 pairs: P 98.4 -> 99.5 %, R 92.8 -> 93.7 %; README, "The target as drawn, and guided matching").
+    mask_dilate_px: int = setting(0, doc="Target outline grown by this much before keypoints are taken", min=0)
+    # 0.5: on the bench, 239 found targets agreed 0.58-1.00 (median 0.98-0.99; the 0.58 a GD-PH pair found but
+    # not localized), while absent targets that a similarity through 14-20 clustered matches "found"
+    # (recognition of one scene, sorting image of another) agreed 0.01-0.21 (README, "Second opinion and
+    # appearance check").
+    min_appearance: float = setting(
+        0.5,
+        doc="Lowest band-passed texture correlation between the target in the recognition image and the found "
+        "place in the sorting image (reason 'appearance'); 0: not checked",
+        min=0,
+        max=1,
+    )
+    similarity_fallback: bool = setting(
+        True,
+        doc="A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity "
+        "(rotation, scale, shift) when that passes every check: clustered inliers can tilt a full homography",
+    )
+
+
+@dataclass(frozen=True)
+class MatchRefineSettings:
+    # The network sees the sorting crop resampled to the recognition scale (about 2 sorting pixels per
+    # pixel), so its keypoints are whole pixels there; refining the inliers at full resolution recovers
+    # the sorting camera's precision before the final fit.
+    enabled: bool = setting(True, doc="Sub-pixel refinement of the inliers by normalised cross-correlation")
+    patch_px: int = setting(15, doc="Side of the patch searched for, in sorting pixels (odd)", min=5, max=63)
+    search_px: int = setting(4, doc="Search radius around the fitted position, in sorting pixels", min=1, max=16)
+    min_ncc: float = setting(0.6, doc="Weaker correlation peaks keep the match unrefined", min=-1, max=1)
+
+
+@dataclass(frozen=True)
+class GuidedMatchSettings:
+    # After the fit is verified (never before: these matches exist because the fit predicts them), each
+    # recognition keypoint in no inlier (unmatched, or in a match the fit rejected) is looked for where the
+    # homography puts it; a sorting keypoint there, in no inlier, whose descriptor is the mutual best joins the
+    # result (appliance.locator.guided). The radius is tighter than the refit's 3 px (which would keep a guided
+    # match up to that far): these matches exist only because the fit predicts them; at 3 px the held-out
+    # photographs lost precision (GD-PH, 80 pairs: P 93.2 -> 92.9 %; README, "The target as drawn, and guided
+    # matching").
+    enabled: bool = setting(True, doc="Add the keypoint pairs the verified homography and the descriptors agree on")
+    radius_px: float = setting(
+        2.5, doc="How near the homography's prediction a sorting keypoint must lie, in sorting pixels", min=0.5, max=8
+    )
+    min_similarity: float = setting(
+        0.5, doc="Lowest cosine similarity of the two descriptors (L2-normalised, 1 = the same)", min=-1, max=1
+    )
+
+
+@dataclass(frozen=True)
+class ImsspSettings:
+    # Defaults chosen with `gangue bench` (see docs/bench-results.md).
+    enhance: bool = setting(True, doc="Improved MSRCR on both images before feature extraction (the seed's step 1)")
+    rotations_deg: tuple[float, ...] = setting(
+        (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0),
+        doc="Recognition features are also computed turned by these angles (degrees, clockwise): a rock can "
+        "land any way up and the learned descriptors tolerate only about +-25 degrees",
+    )
+    rotation_candidates: int = setting(
+        2,
+        doc="Turned copies tried with the matcher, the one nearest the turn estimated from the descriptors "
+        "first; the next only while one homography explains fewer than 2 x geometry.min_inliers of the "
+        "matches so far",
+        min=1,
+        max=4,
+    )
+    sorting_preselect: int = setting(
+        256,
+        doc="Give the matcher only this many sorting keypoints, those most similar to a recognition "
+        "descriptor (0: all of them)",
+        min=0,
+    )
+    preselect_radius_px: float = setting(
+        12.0,
+        doc="When the turn estimate's similarity fit explains at least preselect_min_evidence pairs, the "
+        "sorting keypoints within this many network pixels of a recognition keypoint placed by that fit are "
+        "pre-selected first, the most similar of the rest fill sorting_preselect; 0: by similarity alone",
+        min=0.0,
+    )
+    preselect_min_evidence: int = setting(
+        10, doc="Pairs the turn estimate's fit needs before its placement orders the pre-selection", min=3
+    )
+    rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
+    network_scale: float = setting(
+        1.0,
+        doc="Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster "
+        "extraction, coarser keypoints (the refinement still works at the sorting camera's full resolution)",
+        min=0.25,
+        max=2.0,
+    )
+    recognition_lowpass: bool = setting(
+        True,
+        doc="Where the sorting camera resolves the target more coarsely than the recognition image (scale hint "
+        "< 1), the recognition image is reduced to that resolution and enlarged back before its features are "
+        "extracted, so that both images carry the same detail",
+    )
+    # The matcher's output threshold (onnx.match_threshold) is lower: its least confident right matches are
+    # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
+    # (GD-CX mixed P 98.37 -> 97.84 % over 200 pairs at 0.02; 98.17 with this floor). They join the result only
+    # where the model that the confident ones fitted agrees with them, within geometry.weak_match_threshold_px
+    # (README, "Match threshold 0.02, fit floor 0.05" and "Every mutual match, the weak ones within 2.5 px").
+    fit_min_confidence: float = setting(
+        0.05,
+        doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "
+        "fitted homography's refit then takes in every match it agrees with. 0: all matches fit",
+        min=0,
+        max=1,
+    )
+    max_crop_side_px: int = setting(
+        960, doc="Longest side of the (rescaled) sorting crop given to the network", min=64, max=4096
+    )
+    pad: bool = setting(
+        False,
+        doc="Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them "
+        "(a scale change of up to 31 px per side)",
+    )
+    recognition_context_px: int = setting(
+        0,
+        doc="Recognition features are extracted on the target's bounding box grown by this much (px); "
+        "0 = the whole recognition image",
+        min=0,
+    )
+    second_opinion: Literal["", "sift", "akaze", "orb"] = setting(
+        "sift",
+        doc="When the networks' matches give no verified target, match the same search region again with this "
+        "classical detector (locator.classical's budget and ratio test; the same geometry checks) and take its "
+        "result if it passes them; its recognition features are detected when the target arrives. Empty: none "
+        "(README, 'Second opinion and appearance check')",
+    )
+    onnx: OnnxSettings = field(default_factory=OnnxSettings)
+    msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
+    refine: MatchRefineSettings = field(default_factory=MatchRefineSettings)
+    guided: GuidedMatchSettings = field(default_factory=GuidedMatchSettings)
+
+
+@dataclass(frozen=True)
+class SuperPointSuperGlueSettings:
+    # The superpoint+superglue backend runs the imssp pipeline (locator.imssp: MSRCR, turns, crop,
+    # refinement) with these models instead of XFeat + LighterGlue.
+    onnx: SpsgOnnxSettings = field(default_factory=SpsgOnnxSettings)
+
+
+@dataclass(frozen=True)
+class DelayedLocatorSettings:
+    # The 'delayed' backend: another backend plus a fixed extra time per target (soak tests, a hung matcher).
+    inner: str = setting("classical", doc="Backend that does the matching behind the delay: classical or imssp")
+    delay_s: float = setting(0.0, doc="Extra time spent on each delayed target before matching", min=0)
+    every: int = setting(1, doc="Delay every Nth target only (1: every target)", min=1)
+
+
+@dataclass(frozen=True)
+class LocatorSettings:
+    backend: str = setting(
+        "imssp",
+        doc="Matching backend: imssp (learned, default), superpoint+superglue (the seed's networks, weights "
+        "trained here), classical, or delayed (tests: slow matching)",
+    )
+    classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
+    imssp: ImsspSettings = field(default_factory=ImsspSettings)
+    superpoint_superglue: SuperPointSuperGlueSettings = field(default_factory=SuperPointSuperGlueSettings)
+    delayed: DelayedLocatorSettings = field(default_factory=DelayedLocatorSettings)
+    geometry: GeometrySettings = field(default_factory=GeometrySettings)

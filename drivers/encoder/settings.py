@@ -1,0 +1,26 @@
+"""Settings of the encoder source (polled Modbus register or CAN node)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from appliance.base.settings import setting
+from drivers.plc.settings import CanBusSettings, ModbusEndpoint
+
+
+@dataclass(frozen=True)
+class CanEncoderSettings(CanBusSettings):
+    timeout_s: float = setting(
+        0.2, doc="No encoder frame for this long: read() raises 'stale' (link dead, not a stopped belt)", min=0.001
+    )
+
+
+@dataclass(frozen=True)
+class EncoderSettings:
+    backend: str = setting("modbus", doc="Encoder source backend: modbus (PLC register, polled) or can (CAN node)")
+    poll_hz: float = setting(200.0, doc="Encoder polling rate", min=1, max=5000)
+    max_sample_uncertainty_s: float = setting(
+        0.0025, doc="Polled samples whose round trip / 2 exceeds this are not used (timestamp too uncertain)", min=0
+    )
+    modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
+    can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
