@@ -12,7 +12,7 @@ CONSTRAINTS := constraints.txt
 # camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv.
 APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config
 
-.PHONY: demo test test-export lint typecheck venv system-packages clean readme-table install lock
+.PHONY: demo test test-export lint typecheck venv system-packages clean doc-tables install lock
 
 # Order-only on system-packages: PyGObject (the aravis extra) builds against Debian's headers. Without
 # them (not root, no apt) the rest installs and the Aravis tests skip, or fail under CI.
@@ -41,6 +41,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check appliance drivers calibration simulator lab tests tools
 	$(VENV)/bin/ruff format --check appliance drivers calibration simulator lab tests tools
 	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports --no-cache
 
 test: $(STAMP) system-packages lint
 	$(PY) -m pytest -q -m "not export"; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 1; fi; exit $$rc
@@ -53,8 +54,10 @@ install:
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
 
-readme-table: $(STAMP)
-	$(PY) tools/update_readme_table.py
+# The generated tables of docs/integrator.md (register map, CAN frames) and docs/benchmark.md (the
+# committed benchmark summary); tests check they are current.
+doc-tables: $(STAMP)
+	$(PY) tools/update_doc_tables.py
 
 # Model tooling (torch CPU build from this machine's disk, never imported by the service).
 EXPORT_VENV := .venv-export

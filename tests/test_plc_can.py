@@ -15,6 +15,7 @@ import can
 import pytest
 from plc_support import Recorder, assert_delivered_once, can_settings, make_target, wait_until
 
+from appliance.base.backoff import Backoff
 from appliance.base.errors import BackendUnavailableError, ConfigError, EncoderStaleError, PlcProtocolError
 from appliance.base.paths import REPO_ROOT
 from appliance.tracker import EncoderTrack
@@ -253,6 +254,14 @@ def test_bus_that_cannot_be_opened_is_retried_with_backoff(channel: str, cleanup
     # only, so a loaded CPU (longer gaps) cannot fail it, but a fixed delay would.
     assert gaps[0] >= 0.018 and gaps[1] >= 0.038 and gaps[2] >= 0.075, gaps
     assert_delivered_once(plc.receipts, [make_target(1)])
+
+
+def test_backoff_doubles_up_to_its_cap_and_resets_on_success() -> None:
+    backoff = Backoff(0.02, 0.1)
+    assert [backoff.next_wait() for _ in range(5)] == [0.02, 0.04, 0.08, 0.1, 0.1]
+    assert backoff.failures == 5
+    backoff.reset()
+    assert (backoff.failures, backoff.next_wait()) == (0, 0.02)
 
 
 def test_appliance_restart_with_the_journal(channel: str, cleanup: list[Any], tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from typing import TypeVar
 
 import numpy as np
 
+from appliance.base.backoff import Backoff
 from appliance.base.errors import CameraDisconnectedError, CameraError, CameraTimeoutError
 from appliance.base.registry import BackendRegistry
 from drivers.camera.settings import CameraSettings
@@ -74,7 +75,7 @@ class Camera(ABC):
         # Reconnection state, guarded by _lock (trigger and grab may come from different threads).
         self._lost: CameraError | None = None
         self._retry_at = 0.0
-        self._retry_delay = settings.reconnect_delay_s
+        self._backoff = Backoff(settings.reconnect_delay_s, settings.reconnect_delay_max_s)
         self.reconnects = 0  # successful reopenings after a loss
 
     @property
@@ -126,10 +127,11 @@ class Camera(ABC):
             if self._lost is not None or self._closed:
                 return
             self._lost = exc
-            self._retry_delay = self.settings.reconnect_delay_s
-            self._retry_at = time.monotonic() + self._retry_delay
+            self._backoff.reset()
+            wait = self._backoff.next_wait()
+            self._retry_at = time.monotonic() + wait
             self._release()
-        log.error("camera lost: %s; reopening in %.2f s", exc, self._retry_delay)
+        log.error("camera lost: %s; reopening in %.2f s", exc, wait)
 
     def _ensure_connected(self) -> None:
         """Reopen a lost camera once its backoff wait is over; until then fail fast."""
@@ -147,14 +149,14 @@ class Camera(ABC):
                 self._open()
             except CameraError as exc:
                 self._release()  # whatever the failed attempt opened half-way
-                self._retry_delay = min(self._retry_delay * 2, self.settings.reconnect_delay_max_s)
-                self._retry_at = time.monotonic() + self._retry_delay
+                wait = self._backoff.next_wait()
+                self._retry_at = time.monotonic() + wait
                 raise CameraDisconnectedError(
-                    f"camera lost ({cause}); reconnect failed: {exc}; next attempt in {self._retry_delay:.2f} s",
+                    f"camera lost ({cause}); reconnect failed: {exc}; next attempt in {wait:.2f} s",
                     backend=self.backend_name,
                 ) from exc
             self._lost = None
-            self._retry_delay = self.settings.reconnect_delay_s
+            self._backoff.reset()
             self.reconnects += 1
         log.info("camera reopened after a loss (%d reconnects so far)", self.reconnects)
 

@@ -21,10 +21,19 @@ from typing import Any
 
 import can
 
+from appliance.base.backoff import Backoff
 from appliance.base.errors import EncoderStaleError
 from drivers.encoder.base import EncoderSample, EncoderSource
 from drivers.encoder.settings import EncoderSettings
-from drivers.plc.can import BusDown, BusFactory, RateLimitedLog, check_interface, describe_error_frame, open_bus
+from drivers.plc.can import (
+    BusDown,
+    BusFactory,
+    RateLimitedLog,
+    check_interface,
+    describe_error_frame,
+    open_bus,
+    shutdown_bus,
+)
 from drivers.plc.dbc import CAN_ERR_BUSOFF, EncoderCount, GangueDbc, MalformedFrameError, load_dbc
 
 log = logging.getLogger("drivers.encoder.can")
@@ -91,7 +100,7 @@ class CanEncoder(EncoderSource):
 
     def _run(self) -> None:
         cs = self._cs
-        delay = cs.reopen_delay_s
+        backoff = Backoff(cs.reopen_delay_s, cs.reopen_delay_max_s)  # resets on every frame received
         bus: Any = None
         opened_before = False
         try:
@@ -100,10 +109,10 @@ class CanEncoder(EncoderSource):
                     try:
                         bus = self._open_bus(cs)
                     except (can.CanError, OSError, ValueError) as exc:
+                        delay = backoff.next_wait()
                         log.warning("CAN bus %s/%s cannot be opened: %s; retry in %.2fs",
                                     cs.interface, cs.channel, exc, delay)  # fmt: skip
                         self._stop.wait(delay)
-                        delay = min(delay * 2, cs.reopen_delay_max_s)
                         continue
                     if opened_before:
                         with self._state_lock:
@@ -113,26 +122,18 @@ class CanEncoder(EncoderSource):
                     msg = bus.recv(timeout=0.05)
                     if msg is not None:
                         self._on_frame(msg)
-                        delay = cs.reopen_delay_s
+                        backoff.reset()
                 except (BusDown, can.CanError, OSError) as exc:
+                    delay = backoff.next_wait()
                     log.error("CAN bus %s/%s down: %s; re-open in %.2fs", cs.interface, cs.channel, exc, delay)
-                    self._close(bus)
+                    shutdown_bus(bus, log)
                     bus = None
                     self._stop.wait(delay)
-                    delay = min(delay * 2, cs.reopen_delay_max_s)
         except Exception:
             log.exception("CAN encoder thread failed")
             raise
         finally:
-            self._close(bus)
-
-    @staticmethod
-    def _close(bus: Any) -> None:
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception as exc:
-                log.debug("closing the CAN bus failed: %s", exc)
+            shutdown_bus(bus, log)
 
     def _on_frame(self, msg: Any) -> None:
         now_mono, now_wall = time.monotonic(), time.time()

@@ -37,6 +37,7 @@ from typing import Any
 
 import can
 
+from appliance.base.backoff import Backoff
 from appliance.base.errors import BackendUnavailableError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.dbc import (
@@ -76,6 +77,15 @@ def open_bus(settings: CanBusSettings) -> Any:
     if settings.bitrate:
         kwargs["bitrate"] = settings.bitrate
     return can.Bus(**kwargs)
+
+
+def shutdown_bus(bus: Any, logger: logging.Logger) -> None:
+    """Shut a python-can bus down (None: nothing to do); a broken bus may fail to close, it is dropped either way."""
+    if bus is not None:
+        try:
+            bus.shutdown()
+        except Exception as exc:
+            logger.debug("closing the CAN bus failed: %s", exc)
 
 
 def check_interface(settings: CanBusSettings, backend: str) -> None:
@@ -210,9 +220,9 @@ class CanPlcLink(DeliveryLink):
 
     def _run(self) -> None:
         cs = self._cs
-        delay = cs.reopen_delay_s
+        # Resets only once the PLC is heard, so a bus that opens but goes down again backs off too.
+        backoff = Backoff(cs.reopen_delay_s, cs.reopen_delay_max_s)
         ever_open = False
-        announced_down = False
         try:
             while not self._stop_requested:
                 self._expire()
@@ -221,12 +231,11 @@ class CanPlcLink(DeliveryLink):
                     try:
                         self._bus = self._open_bus(cs)
                     except (can.CanError, OSError, ValueError) as exc:
-                        level = logging.DEBUG if announced_down else logging.WARNING
+                        level = logging.DEBUG if backoff.failures else logging.WARNING
+                        delay = backoff.next_wait()
                         log.log(level, "CAN bus %s/%s cannot be opened: %s; retry in %.2fs",
                                 cs.interface, cs.channel, exc, delay)  # fmt: skip
-                        announced_down = True
                         self._sleep(delay)
-                        delay = min(delay * 2, cs.reopen_delay_max_s)
                         continue
                     with self._lock:
                         self._bus_open = True
@@ -240,14 +249,13 @@ class CanPlcLink(DeliveryLink):
                 try:
                     self._cycle()
                 except BusDown as exc:
+                    delay = backoff.next_wait()
                     log.error("CAN bus %s/%s down: %s; re-open in %.2fs", cs.interface, cs.channel, exc, delay)
-                    announced_down = True
                     self._close_bus()
                     self._sleep(delay)
-                    delay = min(delay * 2, cs.reopen_delay_max_s)
                     continue
                 if self._plc_alive:
-                    delay, announced_down = cs.reopen_delay_s, False
+                    backoff.reset()
         except Exception:  # a bug: log it rather than die silently in a daemon thread
             log.exception("CAN PLC link thread failed")
             raise
@@ -261,11 +269,7 @@ class CanPlcLink(DeliveryLink):
         bus, self._bus = self._bus, None
         with self._lock:
             self._bus_open = False
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception as exc:  # a broken bus may fail to close; it is dropped either way
-                log.debug("closing the CAN bus failed: %s", exc)
+        shutdown_bus(bus, log)
 
     def _sleep(self, duration_s: float) -> None:
         end = time.monotonic() + duration_s

@@ -32,6 +32,7 @@ from pathlib import Path
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
+from appliance.base.backoff import Backoff
 from appliance.base.errors import PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.delivery import DeliveryLink, next_seq
@@ -162,10 +163,10 @@ class ModbusPlcLink(DeliveryLink):
         mb = self._mb
         self._client = ModbusTcpClient(mb.host, port=mb.port, timeout=mb.timeout_s, retries=mb.retries, name="plc")
         # Backoff doubles on every failed connect or failed cycle and resets only after a good cycle,
-        # so a PLC that accepts connections but refuses requests is not hammered either.
-        delay = mb.reconnect_delay_s
+        # so a PLC that accepts connections but refuses requests is not hammered either. One warning
+        # per outage (the first failure); further retries only at debug level.
+        backoff = Backoff(mb.reconnect_delay_s, mb.reconnect_delay_max_s)
         ever_connected = False
-        announced_down = False  # one warning per outage; further retries only at debug level
         try:
             while not self._stop_requested:
                 self._expire()
@@ -174,11 +175,10 @@ class ModbusPlcLink(DeliveryLink):
                     try:
                         connect_client(self._client, mb.host, mb.port, mb.timeout_s)
                     except OSError as exc:
-                        level = logging.DEBUG if announced_down else logging.WARNING
+                        level = logging.DEBUG if backoff.failures else logging.WARNING
+                        delay = backoff.next_wait()
                         log.log(level, "PLC %s:%d unreachable: %s; retry in %.2fs", mb.host, mb.port, exc, delay)
-                        announced_down = True
                         self._sleep(delay, wake_early=False)
-                        delay = min(delay * 2, mb.reconnect_delay_max_s)
                         continue
                     with self._lock:
                         self._connected = True
@@ -191,16 +191,15 @@ class ModbusPlcLink(DeliveryLink):
                 try:
                     self._cycle()
                 except (ModbusException, OSError, PlcProtocolError) as exc:
-                    level = logging.DEBUG if announced_down else logging.WARNING
+                    level = logging.DEBUG if backoff.failures else logging.WARNING
+                    delay = backoff.next_wait()
                     log.log(level, "PLC link down: %s; reconnect in %.2fs", exc, delay)
-                    announced_down = True
                     self._client.close()
                     with self._lock:
                         self._connected = False
                     self._sleep(delay, wake_early=False)
-                    delay = min(delay * 2, mb.reconnect_delay_max_s)
                     continue
-                delay, announced_down = mb.reconnect_delay_s, False
+                backoff.reset()
                 self._sleep(mb.ack_poll_s, wake_early=True)
         except Exception:  # a bug: log it rather than die silently in a daemon thread
             log.exception("PLC link thread failed")

@@ -392,9 +392,7 @@ def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
 
 
 def _register(item: Any, file: str, index: int) -> RegisterDef:
-    where = f"registers[{index}]"
-    if isinstance(item, dict) and isinstance(item.get("name"), str) and _NAME_RE.match(item["name"]):
-        where = f"registers.{item['name']}"
+    where = _item_key(item, "registers", index)
     d = _mapping(
         item,
         file,
@@ -446,9 +444,7 @@ def _mailbox(data: Any, file: str) -> Mailbox:
     fields: list[SlotField] = []
     used: dict[int, str] = {}
     for i, item in enumerate(raw_fields):
-        where = f"mailbox.fields[{i}]"
-        if isinstance(item, dict) and isinstance(item.get("name"), str) and _NAME_RE.match(item["name"]):
-            where = f"mailbox.fields.{item['name']}"
+        where = _item_key(item, "mailbox.fields", i)
         fd = _mapping(
             item,
             file,
@@ -550,6 +546,13 @@ def _text(value: Any, file: str, key: str) -> str:
     if not isinstance(value, str) or not value.strip():
         raise ConfigError(file, key, "expected a non-empty description")
     return value.strip()
+
+
+def _item_key(item: Any, key: str, index: int) -> str:
+    """The key of a list item in error messages: ``key.<name>`` when it has a valid name, else ``key[index]``."""
+    if isinstance(item, dict) and isinstance(item.get("name"), str) and _NAME_RE.match(item["name"]):
+        return f"{key}.{item['name']}"
+    return f"{key}[{index}]"
 
 
 def _name(value: Any, file: str, key: str) -> str:
