@@ -120,9 +120,9 @@ def test_log_lines_are_one_event_each_and_pymodbus_frame_dumps_are_cut(capsys: p
 
     from pymodbus.logging import Log
 
-    from appliance.cli import _setup_logging
+    from appliance.cli.logs import setup_logging
 
-    _setup_logging("INFO")
+    setup_logging("INFO")
     Log.transport_dump(Log.SEND_DATA, b"\x14\x02\x00\x00", b"")
     Log.transport_dump(Log.RECV_DATA, b"\x14\x03\x00\x00", b"")
     Log.error("Cancel send, because not connected!")

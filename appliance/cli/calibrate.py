@@ -313,12 +313,14 @@ def _value_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-serial", default=None, help="sorting camera serial number (recorded in the metadata)")
 
 
-def add_calibrate_parser(sub: Any) -> None:
-    """Register ``calibrate`` and its subcommands on the top-level ``gangue`` subparsers."""
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``calibrate`` and its subcommands to the top-level ``gangue`` subparsers."""
     from calibration.belt_plane import DEFAULT_MAX_RMS_MM, TRAVEL_AXES
     from calibration.intrinsics import DEFAULT_MAX_RMS_PX, DEFAULT_MIN_VIEWS
 
-    cal = sub.add_parser("calibrate", help="compute and check the sorting calibration (intrinsics, belt, encoder)")
+    cal = subparsers.add_parser(
+        "calibrate", help="compute and check the sorting calibration (intrinsics, belt, encoder)"
+    )
     cs = cal.add_subparsers(dest="calibrate_command", required=True)
 
     p = cs.add_parser("intrinsics", help="camera matrix and lens distortion from views of a board")

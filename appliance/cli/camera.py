@@ -102,8 +102,8 @@ def cmd_camera_grab(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_camera_parser(sub: Any) -> None:
-    cam = sub.add_parser("camera", help="commission the sorting camera: list cameras, grab one frame")
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    cam = subparsers.add_parser("camera", help="commission the sorting camera: list cameras, grab one frame")
     cam_sub = cam.add_subparsers(dest="camera_command", required=True)
     ls = cam_sub.add_parser("list", help="list GenICam (Aravis) and V4L2 cameras this machine can see")
     ls.add_argument("--json", action="store_true", help="one JSON object instead of lines")

@@ -1,0 +1,78 @@
+"""``gangue demo``: the service against the built-in simulated sorter, with faults or as a soak."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from appliance.base.memory import tune_malloc
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from simulator.demo import parse_settings
+
+    tune_malloc()  # as gangue run does (appliance/base/memory.py)
+    common: dict[str, Any] = dict(
+        seed=args.seed,
+        state_dir=args.state_dir,
+        quiet=args.quiet,
+        log_level=args.log_level,
+        locator=args.locator,
+        faults=args.faults,
+        fault_interval_s=args.fault_interval,
+        settings=parse_settings(args.set),
+    )
+    if args.soak is not None:
+        from simulator.soak import parse_duration, run_soak
+
+        soak = run_soak(parse_duration(args.soak), rate=args.rate, **common)
+        print(json.dumps(soak, sort_keys=False))
+        return 0 if soak["pass"] else 1
+    from simulator.demo import run_demo
+
+    summary = run_demo(targets=args.targets, **common)
+    summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
+    print(json.dumps(summary, sort_keys=False))
+    return 0 if summary["lost"] == 0 and summary["duplicated"] == 0 else 1
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    demo = subparsers.add_parser("demo", help="run the service against the built-in simulated sorter")
+    demo.add_argument("--targets", type=int, default=50, help="number of recognised targets (default 50)")
+    demo.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
+    demo.add_argument("--state-dir", type=Path, default=None, help="keep spool and calibration here")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--locator", default=None, help="matching backend (default: the embedded configuration's)")
+    demo.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    # Fault injection (simulated PLC, camera, recognition and matcher faults)
+    demo.add_argument(
+        "--faults",
+        default=None,
+        metavar="LIST",
+        help="inject faults during the run, comma-separated: plc-restart, plc-drop, plc-refuse, slow-ack, "
+        "no-ack-burst, appliance-restart, camera-drop, corrupt-recognition, slow-match, or all",
+    )
+    demo.add_argument(
+        "--fault-interval", type=float, default=4.0, metavar="S", help="seconds between injected faults (default 4)"
+    )
+    # Soak: an endless belt instead of a fixed number of targets
+    demo.add_argument(
+        "--soak",
+        default=None,
+        metavar="DURATION",
+        help="endless belt for DURATION (600, 90s, 10m, 1h) instead of --targets; reports lost, duplicated, "
+        "throughput, p99 latency and RSS growth (exit 1 unless all pass)",
+    )
+    demo.add_argument(
+        "--rate", type=float, default=11.0, help="soak: recognised targets per second (belt speed; default 11)"
+    )
+    demo.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a key of the embedded demo configuration (dotted, value as YAML), e.g. "
+        "locator.classical.max_features=1000; repeatable",
+    )
+    demo.set_defaults(func=cmd_demo)
