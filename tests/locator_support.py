@@ -7,8 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from appliance.locator import open_locator
-from appliance.locator.base import LocateResult
+from appliance.locator import LocateResult, open_locator
 from appliance.locator.settings import LocatorSettings
 from simulator.datasets import Pair
 

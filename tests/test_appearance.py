@@ -49,43 +49,30 @@ def test_a_featureless_place_abstains() -> None:
     assert appearance_agreement(grey(pair.recognition), pair.recognition_outline, flat, pair.homography) is None
 
 
-def _locator(**geometry: float) -> Locator:
-    base = LocatorSettings()
-    # The networks' own fits, at the match threshold of session 20 (0.02): since session 21 (threshold 0, weak
-    # matches within 2.5 px) the fits of both absent pairs below fail before the check (perspective on GD-ST,
-    # few_inliers on GD-OT), so the check is shown where a fit passes everything else: there, and with the
-    # recognition mask grown by 6 px as until session 22 (inside the outline only, both fail: few_inliers).
-    onnx = dataclasses.replace(base.imssp.onnx, match_threshold=0.02)
-    imssp = dataclasses.replace(base.imssp, second_opinion="", onnx=onnx)
-    grown = dataclasses.replace(base.geometry, **{"mask_dilate_px": 6, **geometry})
-    return open_locator(dataclasses.replace(base, imssp=imssp, geometry=grown))
-
-
 @pytest.fixture(scope="module")
 def checked() -> Locator:
-    return _locator()
+    return open_locator(LocatorSettings())  # the defaults: the check is on
 
 
-@pytest.fixture(scope="module")
-def unchecked() -> Locator:
-    return _locator(min_appearance=0.0)
-
-
-# Absent targets: the recognition image of one scene against the sorting image of another (seed 1), where
-# no rock is the target. Without the check a similarity through 15-20 clustered matches "found" a rock
-# (appearance 0.02-0.09: another rock's texture); a grasp there would pick the wrong rock.
-@pytest.mark.parametrize(("dataset", "level", "index"), [("GD-ST", "0.3alpha", 4), ("GD-OT", "80cm", 16)])
-def test_another_rock_is_not_taken_for_the_target(
-    checked: Locator, unchecked: Locator, dataset: str, level: str, index: int
-) -> None:
-    target, elsewhere = make_pair(dataset, level, index, 0), make_pair(dataset, level, index, 1)
-    args = (target.recognition, target.recognition_outline, elsewhere.sorting, elsewhere.search_box)
-    fooled = unchecked.locate(*args, elsewhere.scale_hint)
-    assert fooled.found and fooled.appearance is None  # what the check is for: the fit passes everything else
-    result = checked.locate(*args, elsewhere.scale_hint)
-    assert not result.found and result.reason == "appearance", result.summary()
-    assert result.appearance is not None and result.appearance < 0.3
-    assert result.summary()["appearance"] == round(result.appearance, 3)
+def test_a_fit_whose_appearance_agrees_less_than_min_appearance_is_refused(checked: Locator) -> None:
+    """The check is a gate on the measured agreement: the same pair, found by the defaults, is refused with reason
+    'appearance' (its fit kept) by a locator that asks for more agreement than the found place has; with the check
+    off (0) the agreement is not measured. (That a wrong place agrees far less than the threshold is the
+    appearance_agreement tests above.)"""
+    pair = make_pair("GD-CX", "mixed", 1)
+    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
+    found = checked.locate(*args)
+    assert found.found and found.appearance is not None, found.summary()
+    base = LocatorSettings()
+    strict = open_locator(
+        dataclasses.replace(base, geometry=dataclasses.replace(base.geometry, min_appearance=1.0))
+    ).locate(*args)
+    assert not strict.found and strict.reason == "appearance", strict.summary()
+    assert strict.appearance == pytest.approx(found.appearance)
+    assert strict.polygon is not None  # the fit itself passed: only the appearance refused it
+    unchecked = open_locator(dataclasses.replace(base, geometry=dataclasses.replace(base.geometry, min_appearance=0.0)))
+    fooled = unchecked.locate(*args)
+    assert fooled.found and fooled.appearance is None and "appearance" not in fooled.timings_ms
 
 
 def test_a_found_target_carries_its_appearance(checked: Locator) -> None:

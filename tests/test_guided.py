@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from locator_support import locate_pair_with
 
-from appliance.locator.base import _one_to_one
 from appliance.locator.geometry import HomographyFit
-from appliance.locator.guided import _within, guided_pairs
+from appliance.locator.guided import _within, guided_pairs, one_to_one
 from appliance.locator.settings import GuidedMatchSettings
 from lab.bench.metrics import correct_matches, localization_errors, localized, score_pair
 from simulator.datasets import make_pair
@@ -60,8 +59,8 @@ def test_bad_input_names_what_differs() -> None:
 
 @pytest.mark.parametrize("index", [2, 96])
 def test_guided_matches_add_correct_final_matches_on_harsh_pairs(index: int) -> None:
-    # GD-CX mixed (harsh light, blur, JPEG): the matcher leaves true partners unmatched. Session 22: pair 2 gains
-    # 10 correct final matches (53 -> 63), pair 96 12 (20 -> 32) and its outline goes from 0.33 px off to 0.12.
+    # GD-CX mixed (harsh light, blur, JPEG): the matcher leaves true partners unmatched; guided matching adds
+    # correct final matches without moving the outline away from the true one.
     pair = make_pair("GD-CX", "mixed", index)
     without, err_without = locate_pair_with(pair, imssp={"guided": GuidedMatchSettings(enabled=False)})
     with_, err = locate_pair_with(pair)
@@ -87,9 +86,9 @@ def test_a_match_taken_back_by_the_refit_does_not_share_a_keypoint_with_a_guided
     # uses match 2's recognition keypoint 7: the matcher's comes first, the guided one goes.
     pairs = np.array([[1, 1], [2, 2], [7, 3], [7, 9], [8, 8]])
     fit = HomographyFit(np.eye(3), np.ones(5, bool), None)
-    kept = _one_to_one(fit, pairs)
+    kept = one_to_one(fit, pairs)
     assert kept.inlier_mask.tolist() == [True, True, True, False, True]
-    assert _one_to_one(kept, pairs) is kept
+    assert one_to_one(kept, pairs) is kept
 
 
 @pytest.mark.parametrize("radius", [0.7, 2.5, 6.0])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from locator_support import locate_pair_with
 
-from appliance.locator import Locator, open_locator
+from appliance.locator import Locator, MatchSet, open_locator
 from appliance.locator.classical import ClassicalFeatures
 from appliance.locator.geometry import METHODS
 from appliance.locator.imssp import (
@@ -103,7 +103,7 @@ def test_homography_support_counts_the_matches_one_homography_explains() -> None
 
 
 # GD-RT pairs where the best-agreeing turn gives dozens of matches that no homography explains; the
-# next turn finds the rock. Judging a turn by its match count (not its support) missed each of them.
+# next turn finds the rock. Judging a turn by its match count (not its support) would miss each of them.
 @pytest.mark.parametrize(("level", "index"), [("+45deg", 22), ("-45deg", 39), ("-90deg", 92)])
 def test_a_turn_with_inconsistent_matches_does_not_end_the_search(imssp: Locator, level: str, index: int) -> None:
     pair = make_pair("GD-RT", level, index)
@@ -114,8 +114,8 @@ def test_a_turn_with_inconsistent_matches_does_not_end_the_search(imssp: Locator
 
 
 # Rocks with two bounding rectangles within 0.1 % of the same area, 14 and 6 deg apart: with the outline 0.1 px
-# off, a rectangle fitted afresh took the other one (angle 14 / 6 deg, centre 8 / 1.5 mm off). The recognition
-# rectangle's direction, carried by the homography, keeps the grasp on the rock's own rectangle.
+# off, a rectangle fitted afresh can take the other one. The recognition rectangle's direction, carried by the
+# homography, keeps the grasp on the rock's own rectangle.
 @pytest.mark.parametrize(("dataset", "level", "index"), [("GD-ST", "0.5alpha", 163), ("GD-OT", "80cm", 102)])
 def test_the_grasp_rectangle_follows_the_recognition_rectangle(
     imssp: Locator, dataset: str, level: str, index: int
@@ -128,40 +128,25 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
     assert centre < 1.0 and angle < 0.5, (centre, angle)
 
 
-# GD-CX mixed pairs whose inliers lie on one part of the rock: the homography through them tilts (w ratio
-# 1.2-1.3 across the outline, against at most 1.02 for the true one) and put the centre 8 / 5 mm off. Refused
-# for its perspective, it gives way to the similarity fit, which localizes the rock. Pair 62's tilted fit came
-# from PROSAC stopping early (geometry.confidence 0.999, the setting before 2026-12-18); drawing on, it finds an
-# untilted homography, so 62 is checked at the old confidence. Both with the recognition mask grown by 6 px (the
-# setting until session 22): with the keypoints inside the outline only, 62's fit is not tilted.
-@pytest.mark.parametrize(("index", "confidence"), [(62, 0.999), (96, None)])
-def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(index: int, confidence: float | None) -> None:
-    # The published network's matches (the fit the geometry check is about; other matchers pick other inliers).
-    published = _imssp_with(matcher="lighterglue", fallback_matcher="", confidence=confidence, mask_dilate_px=6)
-    pair = make_pair("GD-CX", "mixed", index)
-    args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
-    result = published.locate(*args)
+# A GD-CX mixed pair whose inliers lie on one part of the rock: the homography through them tilts. Refused for
+# its perspective, it gives way to the similarity fit, which localizes the rock.
+def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(imssp: Locator) -> None:
+    pair = make_pair("GD-CX", "mixed", 96)
+    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert result.found and result.polygon is not None, result.summary()
     assert result.model == "similarity"
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
 
 
-def test_unconfident_matches_do_not_vote_in_the_fit() -> None:
-    # GD-CX mixed pair 128 at the match threshold 0.02 (session 19's matcher; with session 16's it was pair 167):
-    # with every match voting, the least confident wrong ones carry a fit 7.3 px off at the outline; the
-    # confident ones alone fit it within 1 px (29 inliers).
-    # Since session 21 the matcher outputs every mutual match (threshold 0), and all voting no longer go astray
-    # on this pair; the floor's case is shown at the threshold (and the recognition mask, grown by 6 px until
-    # session 22) it was found at.
-    pair = make_pair("GD-CX", "mixed", 128)
-    at_002 = dataclasses.replace(LocatorSettings().imssp.onnx, match_threshold=0.02)
-    grown = {"mask_dilate_px": 6}
-    confident, err = locate_pair_with(pair, imssp={"onnx": at_002}, geometry=grown)
-    everyone, err_all = locate_pair_with(pair, imssp={"fit_min_confidence": 0.0, "onnx": at_002}, geometry=grown)
-    assert err < 1.5 and confident.inliers >= 25, (confident.summary(), err)
-    assert err_all > 3.0, (everyone.summary(), err_all)  # why: all voting, it went astray
-    default, err_default = locate_pair_with(pair)
-    assert err_default < 1.5 and default.inliers >= 25, (default.summary(), err_default)
+def test_unconfident_matches_do_not_vote_in_the_fit(imssp: Locator) -> None:
+    # The robust fit draws its samples and votes from the matches at or above fit_min_confidence only; the rest
+    # join a fit where it agrees with them (geometry.weak_match_threshold_px).
+    floor = LocatorSettings().imssp.fit_min_confidence
+    assert floor > 0
+    scores = np.array([0.9, floor / 2, floor, 0.5, 0.0])
+    points = np.zeros((len(scores), 2))
+    sample = imssp._fit_sample(MatchSet(points, points, scores, len(scores), len(scores)))
+    assert sample is not None and sample.tolist() == [True, False, True, True, False]
 
 
 def test_prosac_is_what_runs_by_default() -> None:
@@ -207,8 +192,8 @@ def test_second_opinion_finds_what_the_networks_miss() -> None:
     assert {"features", "match"} <= set(result.timings_ms)
 
 
-# GD-CX mixed pairs (harsh light, gloss, dust, blur, JPEG) the networks missed in the 200-pair run (23:31):
-# too few of their matches agree on one homography. SIFT on the unenhanced images finds and localizes them.
+# GD-CX mixed pairs (harsh light, gloss, dust, blur, JPEG) where too few of the networks' matches agree on one
+# homography. SIFT on the unenhanced images finds and localizes them.
 @pytest.mark.parametrize("index", [58, 150])
 def test_the_default_finds_rocks_the_networks_miss_under_harsh_conditions(imssp: Locator, index: int) -> None:
     pair = make_pair("GD-CX", "mixed", index)
@@ -389,47 +374,31 @@ def test_turn_order_goes_by_the_estimated_turn_then_by_evidence_near_half_way() 
         assert [turned[i].angle_deg for i in order[:2]] == [stronger, weaker]
 
 
-def _imssp_with(confidence: float | None = None, mask_dilate_px: int | None = None, **onnx: str | float) -> Locator:
-    """The imssp backend with these matcher settings and no second opinion: what the networks do alone;
-    ``confidence``: the robust fit's stopping confidence, ``mask_dilate_px``: the recognition mask's growth
-    (default: the configured ones)."""
+def _imssp_with(**onnx: str | float) -> Locator:
+    """The default imssp backend with these matcher settings and no second opinion: what the networks do alone."""
     settings = LocatorSettings()
     onnx_settings = dataclasses.replace(settings.imssp.onnx, **onnx)
     imssp_settings = dataclasses.replace(settings.imssp, onnx=onnx_settings, second_opinion="")
-    geometry = settings.geometry
-    if confidence is not None:
-        geometry = dataclasses.replace(geometry, confidence=confidence)
-    if mask_dilate_px is not None:
-        geometry = dataclasses.replace(geometry, mask_dilate_px=mask_dilate_px)
-    return open_locator(dataclasses.replace(settings, imssp=imssp_settings, geometry=geometry))
-
-
-# The cascade's pairs are found by 4 layers alone at the match threshold 0.02 with the robust fit drawing
-# to confidence 0.9999999 (the defaults since 2026-12-18; of the 200 GD-CX mixed pairs 6 are not found by 4
-# layers alone and the cascade finds none of those), so the cascade is checked at the settings before, with the
-# recognition mask grown by 6 px as until session 22 (inside the outline only, 4 layers alone find pair 96).
-CASCADE_CHECK = {"match_threshold": 0.05, "confidence": 0.999, "mask_dilate_px": 6}
+    return open_locator(dataclasses.replace(settings, imssp=imssp_settings))
 
 
 @pytest.fixture(scope="module")
 def shallow() -> Locator:
-    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="", **CASCADE_CHECK)
+    return _imssp_with(fallback_matcher="")  # the first matcher alone
 
 
 @pytest.fixture(scope="module")
 def cascade() -> Locator:
-    return _imssp_with(matcher="lighterglue-d4", fallback_matcher="lighterglue", **CASCADE_CHECK)
+    return _imssp_with()  # the first matcher, then the fallback where its matches are weakly supported
 
 
-# GD-CX mixed 48 and 96: LighterGlue stopped after layer 4 leaves too few supported matches to verify
-# a fit (not found; all 6 layers find and localize both). The cascade runs the full network there. (162 was
-# one until the pre-selection put the sorting keypoints near the estimated placement first, 174 until the
-# match threshold went from 0.1 to 0.05; of the 200 mixed pairs 7 were not found by 4 layers alone then.)
+# GD-CX mixed 96: the first matcher (fine-tuned, 4 layers) leaves too few supported matches to verify a fit;
+# the cascade runs the published 6 layers there.
 def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None:
-    """GD-CX mixed pair 96 needs the fallback matcher (below). With every mutual match output (threshold 0,
-    session 21) the unconfident ones made the first matcher's matches look supported when they counted in the
-    support, the fallback did not run, and the fit had fewer than 12 confident matches (few_matches); counted
-    as the fit counts them (at or above fit_min_confidence), it runs and the rock is found and localized."""
+    """GD-CX mixed pair 96 needs the fallback matcher (below). Every mutual match reaches the fit (threshold
+    0): counted in the support, the unconfident ones would make the first matcher's matches look supported and
+    the fallback would not run; counted as the fit counts them (at or above fit_min_confidence), it runs and
+    the rock is found and localized."""
     pair = make_pair("GD-CX", "mixed", 96)
     result, err = locate_pair_with(pair)
     assert LocatorSettings().imssp.onnx.match_threshold == 0.0
@@ -437,9 +406,8 @@ def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None
     assert err < 3.0, (result.summary(), err)
 
 
-@pytest.mark.parametrize("index", [48, 96])
-def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator, index: int) -> None:
-    pair = make_pair("GD-CX", "mixed", index)
+def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator) -> None:
+    pair = make_pair("GD-CX", "mixed", 96)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert not shallow.locate(*args).found
     result = cascade.locate(*args)

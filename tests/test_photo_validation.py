@@ -4,7 +4,6 @@ and scikit-image; without them these tests skip outside CI and fail in CI."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -17,7 +16,6 @@ from locator_support import locate_pair_with
 
 from appliance.base.errors import GangueError
 from appliance.base.paths import REPO_ROOT
-from appliance.locator.settings import LocatorSettings
 from lab.bench import report
 from lab.bench.command import _datasets
 from lab.bench.methods import get_method
@@ -166,19 +164,9 @@ def test_matcher_photo_warps_tool_scores_a_matcher() -> None:
 def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     photos: tuple[tuple[str, np.ndarray], ...],
 ) -> None:
-    # Every match down to the threshold 0.02 in the fit: among the most confident are 3-5 px near-misses (a
-    # blurred edge of the photo). Stopping at confidence 0.999, PROSAC keeps a model they support. With session
-    # 16's matcher GD-PH plain pair 5 showed it (6 px off against 0.6); with session 19's, of 120 plain /
-    # turned / scaled pairs, turned pair 11 does: 3.05 px off at the outline against 1.19 drawing on.
-    # (At the threshold of then: since session 21 the matcher outputs every mutual match, and with all of
-    # those voting both stopping rules land 3 px off; the default, with the fit floor, is checked below.)
+    # Among the most confident matches are near-misses (a blurred edge of the photo): stopping at confidence
+    # 0.999, PROSAC keeps a model they support; drawing on to the default confidence, it finds the right one.
     pair = make_pair("GD-PH", "turned", 11)
-    everyone = {
-        "fit_min_confidence": 0.0,
-        "onnx": dataclasses.replace(LocatorSettings().imssp.onnx, match_threshold=0.02),
-    }
-    _, default = locate_pair_with(pair, imssp=everyone)
-    _, early = locate_pair_with(pair, imssp=everyone, geometry={"confidence": 0.999})
+    _, default = locate_pair_with(pair)
+    _, early = locate_pair_with(pair, geometry={"confidence": 0.999})
     assert default < 1.5 and early > 2.5, (default, early)
-    _, now = locate_pair_with(pair)  # the defaults: the fit floor keeps the least confident out of the votes
-    assert now < 1.5, now

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.locator.base import Locator
 from appliance.locator.geometry import unscale_points
 from appliance.locator.settings import LocatorSettings
+from appliance.locator.types import MatchSet, PreparedTarget
 
 
 @dataclass(frozen=True)

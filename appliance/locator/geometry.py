@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from appliance.base.homography import project_points as project
 from appliance.locator.settings import GeometrySettings
 
 METHODS = {"prosac": cv2.USAC_PROSAC, "ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
@@ -320,10 +321,6 @@ def unscale_points(points: np.ndarray, fx: float, fy: float | None = None) -> np
     corners, scale, so (x + 0.5) / f - 0.5 (half a pixel off otherwise)."""
     f = np.array([fx, fx if fy is None else fy], np.float64)
     return np.asarray((np.asarray(points, np.float64).reshape(-1, 2) + 0.5) / f - 0.5, np.float64)
-
-
-def project(h: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return cv2.perspectiveTransform(np.asarray(points, np.float64).reshape(-1, 1, 2), h).reshape(-1, 2)
 
 
 @dataclass(frozen=True)

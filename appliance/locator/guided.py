@@ -10,11 +10,13 @@ because the fit predicts them cannot be evidence for the fit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from appliance.locator.geometry import project
+from appliance.locator.geometry import HomographyFit, project, sample_mask
+from appliance.locator.settings import GuidedMatchSettings
+from appliance.locator.types import MatchSet
 
 
 @dataclass(frozen=True)
@@ -111,3 +113,79 @@ def _within(points: np.ndarray, candidates: np.ndarray, radius: float) -> tuple[
     d = points[rows] - candidates[cols]
     near = (d * d).sum(axis=1) < radius * radius
     return rows[near], cols[near]
+
+
+@dataclass(frozen=True)
+class WithGuided:
+    """The matches with a verified fit's guided matches appended, as the fit's later steps take them."""
+
+    src: np.ndarray  # recognition px
+    dst: np.ndarray  # sorting px
+    scores: np.ndarray  # the matcher's confidences, then the guided matches' descriptor similarities
+    sample: np.ndarray  # the fit's sample: the guided matches neither sample nor vote (weak_match_threshold_px)
+    fit: HomographyFit  # with the guided matches as inliers
+    pairs: np.ndarray  # (N + K, 2) each match's recognition and sorting keypoint index
+    count: int  # K
+
+
+def add_guided(
+    ms: MatchSet,
+    all_dst: np.ndarray | None,
+    dst: np.ndarray,
+    sample: np.ndarray | None,
+    fit: HomographyFit,
+    guided: GuidedMatchSettings,
+) -> WithGuided | None:
+    """``fit``'s guided matches appended to ``ms`` (``dst``, ``all_dst``: its matched and all sorting keypoints
+    in sorting pixels); None when the backend gave no descriptors or there are none. Keypoints in an inlier are
+    no candidates; those only in a rejected match are (its matcher paired them wrongly)."""
+    if not ms.guidable() or all_dst is None or fit.homography is None:
+        return None
+    assert ms.all_src is not None and ms.src_index is not None and ms.dst_index is not None
+    assert ms.descriptors_src is not None and ms.descriptors_dst is not None
+    src_used = np.zeros(len(ms.all_src), bool)
+    dst_used = np.zeros(len(all_dst), bool)
+    src_used[ms.src_index[fit.inlier_mask]] = True
+    dst_used[ms.dst_index[fit.inlier_mask]] = True
+    found = guided_pairs(
+        fit.homography,
+        ms.all_src,
+        all_dst,
+        ms.descriptors_src,
+        ms.descriptors_dst,
+        src_used,
+        dst_used,
+        guided.radius_px,
+        guided.min_similarity,
+    )
+    k = len(found)
+    if not k:
+        return None
+    return WithGuided(
+        src=np.vstack([ms.src, ms.all_src[found.src_index]]),
+        dst=np.vstack([dst, all_dst[found.dst_index]]),
+        scores=np.concatenate([ms.scores, found.similarity.astype(np.float64)]),
+        sample=np.concatenate([sample_mask(sample, len(ms.src)), np.zeros(k, bool)]),
+        fit=replace(fit, inlier_mask=np.concatenate([fit.inlier_mask, np.ones(k, bool)])),
+        pairs=np.vstack(
+            [np.stack([ms.src_index, ms.dst_index], axis=1), np.stack([found.src_index, found.dst_index], axis=1)]
+        ),
+        count=k,
+    )
+
+
+def one_to_one(fit: HomographyFit, pairs: np.ndarray) -> HomographyFit:
+    """``fit`` without the final inliers that share a keypoint (``pairs``: each match's recognition and sorting
+    keypoint index) with an earlier one, the matcher's first: the refit may take back a match the fit had
+    rejected whose keypoint a guided match has taken since."""
+    keep = fit.inlier_mask.copy()
+    seen_src: set[int] = set()
+    seen_dst: set[int] = set()
+    for i in np.flatnonzero(keep):
+        a, b = int(pairs[i, 0]), int(pairs[i, 1])
+        if a in seen_src or b in seen_dst:
+            keep[i] = False
+        else:
+            seen_src.add(a)
+            seen_dst.add(b)
+    return fit if keep.sum() == fit.inliers else replace(fit, inlier_mask=keep)

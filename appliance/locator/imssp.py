@@ -1,5 +1,5 @@
 """IMSSP locator: improved MSRCR -> learned keypoints/descriptors (XFeat, ONNX) -> attention matcher
-(LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (shared geometry in ``base``).
+(LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (the shared fit and verification in ``fit``).
 
 Speed by design: everything that depends on the recognition image alone (enhancement, features of the
 image turned by ``rotations_deg``, 45-degree steps by default) is computed once in ``prepare``, when the
@@ -23,20 +23,16 @@ import cv2
 import numpy as np
 
 from appliance.enhance import improved_msrcr
-from appliance.locator.base import Locator, MatchSet, PreparedTarget
+from appliance.locator.base import Locator
 from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography, unscale_points
 from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
+from appliance.locator.types import MatchSet, PreparedTarget
 from appliance.models.runtime import Features, OnnxSettings, load_models
 
-# Copies whose turn is within this much of the nearest one's (to the rock's estimated turn) are ranked by
-# their evidence, not their angle: the estimate is good to a few degrees, and near half-way between two
-# copies the farther one can match better (bench GD-CX mixed).
+# Copies this near the nearest one's turn rank by evidence, not angle: near half-way the farther one can match better.
 TURN_TIE_DEG = 15.0
-# Descriptor similarity (cosine) a mutual nearest neighbour needs to count as turn evidence. At 0.8, under the
-# harsh light, blur and JPEG of GD-CX mixed too few pairs passed: the turn estimate was more than 22.5 deg off
-# for 15 of 200 pairs and the nearest copy came 3rd or later for 8 (6 of them not found); at 0.7 for none,
-# and 4 of the 9 pairs not found are found. The order on GD-RT full / +45 deg and GD-ST 0.3 alpha is unchanged.
+# Cosine similarity a mutual nearest neighbour needs as turn evidence: low enough for harsh light, blur and JPEG.
 TURN_MIN_SIMILARITY = 0.7
 
 
@@ -101,8 +97,7 @@ class ImsspLocator(Locator):
     def _open_second_opinion(self, settings: LocatorSettings) -> Locator | None:
         """The classical locator asked when the networks find nothing (``locator.imssp.second_opinion``): it
         fails differently (gradient histograms of the unenhanced images, no learned attention), so it finds
-        some of the rocks that harsh light, gloss and dust hide from the networks (README, 'Second opinion
-        and appearance check')."""
+        some of the rocks that harsh light, gloss and dust hide from the networks."""
         detector = self.imssp.second_opinion
         if not detector:
             return None
@@ -140,8 +135,7 @@ class ImsspLocator(Locator):
         # keypoints off the mask are dropped anyway, and eight turned copies of the full frame cost 3x more.
         # Where the sorting camera resolves the rock more coarsely than the recognition image (scale hint < 1),
         # its crop reaches the network enlarged, without the finer detail: the recognition image is low-passed
-        # to the same detail first, so that both descriptors describe the same thing (GD-ST 0.3 alpha, 20
-        # pairs: recall 84.8 -> 88.7 %; README, 'Matching: IMSSP').
+        # to the same detail first, so that both descriptors describe the same thing.
         source, s = prepared.image, self.imssp.network_scale
         hint = prepared.scale_hint
         if self.imssp.recognition_lowpass and hint is not None and 0 < hint < 1.0:
@@ -218,9 +212,8 @@ class ImsspLocator(Locator):
                 continue
             # Where the turn estimate's fit puts this copy's keypoints: only a sorting keypoint near one of them
             # can be a true match. By similarity alone true partners whose descriptors the rock's turn and
-            # light had changed lost their place to clutter (bench GD-RT +-45 deg, GD-CX mixed). The clutter
-            # still fills the budget: the matcher's attention uses it as context (the near ones alone: GD-PH
-            # lost 3 of 160 finds).
+            # light have changed lose their place to clutter. The clutter still fills the budget: the matcher's
+            # attention uses it as context.
             near = None
             if placement is not None:
                 near = _near(_place(turned[i].keypoints_original, placement), all_dst, radius)
@@ -253,9 +246,8 @@ class ImsspLocator(Locator):
                 pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
                 # Judge a turn by how many of its matches one homography explains, not by how many matches
                 # it has: a wrong turn can still give dozens of (inconsistent) matches. Only the matches the
-                # fit will draw on count (at or above fit_min_confidence): with every mutual match output, the
-                # unconfident ones made a weak first matcher look supported, the fallback did not run and the
-                # fit then had too few confident matches (GD-CX mixed pair 96, session 21).
+                # fit will draw on count (at or above fit_min_confidence): the unconfident ones would make a
+                # weak first matcher look supported, and the fallback would not run.
                 voting = self._voting(m.confidences)
                 support = _homography_support(
                     turned[i].keypoints_original[pairs[voting, 0]],
@@ -354,8 +346,8 @@ def _near(points: np.ndarray, candidates: np.ndarray, radius: float) -> np.ndarr
     """Mask over ``candidates``: within ``radius`` of any of ``points``."""
     if not len(points) or not len(candidates):
         return np.zeros(len(candidates), bool)
-    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2, minimised over p before |q|^2 is added: one float32 N x M array (0.3 ms
-    # at 384 x 512; 2.7 ms with three float64 ones). Centred first, so float32 keeps sub-pixel precision.
+    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2, minimised over p before |q|^2 is added: one float32 N x M array instead
+    # of three float64 ones. Centred first, so float32 keeps sub-pixel precision.
     o = candidates.mean(axis=0)
     p = (points - o).astype(np.float32)
     q = (candidates - o).astype(np.float32)
@@ -392,8 +384,7 @@ def _turn_order(
 ) -> tuple[list[int], list[np.ndarray], Fit | None]:
     """Turned copies best first for the matcher. A copy's evidence is how many of its mutual nearest
     neighbours one similarity transform explains, not how many there are: a neighbouring turn (45 degrees
-    off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches
-    (bench GD-RT +-45 deg: the nearest copy came first for 13 of 24 pairs by count, 21 by consistency).
+    off) often has more mutual neighbours, mostly wrong, and then the matcher finds fewer true matches.
     The best copy's fit also measures the rock's turn: the copies nearest to it go first (the nearest, and
     any within TURN_TIE_DEG of as near: half-way between two copies either may match better), the one
     with more evidence first. ``dst``: the sorting keypoints' positions. Also returns each copy's descriptor
@@ -402,8 +393,7 @@ def _turn_order(
     evidence = []
     sims = []
     for t in turned:
-        # One product per copy, used while it is in the cache: one product of all copies' rows was slower
-        # on the bench's pairs (p50 3.9 against 3.5 ms for the eight, 448 x 512 keypoints each).
+        # One product per copy, used while it is in the cache: faster than one product of all copies' rows.
         sim = t.features.descriptors @ fs.descriptors.T
         i0, i1 = _mutual_pairs(sim)
         evidence.append(_turn_evidence(t.keypoints_original[i0], dst[i1], threshold_px))

@@ -32,10 +32,7 @@ class GeometrySettings:
         "prosac", doc="Robust homography estimator; PROSAC needs matches sorted best-first"
     )
     reproj_threshold_px: float = setting(3.0, doc="Inlier threshold in sorting pixels", min=0.1)
-    # A robust estimator stops when the best model so far would have been drawn with this confidence, an
-    # estimate that assumes uniform samples; PROSAC draws from the best-ranked matches first, where a run of
-    # confident near-misses (3-5 px off) can support a model 4-5 px wrong, so it stopped before drawing the
-    # right one (README, "Matching: IMSSP", PROSAC).
+    # PROSAC draws the best-ranked matches first, where confident near-misses can support a wrong model: it draws on.
     confidence: float = setting(
         0.9999999,
         doc="Stopping confidence of the robust fit (higher: more samples before it stops; OpenCV refuses 1)",
@@ -43,11 +40,7 @@ class GeometrySettings:
         max=0.999999999,
     )
     max_iters: int = setting(5000, doc="Most samples the robust fit draws", min=10)
-    # 3.0, the confident matches' threshold, since session 23 (2.5 in session 22, session 21's answer to
-    # near-misses under harsh light: GD-CX mixed P 97.99 -> 97.42 % at 3 px over 40 pairs). Those near-misses
-    # came with the recognition mask grown onto the belt; with the outline alone the least confident matches
-    # (imssp outputs all down to 0) at 2.5-3 px from the fit are right: full datasets GD-ST 0.3 alpha R 95.5 ->
-    # 97.8 %, GD-CX mixed R 95.9 -> 96.9 %, P 98.9 -> 98.7 % (README, "The weak ones within 3 px again").
+    # With keypoints from inside the outline only, weak matches as close to the fit as the confident ones are right.
     weak_match_threshold_px: float = setting(
         3.0,
         doc="Inlier threshold in sorting pixels for the matches outside the robust fit's sample (below "
@@ -60,23 +53,16 @@ class GeometrySettings:
     scale_range: tuple[float, float] = setting(
         (0.25, 6.0), doc="Allowed linear scale recognition -> sorting pixels, sqrt(det)"
     )
-    # 1.1: both cameras look down on a flat belt, so the true ratio is near 1 (at most 1.017 on 320 bench
-    # pairs of four levels); fits tilted up to 1.3 came from inliers on one part of the rock and put the
-    # centre 5-8 mm off (GD-CX mixed pairs 62, 96), while the similarity that then replaces them localizes both.
+    # Both cameras look down on a flat belt (true ratio near 1): a tilted fit has its inliers on one part of the rock.
     max_perspective_ratio: float = setting(
         1.1, doc="Largest ratio of the homogeneous scale w across the target outline (1 = affine)", min=1
     )
     max_anisotropy: float = setting(
         1.6, doc="Largest ratio of the singular values of the linear part (shear/stretch)", min=1
     )
-    # 0 since session 22 (6 before): a keypoint outside the outline lies on the belt or on a neighbour, which do
-    # not move with a rock that slides or turns; the fit took such points in as near-miss inliers (GD-CX mixed,
-    # 20 pairs: P 98.4 -> 99.5 %, R 92.8 -> 93.7 %; README, "The target as drawn, and guided matching").
+    # A keypoint outside the outline lies on the belt or a neighbour, which do not move with the rock.
     mask_dilate_px: int = setting(0, doc="Target outline grown by this much before keypoints are taken", min=0)
-    # 0.5: on the bench, 239 found targets agreed 0.58-1.00 (median 0.98-0.99; the 0.58 a GD-PH pair found but
-    # not localized), while absent targets that a similarity through 14-20 clustered matches "found"
-    # (recognition of one scene, sorting image of another) agreed 0.01-0.21 (README, "Second opinion and
-    # appearance check").
+    # The target itself agrees well above 0.5, another rock that clustered matches happen to fit far below it.
     min_appearance: float = setting(
         0.5,
         doc="Lowest band-passed texture correlation between the target in the recognition image and the found "
@@ -93,9 +79,7 @@ class GeometrySettings:
 
 @dataclass(frozen=True)
 class MatchRefineSettings:
-    # The network sees the sorting crop resampled to the recognition scale (about 2 sorting pixels per
-    # pixel), so its keypoints are whole pixels there; refining the inliers at full resolution recovers
-    # the sorting camera's precision before the final fit.
+    # The network's keypoints are whole pixels of the resampled crop: refining at full resolution restores precision.
     enabled: bool = setting(True, doc="Sub-pixel refinement of the inliers by normalised cross-correlation")
     patch_px: int = setting(15, doc="Side of the patch searched for, in sorting pixels (odd)", min=5, max=63)
     search_px: int = setting(4, doc="Search radius around the fitted position, in sorting pixels", min=1, max=16)
@@ -104,14 +88,8 @@ class MatchRefineSettings:
 
 @dataclass(frozen=True)
 class GuidedMatchSettings:
-    # After the fit is verified (never before: these matches exist because the fit predicts them), each
-    # recognition keypoint in no inlier (unmatched, or in a match the fit rejected) is looked for where the
-    # homography puts it; a sorting keypoint there, in no inlier, whose descriptor is the mutual best joins the
-    # result (appliance.locator.guided). The radius is tighter than the refit's 3 px (which would keep a guided
-    # match up to that far): these matches exist only because the fit predicts them; at 3 px the held-out
-    # photographs lost precision (GD-PH, 80 pairs: P 93.2 -> 92.9 %; README, "The target as drawn, and guided
-    # matching").
     enabled: bool = setting(True, doc="Add the keypoint pairs the verified homography and the descriptors agree on")
+    # Tighter than the refit's 3 px: these matches exist only because the fit predicts them (appliance.locator.guided).
     radius_px: float = setting(
         2.5, doc="How near the homography's prediction a sorting keypoint must lie, in sorting pixels", min=0.5, max=8
     )
@@ -167,11 +145,7 @@ class ImsspSettings:
         "< 1), the recognition image is reduced to that resolution and enlarged back before its features are "
         "extracted, so that both images carry the same detail",
     )
-    # The matcher's output threshold (onnx.match_threshold) is lower: its least confident right matches are
-    # recall, but under harsh conditions its least confident wrong ones, voting in PROSAC, carried wrong models
-    # (GD-CX mixed P 98.37 -> 97.84 % over 200 pairs at 0.02; 98.17 with this floor). They join the result only
-    # where the model that the confident ones fitted agrees with them, within geometry.weak_match_threshold_px
-    # (README, "Match threshold 0.02, fit floor 0.05" and "Every mutual match, the weak ones within 2.5 px").
+    # The least confident matches, voting, carry wrong models under harsh light: they only join a fit that agrees.
     fit_min_confidence: float = setting(
         0.05,
         doc="Matches below this matcher confidence take no part in the robust fit (samples or votes); the "
@@ -208,8 +182,7 @@ class ImsspSettings:
 
 @dataclass(frozen=True)
 class SuperPointSuperGlueSettings:
-    # The superpoint+superglue backend runs the imssp pipeline (locator.imssp: MSRCR, turns, crop,
-    # refinement) with these models instead of XFeat + LighterGlue.
+    # The superpoint+superglue backend runs the imssp pipeline (locator.imssp) with these models instead.
     onnx: SpsgOnnxSettings = field(default_factory=SpsgOnnxSettings)
 
 
