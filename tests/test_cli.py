@@ -108,9 +108,9 @@ def test_match_reports_not_found_on_unrelated_images(tmp_path: Path) -> None:
     assert out.stdout.startswith("not found:")
 
 
-def test_readme_register_table_is_generated_from_the_map() -> None:
-    readme = (REPO_ROOT / "README.md").read_text()
-    assert markdown_table(load_register_map()) in readme
+def test_integrator_doc_register_table_is_generated_from_the_map() -> None:
+    doc = (REPO_ROOT / "docs" / "integrator.md").read_text(encoding="utf-8")
+    assert markdown_table(load_register_map()) in doc, "run `make doc-tables`"
 
 
 def test_log_lines_are_one_event_each_and_pymodbus_frame_dumps_are_cut(capsys: pytest.CaptureFixture[str]) -> None:

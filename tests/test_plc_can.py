@@ -70,9 +70,9 @@ def test_dbc_bits_match_the_register_map() -> None:
     assert all(dbc.message(n).length <= 8 for n in dbc.ids)
 
 
-def test_readme_can_table_is_generated_from_the_dbc() -> None:
-    readme = (REPO_ROOT / "README.md").read_text(encoding="utf-8")
-    assert markdown_table(load_dbc(DBC)) in readme, "run `make readme-table`"
+def test_integrator_doc_can_table_is_generated_from_the_dbc() -> None:
+    doc = (REPO_ROOT / "docs" / "integrator.md").read_text(encoding="utf-8")
+    assert markdown_table(load_dbc(DBC)) in doc, "run `make doc-tables`"
 
 
 def test_target_frames_round_trip_to_the_step() -> None:
