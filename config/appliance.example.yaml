@@ -1,431 +1,386 @@
 # Gangue sorter vision appliance - example configuration (/etc/gangue/appliance.yaml).
 #
-# Every key the appliance knows is listed here with its default; unknown keys are refused at start,
-# and every error names this file, the key path and what is wrong. Relative paths are resolved
-# against the directory of this file. Units are in the key names (_s seconds, _mm millimetres).
+# Every key the appliance knows is listed here with its default and, in one line, why that value; unknown
+# keys are refused at start, and every error names this file, the key path and what is wrong. Relative
+# paths are resolved against the directory of this file. Units are in the key names (_s seconds, _mm
+# millimetres). docs/matching.md explains the locator's settings at length.
 
 # --- Recognition source: the spool the upstream recognition system writes into ----------------
 spool:
-  # Where <id>.png and then <id>.json are dropped. claimed/, done/ and failed/ are made inside.
+  # Where the recognition system drops <id>.png then <id>.json; claimed/, done/ and failed/ are made inside.
   directory: /var/lib/gangue/spool
-  # How often the spool is scanned for new pairs.
+  # 20 ms between scans: a new pair waits at most a fraction of the belt's travel to the sorting camera.
   poll_interval_s: 0.02
-  # Larger recognition JSON files are refused (moved to failed/ with a reason).
+  # 1 MB is far above any real recognition JSON: larger files are refused (failed/) rather than parsed.
   max_json_bytes: 1000000
-  # A JSON whose image has not appeared after this long fails as "missing image".
+  # The image is written before its JSON; 2 s covers a slow network file system, then "missing image".
   image_wait_s: 2.0
 
 # --- Calibration -----------------------------------------------------------------------------------
 calibration:
-  # Sorting calibration: belt homography, optional intrinsics, encoder counts/mm, camera offset.
-  # The appliance refuses to start when it is missing or invalid.
+  # The sorting calibration (belt homography, intrinsics, encoder scale, offset): without it the appliance refuses to start.
   file: /etc/gangue/calibration/sorting.yaml
 
 # --- Tracker ---------------------------------------------------------------------------------------
 tracking:
-  # Belt x (sorting frame, mm) at which a target's predicted centre triggers the sorting camera.
+  # 0: the sorting frame's origin, which the calibration places in the camera's view; move it where a rock is fully seen.
   trigger_line_mm: 0.0
-  # Width of the encoder counter; counts wrap modulo 2**bits.
+  # The PLC's encoder counter is 32 bits wide; counts wrap modulo 2**bits.
   encoder_bits: 32
-  # Time window of encoder samples used for the belt speed estimate.
+  # 0.5 s of encoder samples averages out count jitter and still follows a belt speeding up or slowing down.
   speed_window_s: 0.5
-  # Belt speeds below this count as a stopped belt.
+  # Below 2 mm/s the belt is stopped: encoder jitter of a standing belt stays under it.
   stopped_below_mm_s: 2.0
-  # No encoder sample for this long means the encoder link is dead (not a stopped belt).
+  # 0.5 s without an encoder sample (100 polls at 200 Hz) means a dead encoder link, not a stopped belt.
   encoder_stale_s: 0.5
-  # Target size assumed when the recognition JSON gives no size_mm.
+  # 220 mm: the size of a typical rock, used when the recognition JSON gives no size_mm.
   default_target_size_mm: 220.0
-  # A target that has not reached the trigger line after this long fails as "expired".
+  # 120 s is longer than any belt travel from recognition to trigger line: an older target has been missed ("expired").
   max_target_age_s: 120.0
-  # Margin (mm) around the predicted target searched in the sorting image: covers slip and drift.
+  # 90 mm around the predicted target covers belt slip and tracking drift between the two cameras.
   search_margin_mm: 90.0
 
 # --- Encoder source --------------------------------------------------------------------------------
 encoder:
-  # Backend: modbus (a counter register of the PLC, polled) or can (an encoder that is a CAN node and
-  # sends ENCODER_COUNT frames, see config/gangue.dbc).
+  # modbus: the PLC's counter register, polled; can: an encoder node sending ENCODER_COUNT frames (config/gangue.dbc).
   backend: modbus
-  # Polling rate; each sample is stamped with the midpoint of its request.
+  # 200 Hz polling stamps each count to within a few milliseconds at belt speed.
   poll_hz: 200.0
-  # Samples whose round trip / 2 exceeds this are not used: their timestamp is too uncertain.
+  # Samples whose round trip / 2 exceeds 2.5 ms are dropped: their timestamp is too uncertain.
   max_sample_uncertainty_s: 0.0025
   modbus:
-    # PLC address and Modbus TCP port.
+    # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10
+    # The Modbus TCP standard port.
     port: 502
-    # Modbus unit / device id.
+    # Unit id 1: the PLC answers as the first device on its Modbus server.
     device_id: 1
-    # Timeout of one Modbus request.
+    # 0.5 s: a healthy PLC answers in milliseconds; longer means the link is down.
     timeout_s: 0.5
-    # Order of the two 16-bit words of 32-bit values: ABCD (high word first) or CDAB.
+    # ABCD (high word first) matches the PLC program of config/modbus_map.yaml; CDAB for PLCs that swap.
     word_order: ABCD
-    # Register map shared with the PLC program (default: config/modbus_map.yaml of this release).
+    # The register map shared with the PLC program (config/modbus_map.yaml of this release).
     register_map: modbus_map.yaml
   can:
-    # python-can interface (socketcan in production; virtual, in-process only, in tests) and channel.
+    # socketcan is Linux's CAN stack, used in production (virtual: in-process only, in tests).
     interface: socketcan
+    # can0: the sorter's first (only) CAN interface.
     channel: can0
-    # Bit rate handed to the interface; 0 leaves it as configured (socketcan: `ip link set can0 type
-    # can bitrate 500000 restart-ms 100`).
+    # 0 leaves the bit rate as the interface is configured (`ip link set can0 type can bitrate 500000 restart-ms 100`).
     bitrate: 0
-    # DBC file describing the frames (default: config/gangue.dbc of this release).
+    # The frames' description shared with the PLC and encoder node (config/gangue.dbc of this release).
     dbc: gangue.dbc
-    # After bus-off or a failed open the bus is re-opened with exponential backoff up to the cap.
+    # After bus-off or a failed open, re-open after 0.2 s: a bus that recovers at once loses few frames.
     reopen_delay_s: 0.2
+    # The re-open delay doubles up to 5 s, so a dead bus does not flood the log.
     reopen_delay_max_s: 5.0
-    # No ENCODER_COUNT frame for this long: the encoder link is dead ("stale", not a stopped belt).
+    # 0.2 s without ENCODER_COUNT frames (the node sends many a second): the encoder link is dead ("stale").
     timeout_s: 0.2
 
 # --- Sorting camera --------------------------------------------------------------------------------
 camera:
-  # Backend: aravis (GenICam: GigE Vision / USB3 Vision cameras, through Aravis), v4l2 (USB/UVC
-  # cameras through OpenCV), files (images from disk, for commissioning and replay). Check a camera
-  # with `gangue camera list` and `gangue camera grab --config FILE --out frame.png`.
+  # files (images from disk) until a camera is configured; aravis for GenICam GigE/USB3 cameras, v4l2 for USB/UVC.
   backend: files
-  # Longest wait for a triggered frame.
+  # 1 s: a triggered frame arrives within one exposure and transfer; longer means the camera is gone.
   grab_timeout_s: 1.0
-  # software: the appliance triggers the camera when a target reaches the trigger line (encoder
-  # tick); hardware: the camera's trigger input is wired to the encoder (aravis only; the line is
-  # camera.aravis.trigger_line).
+  # software: the appliance triggers at the trigger line; hardware: the encoder drives the camera's input (aravis).
   trigger: software
-  # Exposure time in microseconds; null = leave the camera's setting (V4L2: manual exposure is
-  # switched on and the value sent in the driver's 100 us units).
+  # null leaves the camera's exposure, set once at commissioning (`gangue camera grab`).
   exposure_us: null
-  # Gain (GenICam Gain, usually dB; V4L2: the driver's raw value); null = leave the camera's.
+  # null leaves the camera's gain, set once at commissioning.
   gain: null
-  # GenICam PixelFormat: Mono8, Mono16, RGB8, BGR8, BayerRG8/GR8/GB8/BG8; empty = the camera's.
-  # Frames are handed to the locator as 8-bit BGR whatever the camera sends. (V4L2: camera.v4l2.fourcc.)
+  # Empty keeps the camera's pixel format; frames reach the locator as 8-bit BGR whatever it is.
   pixel_format: ""
-  # Region of interest in sensor pixels; width = height = 0 leaves the camera's region (offsets 0).
+  # 0 (with height 0) keeps the camera's full region: the search box is cut from it in software.
   width: 0
+  # 0 (with width 0) keeps the camera's full region.
   height: 0
+  # 0: no offset, as the full region needs.
   offset_x: 0
+  # 0: no offset, as the full region needs.
   offset_y: 0
-  # A camera that stops answering mid-run (cable pulled, power cut) is reopened on the next
-  # trigger after this wait, doubled after each failed attempt up to the cap. Meanwhile triggers
-  # fail at once with a "disconnected" error (the targets fail, the service keeps running).
+  # A camera that stops answering is reopened on the next trigger after 0.5 s (targets fail meanwhile).
   reconnect_delay_s: 0.5
+  # The reopen wait doubles up to 10 s, so an unplugged camera does not flood the log.
   reconnect_delay_max_s: 10.0
   files:
-    # Folder, or glob, of image files served in sorted order, one per trigger.
+    # The folder, or glob, of images served in sorted order, one per trigger.
     pattern: /var/lib/gangue/replay/*.png
-    # Start again at the first file after the last.
+    # Start again at the first file after the last, so a replay runs as long as the service.
     loop: true
   aravis:
-    # Camera to open: Aravis device id (Vendor-Model-Serial, as `gangue camera list` prints it),
-    # serial number, IP address or MAC; empty = the first camera found.
+    # Empty opens the first camera found: a sorter has one (else the id `gangue camera list` prints).
     device: ""
-    # TriggerSource used when trigger is hardware.
+    # Line0: the first opto-isolated input, where the encoder's trigger is wired when trigger is hardware.
     trigger_line: Line0
-    # Stream buffers queued to the camera.
+    # 4 stream buffers: one being filled, one being read, two spare.
     buffers: 4
-    # GigE Vision packet size in bytes; 0 = negotiate the largest the network carries (jumbo frames).
+    # 0 negotiates the largest GigE packet the network carries (jumbo frames where the switch allows).
     packet_size: 0
   v4l2:
-    # Device path; /dev/v4l/by-id/... names the same camera after re-plugging.
+    # /dev/video0: the first video device (/dev/v4l/by-id/... names the same camera after re-plugging).
     device: /dev/video0
-    # Pixel format requested from the driver (MJPG, YUYV, ...); empty = the driver's default.
+    # MJPG lets USB 2 cameras deliver full resolution at full rate.
     fourcc: MJPG
-    # Frame rate requested from the driver; 0 = leave the driver's.
+    # 0 leaves the driver's frame rate: the appliance triggers single frames.
     fps: 0.0
 
 # --- Locator (matching) ----------------------------------------------------------------------------
 locator:
-  # Backend: imssp (improved MSRCR + XFeat + LighterGlue in ONNX Runtime), superpoint+superglue (the
-  # same pipeline with the seed's networks) or classical (ORB/AKAZE/SIFT);
-  # delayed (tests and soaks only): the `inner` backend plus a fixed extra time per target.
+  # imssp (improved MSRCR + XFeat + LighterGlue, ONNX Runtime) locates the most targets (docs/matching.md: the others).
   backend: imssp
   imssp:
-    # Improved MSRCR on both images before feature extraction (the seed's step 1).
+    # The improved MSRCR evens out harsh light and dust before the networks see the images (the seed's step 1).
     enhance: true
-    # Recognition features are also computed turned by these angles (degrees, clockwise): a rock can
-    # land any way up and learned descriptors tolerate only about +-25 degrees.
+    # Eight turns 45 degrees apart: a rock lands any way up and learned descriptors tolerate only about +-25 degrees.
     rotations_deg: [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]
-    # Turned copies tried with the matcher, the one nearest the turn estimated from descriptors first; the
-    # next only while one homography explains fewer than 2 x geometry.min_inliers of the matches so far.
+    # 2: the turn nearest the descriptors' estimate, and the next only while its homography is weakly supported.
     rotation_candidates: 2
-    # Give the matcher only this many sorting keypoints, those most similar to a recognition descriptor
-    # (0: all of them). 256 against all 512, 108 bench pairs (6 a level): P 99.5 / R 93.0 against
-    # 98.7 / 93.3, every pair localized by both, sorting-time matching 15-25 ms faster.
+    # The 256 sorting keypoints most like a recognition descriptor go to the matcher: faster, every pair still localized.
     sorting_preselect: 256
-    # When the turn estimate's similarity fit explains at least preselect_min_evidence descriptor pairs,
-    # the sorting keypoints within this many network pixels of a recognition keypoint placed by that fit
-    # are pre-selected first, the most similar of the rest fill the budget (0: by similarity alone).
-    # 280 bench pairs (GD-RT, GD-CX, GD-ST, 20 a level): R 94.2 -> 95.4 % (GD-RT full 92.5 -> 96.9,
-    # GD-CX mixed 80.0 -> 82.7), P 99.6 % both, every pair localized (README, 'Matching: IMSSP').
+    # Sorting keypoints within 12 network px of where the turn estimate places a recognition keypoint go first: more recall.
     preselect_radius_px: 12.0
+    # 10 descriptor pairs make the turn estimate's fit trustworthy enough to place the pre-selection.
     preselect_min_evidence: 10
-    # Resample the sorting crop to the recognition image's scale before matching.
+    # The sorting crop is resampled to the recognition image's scale: the networks then see one scale.
     rescale: true
-    # Longest side of the (rescaled) sorting crop given to the network.
+    # 960 px bounds the crop the networks get, so a large search box cannot stall the pipeline.
     max_crop_side_px: 960
-    # Matches below this matcher confidence take no part in the robust fit (samples or votes); the refit
-    # takes in those the fitted homography agrees with (within geometry.weak_match_threshold_px). The
-    # matcher outputs down to onnx.match_threshold (0.02 then, 0 now): all voting, its least confident
-    # wrong matches carried wrong fits under harsh conditions (GD-CX mixed precision 98.37 -> 97.84 % over
-    # 200 pairs at 0.02; with this floor 98.17 %). 0: every match fits.
+    # Matches below 0.05 confidence stay out of the robust fit (their wrong ones carry wrong fits); the refit may take them in.
     fit_min_confidence: 0.05
-    # Both images reach the networks at this fraction of the recognition scale: fewer pixels, faster
-    # extraction, coarser keypoints (the refinement still works at full sorting resolution). 0.8 against 1.0,
-    # 180 bench pairs: sorting-time p50 -20 %, P 99.5 -> 99.1 %, R 96.9 -> 95.2 % (README, 'IMSSP speed').
+    # 1.0: the networks see full recognition scale; smaller is faster but loses recall.
     network_scale: 1.0
-    # Where the sorting camera resolves the rock more coarsely than the recognition image (scale hint < 1), the
-    # recognition image is reduced to that resolution and enlarged back before its features are extracted,
-    # so that both images carry the same detail (GD-ST 0.3 alpha, 20 pairs: R 84.8 -> 88.7 %).
+    # A coarser sorting view is met by a recognition image reduced to the same detail: recall rises on scale changes.
     recognition_lowpass: true
-    # Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them (a scale
-    # change of up to 31 px per side).
+    # false: shrinking to the network's multiple of 32 px (at most 31 px a side) keeps its input smaller than padding.
     pad: false
-    # Recognition features are extracted on the target's bounding box grown by this much (px), not on
-    # the whole frame (eight turned copies of it cost 3x more); 0 = the whole recognition image.
+    # 0: the whole recognition image, prepared before the rock reaches the camera (off the time-critical path).
     recognition_context_px: 0
-    # When the networks' matches give no verified target, match the same search region again with this
-    # classical detector (the classical section's budget and ratio test, the same geometry checks) and
-    # take its result if it passes them: sift (default), akaze, orb, or "" for none. It finds rocks that
-    # harsh light, gloss and dust hide from the networks (README, 'Second opinion and appearance
-    # check').
+    # sift looks again where the networks find nothing (rocks hidden by harsh light, gloss and dust); "" for none.
     second_opinion: sift
     onnx:
-      # Folder with manifest.json, xfeat.onnx, lighterglue.onnx (default: models/ of this release).
+      # The models shipped with this release (manifest.json, xfeat.onnx, the matchers).
       models_dir: ../models
-      # ONNX Runtime intra-op threads per session (0: all cores).
+      # 2 intra-op threads per session: the extractor and matcher share the sorter's CPU with numpy/OpenCV (0: all cores).
       threads: 2
-      # Execution providers in order of preference: cpu, cuda, tensorrt (one the build lacks is an error).
+      # cpu: the sorter has no accelerator; cuda or tensorrt where the build and machine have one.
       providers: [cpu]
-      # Matcher model: lighterglue-belt-d4 (default), LighterGlue stopped after 4 layers and fine-tuned
-      # on simulated belt scenes and real photo warps (gangue models finetune; README, 'Held-out
-      # check'). Or lighterglue, the published network (all 6 layers), or lighterglue-d4 /
-      # lighterglue-d3, the published network stopped after 4 / 3 layers (README, 'IMSSP speed').
+      # lighterglue-belt-d4: LighterGlue stopped after 4 layers and fine-tuned on belt scenes, fastest at equal accuracy.
       matcher: lighterglue-belt-d4
-      # A deeper matcher run on the same turned copy when one homography explains fewer than
-      # 2 x geometry.min_inliers of the first matcher's matches: the published network where the
-      # fine-tuned one is weakly supported (empty: none; fastest, a few more rocks missed).
+      # The published 6-layer LighterGlue re-matches where the fine-tuned one is weakly supported; empty: none.
       fallback_matcher: lighterglue
-      # Keypoint budget of the recognition image (extracted before the rock reaches the camera; the
-      # matcher's attention, on the time-critical path, grows with it). 384 against 512 (README, 'IMSSP
-      # speed'): p50 -5 %, the same precision and localization on GD-CX mixed at 200 pairs.
+      # 384 recognition keypoints: the matcher's time grows with them, and 512 localize no more rocks.
       top_k_recognition: 384
-      # Keypoint budget of the sorting crop (on the time-critical path).
+      # 512 sorting keypoints: the pool from which imssp.sorting_preselect picks the matcher's 256.
       top_k_sorting: 512
-      # Matches with a lower confidence are dropped (upstream 0.1). The fine-tuned matcher is less sure of
-      # right matches than the published one: 0.05 -> 0.02, with imssp.fit_min_confidence keeping the ones
-      # below 0.05 out of the fit, raised recall on all 18 levels over the full datasets (R 97.2 -> 97.6 %;
-      # P 99.5 % both, GD-CX mixed 98.37 -> 98.17 %); GD-PH (80 pairs) R 86.3 -> 86.7 %. Since session 21
-      # 0: every mutual match, those below 0.05 joining the fit within geometry.weak_match_threshold_px
-      # (360 bench pairs: R 98.1 -> 98.4 %, GD-ST 0.3 alpha 90.7 -> 93.9 %, GD-CX mixed P 98.25 -> 98.37 %).
+      # 0: every mutual match is output; imssp.fit_min_confidence decides which take part in the fit.
       match_threshold: 0.0
-      # ONNX Runtime worker threads busy-wait for work while a run is in progress (a run is about a
-      # thousand small operators: waking a sleeping thread for each costs more).
+      # Threads busy-wait during a run: waking a sleeping one for each of about a thousand small operators costs more.
       allow_spinning: true
-      # ... and after it returns (off: they stop then; on, on 2 cores the two sessions' threads and
-      # the numpy/OpenCV work between runs take the CPU from each other).
+      # No spinning between runs: on 2 cores the sessions' threads would take the CPU from the numpy/OpenCV work.
       spin_between_runs: false
-      # numpy's BLAS threads, process-wide, set when the models load (0: leave them).
+      # 1 BLAS thread, process-wide: numpy's small products gain nothing from more and would compete with ONNX Runtime.
       blas_threads: 1
     msrcr:
-      # Gaussian surround sigmas of the retinex scales (px) and the weight of each scale.
+      # Three retinex scales, small to large surround (px): local contrast, mid detail and overall light (the seed's).
       sigmas: [15.0, 80.0, 250.0]
+      # Equal weights for the three scales (the seed's).
       weights: [0.3333333333333333, 0.3333333333333333, 0.3333333333333333]
-      # G and b in G (R C + b); they cancel under the Eq. 1 normalisation.
+      # G in G (R C + b): it cancels under the Eq. 1 normalisation, kept at the seed's value.
       gain: 5.0
+      # b in G (R C + b): it cancels under the Eq. 1 normalisation, kept at the seed's value.
       offset: 25.0
-      # Colour restoration: alpha in log(alpha I) - log(sum_c I), and its gain beta.
+      # alpha in log(alpha I) - log(sum_c I): the seed's colour-restoration strength.
       alpha: 125.0
+      # The colour restoration's gain beta (the seed's).
       beta_c: 46.0
-      # Eq. 2 power-law exponent.
+      # Eq. 2 power-law exponent 4 (the seed's), which keeps the enhanced image's contrast.
       gamma: 4.0
-      # Eq. 1 grey limits Lclip and Hclip (the seed uses 0 and 255).
+      # Eq. 1 lower grey limit Lclip 0, as the seed uses.
       lclip: 0.0
+      # Eq. 1 upper grey limit Hclip 255, as the seed uses.
       hclip: 255.0
-      # Tail percent clipped before Eq. 1 (0 = the paper's raw min/max).
+      # 0: the paper's raw min/max before Eq. 1, no tails clipped.
       improved_clip_percent: 0.0
-      # Lower bound of Eq. 4's per-pixel exponent beta (0 = as written; 1/e keeps dark tones dark).
+      # 1/e floors Eq. 4's per-pixel exponent beta, so dark tones stay dark (0 = as written).
       beta_floor: 0.36787944117144233
-      # Plain MSRCR (comparison only): tail percent clipped per channel.
+      # 1 % per channel: plain MSRCR's usual clip (comparison only).
       clip_percent: 1.0
-      # Large blurs on a reduced copy (fast) or at full size.
+      # reduced: the large blurs on a reduced copy are several times faster and within a grey level of full size.
       blur: reduced
-      # Largest blur sigma applied at the reduced size.
+      # 5 px: the largest sigma blurred at the reduced size keeps the error under one grey level.
       max_blur_sigma: 5.0
     refine:
-      # Sub-pixel refinement of the inliers at the sorting camera's full resolution (normalised
-      # cross-correlation), then a least-squares refit: the network's keypoints are whole pixels of
-      # the crop resampled to the recognition scale (~2 sorting pixels each).
+      # The network's keypoints are whole pixels of the resampled crop (~2 sorting pixels): refinement sharpens the fit.
       enabled: true
-      # Side of the patch searched for, in sorting pixels (odd).
+      # 15 px patches hold enough texture for a clear correlation peak.
       patch_px: 15
-      # Search radius around the fitted position, in sorting pixels.
+      # 4 px search radius covers the network's keypoint quantisation.
       search_px: 4
-      # Weaker correlation peaks keep the match unrefined.
+      # Correlation peaks below 0.6 are not trusted: the match stays unrefined.
       min_ncc: 0.6
     guided:
-      # After the fit is verified, the recognition keypoints in no inlier are looked for where the
-      # homography puts them; a sorting keypoint there, in no inlier, whose descriptor is the mutual
-      # best joins the result (never evidence for the fit: it runs after the verification).
+      # After verification, keypoint pairs the homography and the descriptors agree on join the result: more final matches.
       enabled: true
-      # How near the homography's prediction a sorting keypoint must lie, in sorting pixels. Tighter
-      # than the fit's 3 px: these matches exist only because the fit predicts them (3 px cost the held-out
-      # photographs precision).
+      # 2.5 px, tighter than the fit's 3 px: these matches exist only because the fit predicts them.
       radius_px: 2.5
-      # Lowest cosine similarity of the two descriptors (L2-normalised, 1 = the same).
+      # 0.5 cosine similarity: the descriptors must still agree, not just the position.
       min_similarity: 0.5
   classical:
-    # Keypoint detector/descriptor: orb, akaze or sift.
+    # orb is the fastest classical detector.
     detector: orb
-    # Keypoint budget per image.
+    # 3000 keypoints per image: enough for textured rocks at classical speed.
     max_features: 3000
-    # Shrink the sorting crop to the recognition image's scale when it is finer (never enlarged): the
-    # detectors are multi-scale, and a quarter of the pixels is about three times faster.
+    # The sorting crop shrinks to the recognition scale where finer: a quarter of the pixels is about three times faster.
     rescale: true
-    # Lowe ratio test threshold.
+    # 0.85: a loose Lowe ratio keeps matches on repetitive rock texture for the robust fit to sort out.
     ratio: 0.85
-    # ORB: FAST corner threshold (lower finds more corners).
+    # 10, below OpenCV's 20: ORB's FAST detector finds corners on low-contrast rock.
     fast_threshold: 10
-    # AKAZE: detector response threshold.
+    # 0.0008, a little below OpenCV's 0.001: more AKAZE keypoints on low-contrast rock.
     akaze_threshold: 0.0008
   superpoint_superglue:
-    # The superpoint+superglue backend (the seed's networks, weights trained in this project by
-    # gangue train) runs the imssp pipeline above (MSRCR, turns, crop, refinement) with these models.
+    # The seed's networks (weights trained here by gangue train) run the imssp pipeline above with these models.
     onnx:
-      # Folder with manifest.json, superpoint.onnx, superglue.onnx (gangue models convert writes one
-      # for licensed reference weights).
+      # The folder gangue models convert writes (manifest.json, superpoint.onnx, superglue.onnx).
       models_dir: ../models/superpoint-superglue
+      # 2 threads per session, as for imssp.
       threads: 2
+      # cpu, as for imssp.
       providers: [cpu]
+      # superglue: the seed's matcher.
       matcher: superglue
+      # Empty: SuperGlue has no deeper variant to fall back to.
       fallback_matcher: ""
+      # 512 recognition keypoints: SuperPoint's budget as exported.
       top_k_recognition: 512
+      # 512 sorting keypoints: SuperPoint's budget as exported.
       top_k_sorting: 512
-      # SuperGlue matches with a lower probability are dropped. The paper's 0.2 suits its full-size
-      # weights; the small ones trained here are less confident (0.05 measured best on held-out photos).
+      # 0.05: the small weights trained here are less confident than the paper's (0.2); best on held-out photos.
       match_threshold: 0.05
+      # Busy-wait during a run, as for imssp.
       allow_spinning: true
+      # No spinning between runs, as for imssp.
       spin_between_runs: false
+      # 1 BLAS thread, as for imssp.
       blas_threads: 1
   delayed:
-    # Backend that does the matching behind the delay: classical or imssp.
+    # classical: the delayed backend (tests and soaks only) needs no models.
     inner: classical
-    # Extra time spent on each delayed target before matching (a huge value hangs the pipeline: the
-    # systemd watchdog test uses that).
+    # 0: no extra time; tests set a delay (a huge one hangs the pipeline for the systemd watchdog test).
     delay_s: 0.0
-    # Delay every Nth target only (1: every target).
+    # 1: every target is delayed.
     every: 1
   geometry:
-    # Robust homography estimator: prosac (matches sorted best-first), ransac, magsac.
+    # prosac draws from the most confident matches first: it finds the right model in fewer samples than ransac.
     method: prosac
-    # Inlier threshold in sorting pixels.
+    # 3 px: the metric's definition of a correct match, and the keypoints' accuracy after refinement.
     reproj_threshold_px: 3.0
-    # Stopping confidence of the robust fit. PROSAC draws from the most confident matches first; where
-    # confident 3-5 px near-misses support a wrong model, 0.999 stopped before it drew the right one (GD-PH
-    # plain pair 5: 6 px off at the outline); 0.9999999 costs no measurable time (geometry p50 0.8 ms).
+    # 0.9999999: confident near-misses cannot stop PROSAC before it draws the right model; it costs no measurable time.
     confidence: 0.9999999
-    # Most samples the robust fit draws.
+    # 5000 samples cap the fit's time on a hopeless match set.
     max_iters: 5000
-    # Inlier threshold for the matches outside the robust fit's sample (imssp: below fit_min_confidence),
-    # which join a fit only this close to it; 0: reproj_threshold_px. 3 since session 23 (2.5 before, when
-    # the recognition mask reached onto the belt and their near-misses cost GD-CX mixed precision): with
-    # the outline alone GD-ST 0.3 alpha recall +2 points, GD-CX mixed precision 99.7 -> 99.6 %.
+    # 3 px for the matches outside the fit's sample (imssp: below fit_min_confidence), as for the rest (0: the same).
     weak_match_threshold_px: 3.0
-    # Least-squares refit on the robust estimator's inliers, then re-select the inliers.
+    # The least-squares refit on the inliers, then re-selecting them, makes the homography more accurate than the sample's.
     refine: true
-    # Fewer inliers: the target counts as not found (reason few_inliers).
+    # 12 inliers: fewer agree by chance too often on other rocks (reason few_inliers).
     min_inliers: 12
-    # Lower inlier ratio: not found.
+    # 0.2: below it the inliers are a chance agreement among mostly wrong matches.
     min_inlier_ratio: 0.2
-    # Allowed linear scale recognition -> sorting pixels.
+    # 0.25-6: every scale between the two cameras the sorter's geometry allows.
     scale_range: [0.25, 6.0]
-    # Largest ratio of the homogeneous scale w across the target outline (1 = affine). Cameras looking
-    # down on a flat belt give nearly 1; a camera tilted towards the belt needs more.
+    # 1.1: cameras looking down on a flat belt give nearly affine homographies (a tilted camera needs more).
     max_perspective_ratio: 1.1
-    # Largest ratio of the singular values of the linear part (shear/stretch).
+    # 1.6: a rock seen by two cameras is not sheared or stretched more than this.
     max_anisotropy: 1.6
-    # Target outline grown by this many pixels before recognition keypoints are taken. 0: the
-    # outline as drawn (the belt and the neighbours around it do not move with the rock).
+    # 0: the outline as drawn: the belt and the neighbours around it do not move with the rock.
     mask_dilate_px: 0
-    # A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity
-    # (rotation, scale, shift) when that passes every check: a few clustered inliers can tilt a full
-    # homography. The result's "model" says which one located the target.
+    # A few clustered inliers can tilt a homography: one refused for its shape gives way to a similarity that passes.
     similarity_fallback: true
-    # Lowest band-passed texture correlation between the target in the recognition image and the found
-    # place in the sorting image (reason "appearance"; 0: not checked). Found targets agree 0.58-1.00,
-    # other rocks that a few matches agreed on 0.01-0.21 (README, 'Second opinion and appearance check').
+    # 0.5 texture correlation: found targets agree 0.58-1.00, other rocks that a few matches agree on 0.01-0.21.
     min_appearance: 0.5
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:
-  # Backend: modbus (Modbus TCP mailbox, config/modbus_map.yaml) or can (frames of config/gangue.dbc).
+  # modbus (Modbus TCP mailbox, config/modbus_map.yaml), as the PLC program ships; can (config/gangue.dbc) otherwise.
   backend: modbus
-  # Targets queued for the PLC; beyond this the oldest is dropped (alarm + counter, never silent).
+  # 256 queued targets cover minutes of a link outage; beyond, the oldest is dropped (alarm + counter, never silent).
   outbox_limit: 256
-  # A queued target older than this (since its sorting image) has passed the robot: it is dropped
-  # with the targets_dropped fault bit and a counter, never silently. Set it to the belt travel time
-  # from the sorting camera to the end of the robot's reach.
+  # 5 s: set it to the belt travel from the sorting camera to the end of the robot's reach; older targets are dropped.
   max_target_age_s: 5.0
-  # Journal targets the PLC has not acknowledged under state_dir (JSON lines, fsync'ed) and replay
-  # them after a restart, without duplicates.
+  # Journal unacknowledged targets under state_dir, so a restart replays them without duplicates.
   journal: true
   modbus:
+    # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10
+    # The Modbus TCP standard port.
     port: 502
+    # Unit id 1, as for the encoder.
     device_id: 1
+    # 0.5 s: a healthy PLC answers in milliseconds.
     timeout_s: 0.5
+    # ABCD, as the PLC program of config/modbus_map.yaml expects.
     word_order: ABCD
+    # The register map shared with the PLC program.
     register_map: modbus_map.yaml
-    # Retries of one request before the link counts as down.
+    # 2 retries ride out a lost packet before the link counts as down.
     retries: 2
-    # Reconnect with exponential backoff from this delay up to the cap.
+    # Reconnect after 0.2 s: a PLC that restarts its server is back quickly.
     reconnect_delay_s: 0.2
+    # The reconnect delay doubles up to 5 s, so a dead PLC does not flood the log.
     reconnect_delay_max_s: 5.0
-    # Heartbeat register increment period.
+    # 0.5 s heartbeat: the PLC program notices a dead appliance within a second.
     heartbeat_period_s: 0.5
-    # How often mailbox acknowledgements are read.
+    # Acknowledgements read every 10 ms: a mailbox slot is free again well before the next target.
     ack_poll_s: 0.01
   can:
+    # socketcan, as for the encoder.
     interface: socketcan
+    # can0, as for the encoder.
     channel: can0
+    # 0 leaves the interface's bit rate, as for the encoder.
     bitrate: 0
+    # The frames shared with the PLC (config/gangue.dbc of this release).
     dbc: gangue.dbc
+    # Re-open after 0.2 s, as for the encoder.
     reopen_delay_s: 0.2
+    # Up to 5 s, as for the encoder.
     reopen_delay_max_s: 5.0
-    # Targets sent and not yet acknowledged at a time (the CAN analogue of the mailbox slots).
+    # 4 targets in flight at a time: the CAN analogue of the Modbus mailbox slots.
     window: 4
-    # A target not acknowledged after this long is sent again with the same seq.
+    # 0.25 s without acknowledgement: the target is sent again with the same seq (the PLC drops duplicates).
     ack_timeout_s: 0.25
-    # Period of the APPLIANCE_HEARTBEAT frame (status and fault bits).
+    # 0.1 s APPLIANCE_HEARTBEAT: the PLC sees status and fault bits ten times a second.
     heartbeat_period_s: 0.1
-    # No PLC_HEARTBEAT frame for this long: the link counts as down and nothing new is sent.
+    # 1 s without PLC_HEARTBEAT (ten missed frames): the link is down and nothing new is sent.
     plc_timeout_s: 1.0
 
 # --- Service: systemd watchdog, health and metrics, graceful stop --------------------------------------
 service:
   http:
-    # Serve GET /metrics (Prometheus text format) and GET /health (JSON document) over HTTP.
+    # GET /metrics (Prometheus) and GET /health (JSON) are how the plant monitors the appliance.
     enabled: true
-    # Address to bind: loopback by default; the plant network only on purpose (no authentication).
+    # Loopback: the endpoints have no authentication, so the plant network reaches them only on purpose.
     host: 127.0.0.1
-    # Port (0: any free port; the one chosen is logged and shown in the systemd STATUS line).
+    # 9310: a fixed port the monitoring can be pointed at (0: any free port, logged and in the systemd STATUS).
     port: 9310
-  # A pipeline thread (encoder, control, locate, prepare, status) that has not come round its loop
-  # for this long counts as hung: WATCHDOG=1 pings stop and systemd (WatchdogSec) restarts the service.
+  # 10 s without a pipeline thread coming round its loop is a hang: watchdog pings stop, systemd restarts the service.
   watchdog_stall_s: 10.0
-  # At start, wait up to this long for the PLC link before READY=1; READY=1 then comes anyway, with a
-  # STATUS line saying what is degraded.
+  # Wait up to 10 s for the PLC link before READY=1; then READY anyway, with a STATUS saying what is degraded.
   ready_timeout_s: 10.0
-  # On SIGTERM: stop claiming, finish the targets in flight and flush the PLC outbox for up to this long;
-  # what is left stays journalled (and claimed in the spool) and the next start resumes it. Keep it
-  # below the unit's TimeoutStopSec.
+  # On SIGTERM, 10 s to finish the targets in flight and flush the outbox (below the unit's TimeoutStopSec).
   drain_timeout_s: 10.0
 
 # --- Persistent state ------------------------------------------------------------------------------
-# The PLC delivery journal lives here (plc-<backend>-journal.jsonl); the directory must be writable
-# and survive reboots. A journal that cannot be written raises the journal fault bit but does not
-# stop sorting.
+# The PLC delivery journal (plc-<backend>-journal.jsonl) lives here: writable and surviving reboots.
 state_dir: /var/lib/gangue/state
 
 # --- Class codes written to the PLC ----------------------------------------------------------------
+# The codes the PLC program expects for each class.
 classes:
   gangue: 1
   coal: 2
 
-# Log level: DEBUG, INFO, WARNING, ERROR.
+# INFO logs each target's outcome without flooding the journal (DEBUG, INFO, WARNING, ERROR).
 log_level: INFO

@@ -178,7 +178,7 @@ def test_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     sec = subprocess.run(
         ["systemd-analyze", "security", "--offline=yes", str(copy)], capture_output=True, text=True, timeout=60
     )
-    if sec.returncode == 0:  # the exposure score the README reports (lower is better)
+    if sec.returncode == 0:  # the exposure score docs/operations.md reports (lower is better)
         score = float(sec.stdout.rsplit("Overall exposure level for gangue.service:", 1)[1].split()[0])
         assert score <= 2.0, sec.stdout[-400:]
 

@@ -5,8 +5,8 @@ the project's extras installed (``make lock`` builds that environment fresh and 
 
 Every pip install of the project (``make test``, ``make demo``, ``make test-export``, systemd/install.sh)
 passes ``-c constraints.txt``, so CI and the sorter get the set the suite last passed with. A new numpy,
-onnxruntime or ruff then reaches them only through a commit of this file, never unasked (numpy 2.4.6's
-stubs broke mypy on a fresh clone once, 2026-12-20). Local version labels (torch's ``+cpu``) are dropped:
+onnxruntime or ruff then reaches them only through a commit of this file, never unasked (a new release's
+type stubs can break mypy on a fresh clone). Local version labels (torch's ``+cpu``) are dropped:
 ``==2.13.0`` still matches the CPU build, and a machine whose index has only the plain build can use it.
 """
 

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
-import gzip
-import pickle
+import statistics
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -15,9 +14,11 @@ from appliance.base.errors import GangueError
 from appliance.base.machine import machine_info
 from appliance.locator import LocateResult
 from lab.bench import report, stages
-from lab.bench.methods import Method, resolve_methods
+from lab.bench.compare import compare_runs
+from lab.bench.methods import Method, available_methods, parse_variant, resolve_methods
 from lab.bench.metrics import PairMetrics
 from lab.bench.runner import BenchRun, run_bench
+from lab.bench.saved import read_run, write_run
 from simulator.datasets import DATASETS, Pair, get_dataset, pairs_per_level
 from simulator.photos import PhotosMissing, validation_photos
 
@@ -33,7 +34,7 @@ class BenchOptions:
     pairs: int | None = None  # per level; default from --quick
     seed: int = 0
     progress: bool = True
-    save_run: Path | None = None  # keep the per-pair records (pickle) to re-render the reports later
+    save_run: Path | None = None  # keep the per-pair records (JSON, lab/bench/saved.py) to re-render the reports
     # Re-render the reports of saved runs instead of running one; several runs of the same pairs (same
     # datasets, pairs per level and seed) merge into one table, e.g. methods run in parallel processes.
     load_run: Sequence[Path] | None = None
@@ -41,6 +42,10 @@ class BenchOptions:
     pictures_per_dataset: int = 2  # match pictures per method and dataset (first and last level, pair 0)
     stage_speed: bool = True  # time the single-stage targets (improved MSRCR) after the matching
     stages_only: bool = False  # only those (no matching benchmark)
+    # NAME=JSON locator settings overrides benchmarked as methods of their own, each matching alone so that
+    # their stage timings compare (printed after the tables).
+    variants: Sequence[str] | None = None
+    compare: Sequence[Path] | None = None  # two saved runs of the same pairs compared level by level (no matching)
 
 
 def _datasets(names: Sequence[str] | None) -> list[str]:
@@ -71,16 +76,26 @@ def _methods(names: Sequence[str] | None) -> list[Method]:
         raise GangueError(str(exc.args[0])) from None
 
 
+def _with_variants(methods: list[Method], variants: Sequence[str]) -> list[Method]:
+    out = list(methods)
+    for text in variants:
+        try:
+            variant = parse_variant(text)
+        except ValueError as exc:
+            raise GangueError(str(exc)) from None
+        if any(m.name == variant.name for m in out):
+            raise GangueError(f"variant {variant.name}: a method of that name is benchmarked already")
+        out.append(variant)
+    return out
+
+
 def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
     """Saved runs (``--save-run``) merged into one: they must cover the same pairs, and a method may appear
     in only one of them."""
     runs: list[tuple[BenchRun, dict[str, Any]]] = []
     for path in paths:
-        try:
-            saved = pickle.loads(_read_run(Path(path)))  # our own file, written by --save-run
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
-            raise GangueError(f"{path}: cannot read a saved bench run: {exc}") from exc
-        runs.append((saved["run"], dict(saved["meta"])))
+        saved = read_run(Path(path))
+        runs.append((saved.run, saved.meta))
     first, meta = runs[0]
     merged = BenchRun(
         list(first.methods),
@@ -92,7 +107,7 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
         errors=first.errors,
         elapsed_s=first.elapsed_s,
         generation_s=first.generation_s,
-        load_samples=list(getattr(first, "load_samples", [])),
+        load_samples=list(first.load_samples),
     )
     commands = [meta["command"]]
     for path, (other, other_meta) in zip(paths[1:], runs[1:], strict=True):
@@ -106,7 +121,7 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
         merged.skipped.update(other.skipped)
         merged.errors += other.errors
         merged.elapsed_s = max(merged.elapsed_s, other.elapsed_s)
-        merged.load_samples.extend(getattr(other, "load_samples", []))
+        merged.load_samples.extend(other.load_samples)
         commands.append(other_meta["command"])
     if len(runs) > 1:
         meta["command"] = " ; ".join(commands) + "  (separate runs of the same pairs, merged by --load-run)"
@@ -118,12 +133,19 @@ def load_runs(paths: Sequence[Path]) -> tuple[BenchRun, dict[str, Any]]:
 def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
     if options.stages_only:
         return _stages_only(options, argv)
+    if options.compare:
+        if len(options.compare) != 2:
+            raise GangueError("--compare takes two saved runs: A B")
+        print(compare_runs(options.compare[0], options.compare[1], options.methods), end="")
+        return 0
     if options.load_run:
         saved_run, meta = load_runs(options.load_run)
         meta["rendered_by"] = report.command_line(argv)
         return _outputs(options, saved_run, meta)
     datasets = _datasets(options.datasets)
-    methods = _methods(options.methods)
+    variants = list(options.variants or [])
+    named = bool(options.methods or variants)  # else every available method
+    methods = _with_variants(_methods(options.methods) if options.methods or not variants else [], variants)
     pairs = options.pairs if options.pairs is not None else pairs_per_level(options.quick)
     started = _dt.datetime.now(_dt.UTC)
     load_start = report.load_average()
@@ -135,7 +157,11 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         picture_levels.update((d, n) for n in [names[0], names[-1]][: options.pictures_per_dataset])
     pictures: list[Path] = []
 
+    stage_ms: dict[str, dict[str, list[float]]] = {}  # method -> stage -> ms per pair (printed for variants)
+
     def on_pair(pair: Pair, method: Method, result: LocateResult, metrics: PairMetrics) -> None:
+        for key, ms in result.timings_ms.items():
+            stage_ms.setdefault(method.name, {}).setdefault(key, []).append(ms)
         if options.plots_dir is None or pair.scene.index != 0:
             return
         if (pair.scene.dataset, pair.scene.level) not in picture_levels:
@@ -150,16 +176,15 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
     if options.resume:
         if options.save_run is None or not options.save_run.is_file():
             raise GangueError("--resume needs --save-run FILE naming the checkpoint of the interrupted run")
-        try:
-            saved = pickle.loads(_read_run(options.save_run))  # our own file, written by --save-run
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
-            raise GangueError(f"{options.save_run}: cannot read a saved bench run: {exc}") from exc
-        if not saved.get("partial", False):
+        saved = read_run(options.save_run)
+        if not saved.partial:
             raise GangueError(f"{options.save_run}: that run is complete; re-render it with --load-run")
-        resume, old = saved["run"], saved["meta"]
-        if not options.methods:
-            # The saved run's methods, not today's registry (a backend registered since would not resume).
-            methods = _methods([m.name for m in resume.methods])
+        resume, old = saved.run, saved.meta
+        if not named:
+            # The saved run's methods, not today's registry (a backend registered since would not resume);
+            # a variant, which has no preset, by its saved settings.
+            known = available_methods()
+            methods = [known.get(m.name, m) for m in resume.methods]
         started = _dt.datetime.fromisoformat(old["date"])
         load_start = old["load_average_start"]
         resumed_by = [*old.get("resumed_by", []), command]
@@ -173,11 +198,7 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         meta = report.run_meta(run_so_far, command, started, load_start) | extra
         if resumed_by:
             meta["resumed_by"] = resumed_by
-        options.save_run.parent.mkdir(parents=True, exist_ok=True)
-        tmp = options.save_run.with_name(options.save_run.name + ".tmp")
-        data = pickle.dumps({"run": run_so_far, "meta": meta, "partial": partial})
-        tmp.write_bytes(gzip.compress(data, 6) if options.save_run.suffix == ".gz" else data)
-        tmp.replace(options.save_run)  # a kill mid-write leaves the previous checkpoint intact
+        write_run(options.save_run, run_so_far, meta, partial)
 
     # Explicitly named methods must run; of the default (every registered one) those that cannot start are
     # skipped with the reason printed.
@@ -186,11 +207,12 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         datasets,
         pairs,
         options.seed,
-        strict=bool(options.methods) or resume is not None,
+        strict=named or resume is not None,
         progress=options.progress,
         on_pair=on_pair,
         resume=resume,
         checkpoint=lambda r: save(r, partial=True),
+        share_matching=not variants,
     )
     if not result.methods:
         raise GangueError("no bench method could run: " + "; ".join(f"{k}: {v}" for k, v in result.skipped.items()))
@@ -201,6 +223,8 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         meta["resumed_by"] = resumed_by
     save(result, partial=False)
     rc = _outputs(options, result, meta)
+    if variants:
+        print(stage_timings(result, stage_ms), end="")
     if options.plots_dir is not None:
         print(f"wrote {len(pictures)} match pictures under {options.plots_dir / 'matches'}")
     sys.stdout.flush()
@@ -230,6 +254,16 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
     return 0
 
 
+def stage_timings(result: BenchRun, stage_ms: dict[str, dict[str, list[float]]]) -> str:
+    """Each method's prepare and locate stages, p50 ms over the pairs run in this process."""
+    lines = []
+    for m in result.methods:
+        prepare = [r.prepare_ms for r in result.select(method=m.name)]
+        parts = " ".join(f"{k} {statistics.median(v):.1f}" for k, v in stage_ms.get(m.name, {}).items())
+        lines.append(f"{m.name}: prepare {statistics.median(prepare):.1f}, {parts} (p50 ms)")
+    return "\n".join(lines) + "\n"
+
+
 STAGE_NOTE = (
     "Single stages timed alone after the matching (lab/bench/stages.py): the improved MSRCR at the "
     "appliance's settings on the benchmark's own images; a target is met when the median is within it."
@@ -254,10 +288,3 @@ def _stages_only(options: BenchOptions, argv: Sequence[str] | None) -> int:
         report.write_json(options.json_path, {"meta": meta, "stage_speed": rows})
         print(f"wrote {options.json_path}")
     return 0
-
-
-def _read_run(path: Path) -> bytes:
-    """A saved run's bytes; ``.gz`` files (small enough to commit: ~0.6 KB per pair and method) are
-    decompressed."""
-    data = path.read_bytes()
-    return gzip.decompress(data) if path.suffix == ".gz" else data

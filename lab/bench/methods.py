@@ -2,10 +2,13 @@
 
 A preset is one line below. Every backend in ``appliance.locator.registry`` that no preset uses joins the
 benchmark under its backend name with default settings, so a backend registered later is benchmarked at once.
+A variant (``gangue bench --variant NAME=JSON``) is a method made on the command line: a name and the
+``locator`` sections it overrides, on the imssp backend unless it names another (``"backend": "classical"``).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -63,9 +66,9 @@ PRESETS: dict[str, Method] = {
         _preset("imssp-nomsrcr", "imssp", "IMSSP without the improved MSRCR", imssp={"enhance": False}),
         _preset("imssp-ransac", "imssp", "IMSSP with RANSAC instead of PROSAC", geometry={"method": "ransac"}),
         _preset("imssp-eq4", "imssp", "IMSSP, Eq. 4 as written (beta_floor 0)", imssp={"msrcr": {"beta_floor": 0.0}}),
-        # Matchers compared: the published LighterGlue alone, all 6 layers (the default until 2026-12-17), and
-        # stopped after 4 / 3 of its 6 layers (its own trained heads there): the speed it buys. These rows have no
-        # second opinion, so that the found rates compare the networks, not SIFT.
+        # Matchers compared: the published LighterGlue alone, all 6 layers, and stopped after 4 / 3 of its 6
+        # layers (its own trained heads there): the speed it buys. These rows have no second opinion, so that
+        # the found rates compare the networks, not SIFT.
         _preset(
             "imssp-lighterglue",
             "imssp",
@@ -134,3 +137,21 @@ def resolve_methods(names: Sequence[str] | None) -> list[Method]:
         if m not in out:
             out.append(m)
     return out
+
+
+def parse_variant(text: str) -> Method:
+    """``NAME=JSON``: a method of that name with those locator settings overrides (validated when it opens)."""
+    name, sep, overrides = text.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise ValueError(f"variant {text!r}: expected NAME=JSON")
+    try:
+        sections = json.loads(overrides)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"variant {name}: bad JSON: {exc}") from None
+    if not isinstance(sections, dict):
+        raise ValueError(f"variant {name}: the overrides must be a JSON object")
+    backend = sections.pop("backend", "imssp")
+    if not isinstance(backend, str):
+        raise ValueError(f"variant {name}: backend must be a string")
+    return Method(name, backend, f"variant {name}", sections)

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from appliance.locator.base import LocateResult
+from appliance.base.homography import project_points as project
+from appliance.locator import LocateResult
 from calibration.belt_geometry import BeltGeometry, GraspPose
 
 MATCH_THRESHOLD_PX = 3.0
@@ -40,15 +41,6 @@ ANGLE_THRESHOLD_DEG = 2.0
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
-
-
-def project(h: npt.ArrayLike, points: npt.ArrayLike) -> FloatArray:
-    """(N, 2) points through a 3x3 homography."""
-    m = np.asarray(h, dtype=np.float64)
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    q = p @ m[:2, :2].T + m[:2, 2]
-    w = p @ m[2, :2] + m[2, 2]
-    return np.asarray(q / w[:, None], dtype=np.float64)
 
 
 def reprojection_errors(h: npt.ArrayLike, src: npt.ArrayLike, dst: npt.ArrayLike) -> FloatArray:
@@ -95,8 +87,8 @@ def available_correspondences(
     projection of the one lies within threshold of the other.
 
     One-to-one because every matcher's output is (a sorting keypoint is matched at most once): counting
-    each recognition keypoint with a partner instead let two of them claim one sorting keypoint, so a
-    perfect matcher scored below 100 % (measured: 11 % of N_P on GD-ST, where a scale change crowds the
+    each recognition keypoint with a partner would let two of them claim one sorting keypoint, so a
+    perfect matcher would score below 100 % (by 11 % of N_P on GD-ST, where a scale change crowds the
     projected keypoints, and 0-1 % elsewhere)."""
     src = np.asarray(keypoints_src, dtype=np.float64).reshape(-1, 2)
     dst = np.asarray(keypoints_dst, dtype=np.float64).reshape(-1, 2)

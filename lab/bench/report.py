@@ -273,7 +273,7 @@ def run_meta(run: BenchRun, command: str, started: _dt.datetime, load_start: lis
         "pairs": sum(len(get_dataset(d).levels) for d in run.datasets) * run.pairs_per_level,
         "datasets": run.datasets,
         "methods": [m.name for m in run.methods],
-        "load_during_run": load_summary(getattr(run, "load_samples", []), "1-min load average, sampled once per pair"),
+        "load_during_run": load_summary(run.load_samples, "1-min load average, sampled once per pair"),
         "elapsed_s": round(run.elapsed_s, 1),
         "generation_s": round(run.generation_s, 1),
         "errors": run.errors,
@@ -281,7 +281,7 @@ def run_meta(run: BenchRun, command: str, started: _dt.datetime, load_start: lis
 
 
 def machine_line(m: dict[str, Any]) -> str:
-    """Cores, CPU model and (in runs since session 21) its vector extensions, which decide the speed."""
+    """Cores, CPU model and (where recorded) its vector extensions, which decide the speed."""
     line = f"{m['nproc']} cores (nproc), {m['cpu']}"
     if "vector_extensions" in m:
         line += f", vector extensions: {', '.join(m['vector_extensions']) or 'none listed'}"
@@ -331,7 +331,7 @@ def _load_line(load: dict[str, Any] | None) -> str:
 
 
 def summary_block(text: str) -> str:
-    """The text between the summary markers (the README and the results file must agree on it)."""
+    """The text between the summary markers (docs/benchmark.md and the results file must agree on it)."""
     try:
         start = text.index(SUMMARY_BEGIN) + len(SUMMARY_BEGIN)
         end = text.index(SUMMARY_END, start)

@@ -152,7 +152,7 @@ def run_bench(
             raise GangueError("cannot resume: the saved run has other methods, datasets, pairs per level or seed")
         run.records = list(resume.records)
         run.errors, run.generation_s = resume.errors, resume.generation_s
-        run.load_samples = list(getattr(resume, "load_samples", []))
+        run.load_samples = list(resume.load_samples)
         base_elapsed = resume.elapsed_s
         done = {(r.dataset, r.level, r.index) for r in resume.records}
     grouped: dict[str, list[tuple[Method, Locator]]] = {}
