@@ -18,7 +18,6 @@ Faults: ``ack_enabled = False`` (takes nothing, answers nothing), ``ack_delay_s`
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -38,12 +37,17 @@ from drivers.plc.dbc import (
     load_dbc,
 )
 from drivers.plc.settings import BUILTIN_DBC
-from simulator.robot import Receipt, SimulatedRobot
+from simulator.robot import SimulatedRobot
 
 RETAINED_SEQS = 256
 
 
 class SimulatedCanPlc(SimulatedRobot):
+    thread_name = "sim-can-plc"
+    title = "simulated CAN PLC"
+    start_timeout_s = 5.0
+    stop_timeout_s = 5.0
+
     def __init__(
         self,
         channel: str,
@@ -55,63 +59,22 @@ class SimulatedCanPlc(SimulatedRobot):
         heartbeat_period_s: float = 0.05,
         ack_delay_s: float = 0.0,
     ) -> None:
-        super().__init__()
+        super().__init__(encoder=encoder, ack_delay_s=ack_delay_s, heartbeat_period_s=heartbeat_period_s)
         self.dbc = dbc if isinstance(dbc, GangueDbc) else load_dbc(dbc)
         self.channel = channel
         self.interface = interface
-        self.encoder = encoder
         self.encoder_period_s = encoder_period_s
-        self.heartbeat_period_s = heartbeat_period_s
-        self.ack_delay_s = ack_delay_s
-        self.ack_enabled = True
         self.heartbeat_enabled = True
         self.enable = True
         self.reset_faults = False
         self._consumed: deque[int] = deque(maxlen=RETAINED_SEQS)  # retentive
         self._last_seq = 0  # retentive
-        self._incomplete = self._malformed = 0
+        self._malformed = 0
         self._appliance: ApplianceHeartbeat | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._ready = threading.Event()
         self._bus: Any = None
         self._outgoing: deque[can.Message] = deque()  # injected frames, sent by the thread
 
-    # ---------------------------------------------------------------------------- lifecycle
-
-    def start(self) -> None:
-        if self._thread is not None:
-            return
-        self._stop.clear()
-        self._ready.clear()
-        self._thread = threading.Thread(target=self._main, name="sim-can-plc", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(5):
-            raise RuntimeError("simulated CAN PLC did not start")
-
-    def stop(self) -> None:
-        """Close the bus. Safe to call twice."""
-        thread = self._thread
-        if thread is None:
-            return
-        self._stop.set()
-        thread.join(5)
-        self._thread = None
-
-    def restart(self, down_s: float = 0.0) -> None:
-        """Power cycle: volatile state (half-received targets, pending acks) lost; silent for ``down_s``."""
-        self.stop()
-        self._count_restart()
-        if down_s:
-            time.sleep(down_s)
-        self.start()
-
     # -------------------------------------------------------------------------- observation
-
-    @property
-    def incomplete(self) -> int:
-        with self._lock:
-            return self._incomplete
 
     @property
     def appliance_heartbeat(self) -> ApplianceHeartbeat | None:
@@ -152,7 +115,7 @@ class SimulatedCanPlc(SimulatedRobot):
 
     # ------------------------------------------------------------------------------ thread
 
-    def _main(self) -> None:
+    def _thread_main(self) -> None:
         bus = can.Bus(interface=self.interface, channel=self.channel)
         self._bus = bus
         parts: dict[int, dict[str, TargetPart]] = {}
@@ -160,7 +123,7 @@ class SimulatedCanPlc(SimulatedRobot):
         heartbeat, next_hb, next_enc = 0, 0.0, 0.0
         self._ready.set()
         try:
-            while not self._stop.is_set():
+            while not self._stopping.is_set():
                 now = time.monotonic()
                 if self.heartbeat_enabled and now >= next_hb:
                     heartbeat = (heartbeat + 1) & 0xFFFF
@@ -190,6 +153,13 @@ class SimulatedCanPlc(SimulatedRobot):
         finally:
             self._bus = None
             bus.shutdown()
+
+    def _seen(self, slot: int, seq: int) -> bool:
+        return seq in self._consumed
+
+    def _retain(self, slot: int, seq: int) -> None:
+        self._consumed.append(seq)
+        self._last_seq = seq
 
     def _command(self) -> int:
         bits = self.dbc.word_bits["plc_command"]
@@ -227,16 +197,7 @@ class SimulatedCanPlc(SimulatedRobot):
             return
         got = parts.pop(seq, {})
         got[decoded.frame] = decoded
-        with self._lock:
-            if seq in self._consumed:
-                self._redelivered += 1
-                result = "DUPLICATE"
-            elif {"GRASP_POSITION", "GRASP_SHAPE"} <= set(got):
-                self._consumed.append(seq)
-                self._last_seq = seq
-                self._receipts.append(Receipt(seq, 0, assemble_target(got), now))
-                result = "ACCEPTED"
-            else:
-                self._incomplete += 1
-                result = "INCOMPLETE"
+        target = assemble_target(got) if {"GRASP_POSITION", "GRASP_SHAPE"} <= set(got) else None
+        taken = self._latch(0, seq, target, now)
+        result = "ACCEPTED" if taken else "DUPLICATE" if taken is False else "INCOMPLETE"
         acks.append((now + (self.ack_delay_s if result == "ACCEPTED" else 0.0), seq, result))

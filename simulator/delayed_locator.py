@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 
 from appliance.base.errors import ConfigError
-from appliance.locator.base import Box, LocateResult, Locator, MatchSet, PreparedTarget, registry
+from appliance.locator import Box, LocateResult, Locator, MatchSet, PreparedTarget, registry
 from appliance.locator.settings import LocatorSettings
 
 

@@ -418,6 +418,58 @@ class ServiceUnderFaults:
         }
 
 
+@dataclass
+class SorterSetup:
+    """The simulated sorter wired to an appliance: its PLC listening, the calibration saved in the state
+    directory, the configuration for both, and the service under faults (built, not started)."""
+
+    sorter: SimulatedSorter
+    config: ApplianceConfig
+    run: ServiceUnderFaults
+    state_dir: Path
+    tmp: tempfile.TemporaryDirectory[str] | None  # the state directory when the caller gave none
+
+    def cleanup(self) -> None:
+        """Remove the temporary state directory, if one was made."""
+        if self.tmp is not None:
+            self.tmp.cleanup()
+
+
+def set_up_sorter(
+    sorter: SimulatedSorter,
+    state_dir: Path | None,
+    seed: int,
+    log_level: str,
+    locator: str | None,
+    fault_names: Sequence[str],
+    fault_interval_s: float,
+    settings: dict[str, Any] | None,
+    listener: Callable[[TargetEvent], None],
+    tmp_prefix: str,
+) -> SorterSetup:
+    """Start the sorter's PLC and build the appliance against it (``gangue demo`` and its soak): each service
+    generation gets its own simulated sorting camera (seed ``seed + generation``) and ``listener``."""
+    tmp = None
+    if state_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix=tmp_prefix)
+        state_dir = Path(tmp.name)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    sorter.plc.start()
+    save_calibration(sorter.calibration, state_dir / "calibration.yaml")
+    config = demo_config(
+        state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
+    )
+
+    def new_service(generation: int) -> Service:
+        cam = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
+        svc = Service(config, calibration=sorter.calibration, camera=cam)
+        svc.add_listener(listener)
+        return svc
+
+    run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
+    return SorterSetup(sorter, config, run, state_dir, tmp)
+
+
 def run_demo(
     targets: int = 50,
     seed: int = 1,
@@ -432,24 +484,12 @@ def run_demo(
 ) -> dict[str, Any]:
     fault_names = parse_faults(faults)
     logging.getLogger().setLevel(log_level)
-    tmp = None
-    if state_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="gangue-demo-")
-        state_dir = Path(tmp.name)
-    state_dir.mkdir(parents=True, exist_ok=True)
     sorter = SimulatedSorter.build(seed, t0=time.monotonic())
     first_u = -RECOGNITION_OFFSET_MM - 150.0
     sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
     # Building the rocks takes a while; the belt's clock starts once they lie ready, a moment ahead of
     # the service so that the first target finds the appliance warm.
     sorter.belt.t0 = time.monotonic() + 1.5
-    sorter.plc.start()
-    save_calibration(sorter.calibration, state_dir / "calibration.yaml")
-    config = demo_config(
-        state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
-    )
-    camera = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed)
-    recognition = SimRecognitionSystem(sorter.world, sorter.renderer, config.spool.directory, sim_targets, seed)
 
     events: dict[str, list[TargetEvent]] = defaultdict(list)
     expected = {t.target_id for t in sim_targets}
@@ -464,18 +504,11 @@ def run_demo(
                 terminal.add(ev.target_id)
                 bar.update(1)
 
-    def new_service(generation: int) -> Service:
-        cam = (
-            camera
-            if generation == 0
-            else SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
-        )
-        svc = Service(config, calibration=sorter.calibration, camera=cam)
-        svc.add_listener(on_event)
-        return svc
-
-    run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
-    injector = run.injector
+    setup = set_up_sorter(
+        sorter, state_dir, seed, log_level, locator, fault_names, fault_interval_s, settings, on_event, "gangue-demo-"
+    )
+    run, injector = setup.run, setup.run.injector
+    recognition = SimRecognitionSystem(sorter.world, sorter.renderer, setup.config.spool.directory, sim_targets, seed)
     t_start = time.monotonic()
     run.service.start()
     recognition.start()
@@ -495,8 +528,7 @@ def run_demo(
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
     summary.update(run.summary(faults_left))
-    if tmp is not None:
-        tmp.cleanup()
+    setup.cleanup()
     return summary
 
 

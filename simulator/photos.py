@@ -1,7 +1,7 @@
 """Real photographs for the held-out validation dataset (GD-PH): surfaces nothing in the project was tuned on.
 
 The benchmark's own rocks are procedural textures with three scikit-image photos mixed in (gravel, moon,
-grass: simulator.scene._PhotoBank), and the matcher fine-tuning (``gangue models finetune``) renders those
+grass: simulator.scene.textures._PhotoBank), and the matcher fine-tuning (``gangue models finetune``) renders those
 same rocks. A matcher that learned the simulator's textures would look better on the seed's datasets than
 it is. GD-PH dresses every rock in a patch of a photograph from a different set: Debian's opencv-doc images
 (installed by ``make``) and scikit-image photos other than the three, none of them rock or belt pictures.

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
@@ -41,7 +40,7 @@ from drivers.plc.register_map import (
     to_registers,
 )
 from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
-from simulator.robot import Receipt, SimulatedRobot
+from simulator.robot import SimulatedRobot
 
 T = TypeVar("T")
 
@@ -51,6 +50,11 @@ _WRITE_CODE = 16
 
 class SimulatedPlc(SimulatedRobot):
     """Robot PLC on ``host``; ``port=0`` picks a free port (read ``.port`` after ``start``)."""
+
+    thread_name = "sim-plc"
+    title = "simulated PLC"
+    start_timeout_s = 10.0
+    stop_timeout_s = 10.0
 
     def __init__(
         self,
@@ -64,59 +68,20 @@ class SimulatedPlc(SimulatedRobot):
         poll_s: float = 0.002,
         heartbeat_period_s: float = 0.5,
     ) -> None:
-        super().__init__()
+        super().__init__(encoder=encoder, ack_delay_s=ack_delay_s, heartbeat_period_s=heartbeat_period_s)
         self.map = register_map if isinstance(register_map, RegisterMap) else load_register_map(register_map)
         self.word_order: WordOrder = word_order
-        self.encoder = encoder
-        self.ack_enabled = True
-        self.ack_delay_s = ack_delay_s
         self.host = host
         self.port = port
         self.poll_s = poll_s
-        self.heartbeat_period_s = heartbeat_period_s
         self._consumed: dict[int, int] = {}  # slot -> last seq consumed (survives restart())
         self._refusals = 0
         self._restore: list[int] | None = None  # registers to load at the next start (refuse_connections)
-        self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: ModbusTcpServer | None = None
         self._stop_event: asyncio.Event | None = None
-        self._ready = threading.Event()
-        self._start_error: BaseException | None = None
 
-    # ------------------------------------------------------------------------------- lifecycle
-
-    def start(self) -> None:
-        """Start listening (returns once the port is open). No-op when already running."""
-        if self._thread is not None:
-            return
-        self._ready.clear()
-        self._start_error = None
-        self._thread = threading.Thread(target=self._thread_main, name="sim-plc", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(10):
-            raise RuntimeError("simulated PLC did not start within 10 s")
-        if self._start_error is not None:
-            self._thread.join(5)
-            self._thread = None
-            raise RuntimeError(f"simulated PLC could not listen on {self.host}:{self.port}") from self._start_error
-
-    def stop(self) -> None:
-        """Close the server and every connection. Safe to call twice."""
-        thread, loop, stop_event = self._thread, self._loop, self._stop_event
-        if thread is None:
-            return
-        if loop is not None and stop_event is not None:
-            with contextlib.suppress(RuntimeError):  # loop already closed
-                loop.call_soon_threadsafe(stop_event.set)
-        thread.join(10)
-        self._thread = None
-
-    def restart(self) -> None:
-        """Power cycle: stop, then listen again on the same port with all registers reset."""
-        self.stop()
-        self._count_restart()
-        self.start()
+    # -------------------------------------------------------------------------------- faults
 
     def refuse_connections(self, duration_s: float) -> None:
         """Stop listening for ``duration_s`` (connections refused), then listen again, registers kept.
@@ -146,10 +111,6 @@ class SimulatedPlc(SimulatedRobot):
     # ----------------------------------------------------------------------------- observation
 
     @property
-    def running(self) -> bool:
-        return self._thread is not None
-
-    @property
     def refusals(self) -> int:
         with self._lock:
             return self._refusals
@@ -176,6 +137,15 @@ class SimulatedPlc(SimulatedRobot):
         return box.decode_slot(regs, self.word_order)
 
     # ----------------------------------------------------------------------------- server thread
+
+    def _halt(self) -> None:
+        loop, stop_event = self._loop, self._stop_event
+        if loop is not None and stop_event is not None:
+            with contextlib.suppress(RuntimeError):  # loop already closed
+                loop.call_soon_threadsafe(stop_event.set)
+
+    def _start_failure(self) -> str:
+        return f"simulated PLC could not listen on {self.host}:{self.port}"
 
     def _thread_main(self) -> None:
         loop = asyncio.new_event_loop()
@@ -278,21 +248,20 @@ class SimulatedPlc(SimulatedRobot):
         if not st.valid or st.seq == 0 or st.seq == st.ack:
             pending.pop(slot, None)
             return None
-        if slot in pending and pending[slot][0] == st.seq:
-            pass  # latched, waiting for the robot's reaction time
-        else:
-            with self._lock:
-                if self._consumed.get(slot) == st.seq:
-                    self._redelivered += 1
-                else:
-                    self._consumed[slot] = st.seq
-                    self._receipts.append(Receipt(st.seq, slot, st.target, now))
+        if slot not in pending or pending[slot][0] != st.seq:  # else latched, awaiting the robot's reaction time
+            self._latch(slot, st.seq, st.target, now)
             pending[slot] = (st.seq, now + self.ack_delay_s)
         seq, due = pending[slot]
         if now < due:
             return None
         del pending[slot]
         return seq
+
+    def _seen(self, slot: int, seq: int) -> bool:
+        return self._consumed.get(slot) == seq
+
+    def _retain(self, slot: int, seq: int) -> None:
+        self._consumed[slot] = seq
 
     # ------------------------------------------------------------------------------- helpers
 

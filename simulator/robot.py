@@ -1,17 +1,20 @@
-"""What both simulated robot PLCs (Modbus, CAN) share: the receipts, the counters, the lifecycle.
+"""What both simulated robot PLCs (Modbus, CAN) share: the robot program's bookkeeping, its fault switches
+and the lifecycle of the thread that serves the transport.
 
-A simulated PLC latches each target it takes into a ``Receipt`` and counts, in its retentive
-memory, the targets it was offered again (``redelivered``: acknowledged again, never received
-twice). Tests and the demo read these to prove "nothing lost, nothing twice".
+A simulated PLC latches each target it takes into a ``Receipt`` and remembers, in its retentive memory,
+the seqs it consumed: a target offered again with such a seq is counted (``redelivered``: acknowledged
+again, never received twice). Tests and the demo read these to prove "nothing lost, nothing twice".
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import ClassVar, Self
 
 from drivers.plc.register_map import DecodedTarget
 
@@ -27,24 +30,71 @@ class Receipt:
 
 
 class SimulatedRobot(ABC):
-    """Receipts and counters under one lock; ``start``/``stop`` by the transport, ``restart`` counted."""
+    """Receipts and counters under one lock, the robot's fault switches, and one serving thread.
 
-    def __init__(self) -> None:
+    Faults both transports take: ``ack_enabled = False`` (the robot takes no targets), ``ack_delay_s``
+    (slow robot) and ``restart()`` (a power cycle: volatile state lost, retentive memory kept).
+    A transport implements ``_thread_main`` (serve until ``_stopping`` is set, ``_ready`` set once serving)
+    and the retentive memory (``_seen``, ``_retain``).
+    """
+
+    thread_name: ClassVar[str]
+    title: ClassVar[str]  # names the PLC in errors
+    start_timeout_s: ClassVar[float]
+    stop_timeout_s: ClassVar[float]
+
+    def __init__(self, *, encoder: Callable[[], int] | None, ack_delay_s: float, heartbeat_period_s: float) -> None:
+        self.encoder = encoder
+        self.ack_enabled = True
+        self.ack_delay_s = ack_delay_s
+        self.heartbeat_period_s = heartbeat_period_s
         self._lock = threading.Lock()
         self._receipts: list[Receipt] = []
         self._redelivered = 0
+        self._incomplete = 0
         self._restarts = 0
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._ready = threading.Event()
+        self._start_error: BaseException | None = None  # set by _thread_main when it fails before serving
 
-    @abstractmethod
-    def start(self) -> None: ...
+    # ------------------------------------------------------------------------------- lifecycle
 
-    @abstractmethod
+    def start(self) -> None:
+        """Start serving (returns once the server or bus is open). No-op when already running."""
+        if self._thread is not None:
+            return
+        self._stopping.clear()
+        self._ready.clear()
+        self._start_error = None
+        thread = threading.Thread(target=self._thread_main, name=self.thread_name, daemon=True)
+        self._thread = thread
+        thread.start()
+        if not self._ready.wait(self.start_timeout_s):
+            raise RuntimeError(f"{self.title} did not start within {self.start_timeout_s:g} s")
+        if self._start_error is not None:
+            thread.join(5)
+            self._thread = None
+            raise RuntimeError(self._start_failure()) from self._start_error
+
     def stop(self) -> None:
-        """Close the server or bus. Safe to call twice."""
+        """Close the server or bus and every connection. Safe to call twice."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stopping.set()
+        self._halt()
+        thread.join(self.stop_timeout_s)
+        self._thread = None
 
-    def _count_restart(self) -> None:
+    def restart(self, down_s: float = 0.0) -> None:
+        """Power cycle: volatile state lost, retentive memory of consumed seqs kept; silent for ``down_s``."""
+        self.stop()
         with self._lock:
             self._restarts += 1
+        if down_s:
+            time.sleep(down_s)
+        self.start()
 
     def __enter__(self) -> Self:
         self.start()
@@ -54,6 +104,47 @@ class SimulatedRobot(ABC):
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+    @abstractmethod
+    def _thread_main(self) -> None:
+        """Serve the transport until ``_stopping`` is set; set ``_ready`` once serving (or failed)."""
+
+    def _halt(self) -> None:
+        """Wake the serving thread so that it sees ``_stopping`` (a transport waiting on more than that)."""
+        return None
+
+    def _start_failure(self) -> str:
+        return f"{self.title} could not start"
+
+    # --------------------------------------------------------------------------- robot program
+
+    @abstractmethod
+    def _seen(self, slot: int, seq: int) -> bool:
+        """Whether the retentive memory holds ``seq`` as consumed (on ``slot``). Called under the lock."""
+
+    @abstractmethod
+    def _retain(self, slot: int, seq: int) -> None:
+        """Remember ``seq`` as consumed (on ``slot``). Called under the lock."""
+
+    def _latch(self, slot: int, seq: int, target: DecodedTarget | None, now: float) -> bool | None:
+        """The robot offered a target: True when it takes it (a receipt), False for a seq it consumed before
+        (counted in ``redelivered``), None when the target came incomplete (``target`` None, counted)."""
+        with self._lock:
+            if self._seen(slot, seq):
+                self._redelivered += 1
+                return False
+            if target is None:
+                self._incomplete += 1
+                return None
+            self._retain(slot, seq)
+            self._receipts.append(Receipt(seq, slot, target, now))
+            return True
+
+    # ----------------------------------------------------------------------------- observation
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None
 
     @property
     def receipts(self) -> list[Receipt]:
@@ -73,6 +164,12 @@ class SimulatedRobot(ABC):
         """Targets offered again after they were consumed (re-acknowledged, not received again)."""
         with self._lock:
             return self._redelivered
+
+    @property
+    def incomplete(self) -> int:
+        """Targets committed with parts missing (on CAN, where a target comes in several frames)."""
+        with self._lock:
+            return self._incomplete
 
     @property
     def restarts(self) -> int:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import re
 import statistics
-import tempfile
 import threading
 import time
 from array import array
@@ -38,17 +37,14 @@ import numpy as np
 from tqdm import tqdm
 
 from appliance.base.errors import GangueError
-from appliance.service.pipeline import Service, TargetEvent, failure_kind
-from calibration.model import save_calibration
+from appliance.service.pipeline import TargetEvent, failure_kind
 from simulator.belt import BeltProfile
-from simulator.camera import SimCamera
 from simulator.demo import (
     GROUP_SPACING_MM,
     RECOGNITION_OFFSET_MM,
-    ServiceUnderFaults,
     SimulatedSorter,
-    demo_config,
     parse_faults,
+    set_up_sorter,
 )
 from simulator.recognition import SimRecognitionSystem
 from simulator.robot import Receipt
@@ -152,11 +148,6 @@ def run_soak(
 ) -> dict[str, Any]:
     fault_names = parse_faults(faults)
     logging.getLogger().setLevel(log_level)
-    tmp = None
-    if state_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="gangue-soak-")
-        state_dir = Path(tmp.name)
-    state_dir.mkdir(parents=True, exist_ok=True)
     warmup_s = min(60.0, duration_s / 5) if warmup_s is None else warmup_s
     profile = BeltProfile(speed_mm_s=rate / len(ROW_V_MM) * GROUP_SPACING_MM)
     sorter = SimulatedSorter.build(
@@ -168,22 +159,12 @@ def run_soak(
         sorting_mm_per_px=SOAK_SORTING_MM_PER_PX,
     )
     world = sorter.world
-    sorter.plc.start()
-    save_calibration(sorter.calibration, state_dir / "calibration.yaml")
-    config = demo_config(
-        state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
-    )
-    recognition = SimRecognitionSystem(world, sorter.renderer, config.spool.directory, [], seed, endless=True)
     tally = Tally()
-
-    def new_service(generation: int) -> Service:
-        cam = SimCamera(config.camera, world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
-        svc = Service(config, calibration=sorter.calibration, camera=cam)
-        svc.add_listener(tally)
-        return svc
-
-    run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
-    injector, corrupt = run.injector, run.corrupt
+    setup = set_up_sorter(
+        sorter, state_dir, seed, log_level, locator, fault_names, fault_interval_s, settings, tally, "gangue-soak-"
+    )
+    run, injector, corrupt = setup.run, setup.run.injector, setup.run.corrupt
+    recognition = SimRecognitionSystem(world, sorter.renderer, setup.config.spool.directory, [], seed, endless=True)
 
     # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
     stop_feed = threading.Event()
@@ -343,6 +324,5 @@ def run_soak(
         and growth <= MAX_RSS_GROWTH_PCT
         and (not corrupt.ids or summary["corrupt_moved_aside"] == len(corrupt.ids))
     )
-    if tmp is not None:
-        tmp.cleanup()
+    setup.cleanup()
     return summary

@@ -1,6 +1,6 @@
 """A short soak (``gangue demo --soak``): the endless simulated belt under every fault, nothing lost.
 
-The 10-minute soak of the README is the same function with ``duration_s=600``; here it runs for
+The 10-minute soak of docs/operations.md is the same function with ``duration_s=600``; here it runs for
 32 s at 6 targets per second (the shared CI CPU), so throughput and memory are reported, not asserted.
 """
 
