@@ -1,6 +1,6 @@
 """Recognition source: the spool directory the upstream recognition system drops targets into.
 
-Protocol (also in the README): the recognition system writes ``<id>.png`` and then ``<id>.json``
+Protocol (also in docs/integrator.md): the recognition system writes ``<id>.png`` and then ``<id>.json``
 (each written under a temporary name and renamed, so a file that exists is complete). The JSON is
 the commit marker. The appliance claims a pair by atomically renaming the JSON and then the image
 into ``claimed/``; when a target is finished both go to ``done/``, or to ``failed/`` together with

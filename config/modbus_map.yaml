@@ -1,6 +1,6 @@
 # Modbus TCP register map between the gangue vision appliance (Modbus client) and the robot PLC
-# (Modbus server). THE single source of truth: the appliance, the simulated PLC and the README table
-# are all generated from / checked against this file. Give a copy to the PLC programmer.
+# (Modbus server). THE single source of truth: the appliance, the simulated PLC and the table in
+# docs/integrator.md are all generated from / checked against this file. Give a copy to the PLC programmer.
 #
 # Conventions
 # - Holding registers only (function codes 3 read, 6 / 16 write), 0-based PROTOCOL addresses as sent

@@ -15,7 +15,7 @@
 #   /etc/gangue/modbus_map.yaml, gangue.dbc   the PLC contract files the configuration refers to
 #   /usr/share/gangue/models/          ONNX models, manifest and licence (checked at every start)
 #   /usr/share/gangue/constraints.txt  the exact dependency versions the tests passed with (pip -c)
-#   /usr/share/doc/gangue/README.md
+#   /usr/share/doc/gangue/         README.md and docs/*.md (the README's links resolve there)
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 DESTDIR=${DESTDIR:-}
@@ -48,6 +48,9 @@ for f in "$SRC"/models/superpoint-superglue/manifest.json "$SRC"/models/superpoi
     [ -e "$f" ] && inst 0644 "$f" "$SHARE/models/superpoint-superglue/$(basename "$f")"
 done
 inst 0644 "$SRC/README.md" /usr/share/doc/gangue/README.md
+for f in "$SRC"/docs/*.md; do
+    inst 0644 "$f" "/usr/share/doc/gangue/docs/$(basename "$f")"
+done
 inst 0644 "$SRC/constraints.txt" "$SHARE/constraints.txt"
 
 conf_tmp=$(mktemp)

@@ -30,10 +30,9 @@ def cpu_model() -> str:
     return platform.processor()
 
 
-# The vector instruction sets ONNX Runtime's and OpenCV's kernels choose between at run time. The model
-# name does not tell them apart: the same "AMD EPYC" VM had AVX2 alone on 2026-12-18 and 2026-12-20 (session
-# 21) and AVX-512 with VNNI on 2026-12-20 (session 20), and imssp's sorting-time p50 was 37 ms with AVX-512
-# against 51-65 ms without (README, "IMSSP speed"). x86 names as /proc/cpuinfo spells them, then Arm's.
+# The vector instruction sets ONNX Runtime's and OpenCV's kernels choose between at run time: the model name
+# does not tell them apart (one "AMD EPYC" VM type comes with and without AVX-512), and they set the matcher's
+# speed (docs/matching.md, "Speed"). x86 names as /proc/cpuinfo spells them, then Arm's.
 VECTOR_FLAGS = (
     "sse4_2",
     "avx",

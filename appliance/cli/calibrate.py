@@ -1,6 +1,6 @@
 """``gangue calibrate intrinsics|belt|encoder|check|set``: from images to the file the appliance loads.
 
-Workflow (README, "Calibration"): intrinsics -> encoder -> belt (writes the sorting calibration) ->
+Workflow (docs/calibration.md): intrinsics -> encoder -> belt (writes the sorting calibration) ->
 check. Every refusal raises CalibrationError, which ``gangue`` prints as ``gangue: error: ...`` with
 exit status 2; quality refusals still write the report PNG first, so the technician can see why.
 Heavy imports (OpenCV) stay inside the commands: building the parser must be cheap.

@@ -171,8 +171,7 @@ class ImsspSettings:
         "sift",
         doc="When the networks' matches give no verified target, match the same search region again with this "
         "classical detector (locator.classical's budget and ratio test; the same geometry checks) and take its "
-        "result if it passes them; its recognition features are detected when the target arrives. Empty: none "
-        "(README, 'Second opinion and appearance check')",
+        "result if it passes them; its recognition features are detected when the target arrives. Empty: none",
     )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)

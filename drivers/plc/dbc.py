@@ -1,6 +1,6 @@
 """The CAN frames between appliance, PLC and encoder node (``config/gangue.dbc``), through cantools.
 
-One DBC file is the contract (the appliance, the simulated CAN PLC and the README table come from
+One DBC file is the contract (the appliance, the simulated CAN PLC and docs/integrator.md's table come from
 it); nothing here packs bytes by hand: cantools encodes and decodes every frame from the DBC.
 
 Frames (names are the contract; identifiers, layout and scaling come from the file):
@@ -334,7 +334,7 @@ def load_dbc(
 
 
 # --------------------------------------------------------------------------------------------------
-# Documentation: the README table is generated from the DBC (and a test checks it is current).
+# Documentation: docs/integrator.md's table is generated from the DBC (and a test checks it is current).
 
 
 def markdown_table(dbc: GangueDbc) -> str:

@@ -568,7 +568,7 @@ def _choice(value: Any, choices: tuple[str, ...], file: str, key: str) -> str:
 
 
 # --------------------------------------------------------------------------------------------------
-# Documentation: the README table is generated from the map (and a test checks it is current).
+# Documentation: docs/integrator.md's table is generated from the map (and a test checks it is current).
 
 
 def markdown_table(rmap: RegisterMap) -> str:
