@@ -17,6 +17,7 @@ from photo_scenes import locate_homography as _locate
 from skimage import data
 
 from appliance.base.errors import LocatorError
+from appliance.base.files import sha256_file
 from appliance.cli import main as gangue_main
 from appliance.locator.settings import LocatorSettings
 from appliance.models import DEFAULT_MATCHER, MANIFEST_NAME, MODELS_DIR
@@ -29,7 +30,6 @@ from appliance.models.runtime import (
     available_providers,
     load_models,
     read_manifest,
-    sha256_file,
 )
 
 SETTINGS = OnnxSettings()
@@ -342,8 +342,8 @@ def test_unrelated_pair_yields_few_matches(models: Models) -> None:
         _, sort, _ = _scene(_photo(b), rng)
         f0 = models.extractor.extract(rec, top_k=SETTINGS.top_k_recognition)
         f1 = models.extractor.extract(sort, top_k=SETTINGS.top_k_sorting)
-        # The matches that can carry a fit: since session 21 the matcher outputs every mutual match (threshold
-        # 0), and only those at or above the fit floor draw PROSAC's samples and vote.
+        # The matches that can carry a fit: the matcher outputs every mutual match (threshold 0), and only
+        # those at or above the fit floor draw PROSAC's samples and vote.
         m = models.matcher.match_features(f0, f1, threshold=FIT_FLOOR)
         assert len(m) < 20, f"{a} vs {b}: {len(m)} matches"
         if len(m) >= 4:

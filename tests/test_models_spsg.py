@@ -6,25 +6,15 @@ Run as ``.venv-export/bin/python -m pytest tests/test_models_spsg.py`` (``make t
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from export_support import export_tooling
 
-_MISSING = [m for m in ("torch", "onnx", "onnxscript") if importlib.util.find_spec(m) is None]
-pytestmark = [
-    pytest.mark.export,
-    pytest.mark.skipif(
-        bool(_MISSING),
-        reason=f"model export tooling not installed ({', '.join(_MISSING)}): run in the export virtualenv "
-        "(pip install torch==2.13.0 && pip install -e '.[export,dev]' torch==2.13.0)",
-    ),
-]
-
-from appliance.base.errors import LocatorError  # noqa: E402
-from appliance.models.runtime import (  # noqa: E402
+from appliance.base.errors import LocatorError
+from appliance.models.runtime import (
     SPSG_MODELS_DIR,
     OnnxSettings,
     SpsgOnnxSettings,
@@ -32,14 +22,17 @@ from appliance.models.runtime import (  # noqa: E402
     read_manifest,
 )
 
-if not _MISSING:
+TOOLING = export_tooling("torch", "onnx", "onnxscript")
+pytestmark = TOOLING.marks
+
+if TOOLING.installed:
     import torch
     import torch.nn.functional as F
 
     from lab.models.convert import ConversionError, convert_checkpoints, superglue_state_dict
     from lab.models.definitions.superglue import SuperGlue, SuperGlueConfig, attention, log_optimal_transport
     from lab.models.definitions.superpoint import SuperPoint, sample_descriptors, simple_nms
-    from lab.models.export_spsg import export_spsg, load_networks
+    from lab.models.export import export_spsg, load_networks
 
 
 def _reference_superpoint(widths: tuple[int, ...] = (64, 64, 128, 128), c5: int = 256, dim: int = 256) -> dict:
@@ -203,7 +196,7 @@ def test_shipped_onnx_files_match_their_checkpoints() -> None:
         top_k=sp_entry["export"]["top_k"],
         sinkhorn_iterations=manifest["models"]["superglue"]["export"]["architecture"]["sinkhorn_iterations"],
     )
-    # The backend's own settings (threshold 0.05): the imssp defaults (0.02 since session 18) let in more weak ones.
+    # The backend's own settings (threshold 0.05): the imssp defaults' lower threshold lets in more weak ones.
     models = load_models(SPSG_MODELS_DIR, SpsgOnnxSettings())
     cam = skimage.data.camera()
     img, img1 = cam[:384, :448], cam[10:394, 20:468]  # the second shifted by (20, 10) px

@@ -6,24 +6,15 @@ Run as ``nice -n 19 .venv-export/bin/python -m pytest tests/test_training.py``.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from export_support import export_tooling
 
-_MISSING = [m for m in ("torch",) if importlib.util.find_spec(m) is None]
-pytestmark = [
-    pytest.mark.export,
-    pytest.mark.skipif(
-        bool(_MISSING),
-        reason="training needs torch: run in the export virtualenv (pip install -e '.[export,dev]' torch==2.13.0)",
-    ),
-]
-
-from lab.models.training.homography import (  # noqa: E402
+from lab.models.training.homography import (
     ADAPTATION,
     PAIRS,
     inside,
@@ -31,7 +22,9 @@ from lab.models.training.homography import (  # noqa: E402
     sample_homography,
     warp_points,
 )
-from lab.models.training.shapes import PRIMITIVES, render_shapes  # noqa: E402
+from lab.models.training.shapes import PRIMITIVES, render_shapes
+
+pytestmark = export_tooling("torch").marks
 
 
 def _neighbourhood_range(img: np.ndarray, p: np.ndarray, r: int = 2) -> float:

@@ -79,7 +79,7 @@ def _models_progress(msg: str) -> None:
 
 
 def cmd_models_export_spsg(args: argparse.Namespace) -> int:
-    from lab.models.export_spsg import export_spsg
+    from lab.models.export import export_spsg
 
     manifest = export_spsg(
         args.superpoint,
@@ -95,7 +95,7 @@ def cmd_models_export_spsg(args: argparse.Namespace) -> int:
 
 def cmd_models_convert(args: argparse.Namespace) -> int:
     from lab.models.convert import convert_checkpoints
-    from lab.models.export_spsg import export_spsg
+    from lab.models.export import export_spsg
 
     sp, sg = convert_checkpoints(args.superpoint, args.superglue, args.out / "checkpoints")
     _models_progress(f"checked the reference layout; wrote {sp} and {sg}")

@@ -2,7 +2,7 @@
 SuperGlue (the seed's networks, weights trained here, ``models/superpoint-superglue/``).
 
 - ``appliance.models.runtime``: run the shipped ONNX files with ONNX Runtime (numpy only; what the service uses);
-- ``lab.models.export``: ``gangue models export`` (torch, export environment only);
+- ``lab.models.export``: ``gangue models export`` and ``export-spsg`` (torch, export environment only);
 - ``lab.models.definitions``: the PyTorch definitions the ONNX files are exported from (torch).
 
 Importing this package imports neither torch nor onnxruntime.

@@ -16,7 +16,6 @@ of the top-left pixel at (0, 0). Image sizes are (width, height).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 
 from appliance.base.errors import LocatorError
+from appliance.base.files import sha256_file
 from appliance.base.settings import setting
 from appliance.models import (
     DEFAULT_MATCHER,
@@ -100,14 +100,13 @@ class OnnxSettings:
         True,
         doc="Let ONNX Runtime's worker threads busy-wait for work while a run is in progress (see "
         "spin_between_runs): a run is about a thousand small operators, and waking a sleeping thread for "
-        "each costs more than the operator (quick bench, 54 pairs, sorting-time p50 93.8 -> 83.0 ms; "
-        "README, 'IMSSP speed')",
+        "each costs more than the operator (README, 'IMSSP speed')",
     )
     spin_between_runs: bool = setting(
         False,
         doc="With allow_spinning: keep spinning after a run returns (ONNX Runtime's default). Off: they stop "
         "when it returns (session.force_spinning_stop). On, the two sessions' pools and the numpy/OpenCV work "
-        "between runs take the 2 cores from each other (quick bench p50 85.4 -> 122.7 ms)",
+        "between runs take the 2 cores from each other",
     )
     blas_threads: int = setting(
         1,
@@ -166,14 +165,6 @@ class Matches:
         return int(self.matches.shape[0])
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def available_providers() -> list[str]:
     import onnxruntime as ort
 
@@ -210,7 +201,7 @@ def _session(
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
     # Flush denormals to zero: attention softmaxes underflow into the denormal range, where the CPU is
-    # an order of magnitude slower (LighterGlue at 512 x 512 keypoints: 117 ms -> 31 ms here).
+    # several times slower (LighterGlue at 512 x 512 keypoints takes about 4 times as long without this).
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     if spinning and not spin_between_runs:

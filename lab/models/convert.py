@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from appliance.base.errors import GangueError
+from appliance.base.files import sha256_file
 
 SUPERPOINT_CONVS = ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b")
 SUPERPOINT_HEADS = ("convPa", "convPb", "convDa", "convDb")
@@ -124,8 +125,6 @@ def convert_checkpoints(superpoint: Path, superglue: Path, out_dir: Path) -> tup
     """Check both reference checkpoints and write them as the project's ``superpoint.pt``/``superglue.pt``
     (configuration + state dict + provenance) in ``out_dir``; return the two paths."""
     import torch
-
-    from lab.models.export import sha256_file
 
     sp_cfg, sp = superpoint_state_dict(load_checkpoint(superpoint), str(superpoint))
     sg_cfg, sg = superglue_state_dict(load_checkpoint(superglue), str(superglue))

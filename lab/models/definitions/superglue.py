@@ -55,7 +55,7 @@ class SuperGlueConfig:
 PRESETS: dict[str, SuperGlueConfig] = {
     "full": SuperGlueConfig(),  # the paper's: 9 self/cross pairs on 256-D descriptors (12 M parameters)
     "seed": SuperGlueConfig(gnn_layers=7),  # the seed paper's L = 7
-    # For the "small" SuperPoint (128-D): 3 pairs, 20 Sinkhorn steps; trains on a 2-core CPU in a session.
+    # For the "small" SuperPoint (128-D): 3 pairs, 20 Sinkhorn steps; small enough for gangue train on 2 cores.
     "small": SuperGlueConfig(descriptor_dim=128, keypoint_encoder=(32, 64, 128), gnn_layers=3, sinkhorn_iterations=20),
 }
 

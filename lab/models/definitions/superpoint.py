@@ -51,7 +51,7 @@ class SuperPointConfig:
 PRESETS: dict[str, SuperPointConfig] = {
     # The paper's network (1.3 M parameters); what a converted reference checkpoint is.
     "full": SuperPointConfig(),
-    # Half width, half descriptor: what trains on a 2-core CPU within a session (about 1/4 the compute).
+    # Half width, half descriptor: small enough for ``gangue train`` on a 2-core CPU (about 1/4 the compute).
     "small": SuperPointConfig(widths=(32, 32, 64, 64), head_width=128, descriptor_dim=128),
 }
 

@@ -6,7 +6,6 @@ Needs the export extra (torch); imported lazily so the runtime CLI works without
 from __future__ import annotations
 
 import argparse
-import importlib
 import importlib.util
 from pathlib import Path
 from typing import Any
@@ -104,15 +103,8 @@ def run_train(args: argparse.Namespace) -> int:
     if not (sp.exists() and sg.exists()):
         print("no export: superpoint.pt or superglue.pt missing")
         return 0
-    try:
-        mod = importlib.import_module("lab.models.export_spsg")
-    except ModuleNotFoundError:
-        print("no export: lab.models.export_spsg is not available in this version")
-        return 0
-    export = getattr(mod, "export_spsg", None)
-    if export is None:
-        print("no export: lab.models.export_spsg has no export_spsg()")
-        return 0
-    export(sp, sg, Path(args.export_to), progress=print)
+    from lab.models.export import export_spsg
+
+    export_spsg(sp, sg, Path(args.export_to), progress=print)
     print(f"exported ONNX to {args.export_to}")
     return 0

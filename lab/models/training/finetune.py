@@ -6,7 +6,7 @@ does (:mod:`matcher_data`), add warped real photographs (:mod:`photo_warps`, reh
 network learned from photos), fine-tune the published LighterGlue stopped after ``depth`` layers
 (:mod:`lighterglue`) and write ``lighterglue-belt-d<depth>.pt`` with its summary and log to the checkpoint
 folder; the command then exports it (with the rest, byte-identical) into the models folder as the matcher
-``lighterglue-belt-d<depth>`` (:func:`lab.models.export.export_models`). Export environment only (torch).
+``lighterglue-belt-d<depth>`` (:func:`lab.models.export.xfeat.export_models`). Export environment only (torch).
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from appliance.base.files import sha256_file
 from appliance.base.paths import REPO_ROOT
 from appliance.models import MODELS_DIR, finetuned_name
-from appliance.models.runtime import read_manifest, sha256_file
+from appliance.models.runtime import read_manifest
 
 if TYPE_CHECKING:
     from lab.models.training.lighterglue import FinetuneSettings
@@ -26,8 +27,8 @@ if TYPE_CHECKING:
 
 def checkpoint_label(path: Path) -> str:
     """How a summary names the checkpoint a run went on from: its path in this repository where it lies in
-    it (a shipped checkpoint, found again in git by that path and its sha256), else its absolute path; a
-    bare file name (session 17 recorded "init-s16.pt", a copy outside the tree) finds nothing later."""
+    it (a shipped checkpoint, found again in git by that path and its sha256), else its absolute path (a bare
+    file name would find nothing later)."""
     full = path.resolve()
     try:
         return full.relative_to(REPO_ROOT.resolve()).as_posix()
@@ -58,7 +59,7 @@ def finetune_matcher(
     its own run did not render, so that the held-out scenes are new to it)."""
     import torch
 
-    from lab.models.export import LIGHTERGLUE_WEIGHTS, _source_files
+    from lab.models.export.xfeat import LIGHTERGLUE_WEIGHTS, source_files
     from lab.models.training.data import TRAIN_SEED_BASE
     from lab.models.training.lighterglue import finetune
     from lab.models.training.matcher_data import all_levels, check_level, networks_locator, pipeline_samples
@@ -72,7 +73,8 @@ def finetune_matcher(
     depths = [s.depth for s in settings]
     if len(set(depths)) != len(depths):
         raise ValueError(f"one fine-tuning per depth, got depths {depths}")
-    dist, files, _ = _source_files()
+    published = source_files()
+    dist, files = published.dist, published.files
     reference = torch.load(files[LIGHTERGLUE_WEIGHTS], map_location="cpu", weights_only=True)
     init_state, init_info = None, None
     if init is not None:

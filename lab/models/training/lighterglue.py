@@ -29,8 +29,8 @@ from lab.models.training.loop import LogFn
 from lab.models.training.matcher_data import MatcherSample
 from lab.models.training.superglue import ground_truth, nll_loss
 
-# The held-out evaluation's match threshold: the runtime's default until session 16 (now 0.05), kept so that the
-# shipped summaries' held-out numbers stay comparable and reproducible.
+# The held-out evaluation's match threshold, fixed apart from the runtime's so that the shipped summaries'
+# held-out numbers stay comparable and reproducible.
 EVAL_THRESHOLD = 0.1
 
 

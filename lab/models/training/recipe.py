@@ -41,7 +41,7 @@ from lab.models.training.homography import ADAPTATION, PAIRS, PhotometricConfig
 
 STAGES = ("magicpoint", "adaptation", "joint", "superglue")
 
-# Measured on the idle 2-core appliance CPU (preset "small", torch 2.13, 2 threads; 2026-12-13 run in
+# Measured on the idle 2-core appliance CPU (preset "small", torch 2.13, 2 threads; the run's log is
 # models/superpoint-superglue/training/train-log.jsonl): scene rendering 200 s, magicpoint (batch 16, 128x160)
 # 0.55 s per step, adaptation 1.96 s per image (32 views, 240x320), joint (2 pairs, 240x320) 0.74 s per step,
 # superglue (1 pair, 256 keypoints, extraction included) 0.30 s per step. These defaults: 3 + 23 + 5 + 18 + 10

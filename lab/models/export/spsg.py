@@ -15,27 +15,41 @@ from typing import Any
 import numpy as np
 
 from appliance.base.errors import GangueError
-from appliance.models import EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, MANIFEST_FORMAT, MATCHER_OUTPUTS
-from lab.models.export import (
+from appliance.base.files import sha256_file
+from appliance.models import (
+    EXTRACTOR_INPUTS,
+    EXTRACTOR_OUTPUTS,
+    MANIFEST_FORMAT,
+    MATCHER_INPUTS,
+    MATCHER_OUTPUTS,
+    MATCHER_SCORE_INPUTS,
+)
+from lab.models.export.common import (
     DEFAULT_OPSET,
     EXTRACTOR_IO,
-    _require_tooling,
-    _save_onnx,
-    _test_image,
-    _warp,
+    check_extractor,
+    example_images,
+    example_pair,
     export_graph,
     export_info,
+    extractor_export,
+    extractor_outputs,
+    image_dynamic_shapes,
     log,
+    matcher_export,
     matcher_outputs,
     model_entry,
-    sha256_file,
+    pair_inputs,
+    require_tooling,
+    save_onnx,
+    session,
     without_grad,
     write_manifest,
 )
 
 SUPERPOINT_NAME = "superpoint"
 SUPERGLUE_NAME = "superglue"
-SPSG_MATCHER_INPUTS = ("kpts0", "kpts1", "desc0", "desc1", "size0", "size1", "scores0", "scores1")
+SPSG_MATCHER_INPUTS = (*MATCHER_INPUTS, *MATCHER_SCORE_INPUTS)
 DEFAULT_SPSG_TOP_K = 1024
 
 
@@ -76,7 +90,7 @@ def load_networks(
     """(SuperPointExtractor, SuperGlue, sp checkpoint, sg checkpoint), in eval mode."""
     import dataclasses
 
-    torch, _, _ = _require_tooling()
+    torch, _, _ = require_tooling()
     from lab.models.definitions.superglue import SuperGlue
     from lab.models.definitions.superpoint import SuperPointExtractor
 
@@ -110,7 +124,7 @@ def export_spsg(
     progress: Callable[[str], None] = log.info,
 ) -> dict[str, Any]:
     """Export both checkpoints to ``out_dir`` (created), check them with ONNX Runtime, write the manifest."""
-    torch, onnx, ort = _require_tooling()
+    torch, onnx, ort = require_tooling()
     from torch.export import Dim
 
     if not 16 <= top_k <= 16384:
@@ -120,14 +134,15 @@ def export_spsg(
     dim = extractor.config.descriptor_dim
 
     progress(f"exporting SuperPoint (top-K {top_k}, {dim}-D, opset {opset})")
-    image = torch.from_numpy(np.concatenate([_test_image(480, 640, 1), _test_image(480, 640, 2)]))
     batch = Dim("batch", min=1, max=64)
-    sp_dyn = {"image": {0: batch, 2: Dim("height", min=32, max=8192), 3: Dim("width", min=32, max=8192)}}
-    sp_onnx = export_graph(torch, onnx, extractor, (image,), EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS, sp_dyn, opset)
+    sp_onnx = export_graph(
+        torch, onnx, extractor, (example_images(),), EXTRACTOR_INPUTS, EXTRACTOR_OUTPUTS,
+        image_dynamic_shapes(batch), opset,
+    )  # fmt: skip
 
     progress(f"exporting SuperGlue ({glue.config.gnn_layers} self/cross pairs, {glue.config.sinkhorn_iterations} "
              "Sinkhorn iterations, dynamic keypoint counts)")  # fmt: skip
-    example = _example(torch, 2, 300, 200, dim)
+    example = example_pair(torch, 2, 300, 200, dim, scores=True)
     n0, n1 = Dim("num_keypoints0", min=2, max=16384), Dim("num_keypoints1", min=2, max=16384)
     sg_dyn = {
         "kpts0": {0: batch, 1: n0}, "kpts1": {0: batch, 1: n1}, "desc0": {0: batch, 1: n0},
@@ -139,36 +154,26 @@ def export_spsg(
     progress("checking the ONNX graphs against PyTorch with ONNX Runtime")
     checks = verify_spsg(torch, ort, extractor, glue, sp_onnx.SerializeToString(), sg_onnx.SerializeToString())
     sp_path, sg_path = out_dir / f"{SUPERPOINT_NAME}.onnx", out_dir / f"{SUPERGLUE_NAME}.onnx"
-    _save_onnx(onnx, sp_onnx, sp_path)
-    _save_onnx(onnx, sg_onnx, sg_path)
-    common = export_info(torch, onnx, ort, opset)
+    save_onnx(onnx, sp_onnx, sp_path)
+    save_onnx(onnx, sg_onnx, sg_path)
+    info = export_info(torch, onnx, ort, opset)
 
     def source(path: Path, ckpt: Mapping[str, Any]) -> dict[str, Any]:
         return {"checkpoint": path.name, "checkpoint_sha256": sha256_file(path), "recipe": ckpt.get("recipe", {})}
 
-    sp_export = {
-        **common,
-        "architecture": extractor.config.to_dict(),
-        "top_k": top_k,
-        "descriptor_sampling": "bilinear (as the reference), in the graph",
-        "input_layout": "NCHW, 1 channel: grey = mean of the colour channels, float32 in [0, 1]",
-        "dynamic_axes": {"image": {"0": "batch", "2": "height", "3": "width"}},
-        "min_image_size": [32, 32],
-        "resize": "none: cropped inside the graph to the multiple of 8 below (keypoints in input pixels)",
-        "check": checks[SUPERPOINT_NAME],
-    }
-    sp_outputs = {
-        "keypoints": f"float32 [batch, {top_k}, 2] (x, y) input pixels, best first; 0 where padded",
-        "scores": f"float32 [batch, {top_k}] in (threshold, 1]; -1 where padded (valid: score > 0)",
-        "descriptors": f"float32 [batch, {top_k}, {dim}] L2-normalised; 0 where padded",
-    }
-    sg_export = {
-        **common,
-        "architecture": glue.config.to_dict(),
-        "keypoint_count": "dynamic on both sides (pass only valid keypoints)",
-        "match_filter": "mutual nearest neighbour in the graph; score threshold applied by the runtime",
-        "check": checks[SUPERGLUE_NAME],
-    }
+    sp_export = extractor_export(
+        info,
+        {"architecture": extractor.config.to_dict(), "top_k": top_k},
+        sampling="bilinear (as the reference), in the graph",
+        resize="none: cropped inside the graph to the multiple of 8 below (keypoints in input pixels)",
+        check=checks[SUPERPOINT_NAME],
+    )
+    sg_export = matcher_export(
+        info,
+        {"architecture": glue.config.to_dict()},
+        keypoint_count="dynamic on both sides (pass only valid keypoints)",
+        check=checks[SUPERGLUE_NAME],
+    )
     sg_inputs = {
         "kpts0": "float32 [batch, M, 2] (x, y) pixels of image 0",
         "kpts1": "float32 [batch, N, 2] (x, y) pixels of image 1",
@@ -179,6 +184,7 @@ def export_spsg(
         "scores0": "float32 [batch, M] SuperPoint scores",
         "scores1": "float32 [batch, N] SuperPoint scores",
     }
+    sp_outputs = extractor_outputs(top_k, dim, "(threshold, 1]")
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT,
         "created_by": "gangue models export-spsg",
@@ -196,58 +202,12 @@ def export_spsg(
     return manifest
 
 
-def _example(torch: Any, b: int, m: int, n: int, dim: int, seed: int = 0) -> tuple[Any, ...]:
-    g = torch.Generator().manual_seed(seed)
-    size = torch.tensor([[640.0, 480.0]]).repeat(b, 1)
-
-    def kpts(k: int) -> Any:
-        return torch.rand(b, k, 2, generator=g) * size[:, None] * 0.999
-
-    def desc(k: int) -> Any:
-        return torch.nn.functional.normalize(torch.randn(b, k, dim, generator=g), dim=-1)
-
-    def scores(k: int) -> Any:
-        return torch.rand(b, k, generator=g)
-
-    return kpts(m), kpts(n), desc(m), desc(n), size, size.clone(), scores(m), scores(n)
-
-
 def verify_spsg(torch: Any, ort: Any, extractor: Any, glue: Any, sp_bytes: bytes, sg_bytes: bytes) -> dict[str, Any]:
     """ONNX Runtime vs PyTorch on test images (three sizes) and a warped test pair; raise on a mismatch."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
-    s_sp = ort.InferenceSession(sp_bytes, so, providers=["CPUExecutionProvider"])
-    s_sg = ort.InferenceSession(sg_bytes, so, providers=["CPUExecutionProvider"])
-    worst_px, worst_cos, n_valid, feats = 0.0, 1.0, 0, []
-    hmat = np.array([[0.9, -0.2, 60.0], [0.2, 0.9, -20.0], [1e-4, 0.0, 1.0]])
-    base = _test_image(360, 455, 7)
-    for img in (base, _warp(base, hmat), _test_image(100, 77, 8)):
-        k, s, d = (t.numpy() for t in extractor(torch.from_numpy(img)))
-        ko, so_, do = s_sp.run(None, {"image": img})
-        v, vo = s[0] > 0, so_[0] > 0
-        a = {tuple(p): i for i, p in enumerate(np.round(k[0][v], 3).tolist())}
-        b = {tuple(p): i for i, p in enumerate(np.round(ko[0][vo], 3).tolist())}
-        common = set(a) & set(b)
-        # Ties at the top-K boundary may order differently; everything else must agree.
-        if len(common) < 0.99 * max(len(a), len(b)):
-            raise GangueError(f"SuperPoint export check: only {len(common)} of {len(a)}/{len(b)} keypoints agree")
-        ia, ib = [a[c] for c in common], [b[c] for c in common]
-        if common:
-            worst_cos = min(worst_cos, float((d[0][v][ia] * do[0][vo][ib]).sum(-1).min()))
-            worst_px = max(worst_px, float(np.abs(k[0][v][ia] - ko[0][vo][ib]).max()))
-        n_valid += int(v.sum())
-        feats.append((ko[0][vo], so_[0][vo], do[0][vo], img.shape[-1], img.shape[-2]))
-    if worst_cos < 0.999:
-        raise GangueError(f"SuperPoint export check: descriptor cosine {worst_cos:.5f} < 0.999")
-    (k0, s0, d0, w0, h0), (k1, s1, d1, w1, h1) = feats[0], feats[1]
-    top = 512
-    inputs = [
-        k0[None, :top], k1[None, :top], d0[None, :top], d1[None, :top], np.array([[w0, h0]], np.float32),
-        np.array([[w1, h1]], np.float32), s0[None, :top], s1[None, :top],
-    ]  # fmt: skip
-    inputs = [np.ascontiguousarray(x, np.float32) for x in inputs]
+    sp_check, feats = check_extractor(torch, ort, "SuperPoint", extractor, sp_bytes, same_count=False)
+    inputs = pair_inputs(feats, scores=True)
     tm, ts = (t.numpy() for t in glue(*(torch.from_numpy(x) for x in inputs)))
-    om, os_ = s_sg.run(None, dict(zip(SPSG_MATCHER_INPUTS, inputs, strict=True)))
+    om, os_ = session(ort, sg_bytes).run(None, dict(zip(SPSG_MATCHER_INPUTS, inputs, strict=True)))
     th = glue.config.match_threshold
     pt = {(i, int(j)) for i, j in enumerate(tm[0]) if j >= 0 and ts[0][i] > th}
     ox = {(i, int(j)) for i, j in enumerate(om[0]) if j >= 0 and os_[0][i] > th}
@@ -258,11 +218,7 @@ def verify_spsg(torch: Any, ort: Any, extractor: Any, glue: Any, sp_bytes: bytes
         raise GangueError(f"SuperGlue export check: {len(pt)} vs {len(ox)} matches, {agree:.3f} agree, "
                           f"score diff {score_diff:.2e}")  # fmt: skip
     return {
-        SUPERPOINT_NAME: {
-            "keypoints": n_valid,
-            "max_keypoint_diff_px": round(worst_px, 4),
-            "min_descriptor_cos": round(worst_cos, 6),
-        },
+        SUPERPOINT_NAME: sp_check,
         SUPERGLUE_NAME: {
             "matches": len(pt),
             "match_set_agreement": round(agree, 4),
