@@ -21,7 +21,7 @@ EXTRACTOR_NAME = "xfeat"
 SORTING_EXTRACTOR_NAME = "xfeat-sorting"
 MATCHER_NAME = "lighterglue"
 # LighterGlue stopped after these many of its 6 layers, exported beside the full network (its own trained
-# match heads there): about 2/3 and 1/2 of the arithmetic (README, 'IMSSP speed').
+# match heads there): about 2/3 and 1/2 of the arithmetic (docs/matching.md, "Speed").
 MATCHER_DEPTHS = (4, 3)
 
 
@@ -42,7 +42,7 @@ def finetuned_name(depth: int) -> str:
 
 
 # The appliance's matcher unless configured otherwise, with the published network (MATCHER_NAME) as its
-# fallback (README, 'Held-out check').
+# fallback: the published network still decides where the tuned one is weakly supported.
 DEFAULT_MATCHER = finetuned_name(4)
 
 

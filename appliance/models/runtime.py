@@ -69,9 +69,9 @@ class OnnxSettings:
     matcher: str = setting(
         DEFAULT_MATCHER,
         doc="Matcher model of the manifest: lighterglue-belt-d4 (LighterGlue stopped after 4 layers, fine-tuned on "
-        "simulated belt scenes and real photo warps; README, 'Held-out check'), lighterglue (the published "
+        "simulated belt scenes and real photo warps), lighterglue (the published "
         "network, all 6 layers), or lighterglue-d4 / lighterglue-d3, the published network stopped after 4 / 3 "
-        "layers with its own trained head there (faster, fewer matches; README, 'IMSSP speed')",
+        "layers with its own trained head there (faster, fewer matches)",
     )
     fallback_matcher: str = setting(
         MATCHER_NAME,
@@ -92,7 +92,7 @@ class OnnxSettings:
         doc="LighterGlue matches with a lower confidence are dropped (upstream default 0.1). The fine-tuned matcher "
         "is less sure of right matches, most of all where the sorting camera resolves the rock coarsely: at 0 "
         "every mutual match reaches the fit, where only those above locator.imssp.fit_min_confidence vote and "
-        "the rest join within geometry.weak_match_threshold_px (README, 'Matching: IMSSP')",
+        "the rest join within geometry.weak_match_threshold_px",
         min=0,
         max=1,
     )
@@ -100,7 +100,7 @@ class OnnxSettings:
         True,
         doc="Let ONNX Runtime's worker threads busy-wait for work while a run is in progress (see "
         "spin_between_runs): a run is about a thousand small operators, and waking a sleeping thread for "
-        "each costs more than the operator (README, 'IMSSP speed')",
+        "each costs more than the operator",
     )
     spin_between_runs: bool = setting(
         False,

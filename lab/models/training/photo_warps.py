@@ -1,7 +1,7 @@
 """Real photographs under random homographies, as matcher training samples (no torch here).
 
 Fine-tuning the matcher on belt scenes alone made it forget some of what the published network learned from
-real photographs (README, 'Held-out check': 79 of 90 photo warps within 3 px against 85). Mixing these
+real photographs (fewer real photo warps matched within 3 px than by the published network). Mixing these
 samples into the fine-tuning rehearses that: each is one whole-image matcher call, the recognition-sized
 crop of a photo against the photo seen through a random rotation, scale and mild perspective with a gain /
 offset change and noise. The photos are disjoint from every check: GD-PH's (simulator.photos) and
