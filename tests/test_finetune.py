@@ -189,7 +189,7 @@ def test_command_parser_defaults_and_the_shipped_recipe() -> None:
     folder = MODELS_DIR / "lighterglue-belt"
     args = build_parser().parse_args(["models", "finetune"])
     assert isinstance(args, argparse.Namespace)
-    base = json.loads((folder / "previous" / "lighterglue-belt-d4-s16.json").read_text())
+    base = json.loads((folder / "previous" / "lighterglue-belt-d4-base.json").read_text())
     recipe = base["settings"] | base["data"]
     assert (args.depths, args.scenes, args.photo_warps, args.held_out_scenes) == (
         [recipe["depth"]],
