@@ -26,6 +26,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         stages_only=args.stages_only,
         variants=args.variant,
         compare=args.compare,
+        throughput=args.throughput,
     )
     return run(options)
 
@@ -63,6 +64,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action="append",
         metavar="NAME=JSON",
         help="benchmark locator settings overrides as a method (imssp unless it names a backend); repeatable",
+    )
+    bench.add_argument(
+        "--throughput",
+        action="store_true",
+        help="report CPU per target of prepare and locate (p50, p99) beside the wall times; no shared match stage",
     )
     bench.add_argument(
         "--compare", type=Path, nargs=2, metavar=("A", "B"), help="compare two saved runs level by level (no matching)"

@@ -13,7 +13,7 @@ from typing import Any
 from appliance.base.errors import GangueError
 from appliance.base.machine import machine_info
 from appliance.locator import LocateResult
-from lab.bench import report, stages
+from lab.bench import report, stages, throughput
 from lab.bench.compare import compare_runs
 from lab.bench.methods import Method, available_methods, parse_variant, resolve_methods
 from lab.bench.metrics import PairMetrics
@@ -46,6 +46,9 @@ class BenchOptions:
     # their stage timings compare (printed after the tables).
     variants: Sequence[str] | None = None
     compare: Sequence[Path] | None = None  # two saved runs of the same pairs compared level by level (no matching)
+    # CPU seconds per target of both stages (lab/bench/throughput.py) in the tables, the JSON and the results
+    # file; each method then prepares and matches on its own (no shared match stage), so its CPU is its own.
+    throughput: bool = False
 
 
 def _datasets(names: Sequence[str] | None) -> list[str]:
@@ -212,7 +215,7 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
         on_pair=on_pair,
         resume=resume,
         checkpoint=lambda r: save(r, partial=True),
-        share_matching=not variants,
+        share_matching=not variants and not options.throughput,
     )
     if not result.methods:
         raise GangueError("no bench method could run: " + "; ".join(f"{k}: {v}" for k, v in result.skipped.items()))
@@ -234,6 +237,9 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
 def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> int:
     """Print the tables; write the JSON, the results file and the P-R plots where asked."""
     text = report.format_report(result)
+    cpu_rows = throughput.rows(result, meta["machine"].get("nproc")) if options.throughput else None
+    if cpu_rows is not None:
+        text += f"\n### CPU per target\n\n{throughput.format_table(cpu_rows)}\n{throughput.NOTE}\n"
     if meta.get("stage_speed"):
         text += f"\n### Stage speed\n\n{stages.format_table(meta['stage_speed'])}\n{STAGE_NOTE}\n"
     print(text, end="")
@@ -243,7 +249,10 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
     )
     print(f"machine: {report.machine_line(meta['machine'])}")
     if options.json_path is not None:
-        report.write_json(options.json_path, report.to_json(result, meta))
+        doc = report.to_json(result, meta)
+        if cpu_rows is not None:
+            doc["throughput"] = {"note": throughput.NOTE, "methods": cpu_rows}
+        report.write_json(options.json_path, doc)
         print(f"wrote {options.json_path}")
     if options.markdown_path is not None:
         report.write_results(options.markdown_path, report.markdown_results(text, meta, report.summary_table(result)))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -42,6 +43,10 @@ class PairRecord:
     metrics: PairMetrics
     scored: ScoredMatches
     prepare_ms: float
+    # Process CPU time (every thread: ONNX Runtime's pool too) of the two stages, the sorting-time one as the
+    # wall time's match stage plus this method's fit; NaN in a run saved before they were recorded.
+    prepare_cpu_ms: float = math.nan
+    locate_cpu_ms: float = math.nan
 
 
 @dataclass
@@ -101,16 +106,36 @@ def share_key(method: Method, loc: Locator) -> str:
     return json.dumps([method.backend, overrides], sort_keys=True, default=str)
 
 
-def _locate_group(group: Sequence[tuple[Method, Locator]], pair: Pair) -> list[tuple[LocateResult, float]]:
+@dataclass(frozen=True)
+class Located:
+    """One method's result on one pair and what each stage cost (wall and process CPU, ms)."""
+
+    result: LocateResult
+    prepare_ms: float
+    prepare_cpu_ms: float
+    locate_cpu_ms: float
+
+
+def _cpu_ms(t0: float) -> float:
+    return (time.process_time() - t0) * 1e3
+
+
+def _locate_group(group: Sequence[tuple[Method, Locator]], pair: Pair) -> list[Located]:
     """Prepare and match with the group's first locator, then fit with each; as in the service, the
-    matching time of each method is the shared match stage plus its own fit."""
+    matching time of each method is the shared match stage plus its own fit. The CPU time is the process's
+    (ONNX Runtime's worker threads included) around each call, which all run in this thread."""
     lead = group[0][1]
+    c0 = time.process_time()
     prepared = lead.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
+    prepare_cpu = _cpu_ms(c0)
+    c0 = time.process_time()
     stage = lead.match_stage(prepared, pair.sorting, pair.search_box, pair.scale_hint)
+    match_cpu = _cpu_ms(c0)
     out = []
     for _, loc in group:
+        c0 = time.process_time()
         result = stage if isinstance(stage, LocateResult) else loc.fit_stage(prepared, pair.sorting, stage)
-        out.append((result, prepared.prepare_ms))
+        out.append(Located(result, prepared.prepare_ms, prepare_cpu, match_cpu + _cpu_ms(c0)))
     return out
 
 
@@ -183,13 +208,24 @@ def run_bench(
                             log.exception("%s failed on %s", "/".join(m.name for m, _ in group), pair.key)
                             run.errors += len(group)
                             miss = LocateResult(False, f"error: {type(exc).__name__}", None, None, None, 0, 0, (0, 0))
-                            located = [(miss, 0.0)] * len(group)
-                        for (method, _), (result, prepare_ms) in zip(group, located, strict=True):
+                            located = [Located(miss, 0.0, math.nan, math.nan)] * len(group)
+                        for (method, _), done_pair in zip(group, located, strict=True):
+                            result = done_pair.result
                             metrics, scored = score_pair(
                                 result, pair.homography, pair.recognition_outline, pair.truth, pair.geometry
                             )
                             run.records.append(
-                                PairRecord(method.name, ds.name, level, index, metrics, scored, prepare_ms)
+                                PairRecord(
+                                    method.name,
+                                    ds.name,
+                                    level,
+                                    index,
+                                    metrics,
+                                    scored,
+                                    done_pair.prepare_ms,
+                                    done_pair.prepare_cpu_ms,
+                                    done_pair.locate_cpu_ms,
+                                )
                             )
                             if on_pair is not None:
                                 on_pair(pair, method, result, metrics)

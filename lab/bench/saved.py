@@ -130,6 +130,8 @@ def _record_to_json(r: PairRecord) -> dict[str, Any]:
         "level": r.level,
         "index": r.index,
         "prepare_ms": _num(r.prepare_ms),
+        "prepare_cpu_ms": _num(r.prepare_cpu_ms),
+        "locate_cpu_ms": _num(r.locate_cpu_ms),
         "metrics": _metrics_to_json(r.metrics),
         # float32 scores as the float64 values they equal: the round trip is exact.
         "scores": [_num(v) for v in np.asarray(s.scores, dtype=np.float32).tolist()],
@@ -147,6 +149,7 @@ def _record_from_json(d: Mapping[str, Any]) -> PairRecord:
         int(d["n_p"]),
     )
     prepare_ms = _unnum(d["prepare_ms"])
+    cpu = [_unnum(d.get(k)) for k in ("prepare_cpu_ms", "locate_cpu_ms")]  # absent in runs saved without them
     return PairRecord(
         str(d["method"]),
         str(d["dataset"]),
@@ -155,6 +158,7 @@ def _record_from_json(d: Mapping[str, Any]) -> PairRecord:
         _metrics_from_json(d["metrics"]),
         scored,
         math.nan if prepare_ms is None else prepare_ms,
+        *(math.nan if v is None else v for v in cpu),
     )
 
 
