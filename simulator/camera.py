@@ -1,22 +1,26 @@
-"""The simulated sorting camera: a camera backend that renders the world at the trigger instant."""
+"""The simulated sorting camera: a camera backend whose frames show the world at the trigger instant.
+
+The frames are rendered by the camera's own process (``simulator/camera_hardware.py``), as a real
+camera's are by its electronics: this driver sends the instant's state (belt travel, the rocks in view
+and their poses) and receives the image.
+"""
 
 from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from appliance.base.errors import CameraTimeoutError
 from drivers.camera.base import Camera, Frame, SoftwareTriggers
 from drivers.camera.settings import CameraSettings
-from simulator.scene import CameraModel, Lighting, SceneRenderer
+from simulator.camera_hardware import CameraHardware
 from simulator.world import SimWorld
 
 
 class SimCamera(Camera):
     """Renders the sorting view of ``world`` as it was at the moment of the trigger.
 
-    Lighting differs from the recognition camera's and varies a little frame to frame.
+    Lighting differs from the recognition camera's and varies a little frame to frame (the draws of
+    session ``seed`` in the camera process).
     """
 
     backend_name = "sim"
@@ -25,18 +29,19 @@ class SimCamera(Camera):
         self,
         settings: CameraSettings,
         world: SimWorld,
-        model: CameraModel,
-        renderer: SceneRenderer,
+        hardware: CameraHardware,
         seed: int = 0,
         exposure_s: float = 0.0005,
     ) -> None:
         super().__init__(settings)
+        if hardware.model is None:
+            raise ValueError("SimCamera needs the sorting camera's hardware (a CameraHardware with a model)")
         self.world = world
-        self.model = model
-        self.renderer = renderer
+        self.hardware = hardware
+        self.model = hardware.model
         self.exposure_s = exposure_s
-        self._rng = np.random.default_rng(seed)
-        self._base_lighting = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_deg=30.0, noise_sigma=3.0)
+        self._seed = seed
+        self._session: int | None = None
         self._triggers = SoftwareTriggers(self.backend_name)
         self._frame_id = 0
         self._drop_until = 0.0
@@ -48,7 +53,8 @@ class SimCamera(Camera):
         self._drop_until = time.monotonic() + duration_s
 
     def _open(self) -> None:
-        pass
+        if self._session is None:
+            self._session = self.hardware.open_session(self._seed)
 
     def _trigger(self) -> float:
         return self._triggers.fire()
@@ -59,17 +65,13 @@ class SimCamera(Camera):
             self.dropped_frames += 1
             time.sleep(min(timeout_s, 0.02))
             raise CameraTimeoutError("simulated frame drop: no frame after the trigger", backend=self.backend_name)
+        assert self._session is not None, "opened before the first grab"
         t_exp = t_trigger + self.exposure_s / 2  # mid-exposure is the instant the image shows
         travel = self.world.belt.position_mm(t_exp)
-        rocks = self.world.visible(self.model, travel)
-        jitter = self._rng.normal(size=2)
-        light = Lighting(
-            gain=self._base_lighting.gain * (1 + 0.05 * float(jitter[0])),
-            gamma=self._base_lighting.gamma,
-            gradient=self._base_lighting.gradient,
-            gradient_angle_deg=self._base_lighting.gradient_angle_deg + 10 * float(jitter[1]),
-            noise_sigma=self._base_lighting.noise_sigma,
-        )
-        image = self.renderer.render(self.model, rocks, travel, light, self._rng)
+        placed = [
+            (self.world.recipe(rock), (pose.x_mm, pose.y_mm, pose.theta_deg))
+            for rock, pose in self.world.visible(self.model, travel)
+        ]
+        image = self.hardware.frame(self._session, travel, placed, timeout_s)
         self._frame_id += 1
         return Frame(image=image, host_time=t_exp, frame_id=self._frame_id, camera_time=t_exp - self.world.belt.t0)

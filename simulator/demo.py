@@ -57,15 +57,17 @@ from tqdm import tqdm
 from appliance.base.errors import GangueError
 from appliance.base.paths import REPO_ROOT
 from appliance.config import ApplianceConfig, deep_merge, load_config
-from appliance.service.pipeline import Service, TargetEvent
+from appliance.service.pipeline import Service, TargetEvent, failure_kind
 from calibration.model import SortingCalibration, save_calibration
+from simulator import sim_cpu
 from simulator.belt import BeltProfile, SimBelt
 from simulator.camera import SimCamera
+from simulator.camera_hardware import CameraHardware
 from simulator.delayed_locator import DelayedLocator
 from simulator.plc import SimulatedPlc
 from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem, write_atomic
-from simulator.scene import BeltTexture, CameraModel, SceneRenderer
-from simulator.world import SimWorld
+from simulator.scene import CameraModel
+from simulator.world import SimRock, SimWorld
 
 DEMO_CONFIG = Path(__file__).with_name("demo.yaml")
 SORTING_SIZE = (1440, 1080)
@@ -117,10 +119,12 @@ class SimulatedSorter:
 
     belt: SimBelt
     world: SimWorld
-    renderer: SceneRenderer
     sorting_camera: CameraModel
     plc: SimulatedPlc
     calibration: SortingCalibration
+    # The two cameras' own processes (started by build; wait_ready before the belt's clock starts).
+    sorting_hw: CameraHardware
+    recognition_hw: CameraHardware
 
     @classmethod
     def build(
@@ -134,8 +138,11 @@ class SimulatedSorter:
     ) -> SimulatedSorter:
         belt = SimBelt(profile or BeltProfile(), t0)
         world = SimWorld(belt, seed, RECOGNITION_OFFSET_MM, rock_pool=rock_pool)
-        renderer = SceneRenderer(BeltTexture(seed))
         cam = CameraModel.looking_down(sorting_size, (0.0, 0.0), sorting_mm_per_px, tilt_deg=(3.0, 2.0))
+        sorting_hw = CameraHardware(seed, cam, name="sim-sorting-camera")
+        recognition_hw = CameraHardware(seed, None, name="sim-recognition-camera")
+        sorting_hw.start()  # they start (imports, belt texture) while the caller builds the belt load
+        recognition_hw.start()
         h = np.linalg.inv(cam.homography_img_from_world)
         calibration = SortingCalibration(
             image_size=sorting_size,
@@ -148,7 +155,26 @@ class SimulatedSorter:
         plc = SimulatedPlc(
             REPO_ROOT / "config" / "modbus_map.yaml", encoder=lambda: belt.encoder_count(time.monotonic())
         )
-        return cls(belt, world, renderer, cam, plc, calibration)
+        return cls(belt, world, cam, plc, calibration, sorting_hw, recognition_hw)
+
+    def wait_ready(self) -> None:
+        self.sorting_hw.wait_ready()
+        self.recognition_hw.wait_ready()
+
+    def announce(self, rocks: Sequence[SimRock]) -> None:
+        """Rocks now on the belt: both camera processes build them before a frame needs them."""
+        recipes = self.world.recipes(list(rocks))
+        self.sorting_hw.announce(recipes)
+        self.recognition_hw.announce(recipes)
+
+    def stop_cameras(self) -> None:
+        self.sorting_hw.stop()
+        self.recognition_hw.stop()
+
+    def camera_cpu_s(self) -> float | None:
+        """CPU seconds both camera processes have used (None when one is not running)."""
+        a, b = self.sorting_hw.cpu_s(), self.recognition_hw.cpu_s()
+        return None if a is None or b is None else a + b
 
 
 def demo_config(
@@ -258,10 +284,7 @@ class FaultInjector:
         self.status_seen: set[str] = set()
         self.faults_seen: set[str] = set()
         self._stop = threading.Event()
-        self._threads = [
-            threading.Thread(target=self._schedule, name="demo-faults", daemon=True),
-            threading.Thread(target=self._watch, name="demo-watch", daemon=True),
-        ]
+        self._threads = [sim_cpu.thread(self._schedule, "demo-faults"), sim_cpu.thread(self._watch, "demo-watch")]
 
     def start(self) -> None:
         for th in self._threads if self.faults else self._threads[1:]:
@@ -304,7 +327,8 @@ class FaultInjector:
             self._stop.wait(1.5)
             plc.ack_enabled = True
         elif name == "appliance-restart":
-            self.restart_appliance()
+            with sim_cpu.appliance_work():  # stopping and starting a service is the appliance's CPU
+                self.restart_appliance()
         elif name in self.hooks:
             self.hooks[name]()
         else:  # parse_faults refuses unknown names earlier
@@ -461,7 +485,7 @@ def set_up_sorter(
     )
 
     def new_service(generation: int) -> Service:
-        cam = SimCamera(config.camera, sorter.world, sorter.sorting_camera, sorter.renderer, seed=seed + generation)
+        cam = SimCamera(config.camera, sorter.world, sorter.sorting_hw, seed=seed + generation)
         svc = Service(config, calibration=sorter.calibration, camera=cam)
         svc.add_listener(listener)
         return svc
@@ -487,8 +511,10 @@ def run_demo(
     sorter = SimulatedSorter.build(seed, t0=time.monotonic())
     first_u = -RECOGNITION_OFFSET_MM - 150.0
     sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
-    # Building the rocks takes a while; the belt's clock starts once they lie ready, a moment ahead of
-    # the service so that the first target finds the appliance warm.
+    sorter.announce(sorter.world.rocks)
+    # Building the rocks takes a while; the belt's clock starts once they lie ready and both cameras
+    # serve, a moment ahead of the service so that the first target finds the appliance warm.
+    sorter.wait_ready()
     sorter.belt.t0 = time.monotonic() + 1.5
 
     events: dict[str, list[TargetEvent]] = defaultdict(list)
@@ -508,28 +534,53 @@ def run_demo(
         sorter, state_dir, seed, log_level, locator, fault_names, fault_interval_s, settings, on_event, "gangue-demo-"
     )
     run, injector = setup.run, setup.run.injector
-    recognition = SimRecognitionSystem(sorter.world, sorter.renderer, setup.config.spool.directory, sim_targets, seed)
+    recognition = SimRecognitionSystem(
+        sorter.world, sorter.recognition_hw, setup.config.spool.directory, sim_targets, seed
+    )
     t_start = time.monotonic()
-    run.service.start()
-    recognition.start()
-    injector.start()
-    limit = timeout_s if timeout_s is not None else 60.0 + targets * 2.0
+    cpu = sim_cpu.ApplianceCpu()
     try:
+        run.service.start()
+        cpu.start()
+        cameras0 = sorter.camera_cpu_s()
+        recognition.start()
+        injector.start()
+        limit = timeout_s if timeout_s is not None else 60.0 + targets * 2.0
         while time.monotonic() - t_start < limit:
             with lock:
                 if len(terminal) >= targets:
                     break
             time.sleep(0.05)
-    finally:
+        cpu.main_done()
         injector.stop()
         recognition.stop()
         faults_left = run.finish(drain_timeout_s=5.0)
+        cpu.stop()
+        cameras1 = sorter.camera_cpu_s()
+    finally:
+        injector.stop()
+        recognition.stop()
         sorter.plc.stop()
+        sorter.stop_cameras()
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
+    summary.update(cpu_summary(cpu, targets, cameras0, cameras1))
     summary.update(run.summary(faults_left))
     setup.cleanup()
     return summary
+
+
+def cpu_summary(
+    cpu: sim_cpu.ApplianceCpu, targets: int, cameras0: float | None, cameras1: float | None
+) -> dict[str, Any]:
+    """The run's CPU seconds: the appliance's per target, the simulator's and the camera processes' totals."""
+    cameras = None if cameras0 is None or cameras1 is None else round(cameras1 - cameras0, 2)
+    return {
+        "cpu_s_per_target": round(cpu.appliance_s / targets, 4) if targets else None,
+        "cpu_s_appliance": round(cpu.appliance_s, 2),
+        "cpu_s_simulator": round(cpu.simulator_s, 2),
+        "cpu_s_cameras": cameras,
+    }
 
 
 def slow_match(service: Service) -> None:
@@ -552,6 +603,22 @@ def _final_reset(injector: FaultInjector) -> set[str] | None:
         if not left:
             break
     return left
+
+
+def refusal_kind(kind: str, reason: str) -> str:
+    """The key of ``refused`` for a target's failed or not_found event: the failure's class (camera, expired,
+    overload, stale_encoder, bad_input, ...; ``failure_kind``), or ``not_found:`` and the locator's reason."""
+    return f"not_found:{reason}" if kind == "not_found" else failure_kind(reason)
+
+
+def refusal(events: Sequence[TargetEvent]) -> str | None:
+    """Why the target went to the spool's failed/ (its last failed or not_found event), or None."""
+    for e in reversed(events):
+        if e.kind in ("not_found", "failed"):
+            return refusal_kind(e.kind, str(e.data.get("reason", "")))
+        if e.kind in ("located", "written", "acked"):
+            return None
+    return None
 
 
 def summarise(
@@ -582,15 +649,13 @@ def summarise(
         e.data["latency_ms"] for evs in events.values() for e in evs if e.kind == "written" and "latency_ms" in e.data
     ]
     match_ms = [e.data["timings_ms"]["total"] for evs in events.values() for e in evs if e.kind == "located"]
-    reasons = Counter(
-        str(e.data.get("reason")) for evs in events.values() for e in evs if e.kind in ("not_found", "failed")
-    )
+    refused = Counter(kind for kind in map(refusal, events.values()) if kind is not None)
     return {
         "targets": targets,
         "claimed": sum(1 for c in kinds.values() if c["claimed"]),
         "located": len(located),
         "not_found": sum(1 for c in kinds.values() if c["not_found"]),
-        "failed_reasons": dict(reasons),
+        "refused": dict(refused),
         "written": sum(1 for c in kinds.values() if c["written"]),
         "acked": sum(1 for c in kinds.values() if c["acked"]),
         "received_by_plc": len(received),
@@ -606,4 +671,5 @@ def summarise(
         "p50_match_ms": _percentile(match_ms, 50),
         "elapsed_s": round(elapsed_s, 1),
         "written_encoder_counts": written_counts,
+        "errors_mm": [round(e, 3) for e in errors],
     }

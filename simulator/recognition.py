@@ -1,5 +1,8 @@
 """The simulated upstream recognition system: photographs each target at the recognition line and
-drops ``<id>.png`` then ``<id>.json`` into the appliance's spool, each written atomically."""
+drops ``<id>.png`` then ``<id>.json`` into the appliance's spool, each written atomically.
+
+The photograph is taken by the recognition camera's own process (``simulator/camera_hardware.py``):
+this thread only watches the belt, sends the instant's state and writes the files."""
 
 from __future__ import annotations
 
@@ -9,15 +12,11 @@ import threading
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
-from calibration.belt_geometry import rect_pose
-from simulator.scene import CameraModel, Lighting, Pose2D, SceneRenderer, recognition_view
+from simulator import sim_cpu
+from simulator.camera_hardware import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE, CameraHardware
 from simulator.world import SimRock, SimWorld
 
-RECOGNITION_SIZE = (455, 360)
-RECOGNITION_MM_PER_PX = 0.8
+__all__ = ["RECOGNITION_MM_PER_PX", "RECOGNITION_SIZE", "SimRecognitionSystem", "write_atomic"]
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -30,7 +29,7 @@ class SimRecognitionSystem:
     def __init__(
         self,
         world: SimWorld,
-        renderer: SceneRenderer,
+        hardware: CameraHardware,
         spool_dir: Path,
         targets: list[SimRock],
         seed: int = 0,
@@ -38,20 +37,22 @@ class SimRecognitionSystem:
         endless: bool = False,
     ) -> None:
         self.world = world
-        self.renderer = renderer
+        self.hardware = hardware
         self.spool_dir = spool_dir
         self.queue = sorted(targets, key=lambda r: -r.pre.x_mm)  # most downstream first
         self.recognised: list[str] = []  # target ids written into the spool, in order
         self.first_at: float | None = None  # host time of the first recognition
         self._queue_lock = threading.Lock()
-        self.rng = np.random.default_rng(seed + 7)
+        self._seed = seed + 7  # the camera process's random draws for this system's photographs
+        self._session: int | None = None
         self.position_noise_mm = position_noise_mm
         self.endless = endless  # keep waiting for targets added later (soak) instead of ending
         self.dropped: list[str] = []
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-recognition", daemon=True)
+        self._thread = sim_cpu.thread(self._run, "sim-recognition")
 
     def start(self) -> None:
+        self._session = self.hardware.open_session(self._seed)
         self._thread.start()
 
     def stop(self) -> None:
@@ -91,45 +92,19 @@ class SimRecognitionSystem:
             else:
                 self._stop.wait(0.002)
 
-    def _crop_camera(self, rock: SimRock, pose: Pose2D) -> CameraModel:
-        """The recognition crop: not centred on the target, but always holding all of it."""
-        outline = pose.transform(rock.rock.outline_mm)
-        w, h = RECOGNITION_SIZE
-        for scale in (20.0, 10.0, 0.0):
-            jitter = self.rng.normal(scale=scale, size=2) if scale else np.zeros(2)
-            cam = CameraModel.looking_down(
-                RECOGNITION_SIZE, (pose.x_mm + float(jitter[0]), pose.y_mm + float(jitter[1])), RECOGNITION_MM_PER_PX
-            )
-            px = cam.world_to_image(outline)
-            if px.min() >= 1 and px[:, 0].max() <= w - 2 and px[:, 1].max() <= h - 2:
-                break
-        return cam
-
     def _recognise(self, rock: SimRock, t: float) -> None:
-        assert rock.target_id is not None
+        assert rock.target_id is not None and self._session is not None
         belt = self.world.belt
         count = belt.encoder_count(t)
         travel = belt.position_mm(t)
         pose = self.world.world_pose(rock, travel)
-        cam = self._crop_camera(rock, pose)
-        light = Lighting.random(self.rng, strength=0.5)
-        image, polygon = recognition_view(
-            self.renderer, cam, rock.rock, pose, self.world.neighbours(rock, travel), travel, light, self.rng
-        )
-        outline_world = pose.transform(rock.rock.outline_mm)
-        rect = rect_pose(outline_world)
-        noise = self.rng.normal(scale=self.position_noise_mm, size=2)
+        neighbours = [
+            (self.world.recipe(r), (p.x_mm, p.y_mm, p.theta_deg)) for r, p in self.world.neighbours(rock, travel)
+        ]
+        target = (self.world.recipe(rock.rock), (pose.x_mm, pose.y_mm, pose.theta_deg))
         offset = self.world.recognition_offset_mm
-        doc = {
-            "id": rock.target_id,
-            "class": "gangue",
-            "encoder_count": int(count),
-            # Recognition frame: its origin is `offset` mm upstream of the sorting frame's.
-            "belt_position_mm": {"x": rect.x_mm + offset + float(noise[0]), "y": rect.y_mm + float(noise[1])},
-            "size_mm": [round(rect.length_mm, 1), round(rect.width_mm, 1)],
-            "target": {"polygon": np.round(polygon, 2).tolist()},
-        }
-        ok, png = cv2.imencode(".png", image)
-        assert ok
-        write_atomic(self.spool_dir / f"{rock.target_id}.png", png.tobytes())
+        png, fields = self.hardware.shot(self._session, target, neighbours, travel, offset, self.position_noise_mm)
+        # Recognition frame: its origin is `offset` mm upstream of the sorting frame's.
+        doc = {"id": rock.target_id, "class": "gangue", "encoder_count": int(count), **fields}
+        write_atomic(self.spool_dir / f"{rock.target_id}.png", png)
         write_atomic(self.spool_dir / f"{rock.target_id}.json", json.dumps(doc).encode())

@@ -17,6 +17,7 @@ from types import TracebackType
 from typing import ClassVar, Self
 
 from drivers.plc.register_map import DecodedTarget
+from simulator import sim_cpu
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,7 @@ class SimulatedRobot(ABC):
         self._stopping.clear()
         self._ready.clear()
         self._start_error = None
-        thread = threading.Thread(target=self._thread_main, name=self.thread_name, daemon=True)
+        thread = sim_cpu.thread(self._thread_main, self.thread_name)
         self._thread = thread
         thread.start()
         if not self._ready.wait(self.start_timeout_s):

@@ -15,6 +15,16 @@ pipeline drains, and the summary reports:
 - ``rss_mb_warm`` / ``rss_mb_end`` / ``rss_growth_pct``: resident memory of the whole process
   (appliance and simulator, sampled every 2 s): the median over the minute after the warm-up against
   the median over the last minute of the feed (a fifth of the run when shorter); ``rss_mb_max`` too;
+- ``max_error_mm`` (and ``median_error_mm``, ``p95_error_mm``): grasp centre received by the PLC against
+  the simulator's truth at the encoder count written with it;
+- ``refused``: the targets that went to the spool's ``failed/``, counted by reason (``overload``,
+  ``stale_encoder``, ``camera``, ``expired``, ``not_found:<locator reason>``, ...; the corrupt files as
+  ``bad_input``);
+- ``cpu_s_per_target``: the appliance's CPU seconds per recognised target, measured: the process's CPU
+  from the service's start to its stop, minus the simulator threads' (``simulator/sim_cpu.py``); both
+  cameras render in processes of their own (``simulator/camera_hardware.py``), as real cameras do in
+  their own hardware, so the appliance's threads do no rendering. ``cpu_s_simulator`` and
+  ``cpu_s_cameras`` are the rest;
 - ``pass``: lost = 0, duplicated = 0, acked_per_s >= ``min_rate`` and RSS growth <= 5 %.
 
 Only the per-target outcome is kept (a bit mask, not every event), so the soak's own bookkeeping
@@ -37,13 +47,16 @@ import numpy as np
 from tqdm import tqdm
 
 from appliance.base.errors import GangueError
-from appliance.service.pipeline import TargetEvent, failure_kind
+from appliance.service.pipeline import TargetEvent
+from simulator import sim_cpu
 from simulator.belt import BeltProfile
 from simulator.demo import (
     GROUP_SPACING_MM,
     RECOGNITION_OFFSET_MM,
     SimulatedSorter,
+    cpu_summary,
     parse_faults,
+    refusal_kind,
     set_up_sorter,
 )
 from simulator.recognition import SimRecognitionSystem
@@ -56,9 +69,9 @@ KIND_BITS = {k: 1 << i for i, k in enumerate(("claimed", "located", "not_found",
                                                 "dropped"))}  # fmt: skip
 TERMINAL_MASK = KIND_BITS["acked"] | KIND_BITS["failed"] | KIND_BITS["not_found"] | KIND_BITS["dropped"]
 ROCK_POOL = 40
-# The simulated sorting camera renders every frame on this machine's CPU (a real camera does that in
-# its own hardware): 960 x 720 at 0.75 mm/px, the same field of view as the demo's 1440 x 1080 at
-# 0.5 mm/px, at less than half the rendering cost.
+# The simulated sorting camera's process renders on this machine's cores, beside the appliance: 960 x 720
+# at 0.75 mm/px, the same field of view as the demo's 1440 x 1080 at 0.5 mm/px, at less than half the
+# rendering cost.
 SOAK_SORTING_SIZE = (960, 720)
 SOAK_SORTING_MM_PER_PX = 0.75
 ROW_V_MM = (-150.0, 150.0)  # each row: two targets side by side across the belt
@@ -93,7 +106,7 @@ class Tally:
         self.seq_to_id: dict[int, str] = {}
         self.latency_ms = array("f")
         self.match_ms = array("f")
-        self.reasons: Counter[str] = Counter()
+        self.refused: dict[str, str] = {}  # target id -> why it went to failed/ (refused targets only)
         self.acked_twice = 0
         self.replayed = 0
 
@@ -115,8 +128,7 @@ class Tally:
             elif ev.kind == "located":
                 self.match_ms.append(float(ev.data.get("timings_ms", {}).get("total", 0.0)))
             elif ev.kind in ("failed", "not_found"):
-                reason = str(ev.data.get("reason", ""))
-                self.reasons[failure_kind(reason) if ev.kind == "failed" else f"not_found:{reason}"] += 1
+                self.refused[ev.target_id] = refusal_kind(ev.kind, str(ev.data.get("reason", "")))
 
     def count(self, kind: str, ids: set[str]) -> int:
         bit = KIND_BITS[kind]
@@ -158,13 +170,17 @@ def run_soak(
         sorting_size=SOAK_SORTING_SIZE,
         sorting_mm_per_px=SOAK_SORTING_MM_PER_PX,
     )
+    sorter.wait_ready()
+    sorter.belt.t0 = time.monotonic() + 1.5  # the belt's clock starts once both cameras serve
     world = sorter.world
     tally = Tally()
     setup = set_up_sorter(
         sorter, state_dir, seed, log_level, locator, fault_names, fault_interval_s, settings, tally, "gangue-soak-"
     )
     run, injector, corrupt = setup.run, setup.run.injector, setup.run.corrupt
-    recognition = SimRecognitionSystem(world, sorter.renderer, setup.config.spool.directory, [], seed, endless=True)
+    recognition = SimRecognitionSystem(
+        world, sorter.recognition_hw, setup.config.spool.directory, [], seed, endless=True
+    )
 
     # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
     stop_feed = threading.Event()
@@ -175,7 +191,7 @@ def run_soak(
     def feed() -> None:
         while not stop_feed.is_set():
             travel = world.belt.position_mm(time.monotonic())
-            new = []
+            new, placed = [], []
             while next_u[0] + travel > -RECOGNITION_OFFSET_MM - LEAD_MM:
                 row: list[SimRock] = []
                 for v in ROW_V_MM:  # targets side by side across the belt
@@ -183,8 +199,10 @@ def run_soak(
                     new.append(world.add_group(next_u[0], f"s{n_targets[0]:06d}", v + jitter, beside=row))
                     row += world.last_group
                     n_targets[0] += 1
+                placed += row
                 next_u[0] -= GROUP_SPACING_MM
             if new:
+                sorter.announce(placed)
                 recognition.add(new)
             world.forget_passed(travel, FORGET_BEYOND_MM)
             stop_feed.wait(0.05)
@@ -223,16 +241,19 @@ def run_soak(
             consume_receipts()
             rss.append((time.monotonic() - t_start, rss_mb()))
 
-    feeder = threading.Thread(target=feed, name="soak-feed", daemon=True)
-    sampler = threading.Thread(target=sample_rss, name="soak-rss", daemon=True)
+    feeder = sim_cpu.thread(feed, "soak-feed")
+    sampler = sim_cpu.thread(sample_rss, "soak-rss")
     bar = tqdm(total=int(duration_s), desc="soak", unit="s", disable=quiet, leave=False)
     t_start = time.monotonic()
-    run.service.start()
-    feeder.start()
-    recognition.start()
-    sampler.start()
-    injector.start()
+    cpu = sim_cpu.ApplianceCpu()
     try:
+        run.service.start()
+        cpu.start()
+        cameras0 = sorter.camera_cpu_s()
+        feeder.start()
+        recognition.start()
+        sampler.start()
+        injector.start()
         while time.monotonic() - t_start < duration_s:
             time.sleep(1.0)
             bar.n = min(int(time.monotonic() - t_start), int(duration_s))
@@ -252,7 +273,10 @@ def run_soak(
         ):
             time.sleep(0.1)
         stop_rss.set()
+        cpu.main_done()
         faults_left = run.finish(drain_timeout_s=5.0)
+        cpu.stop()
+        cameras1 = sorter.camera_cpu_s()
         final_counters = dict(run.service.counters)
         stage_ms = run.service.stage_means_ms()
     finally:
@@ -261,6 +285,7 @@ def run_soak(
         injector.stop()
         recognition.stop()
         sorter.plc.stop()
+        sorter.stop_cameras()
         bar.close()
 
     consume_receipts()
@@ -289,7 +314,7 @@ def run_soak(
         "located": len(located),
         "not_found": tally.count("not_found", ids),
         "failed": tally.count("failed", ids),
-        "failed_reasons": dict(tally.reasons),
+        "refused": dict(Counter(tally.refused.values())),
         "written": tally.count("written", ids),
         "acked": acked,
         "received_by_plc": len(received),
@@ -306,6 +331,7 @@ def run_soak(
         "p99_match_ms": _pct(tally.match_ms, 99),
         "median_error_mm": _pct(errors, 50),
         "p95_error_mm": _pct(errors, 95),
+        "max_error_mm": round(float(max(errors)), 2) if errors else None,
         "warmup_s": warmup_s,
         "rss_mb_warm": round(rss_warm, 1),
         "rss_mb_end": round(rss_end, 1),
@@ -316,6 +342,7 @@ def run_soak(
         "service_counters_last_run": final_counters,
         "stage_mean_ms_last_run": stage_ms,
     }
+    summary.update(cpu_summary(cpu, len(ids), cameras0, cameras1))
     summary.update(run.summary(faults_left))
     summary["pass"] = bool(
         summary["lost"] == 0

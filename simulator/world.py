@@ -19,6 +19,10 @@ from calibration.belt_geometry import GraspPose, rect_pose
 from simulator.belt import SimBelt
 from simulator.scene import CameraModel, Pose2D, Rock, RockFactory
 
+# (kind, rock_id, size_mm): what RockFactory(seed).make needs to build the same rock again (a camera
+# process does, simulator/camera_hardware.py).
+RockRecipe = tuple[str, int, float]
+
 
 @dataclass(frozen=True)
 class Disturbance:
@@ -63,6 +67,7 @@ class SimWorld:
         self.rock_pool = rock_pool
         self.last_group: list[SimRock] = []  # the rocks add_group placed last (target first)
         self._pool: dict[str, list[Rock]] = {}
+        self._recipes: dict[int, RockRecipe] = {}
 
     # -- building the belt load -----------------------------------------------------------------
     def _disturb(self, pre: Pose2D) -> Pose2D:
@@ -78,8 +83,17 @@ class SimWorld:
                 return pool[self._next_id % self.rock_pool]
             rock = self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
             pool.append(rock)
-            return rock
-        return self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
+        else:
+            rock = self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
+        self._recipes[rock.rock_id] = (kind, rock.rock_id, size)
+        return rock
+
+    def recipe(self, rock: Rock) -> RockRecipe:
+        """How to build ``rock`` again from the world's seed."""
+        return self._recipes[rock.rock_id]
+
+    def recipes(self, rocks: list[SimRock]) -> list[RockRecipe]:
+        return [self.recipe(r.rock) for r in rocks]
 
     def forget_passed(self, travel_mm: float, beyond_x_mm: float) -> int:
         """Remove the rocks that lie beyond world x ``beyond_x_mm`` (they left the belt); targets keep

@@ -7,6 +7,7 @@ that ``gangue run`` starts. Ground truth comes from the simulator.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections import Counter
@@ -16,8 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
-from simulator.demo import run_demo
+from simulator.camera_hardware import sorting_frame
+from simulator.demo import SimulatedSorter, run_demo
 from simulator.recognition import write_atomic
+from simulator.scene import BeltTexture, SceneRenderer
 
 pytestmark = pytest.mark.slow
 
@@ -83,6 +86,20 @@ def test_grasp_accuracy_against_ground_truth(demo_run: tuple[dict[str, object], 
     assert summary["median_error_mm"] is not None
     assert float(summary["median_error_mm"]) <= 5.0  # type: ignore[arg-type]
     assert float(summary["median_angle_error_deg"]) <= 2.0  # type: ignore[arg-type]
+    errors = summary["errors_mm"]
+    assert isinstance(errors, list) and len(errors) == summary["received_by_plc"]
+    assert summary["max_error_mm"] == pytest.approx(max(errors), abs=0.01)
+    assert float(summary["max_error_mm"]) <= 5.0  # type: ignore[arg-type]
+
+
+def test_cpu_per_target_is_the_appliances(demo_run: tuple[dict[str, object], Path, list[str]]) -> None:
+    """Measured apart from the simulator's threads and the camera processes, which render every image."""
+    summary, _, _ = demo_run
+    per_target, appliance = float(summary["cpu_s_per_target"]), float(summary["cpu_s_appliance"])  # type: ignore[arg-type]
+    assert appliance == pytest.approx(per_target * 10, abs=0.01)
+    # Above nothing; below two cores for the whole run.
+    assert 0.005 < per_target < float(summary["elapsed_s"]) * (os.cpu_count() or 1) / 10, summary  # type: ignore[arg-type]
+    assert float(summary["cpu_s_simulator"]) > 0 and float(summary["cpu_s_cameras"]) > 0, summary  # type: ignore[arg-type]
 
 
 def test_run_crossed_the_encoder_wrap(demo_run: tuple[dict[str, object], Path, list[str]]) -> None:
@@ -109,7 +126,34 @@ def test_malformed_input_failed_with_reason_and_service_carried_on(
     assert "missing image" in reasons["no-image"]
     # Nothing deleted: the JSON of each bad pair is kept next to its reason.
     assert all((failed / f"{tid}.json").exists() for tid in bad_ids)
+    # The demo's targets refused by reason: with the bad pairs, every file with a reason in failed/.
+    refused = summary["refused"]
+    assert isinstance(refused, dict)
+    assert sum(refused.values()) + len(bad_ids) == len(list(failed.glob("*.reason"))), refused
+    assert sum(n for k, n in refused.items() if k.startswith("not_found:")) == summary["not_found"]
     # Targets recognised after the bad files still went all the way to the PLC.
     done = sorted(p.stem for p in (state / "spool" / "done").glob("*.json"))
     assert len(done) == summary["located"]
     assert Counter(p.suffix for p in (state / "spool").iterdir() if p.is_file()) == Counter()
+
+
+def test_camera_process_renders_the_world_at_the_instant_asked() -> None:
+    """The sorting camera's own process gives, pixel for pixel, the frame an in-process render gives for the
+    same belt travel, rocks and random draws (what keeps the demo's grasp errors true)."""
+    sorter = SimulatedSorter.build(4, t0=time.monotonic())
+    try:
+        world = sorter.world
+        for i in range(3):
+            world.add_group(-i * 330.0, f"t{i}")
+        key = sorter.sorting_hw.open_session(9)
+        renderer, rng = SceneRenderer(BeltTexture(4)), np.random.default_rng(9)
+        for travel in (120.0, 455.5):
+            visible = world.visible(sorter.sorting_camera, travel)
+            assert visible
+            placed = [(world.recipe(rock), (p.x_mm, p.y_mm, p.theta_deg)) for rock, p in visible]
+            frame = sorter.sorting_hw.frame(key, travel, placed, timeout_s=60.0)
+            assert np.array_equal(frame, sorting_frame(renderer, sorter.sorting_camera, visible, travel, rng))
+        cpu = sorter.camera_cpu_s()
+        assert cpu is not None and cpu > 0
+    finally:
+        sorter.stop_cameras()

@@ -6,6 +6,7 @@ The 10-minute soak of docs/operations.md is the same function with ``duration_s=
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -41,15 +42,26 @@ def test_short_soak_under_every_fault_loses_nothing(tmp_path: Path) -> None:
     assert set(summary["faults_injected"]) == set(FAULTS), summary["faults_injected"]
     assert summary["appliance_restarts"] >= 1
     assert summary["corrupt_injected"] >= 4 and summary["corrupt_moved_aside"] == summary["corrupt_injected"]
+    refused = summary["refused"]
     # Counted as refused input, and not among the recognised targets (so never "lost").
-    assert summary["failed_reasons"].get("bad_input", 0) == summary["corrupt_injected"]
-    assert summary["failed"] == summary["failed_reasons"].get("camera", 0) + summary["failed_reasons"].get(
-        "expired", 0
-    ), summary
-    assert summary["camera_frames_dropped"] >= 1 and summary["failed_reasons"].get("camera", 0) >= 1
+    assert refused.get("bad_input", 0) == summary["corrupt_injected"]
+    not_found = {k: n for k, n in refused.items() if k.startswith("not_found:")}
+    assert sum(not_found.values()) == summary["not_found"], summary
+    assert summary["failed"] == sum(refused.values()) - summary["corrupt_injected"] - summary["not_found"], summary
+    assert summary["camera_frames_dropped"] >= 1 and refused.get("camera", 0) >= 1
+    # Every refused target lies in the spool's failed/ with its reason, and nothing else does.
+    assert sum(refused.values()) == len(list((tmp_path / "spool" / "failed").glob("*.reason"))), refused
     # A loaded CPU triggers late (targets not found), but what is located is never lost.
     assert summary["targets"] >= 80 and summary["located"] >= 0.3 * summary["targets"], summary
     assert summary["acked"] == summary["received_by_plc"] == summary["located"] - summary["dropped"]
     assert summary["locator"] == "delayed(classical)"  # slow-match: the delayed backend around classical
     assert summary["p99_latency_ms"] is not None and summary["rss_mb_end"] > 0
+    assert summary["median_error_mm"] <= summary["p95_error_mm"] <= summary["max_error_mm"], summary
+    # The appliance's own CPU, measured: above nothing, below what two cores give over the run per target.
+    limit = (summary["duration_s"] + 60.0) * (os.cpu_count() or 1) / summary["targets"]
+    assert 0.005 < summary["cpu_s_per_target"] < limit, summary
+    assert summary["cpu_s_appliance"] == pytest.approx(summary["cpu_s_per_target"] * summary["targets"], abs=0.05)
+    # The rest of the process (the simulated PLC serving every poll, the recognition system's thread) and
+    # the camera processes (every frame and photograph rendered there) are apart from it.
+    assert summary["cpu_s_simulator"] > 0 and summary["cpu_s_cameras"] > 0, summary
     assert (tmp_path / "spool" / "failed").is_dir()

@@ -33,7 +33,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from simulator.demo import run_demo
 
     summary = run_demo(targets=args.targets, **common)
-    summary.pop("written_encoder_counts", None)  # kept for tests; too long for the last line
+    for key in ("written_encoder_counts", "errors_mm"):  # kept for tests; too long for the last line
+        summary.pop(key, None)
     print(json.dumps(summary, sort_keys=False))
     return 0 if summary["lost"] == 0 and summary["duplicated"] == 0 else 1
 
