@@ -158,11 +158,13 @@ locator:
     recognition_context_px: 0
     # sift looks again where the networks find nothing (rocks hidden by harsh light, gloss and dust); "" for none.
     second_opinion: sift
+    # false: SIFT detects the recognition image only for the few targets the networks miss, not for every one.
+    second_opinion_ahead: false
     onnx:
       # The models shipped with this release (manifest.json, xfeat.onnx, the matchers).
       models_dir: ../models
-      # 2 intra-op threads per session: the extractor and matcher share the sorter's CPU with numpy/OpenCV (0: all cores).
-      threads: 2
+      # 1 intra-op thread per session: less CPU per target than 2, and the prepare and sorting threads a core each.
+      threads: 1
       # cpu: the sorter has no accelerator; cuda or tensorrt where the build and machine have one.
       providers: [cpu]
       # lighterglue-belt-d4: LighterGlue stopped after 4 layers and fine-tuned on belt scenes, fastest at equal accuracy.
@@ -244,8 +246,8 @@ locator:
     onnx:
       # The folder gangue models convert writes (manifest.json, superpoint.onnx, superglue.onnx).
       models_dir: ../models/superpoint-superglue
-      # 2 threads per session, as for imssp.
-      threads: 2
+      # 1 thread per session, as for imssp.
+      threads: 1
       # cpu, as for imssp.
       providers: [cpu]
       # superglue: the seed's matcher.

@@ -202,14 +202,26 @@ def test_the_default_finds_rocks_the_networks_miss_under_harsh_conditions(imssp:
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
 
 
-def test_second_opinion_features_are_prepared_with_the_target(imssp: Locator, renderer: SceneRenderer) -> None:
+def test_second_opinion_features_are_prepared_only_for_the_targets_that_need_them(
+    imssp: Locator, renderer: SceneRenderer
+) -> None:
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
-    prepared = imssp.prepare(rec, polygon)
+    assert imssp.prepare(rec, polygon).second is None  # the networks usually decide: no SIFT on every target
+    assert imssp.second_opinion is not None and imssp.second_opinion.settings.classical.detector == "sift"
+    base = LocatorSettings()
+    ahead = open_locator(dataclasses.replace(base, imssp=dataclasses.replace(base.imssp, second_opinion_ahead=True)))
+    prepared = ahead.prepare(rec, polygon)
     assert prepared.second is not None
     assert isinstance(prepared.second.features, ClassicalFeatures)
     assert len(prepared.second.features.keypoints) > 50
-    assert imssp.second_opinion is not None and imssp.second_opinion.settings.classical.detector == "sift"
     assert starved("").prepare(rec, polygon).second is None
+    # A target the networks miss gets its second opinion prepared on the sorting-time path, and its time counted.
+    pair = make_pair("GD-CX", "mixed", 58)
+    target = imssp.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
+    result = imssp.locate_prepared(target, pair.sorting, pair.search_box, pair.scale_hint)
+    assert result.second_opinion and target.second is not None
+    assert isinstance(target.second.features, ClassicalFeatures)
+    assert result.timings_ms["second_opinion"] > target.second.prepare_ms > 0
 
 
 def test_preparation_yields_before_each_turned_extraction(imssp: Locator, renderer: SceneRenderer) -> None:
@@ -218,9 +230,9 @@ def test_preparation_yields_before_each_turned_extraction(imssp: Locator, render
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     calls: list[float] = []
     prepared = imssp.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
-    # Once before each of the 8 turned extractions, once before the second opinion's detection.
+    # Once before each of the 8 turned extractions (the second opinion is detected only when it is asked).
     assert len(prepared.features) == 8
-    assert len(calls) == len(prepared.features) + 1
+    assert len(calls) == len(prepared.features)
     plain = imssp.prepare(rec, polygon)
     for a, b in zip(prepared.features, plain.features, strict=True):
         assert np.array_equal(a.features.keypoints, b.features.keypoints)

@@ -55,7 +55,7 @@ class Locator(ABC):
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
         prepared = PreparedTarget(recognition, np.asarray(polygon, np.float32), mask, scale_hint=scale_hint)
         prepared.features = self._prepare_features(prepared, yield_to or _no_wait)
-        if self.second_opinion is not None:
+        if self.second_opinion is not None and self._second_opinion_ahead():
             (yield_to or _no_wait)()
             prepared.second = self.second_opinion.prepare(recognition, polygon, yield_to, scale_hint)
         prepared.prepare_ms = elapsed_ms(t0)
@@ -120,15 +120,24 @@ class Locator(ABC):
             guided=self._guided_settings(),
             refine=self._refine_settings(),
         )
-        if result.found or self.second_opinion is None or prepared.second is None:
+        if result.found or self.second_opinion is None:
             return result
+        t0 = time.perf_counter()
+        if prepared.second is None:  # not prepared ahead: now, for this target only
+            prepared.second = self.second_opinion.prepare(
+                prepared.image, prepared.polygon, scale_hint=prepared.scale_hint
+            )
         other = self.second_opinion.locate_prepared(prepared.second, sorting, stage.box, stage.scale_hint)
-        spent = other.timings_ms.get("total", 0.0)
+        spent = elapsed_ms(t0)
         # The time is the sum: the second opinion runs only after the primary matching has failed.
         timings = {**result.timings_ms, "second_opinion": spent, "total": result.timings_ms.get("total", 0.0) + spent}
         if other.found:
             return replace(other, timings_ms=timings, second_opinion=True)
         return replace(result, timings_ms=timings)
+
+    def _second_opinion_ahead(self) -> bool:
+        """Backend hook: prepare the second opinion with the target (default) or only when it is asked."""
+        return True
 
     def _refine_settings(self) -> MatchRefineSettings | None:
         """Backend hook: sub-pixel match refinement settings (default: none)."""

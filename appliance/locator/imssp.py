@@ -112,6 +112,9 @@ class ImsspLocator(Locator):
         self.models.warm_up()
         super().warm_up()
 
+    def _second_opinion_ahead(self) -> bool:
+        return self.imssp.second_opinion_ahead
+
     def _refine_settings(self) -> MatchRefineSettings:
         return self.imssp.refine
 

@@ -173,6 +173,12 @@ class ImsspSettings:
         "classical detector (locator.classical's budget and ratio test; the same geometry checks) and take its "
         "result if it passes them; its recognition features are detected when the target arrives. Empty: none",
     )
+    second_opinion_ahead: bool = setting(
+        False,
+        doc="Detect the second opinion's recognition features when the target arrives (true) or only when the "
+        "networks have found nothing, on the sorting-time path (false: its CPU is spent on the few targets that "
+        "need it, at the cost of that detection's time on theirs)",
+    )
     onnx: OnnxSettings = field(default_factory=OnnxSettings)
     msrcr: MsrcrSettings = field(default_factory=MsrcrSettings)
     refine: MatchRefineSettings = field(default_factory=MatchRefineSettings)

@@ -58,8 +58,10 @@ class OnnxSettings:
     """Settings of the ONNX models (wired into the appliance configuration by the locator integration)."""
 
     models_dir: Path = setting(MODELS_DIR, doc="Folder holding manifest.json, xfeat.onnx and lighterglue.onnx")
+    # One thread per run: the same results for about a sixth less CPU than two (no hand-over between the two
+    # threads of each small operator), and the prepare and the sorting-time threads each have a core.
     threads: int = setting(
-        2, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
+        1, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
     )
     providers: tuple[str, ...] = setting(
         ("cpu",),
@@ -215,19 +217,26 @@ def _session(
 def _grey(image: np.ndarray) -> np.ndarray:
     """(H, W) or (H, W, C) uint8/uint16/float -> (1, 1, H, W) float32 in [0, 1]: the mean of the channels,
     as XFeat was trained (so BGR and RGB give the same result)."""
+    if image.dtype == np.uint8:
+        scale = 1.0 / 255.0
+    elif image.dtype == np.uint16:
+        scale = 1.0 / 65535.0
+    elif np.issubdtype(image.dtype, np.floating):
+        scale = 1.0
+    else:
+        raise ValueError(f"unsupported image dtype {image.dtype}")
     if image.ndim == 3:
-        img = image.astype(np.float32).mean(axis=2)
+        # One weighted sum per pixel (cv2.transform): numpy's mean over the last axis is a strided reduction,
+        # about 25 times slower on a 576 x 576 colour image (9 ms, once per extraction).
+        c = image.shape[2]
+        img = cv2.transform(image.astype(np.float32, copy=False), np.full((1, c), scale / c, np.float32))
     elif image.ndim == 2:
         img = image.astype(np.float32)
+        if scale != 1.0:
+            img *= scale
     else:
         raise ValueError(f"expected an (H, W) or (H, W, C) image, got shape {image.shape}")
-    if image.dtype == np.uint8:
-        img *= 1.0 / 255.0
-    elif image.dtype == np.uint16:
-        img *= 1.0 / 65535.0
-    elif not np.issubdtype(image.dtype, np.floating):
-        raise ValueError(f"unsupported image dtype {image.dtype}")
-    return np.ascontiguousarray(img[None, None])
+    return np.ascontiguousarray(img.reshape(img.shape[0], img.shape[1])[None, None])
 
 
 class Extractor:
