@@ -37,8 +37,10 @@ tracking:
   default_target_size_mm: 220.0
   # 120 s is longer than any belt travel from recognition to trigger line: an older target has been missed ("expired").
   max_target_age_s: 120.0
-  # 90 mm around the predicted target covers belt slip and tracking drift between the two cameras.
+  # 90 mm around the predicted target covers belt slip and tracking drift between the two cameras; a match farther off is a neighbour.
   search_margin_mm: 90.0
+  # 0.1 s: interpolating between samples this close stays within 1 mm even while the belt brakes to a stop in half a second.
+  max_count_gap_s: 0.1
 
 # --- Encoder source --------------------------------------------------------------------------------
 encoder:
@@ -163,8 +165,8 @@ locator:
     onnx:
       # The models shipped with this release (manifest.json, xfeat.onnx, the matchers).
       models_dir: ../models
-      # 1 intra-op thread per session: less CPU per target than 2, and the prepare and sorting threads a core each.
-      threads: 1
+      # 2 intra-op threads per session: the sorting-time path's latency decides a grasp; 1 spends less CPU, more time.
+      threads: 2
       # cpu: the sorter has no accelerator; cuda or tensorrt where the build and machine have one.
       providers: [cpu]
       # lighterglue-belt-d4: LighterGlue stopped after 4 layers and fine-tuned on belt scenes, fastest at equal accuracy.
@@ -246,8 +248,8 @@ locator:
     onnx:
       # The folder gangue models convert writes (manifest.json, superpoint.onnx, superglue.onnx).
       models_dir: ../models/superpoint-superglue
-      # 1 thread per session, as for imssp.
-      threads: 1
+      # 2 threads per session, as for imssp.
+      threads: 2
       # cpu, as for imssp.
       providers: [cpu]
       # superglue: the seed's matcher.
@@ -373,6 +375,8 @@ service:
   ready_timeout_s: 10.0
   # On SIGTERM, 10 s to finish the targets in flight and flush the outbox (below the unit's TimeoutStopSec).
   drain_timeout_s: 10.0
+  # 4 captures (each a frame) is about 0.4 s of locating: enough for a burst, short enough that no target ages towards the robot.
+  max_queued_captures: 4
 
 # --- Persistent state ------------------------------------------------------------------------------
 # The PLC delivery journal (plc-<backend>-journal.jsonl) lives here: writable and surviving reboots.

@@ -58,10 +58,10 @@ class OnnxSettings:
     """Settings of the ONNX models (wired into the appliance configuration by the locator integration)."""
 
     models_dir: Path = setting(MODELS_DIR, doc="Folder holding manifest.json, xfeat.onnx and lighterglue.onnx")
-    # One thread per run: the same results for about a sixth less CPU than two (no hand-over between the two
-    # threads of each small operator), and the prepare and the sorting-time threads each have a core.
+    # Two threads: the sorting-time path is the latency that decides whether a grasp is in time; one thread per
+    # run spends about a sixth less CPU for the same results, at about a quarter more wall time per target.
     threads: int = setting(
-        1, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
+        2, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
     )
     providers: tuple[str, ...] = setting(
         ("cpu",),
