@@ -58,6 +58,9 @@ SORTING_LIGHT = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_de
 RECOGNITION_SIZE = (455, 360)
 RECOGNITION_MM_PER_PX = 0.8
 MAX_ROCKS = 600  # rocks kept built in a camera process (the soak reuses a pool of 80; a demo of 100 has ~450)
+# zlib level 1 with run-length matching: a third of the default's encoding CPU for a file no larger (the
+# sensor noise leaves little to compress), and the same pixels.
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 READY_TIMEOUT_S = 120.0  # a cold start imports numpy and OpenCV and builds the belt texture
 BACKEND = "sim"
 
@@ -121,7 +124,7 @@ def recognition_shot(
         "size_mm": [round(rect.length_mm, 1), round(rect.width_mm, 1)],
         "target": {"polygon": np.round(polygon, 2).tolist()},
     }
-    ok, png = cv2.imencode(".png", image)
+    ok, png = cv2.imencode(".png", image, PNG_PARAMS)
     if not ok:
         raise RuntimeError("PNG encoding of the recognition image failed")
     return png.tobytes(), fields

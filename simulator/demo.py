@@ -564,19 +564,21 @@ def run_demo(
         sorter.stop_cameras()
         bar.close()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
-    summary.update(cpu_summary(cpu, targets, cameras0, cameras1))
+    summary.update(cpu_summary(cpu, targets, int(summary["located"]), cameras0, cameras1))
     summary.update(run.summary(faults_left))
     setup.cleanup()
     return summary
 
 
 def cpu_summary(
-    cpu: sim_cpu.ApplianceCpu, targets: int, cameras0: float | None, cameras1: float | None
+    cpu: sim_cpu.ApplianceCpu, targets: int, located: int, cameras0: float | None, cameras1: float | None
 ) -> dict[str, Any]:
-    """The run's CPU seconds: the appliance's per target, the simulator's and the camera processes' totals."""
+    """The run's CPU seconds: the appliance's per target (and per located target: all of it over those
+    located, an upper bound of what locating one costs), the simulator's and the camera processes' totals."""
     cameras = None if cameras0 is None or cameras1 is None else round(cameras1 - cameras0, 2)
     return {
         "cpu_s_per_target": round(cpu.appliance_s / targets, 4) if targets else None,
+        "cpu_s_per_located": round(cpu.appliance_s / located, 4) if located else None,
         "cpu_s_appliance": round(cpu.appliance_s, 2),
         "cpu_s_simulator": round(cpu.simulator_s, 2),
         "cpu_s_cameras": cameras,

@@ -23,8 +23,8 @@ pipeline drains, and the summary reports:
 - ``cpu_s_per_target``: the appliance's CPU seconds per recognised target, measured: the process's CPU
   from the service's start to its stop, minus the simulator threads' (``simulator/sim_cpu.py``); both
   cameras render in processes of their own (``simulator/camera_hardware.py``), as real cameras do in
-  their own hardware, so the appliance's threads do no rendering. ``cpu_s_simulator`` and
-  ``cpu_s_cameras`` are the rest;
+  their own hardware, so the appliance's threads do no rendering. ``cpu_s_per_located``: the same CPU
+  over the located targets; ``cpu_s_simulator`` and ``cpu_s_cameras`` are the rest;
 - ``pass``: lost = 0, duplicated = 0, acked_per_s >= ``min_rate`` and RSS growth <= 5 %.
 
 Only the per-target outcome is kept (a bit mask, not every event), so the soak's own bookkeeping
@@ -342,7 +342,7 @@ def run_soak(
         "service_counters_last_run": final_counters,
         "stage_mean_ms_last_run": stage_ms,
     }
-    summary.update(cpu_summary(cpu, len(ids), cameras0, cameras1))
+    summary.update(cpu_summary(cpu, len(ids), len(located), cameras0, cameras1))
     summary.update(run.summary(faults_left))
     summary["pass"] = bool(
         summary["lost"] == 0

@@ -61,6 +61,7 @@ def test_short_soak_under_every_fault_loses_nothing(tmp_path: Path) -> None:
     limit = (summary["duration_s"] + 60.0) * (os.cpu_count() or 1) / summary["targets"]
     assert 0.005 < summary["cpu_s_per_target"] < limit, summary
     assert summary["cpu_s_appliance"] == pytest.approx(summary["cpu_s_per_target"] * summary["targets"], abs=0.05)
+    assert summary["cpu_s_per_located"] >= summary["cpu_s_per_target"]  # located >= 0.3 x targets, above
     # The rest of the process (the simulated PLC serving every poll, the recognition system's thread) and
     # the camera processes (every frame and photograph rendered there) are apart from it.
     assert summary["cpu_s_simulator"] > 0 and summary["cpu_s_cameras"] > 0, summary
