@@ -56,6 +56,12 @@ class ServiceSettings:
         "journalled and claimed for the next start",
         min=0,
     )
+    max_queued_captures: int = setting(
+        4,
+        doc="Captures waiting for the locator; a trigger beyond this refuses its targets (overload): each holds "
+        "a frame, and a longer queue would only age targets towards the robot",
+        min=1,
+    )
 
 
 @dataclass(frozen=True)

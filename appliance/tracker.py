@@ -39,7 +39,16 @@ class TrackingSettings:
         120.0, doc="A target that has not reached the trigger line after this long fails as 'expired'", min=1
     )
     search_margin_mm: float = setting(
-        90.0, doc="Margin around the predicted target box searched in the sorting image", min=0
+        90.0,
+        doc="Margin around the predicted target box searched in the sorting image; a match whose centre lies "
+        "farther than this from the prediction is refused (far_from_prediction): it is a neighbour",
+        min=0,
+    )
+    max_count_gap_s: float = setting(
+        0.1,
+        doc="A frame's encoder count is trusted only between samples at most this far apart around its "
+        "exposure (else the target is refused: stale_encoder)",
+        min=0.001,
     )
 
 
@@ -130,6 +139,22 @@ class EncoderTrack:
             ref_t, ref_c = (self._times[-1], self._counts[-1]) if i > 0 else (self._times[0], self._counts[0])
         return ref_c + self.speed_counts_per_s(ref_t) * (t - ref_t)
 
+    def count_between_samples(self, t: float, max_gap_s: float) -> float | None:
+        """Unwrapped count at host time ``t``, interpolated between the two samples around it when they lie
+        at most ``max_gap_s`` apart; None otherwise (no sample after ``t`` yet, ``t`` older than the
+        history, or the samples too sparse): never extrapolated."""
+        with self._lock:
+            i = bisect.bisect_left(self._times, t)
+            if i < len(self._times) and self._times[i] == t:
+                return float(self._counts[i])
+            if not 0 < i < len(self._times):
+                return None
+            t0, t1 = self._times[i - 1], self._times[i]
+            if t1 - t0 > max_gap_s:
+                return None
+            c0, c1 = self._counts[i - 1], self._counts[i]
+        return c0 + (c1 - c0) * (t - t0) / (t1 - t0)
+
     def has_sample_after(self, t: float) -> bool:
         with self._lock:
             return bool(self._times) and self._times[-1] >= t
@@ -151,6 +176,7 @@ class TrackedTarget:
     recognition_count: int  # unwrapped
     added_at: float
     prepared: Any = None  # the locator's PreparedTarget, computed off the sorting-time path
+    prepare_failed: bool = False  # the preparation raised: the capture tries once more, inline
 
 
 class Tracker:

@@ -52,6 +52,7 @@ registers:
       - {bit: 4, name: fault, description: "At least one bit of appliance_faults is set"}
       - {bit: 5, name: belt_moving, description: "Encoder samples are fresh and the belt moves (encoder_ok = 1 with belt_moving = 0: a stopped belt, not a dead link)"}
       - {bit: 6, name: delivery_held, description: "plc_command.enable is 0: targets are still located and queued, but none is written until enable returns"}
+      - {bit: 7, name: overload, description: "Within the last second targets were refused (reason overload) because the appliance could not locate them before they reach the robot; the robot gets no grasp for them"}
 
   - name: appliance_faults
     address: 2

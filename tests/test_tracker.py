@@ -323,3 +323,17 @@ def test_seconds_to_next_is_none_on_a_stopped_belt() -> None:
     tracker.add(target(count=4242, xy=(1300.0, 0.0)), now=0.25)
     assert tracker.seconds_to_next(0.25) is None
     assert tracker.take_due(10.0) == []
+
+
+def test_count_between_samples_only_interpolates_between_close_samples() -> None:
+    track = EncoderTrack(bits=32, history_s=1.0)
+    start = M32 - 2000
+    feed(track, start, 201, t0=10.0)  # 10.0 .. 11.0 s, every 5 ms, 8000 counts/s
+    assert track.count_between_samples(10.5025, 0.01) == pytest.approx(start + 4020)
+    assert track.count_between_samples(10.5, 0.01) == start + 4000  # on a sample
+    assert track.count_between_samples(10.5025, 0.004) is None  # the samples around it are 5 ms apart
+    assert track.count_between_samples(11.001, 1.0) is None  # no sample after it yet: never extrapolated
+    track.add(EncoderSample(11.5, (start + 12000) % M32))  # 0.5 s without a sample, then one
+    assert track.count_between_samples(11.2, 0.1) is None  # the gap around 11.2 s is too wide to trust
+    assert track.count_between_samples(11.2, 1.0) == pytest.approx(start + 8000 + 0.4 * 4000)
+    assert track.count_between_samples(10.2, 0.01) is None  # older than the history: not known any more

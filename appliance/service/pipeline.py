@@ -4,8 +4,11 @@ Threads, one job each:
 - encoder: polls the encoder source and feeds the track;
 - control: claims spool pairs, releases targets at the trigger line and triggers the camera;
 - grab: takes the triggered frames in trigger order (so waiting for a frame's exposure and transfer
-  never delays the next trigger);
+  never delays the next trigger) and fixes each frame's encoder count at once, from the samples around
+  its exposure (``tracking.max_count_gap_s``; none close enough: the targets are refused, ``stale_encoder``);
 - locate: matches each captured target, converts to belt mm, hands the grasp to the PLC link;
+- prepare: prepares the recognition features of the pending target nearest the trigger line that can
+  still be ready before it gets there (the capture prepares the others inline);
 - status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
   link (``appliance/service/status_words.py``), the belt state (no_data / stale / stopped / running) logged on change,
   and the PLC's reset_faults edge applied;
@@ -21,11 +24,18 @@ PLC enable = 0 (``plc_command.enable``): the service keeps claiming, tracking an
 target found while the line is held is ready the moment it resumes) and the link holds delivery;
 queued targets that pass the robot meanwhile are dropped by the link's age policy, with the
 targets_dropped fault bit. ``delivery_held`` in the status word tells the PLC.
+
+Load shedding: a target must be located before its deadline, its frame's exposure plus
+``plc.max_target_age_s`` (after that it has passed the robot). At most ``service.max_queued_captures``
+captures wait for the locator; a trigger beyond that, or a target that the measured locate time says
+cannot be done by its deadline, is refused at once with reason ``overload`` (``failed/`` with
+``.reason``, ``gangue_targets_failed_total{reason="overload"}``, the ``overload`` status bit for
+OVERLOAD_HOLD_S). So the locator only ever works on targets it can still deliver, and every queue is
+bounded: memory stays flat at any rate.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 import queue
@@ -36,6 +46,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from appliance.base.errors import CameraError, EncoderError, EncoderStaleError, GangueError
 from appliance.config import ApplianceConfig
@@ -64,6 +76,10 @@ log = logging.getLogger("appliance.service")
 STATUS_PERIOD_S = 0.1
 IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
 PREPARE_YIELD_MAX_S = 1.0  # a preparation waits at most this long per step for sorting-time matching
+OVERLOAD_HOLD_S = 1.0  # the overload status bit stays set this long after the last overload refusal
+COUNT_WAIT_EXTRA_S = 0.05  # a sample taken within max_count_gap_s of the exposure reaches the track this much later
+ESTIMATE_WEIGHT = 0.2  # weight of the newest measurement in the running locate / prepare time estimates
+REFUSALS = ("overload", "stale_encoder")  # targets refused with these reasons are never located
 PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status")
 EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
 STAGES = ("capture", "queue", "match", "write", "ack")
@@ -72,6 +88,8 @@ STAGES = ("capture", "queue", "match", "write", "ack")
 def failure_kind(reason: str) -> str:
     """Coarse class of a failure reason, for the metrics label (the full text is in failed/<id>.reason)."""
     for prefix, kind in (
+        ("overload", "overload"),
+        ("stale_encoder", "stale_encoder"),
         ("camera", "camera"),
         ("expired", "expired"),
         ("internal", "internal"),
@@ -98,7 +116,21 @@ class _Capture:
     frame: Frame
     targets: list[TrackedTarget]
     trigger_time: float
-    grabbed_at: float = 0.0
+    grabbed_at: float
+    count: float  # unwrapped encoder count at the exposure
+    deadline: float  # host time by which a grasp must be handed to the PLC link (it reaches the robot)
+
+
+class _RunningEstimate:
+    """Exponentially weighted mean of measured durations (0 until the first measurement)."""
+
+    def __init__(self) -> None:
+        self.value = 0.0
+        self._seen = False
+
+    def add(self, seconds: float) -> None:
+        self.value = seconds if not self._seen else self.value + ESTIMATE_WEIGHT * (seconds - self.value)
+        self._seen = True
 
 
 class Service:
@@ -138,13 +170,17 @@ class Service:
         self._stop = threading.Event()
         self._claiming = threading.Event()
         self._claiming.set()
-        # One worker, two kinds of job: captures first (the robot waits for them), then preparing the
-        # recognition features of targets still on their way (so no capture pays for that).
-        self._jobs: queue.PriorityQueue[tuple[int, int, _Capture | TrackedTarget | None]] = queue.PriorityQueue()
-        self._job_seq = itertools.count()
+        # Captures waiting for the locator, in trigger order; never more than service.max_queued_captures
+        # (with those triggered and not yet grabbed): a trigger beyond that is refused (overload).
+        self._jobs: queue.Queue[_Capture | None] = queue.Queue()
+        self._queued_targets = 0  # targets in _jobs and being located (under _lock)
+        self._locate_time = _RunningEstimate()  # seconds per target on the locate thread (prepare inline + match)
+        self._prepare_time = _RunningEstimate()  # seconds per preparation on the prepare thread
+        self._last_overload = float("-inf")
         # Preparing recognition features (enhancement, turned copies) runs in its own thread, so a capture
-        # never waits behind the preparation of a target that is still on its way.
-        self._prepare_jobs: queue.Queue[TrackedTarget | None] = queue.Queue()
+        # never waits behind the preparation of a target that is still on its way. It picks from the
+        # tracker's pending targets (bounded by the belt between the cameras), woken by each admission.
+        self._prepare_wake = threading.Event()
         # Triggered, not yet grabbed: (targets, trigger time), in trigger order.
         self._grabs: queue.Queue[tuple[list[TrackedTarget], float] | None] = queue.Queue()
         self._threads: list[threading.Thread] = []
@@ -261,8 +297,8 @@ class Service:
                     self._pending_summary(),
                 )
         self._stop.set()
-        self._jobs.put((9, next(self._job_seq), None))
-        self._prepare_jobs.put(None)
+        self._jobs.put(None)
+        self._prepare_wake.set()
         self._grabs.put(None)
         for th in self._threads:
             th.join(timeout=5.0)
@@ -271,7 +307,7 @@ class Service:
                 dev.shutdown()
         # Captures and targets left undone stay claimed in the spool (the next start takes them over);
         # let go of their frames and images now rather than whenever this object is collected.
-        for q in (self._jobs, self._prepare_jobs, self._grabs):
+        for q in (self._jobs, self._grabs):
             while True:
                 try:
                     q.get_nowait()
@@ -405,6 +441,7 @@ class Service:
                 ("fault", bool(faults)),
                 ("belt_moving", state == "running"),
                 ("delivery_held", stats.held),
+                ("overload", now - self._last_overload < OVERLOAD_HOLD_S),
             )
             if on
         }
@@ -494,11 +531,18 @@ class Service:
         with self._lock:
             waiting, self._waiting = self._waiting, []
         for target in waiting:
-            tracked = self.tracker.add(target, now)
-            self._prepare_jobs.put(tracked)
+            self.tracker.add(target, now)
+        if waiting:
+            self._prepare_wake.set()
 
     def _capture(self, due: list[TrackedTarget]) -> None:
-        """Trigger now (control thread); the grab thread takes the frame."""
+        """Trigger now (control thread); the grab thread takes the frame. With the locator
+        max_queued_captures behind, the targets are refused instead (overload), before any work."""
+        behind = self._jobs.qsize() + self._grabs.qsize()
+        if behind >= self.config.service.max_queued_captures:
+            for t in due:
+                self._refuse(t.target.target_id, "overload", f"{behind} captures already wait for the locator")
+            return
         with self._lock:
             self._in_flight += len(due)
         try:
@@ -543,31 +587,101 @@ class Service:
             for t in due:
                 self._trigger_times[t.target.target_id] = trigger_time
                 self._emit("triggered", t.target.target_id, frame_id=frame.frame_id)
-            self._jobs.put((0, next(self._job_seq), _Capture(frame, due, trigger_time, grabbed)))
+            self._queue_capture(frame, due, trigger_time, grabbed)
+
+    def _frame_count(self, frame: Frame) -> float | None:
+        """The unwrapped encoder count at the frame's exposure, from the samples around it (waiting briefly
+        for the one after it); None when they are not both there within tracking.max_count_gap_s."""
+        gap = self.config.tracking.max_count_gap_s
+        give_up = frame.host_time + gap + COUNT_WAIT_EXTRA_S
+        while True:
+            count = self.track.count_between_samples(frame.host_time, gap)
+            if count is not None or time.monotonic() >= give_up or self._stop.is_set():
+                return count
+            time.sleep(0.001)
+
+    def _queue_capture(self, frame: Frame, due: list[TrackedTarget], trigger_time: float, grabbed: float) -> None:
+        """Grab thread: fix the frame's count, refuse what cannot be done in time, queue the rest."""
+        count = self._frame_count(frame)
+        keep: list[TrackedTarget] = []
+        if count is None:
+            gap = self.config.tracking.max_count_gap_s
+            for t in due:
+                detail = f"no encoder samples within {gap:g} s around the exposure of frame {frame.frame_id}"
+                self._refuse(t.target.target_id, "stale_encoder", detail)
+        else:
+            deadline = frame.host_time + self.config.plc.max_target_age_s
+            per_target = self._locate_time.value
+            with self._lock:
+                ahead = self._queued_targets
+            for t in due:
+                done_at = time.monotonic() + (ahead + len(keep) + 1) * per_target
+                if done_at > deadline:
+                    detail = f"{ahead + len(keep)} targets ahead at {per_target:.3f} s each: done after its deadline"
+                    self._refuse(t.target.target_id, "overload", detail)
+                else:
+                    keep.append(t)
+        with self._lock:
+            self._in_flight -= len(due) - len(keep)
+            self._queued_targets += len(keep)
+        if keep:
+            assert count is not None
+            self._jobs.put(_Capture(frame, keep, trigger_time, grabbed, count, deadline))
+
+    def _refuse(self, target_id: str, reason: str, detail: str) -> None:
+        """A target not located on purpose (``REFUSALS``): failed/ with the reason, counted, never written."""
+        if reason == "overload":
+            self._last_overload = time.monotonic()
+        self.counters[f"refused_{reason}"] += 1
+        self._recovered.discard(target_id)
+        self._trigger_times.pop(target_id, None)
+        self.spool.finish(target_id, ok=False, reason=f"{reason}: {detail}")
+        self._emit("failed", target_id, reason=reason, detail=detail)
 
     def _prepare_loop(self) -> None:
         while True:
             self._beat("prepare")
-            try:
-                tracked = self._prepare_jobs.get(timeout=IDLE_BEAT_S)
-            except queue.Empty:
-                continue
-            if tracked is None or self._stop.is_set():
+            if self._stop.is_set():
                 return
-            if tracked.prepared is not None:  # an early capture already prepared it inline
+            self._prepare_wake.clear()
+            tracked = self._next_to_prepare(time.monotonic())
+            if tracked is None:
+                self._prepare_wake.wait(IDLE_BEAT_S)
                 continue
             self._busy["prepare"] = tracked.target.target_id
+            t0 = time.monotonic()
             try:
-                tracked.prepared = self.locator.prepare(
+                prepared = self.locator.prepare(
                     tracked.target.image,
                     tracked.target.polygon,
                     self._yield_to_sorting,
                     self.capture_scale_hint(tracked),
                 )
+                if tracked.prepared is None:  # else the capture was quicker, inline
+                    tracked.prepared = prepared
+                self._prepare_time.add(time.monotonic() - t0)
             except Exception:  # the capture will try again and fail the target with the reason
+                tracked.prepare_failed = True
                 log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
             finally:
                 self._busy.pop("prepare", None)
+
+    def _next_to_prepare(self, now: float) -> TrackedTarget | None:
+        """The unprepared pending target nearest the trigger line that a preparation can still finish for
+        before it gets there (those nearer are left to their capture)."""
+        todo = [t for t in self.tracker.pending() if t.prepared is None and not t.prepare_failed]
+        if not todo or self.track.latest() is None:
+            return None
+        count = self.track.count_at(now)
+        speed = self._speed_mm_s()
+        best: tuple[float, TrackedTarget] | None = None
+        for t in todo:
+            x = self.tracker.predicted_xy(t, count)[0]
+            if speed > 0 and (self.tracker.trigger_line_mm - x) / speed < self._prepare_time.value:
+                continue
+            if best is None or x > best[0]:
+                best = (x, t)
+        return best[1] if best else None
 
     def _yield_to_sorting(self) -> None:
         """Between two units of a preparation: wait while a capture is queued or being matched (at most
@@ -584,44 +698,34 @@ class Service:
         while True:
             self._beat("locate")
             try:
-                _, _, job = self._jobs.get(timeout=IDLE_BEAT_S)
+                job = self._jobs.get(timeout=IDLE_BEAT_S)
             except queue.Empty:
                 continue
             if job is None or self._stop.is_set():
                 # Stopped (after the drain, if any): what is left stays claimed in the spool and is
                 # returned to the inbox at the next start, as after a crash.
                 return
-            if isinstance(job, TrackedTarget):
-                if job.prepared is None:  # not already done inline by an early capture
-                    try:
-                        job.prepared = self.locator.prepare(
-                            job.target.image, job.target.polygon, scale_hint=self.capture_scale_hint(job)
-                        )
-                    except Exception:  # the capture will try again and fail the target with the reason
-                        log.exception("target %s: preparing recognition features failed", job.target.target_id)
-                continue
-            if job.grabbed_at:
-                self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
+            self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
             for tracked in job.targets:
                 self._beat("locate")
-                self._busy["locate"] = tracked.target.target_id
+                tid = tracked.target.target_id
+                self._busy["locate"] = tid
+                t0 = time.monotonic()
                 try:
-                    self._locate_one(job.frame, tracked)
+                    if t0 + self._locate_time.value > job.deadline:
+                        self._refuse(tid, "overload", "it could not be located before its deadline")
+                    else:
+                        self._locate_one(job, tracked)
+                        self._locate_time.add(time.monotonic() - t0)
                 except Exception as exc:  # a bug on one target must not kill the pipeline
-                    log.exception("target %s: locate failed", tracked.target.target_id)
+                    log.exception("target %s: locate failed", tid)
                     self._fault_event("locator")
-                    self._fail(tracked.target.target_id, f"internal error: {exc}")
+                    self._fail(tid, f"internal error: {exc}")
                 finally:
                     self._busy.pop("locate", None)
                     with self._lock:
                         self._in_flight -= 1
-
-    def _capture_count(self, frame: Frame) -> float:
-        # Interpolate between the samples around the exposure; wait briefly for the one after it.
-        deadline = time.monotonic() + 0.2
-        while not self.track.has_sample_after(frame.host_time) and time.monotonic() < deadline:
-            time.sleep(0.001)
-        return self.track.count_at(frame.host_time)
+                        self._queued_targets -= 1
 
     def search_box(
         self, tracked: TrackedTarget, count: float, image_size: tuple[int, int]
@@ -651,21 +755,30 @@ class Service:
             return None
         return float(rec) / self.geometry.mm_per_px_at(belt_xy_mm)
 
-    def _locate_one(self, frame: Frame, tracked: TrackedTarget) -> None:
-        target = tracked.target
-        count = self._capture_count(frame)
+    def _locate_one(self, job: _Capture, tracked: TrackedTarget) -> None:
+        target, frame, count = tracked.target, job.frame, job.count
         h, w = frame.image.shape[:2]
         box = self.search_box(tracked, count, (w, h))
         hint = self.scale_hint(tracked, count)
-        prepared = tracked.prepared or self.locator.prepare(target.image, target.polygon, scale_hint=hint)
+        prepared = tracked.prepared
+        if prepared is None:
+            prepared = tracked.prepared = self.locator.prepare(target.image, target.polygon, scale_hint=hint)
         t_match = time.monotonic()
         result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, hint)
         self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
-            self._emit("not_found", target.target_id, reason=result.reason, inliers=result.inliers)
-            self._fail(target.target_id, f"not found: {result.reason} (inliers {result.inliers})", emit=False)
+            self._not_found(target.target_id, str(result.reason), result.inliers)
             return
         pose: GraspPose = self.geometry.grasp_from_polygon(result.polygon, result.axis)
+        predicted = self.tracker.predicted_xy(tracked, count)
+        shift = float(np.hypot(pose.x_mm - predicted[0], pose.y_mm - predicted[1]))
+        if shift > self.config.tracking.search_margin_mm:
+            # The match lies farther from the prediction than a rock moves between the cameras: a neighbour.
+            self._not_found(target.target_id, "far_from_prediction", result.inliers, f"{shift:.0f} mm off")
+            return
+        if time.monotonic() > job.deadline:
+            self._refuse(target.target_id, "overload", "located after its deadline: it has passed the robot")
+            return
         grasp = GraspTarget(
             target_id=target.target_id,
             x_mm=pose.x_mm,
@@ -694,7 +807,7 @@ class Service:
             inliers=result.inliers,
             second_opinion=result.second_opinion,
             timings_ms=result.timings_ms,
-            predicted_xy=self.tracker.predicted_xy(tracked, count),
+            predicted_xy=predicted,
         )
         recovered = target.target_id in self._recovered
         self._recovered.discard(target.target_id)
@@ -704,7 +817,13 @@ class Service:
             log.warning("target %s was handed to the PLC link before; not sent again", target.target_id)
         self.spool.finish(target.target_id, ok=True)
 
+    def _not_found(self, target_id: str, reason: str, inliers: int, detail: str = "") -> None:
+        self._emit("not_found", target_id, reason=reason, inliers=inliers)
+        note = f", {detail}" if detail else ""
+        self._fail(target_id, f"not found: {reason} (inliers {inliers}{note})", emit=False)
+
     def _fail(self, target_id: str, reason: str, emit: bool = True) -> None:
+        self._recovered.discard(target_id)
         self._trigger_times.pop(target_id, None)  # never delivered: no latency to measure
         self.spool.finish(target_id, ok=False, reason=reason)
         if emit:
@@ -809,8 +928,10 @@ class Service:
         self._m_failed = m.add(
             CounterMetric(
                 "gangue_targets_failed_total",
-                "Targets moved to failed/ (other than not found), by kind of reason",
+                "Targets moved to failed/ (other than not found), by kind of reason; overload and stale_encoder "
+                "are the targets refused on purpose (no time left before the robot; no trusted encoder count)",
                 ["reason"],
+                [(r,) for r in REFUSALS],
             )
         )
         self._m_dropped = m.add(

@@ -22,7 +22,7 @@ from drivers.plc.register_map import RegisterDef, RegisterMap
 
 log = logging.getLogger("appliance.service.status_words")
 
-STATUS_BITS = ("running", "ready", "encoder_ok", "camera_ok", "fault", "belt_moving", "delivery_held")
+STATUS_BITS = ("running", "ready", "encoder_ok", "camera_ok", "fault", "belt_moving", "delivery_held", "overload")
 FAULT_BITS = ("config", "camera", "encoder", "locator", "targets_dropped", "spool", "journal", "can_bus")
 
 
