@@ -512,10 +512,9 @@ def run_demo(
     first_u = -RECOGNITION_OFFSET_MM - 150.0
     sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
     sorter.announce(sorter.world.rocks)
-    # Building the rocks takes a while; the belt's clock starts once they lie ready and both cameras
-    # serve, a moment ahead of the service so that the first target finds the appliance warm.
+    # Building the rocks takes a while; the belt's clock starts once they lie ready, both cameras serve and
+    # the service has started (its models loaded), so that the first target finds the appliance warm.
     sorter.wait_ready()
-    sorter.belt.t0 = time.monotonic() + 1.5
 
     events: dict[str, list[TargetEvent]] = defaultdict(list)
     expected = {t.target_id for t in sim_targets}
@@ -541,6 +540,7 @@ def run_demo(
     cpu = sim_cpu.ApplianceCpu()
     try:
         run.service.start()
+        sorter.belt.t0 = time.monotonic() + 1.5
         cpu.start()
         cameras0 = sorter.camera_cpu_s()
         recognition.start()
