@@ -633,9 +633,7 @@ class Service:
         if reason == "overload":
             self._last_overload = time.monotonic()
         self.counters[f"refused_{reason}"] += 1
-        self._recovered.discard(target_id)
-        self._trigger_times.pop(target_id, None)
-        self.spool.finish(target_id, ok=False, reason=f"{reason}: {detail}")
+        self._fail(target_id, f"{reason}: {detail}", emit=False)
         self._emit("failed", target_id, reason=reason, detail=detail)
 
     def _prepare_loop(self) -> None:
