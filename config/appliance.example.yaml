@@ -11,10 +11,20 @@ spool:
   directory: /var/lib/gangue/spool
   # 20 ms between scans: a new pair waits at most a fraction of the belt's travel to the sorting camera.
   poll_interval_s: 0.02
-  # 1 MB is far above any real recognition JSON: larger files are refused (failed/) rather than parsed.
-  max_json_bytes: 1000000
   # The image is written before its JSON; 2 s covers a slow network file system, then "missing image".
   image_wait_s: 2.0
+  # 8 per 20 ms poll is 400 pairs/s, far above any line rate; a backlog is taken a few images at a time.
+  max_claims_per_poll: 8
+  # 1 MB is far above any real recognition JSON: larger files are refused (failed/) rather than parsed.
+  max_json_bytes: 1000000
+  # The format needs 4 levels (target.polygon[i][j]); 16 leaves room for nested extra fields.
+  max_json_depth: 16
+  # A traced rock outline has a few hundred points; 4096 keeps the polygon checks in milliseconds.
+  max_polygon_points: 4096
+  # An uncompressed 8-bit BGR image of max_image_pixels is 60 MB: any honest image within the pixel cap fits.
+  max_image_bytes: 67108864
+  # 20 MP is a 5472 x 3648 camera's frame; decoded as BGR it is 60 MB. Checked from the header, before decoding.
+  max_image_pixels: 20000000
 
 # --- Calibration -----------------------------------------------------------------------------------
 calibration:

@@ -10,11 +10,9 @@ import cv2
 import numpy as np
 import pytest
 import skimage.data
+from spool_support import CLASSES, WAIT_S, H, W, doc
 
 from appliance.spool import RecognitionTarget, SpoolDirectory, SpoolSettings
-
-CLASSES = {"gangue": 1, "coal": 2}
-W, H = 455, 360
 
 
 @pytest.fixture(scope="module")
@@ -27,19 +25,6 @@ def photo() -> np.ndarray:
 @pytest.fixture()
 def spool(tmp_path: Path) -> SpoolDirectory:
     return SpoolDirectory(SpoolSettings(directory=tmp_path / "spool", image_wait_s=2.0), CLASSES)
-
-
-def doc(tid: str, **changes: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {
-        "id": tid,
-        "class": "gangue",
-        "encoder_count": 123456,
-        "belt_position_mm": [812.5, -40.25],
-        "target": {"box": [100, 80, 300, 240]},
-        "size_mm": 180,
-    }
-    out.update(changes)
-    return out
 
 
 def drop(root: Path, tid: str, image: np.ndarray | None, document: Any, *, raw_json: str | None = None) -> None:
@@ -71,7 +56,7 @@ def test_good_pair_is_claimed_parsed_and_finished(spool: SpoolDirectory, photo: 
     assert {p.name for p in root.iterdir()} == {"claimed", "done", "failed"}
     drop(root, "t-001", photo, doc("t-001"))
 
-    targets, failures = spool.poll(now=10.0)
+    targets, failures = spool.poll(now=10.0, wait_s=WAIT_S)
 
     assert failures == []
     assert len(targets) == 1
@@ -101,7 +86,7 @@ def test_polygon_target_and_mapping_position(spool: SpoolDirectory, photo: np.nd
     poly = [[50, 60], [400, 40], [420, 330], [30, 300], [20, 150]]
     d = doc("p7", **{"class": "coal", "belt_position_mm": {"x": 1.5, "y": 2}, "target": {"polygon": poly}})
     drop(spool.root, "p7", photo, d)
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert failures == []
     (t,) = targets
     assert t.class_name == "coal" and t.class_code == 2
@@ -114,7 +99,7 @@ def test_id_is_optional_and_box_may_touch_the_image_border(spool: SpoolDirectory
     del d["id"]
     d["target"] = {"box": [0, 0, W, H]}
     drop(spool.root, "edge", photo, d)
-    (t,), failures = spool.poll(now=0.0)
+    (t,), failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert failures == []
     assert t.polygon.max(axis=0).tolist() == [W, H]
 
@@ -122,7 +107,7 @@ def test_id_is_optional_and_box_may_touch_the_image_border(spool: SpoolDirectory
 def test_encoder_count_range_limits_are_inclusive_exclusive(spool: SpoolDirectory, photo: np.ndarray) -> None:
     drop(spool.root, "lo", photo, doc("lo", encoder_count=0))
     drop(spool.root, "hi", photo, doc("hi", encoder_count=2**32 - 1))
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert failures == []
     assert sorted(t.encoder_count for t in targets) == [0, 2**32 - 1]
 
@@ -130,7 +115,7 @@ def test_encoder_count_range_limits_are_inclusive_exclusive(spool: SpoolDirector
 def test_grayscale_png_is_accepted_as_bgr(spool: SpoolDirectory, photo: np.ndarray) -> None:
     gray = cv2.cvtColor(photo, cv2.COLOR_BGR2GRAY)
     drop(spool.root, "gray", gray, doc("gray"))
-    (t,), failures = spool.poll(now=0.0)
+    (t,), failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert failures == []
     assert t.image.shape == (H, W, 3)
     for c in range(3):
@@ -140,7 +125,7 @@ def test_grayscale_png_is_accepted_as_bgr(spool: SpoolDirectory, photo: np.ndarr
 def test_bgra_png_is_accepted_as_bgr(spool: SpoolDirectory, photo: np.ndarray) -> None:
     bgra = cv2.cvtColor(photo, cv2.COLOR_BGR2BGRA)
     drop(spool.root, "alpha", bgra, doc("alpha"))
-    (t,), failures = spool.poll(now=0.0)
+    (t,), failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert failures == []
     np.testing.assert_array_equal(t.image, photo)
 
@@ -182,7 +167,7 @@ def test_bad_document_fails_and_the_good_pair_still_comes_through(
     drop(root, "zzz-good", photo, doc("zzz-good"))
     before = len(data_files(root))
 
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
 
     assert [t.target_id for t in targets] == ["aaa-good", "zzz-good"]
     assert [(f.target_id, words in f.reason) for f in failures] == [(tid, True)], failures
@@ -199,10 +184,10 @@ def test_oversized_json_fails(tmp_path: Path, photo: np.ndarray) -> None:
     spool = SpoolDirectory(SpoolSettings(directory=tmp_path / "s", max_json_bytes=256), CLASSES)
     drop(spool.root, "big", photo, doc("big", note="x" * 400))
     drop(spool.root, "small", photo, doc("small"))
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert [t.target_id for t in targets] == ["small"]
     assert [f.target_id for f in failures] == ["big"]
-    assert "more than 256" in reason_text(spool.root, "big")
+    assert "562 bytes, more than spool.max_json_bytes (256)" in reason_text(spool.root, "big")
 
 
 def test_corrupt_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
@@ -214,7 +199,7 @@ def test_corrupt_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
     (root / "broken.png").write_bytes(bytes(data[:2000]))
     (root / "broken.json").write_text(json.dumps(doc("broken")), encoding="utf-8")
     drop(root, "fine", photo, doc("fine"))
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert [t.target_id for t in targets] == ["fine"]
     assert [f.target_id for f in failures] == ["broken"]
     assert "unreadable image broken.png" in reason_text(root, "broken")
@@ -224,14 +209,14 @@ def test_corrupt_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
 def test_text_file_named_png_fails(spool: SpoolDirectory) -> None:
     (spool.root / "txt.png").write_text("this is not an image", encoding="utf-8")
     (spool.root / "txt.json").write_text(json.dumps(doc("txt")), encoding="utf-8")
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert targets == []
     assert "unreadable image" in failures[0].reason
 
 
 def test_16_bit_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
     drop(spool.root, "deep", photo.astype(np.uint16) * 256, doc("deep"))
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert targets == []
     assert [f.target_id for f in failures] == ["deep"]
     assert "8-bit" in reason_text(spool.root, "deep")
@@ -239,7 +224,7 @@ def test_16_bit_png_fails(spool: SpoolDirectory, photo: np.ndarray) -> None:
 
 def test_invalid_id_in_file_name_fails_under_a_safe_name(spool: SpoolDirectory, photo: np.ndarray) -> None:
     drop(spool.root, "bad id!", photo, doc("bad id!"))
-    targets, failures = spool.poll(now=0.0)
+    targets, failures = spool.poll(now=0.0, wait_s=WAIT_S)
     assert targets == []
     assert [f.target_id for f in failures] == ["bad id!"]
     assert names(spool.root / "failed") == {"bad_id_.png", "bad_id_.json", "bad_id_.reason"}
@@ -251,41 +236,41 @@ def test_json_whose_image_never_appears(spool: SpoolDirectory, photo: np.ndarray
     (root / "orphan.json").write_text(json.dumps(doc("orphan")), encoding="utf-8")
     drop(root, "good-1", photo, doc("good-1"))
 
-    targets, failures = spool.poll(now=100.0)  # first seen
+    targets, failures = spool.poll(now=100.0, wait_s=WAIT_S)  # first seen
     assert [t.target_id for t in targets] == ["good-1"] and failures == []
     assert names(root) == {"orphan.json"}
 
-    targets, failures = spool.poll(now=101.9)  # still within image_wait_s
+    targets, failures = spool.poll(now=101.9, wait_s=WAIT_S)  # still within image_wait_s
     assert targets == [] and failures == []
     assert names(root) == {"orphan.json"}
 
     drop(root, "good-2", photo, doc("good-2"))
-    targets, failures = spool.poll(now=102.1)
+    targets, failures = spool.poll(now=102.1, wait_s=WAIT_S)
     assert [t.target_id for t in targets] == ["good-2"]
-    assert [(f.target_id, f.reason) for f in failures] == [("orphan", "missing image")]
+    assert [(f.target_id, f.reason) for f in failures] == [("orphan", "missing image orphan.png")]
     assert names(root / "failed") == {"orphan.json", "orphan.reason"}
-    assert reason_text(root, "orphan").startswith("missing image\n")
+    assert reason_text(root, "orphan").startswith("missing image orphan.png\n")
     assert names(root) == set()
 
 
 def test_image_that_arrives_late_but_in_time_is_claimed(spool: SpoolDirectory, photo: np.ndarray) -> None:
     root = spool.root
     (root / "late.json").write_text(json.dumps(doc("late")), encoding="utf-8")
-    assert spool.poll(now=5.0) == ([], [])
+    assert spool.poll(now=5.0, wait_s=WAIT_S) == ([], [])
     assert cv2.imwrite(str(root / "late.png"), photo)
-    targets, failures = spool.poll(now=6.5)
+    targets, failures = spool.poll(now=6.5, wait_s=WAIT_S)
     assert [t.target_id for t in targets] == ["late"] and failures == []
     # The wait clock of an id starts afresh after it was claimed.
     spool.finish("late", ok=True)
     (root / "late.json").write_text(json.dumps(doc("late")), encoding="utf-8")
-    assert spool.poll(now=50.0) == ([], [])
+    assert spool.poll(now=50.0, wait_s=WAIT_S) == ([], [])
     assert names(root) == {"late.json"}
 
 
 def test_image_without_json_waits_untouched(spool: SpoolDirectory, photo: np.ndarray) -> None:
     assert cv2.imwrite(str(spool.root / "pending.png"), photo)
-    assert spool.poll(now=0.0) == ([], [])
-    assert spool.poll(now=1e6) == ([], [])
+    assert spool.poll(now=0.0, wait_s=WAIT_S) == ([], [])
+    assert spool.poll(now=1e6, wait_s=WAIT_S) == ([], [])
     assert names(spool.root) == {"pending.png"}
 
 
@@ -297,7 +282,7 @@ def test_temporary_files_are_ignored(spool: SpoolDirectory, photo: np.ndarray) -
     (root / "y.json.tmp").write_text("{", encoding="utf-8")
     before = names(root)
     for now in (0.0, 10.0, 100.0):
-        assert spool.poll(now=now) == ([], [])
+        assert spool.poll(now=now, wait_s=WAIT_S) == ([], [])
     assert names(root) == before
     for sub in ("claimed", "done", "failed"):
         assert names(root / sub) == set()
@@ -316,11 +301,11 @@ def test_nothing_is_ever_deleted(spool: SpoolDirectory, photo: np.ndarray) -> No
     count = len(data_files(root))
     assert count == 9
 
-    targets, _ = spool.poll(now=0.0)
+    targets, _ = spool.poll(now=0.0, wait_s=WAIT_S)
     assert len(data_files(root)) == count
     spool.finish(targets[0].target_id, ok=True)
     spool.finish(targets[1].target_id, ok=False, reason="not found: few_inliers (inliers 3)")
-    spool.poll(now=10.0)
+    spool.poll(now=10.0, wait_s=WAIT_S)
     assert len(data_files(root)) == count
     assert names(root) == set()
     assert names(root / "claimed") == set()
@@ -337,7 +322,7 @@ def test_second_outcome_of_the_same_id_gets_a_suffix(spool: SpoolDirectory, phot
     root = spool.root
     for n, reason in enumerate(("first try", "second try", "third try")):
         drop(root, "rock", photo, doc("rock", encoder_count=1000 + n))
-        (t,), _ = spool.poll(now=float(n))
+        (t,), _ = spool.poll(now=float(n), wait_s=WAIT_S)
         assert t.encoder_count == 1000 + n
         spool.finish("rock", ok=False, reason=reason)
     failed = root / "failed"
@@ -348,7 +333,7 @@ def test_second_outcome_of_the_same_id_gets_a_suffix(spool: SpoolDirectory, phot
 
     for n in range(2):
         drop(root, "rock", photo, doc("rock", encoder_count=2000 + n))
-        spool.poll(now=10.0 + n)
+        spool.poll(now=10.0 + n, wait_s=WAIT_S)
         spool.finish("rock", ok=True)
     assert names(root / "done") == {"rock.png", "rock.json", "rock.1.png", "rock.1.json"}
     assert json.loads((root / "done" / "rock.json").read_text())["encoder_count"] == 2000
@@ -359,8 +344,8 @@ def test_second_orphan_of_the_same_id_gets_a_suffix(spool: SpoolDirectory) -> No
     root = spool.root
     for n, now in enumerate((0.0, 10.0)):
         (root / "lost.json").write_text(json.dumps(doc("lost", encoder_count=n)), encoding="utf-8")
-        spool.poll(now=now)
-        spool.poll(now=now + 5.0)
+        spool.poll(now=now, wait_s=WAIT_S)
+        spool.poll(now=now + 5.0, wait_s=WAIT_S)
     assert names(root / "failed") == {"lost.json", "lost.reason", "lost.1.json", "lost.1.reason"}
     assert json.loads((root / "failed" / "lost.1.json").read_text())["encoder_count"] == 1
 
@@ -368,11 +353,11 @@ def test_second_orphan_of_the_same_id_gets_a_suffix(spool: SpoolDirectory) -> No
 def test_same_id_dropped_again_while_still_claimed_overwrites_nothing(spool: SpoolDirectory, photo: np.ndarray) -> None:
     root = spool.root
     drop(root, "dup", photo, doc("dup", encoder_count=1))
-    (first,), _ = spool.poll(now=0.0)
+    (first,), _ = spool.poll(now=0.0, wait_s=WAIT_S)
     drop(root, "dup", photo, doc("dup", encoder_count=2))
     count = len(data_files(root))
 
-    targets, failures = spool.poll(now=1.0)
+    targets, failures = spool.poll(now=1.0, wait_s=WAIT_S)
 
     assert len(data_files(root)) == count  # the claimed pair was not replaced by the new one
     assert json.loads((root / "claimed" / "dup.json").read_text())["encoder_count"] == 1
@@ -390,7 +375,7 @@ def test_recover_returns_claimed_pairs_to_the_inbox(tmp_path: Path, photo: np.nd
     root = spool.root
     drop(root, "r1", photo, doc("r1"))
     drop(root, "r2", photo, doc("r2"))
-    targets, _ = spool.poll(now=0.0)
+    targets, _ = spool.poll(now=0.0, wait_s=WAIT_S)
     assert len(targets) == 2
     assert cv2.imwrite(str(root / "claimed" / "half.png"), photo)  # crash between the two renames
     assert names(root) == set()
@@ -400,7 +385,7 @@ def test_recover_returns_claimed_pairs_to_the_inbox(tmp_path: Path, photo: np.nd
     assert names(root / "claimed") == set()
     assert names(root) == {"r1.png", "r1.json", "r2.png", "r2.json", "half.png"}
 
-    again, failures = restarted.poll(now=0.0)
+    again, failures = restarted.poll(now=0.0, wait_s=WAIT_S)
     assert [t.target_id for t in again] == ["r1", "r2"] and failures == []
     np.testing.assert_array_equal(again[0].image, photo)
     assert restarted.recover() == ["r1", "r2"]  # claimed again by poll, so recoverable again
@@ -413,7 +398,7 @@ def test_recover_does_not_replace_a_newer_pair_of_the_same_id(tmp_path: Path, ph
     root = spool.root
     drop(root, "same", photo, doc("same", encoder_count=1))
     drop(root, "other", photo, doc("other"))
-    spool.poll(now=0.0)
+    spool.poll(now=0.0, wait_s=WAIT_S)
     drop(root, "same", photo, doc("same", encoder_count=2))  # resent while the appliance was down
     count = len(data_files(root))
 
@@ -423,5 +408,5 @@ def test_recover_does_not_replace_a_newer_pair_of_the_same_id(tmp_path: Path, ph
     assert json.loads((root / "same.json").read_text())["encoder_count"] == 2
     assert json.loads((root / "failed" / "same.json").read_text())["encoder_count"] == 1
     assert "duplicate target id" in reason_text(root, "same")
-    targets, failures = restarted.poll(now=0.0)
+    targets, failures = restarted.poll(now=0.0, wait_s=WAIT_S)
     assert sorted(t.target_id for t in targets) == ["other", "same"] and failures == []
