@@ -166,8 +166,14 @@ locator:
     recognition_lowpass: true
     # false: shrinking to the network's multiple of 32 px (at most 31 px a side) keeps its input smaller than padding.
     pad: false
-    # 0: the whole recognition image, prepared before the rock reaches the camera (off the time-critical path).
-    recognition_context_px: 0
+    # 16 px around each turned outline: the network's view past a keypoint, without paying for the rest of the image.
+    recognition_context_px: 16
+    # Half-resolution probes of every turned copy tell the rock's turn; only the copies they choose are extracted in full.
+    turn_probe_scale: 0.5
+    # 128 keypoints a probe: a turn estimate needs a few dozen agreeing pairs.
+    turn_probe_top_k: 128
+    # true: when the probes' choice is weakly supported, every copy is judged in full (those targets only).
+    turn_probe_fallback: true
     # sift looks again where the networks find nothing (rocks hidden by harsh light, gloss and dust); "" for none.
     second_opinion: sift
     # false: SIFT detects the recognition image only for the few targets the networks miss, not for every one.
@@ -175,8 +181,8 @@ locator:
     onnx:
       # The models shipped with this release (manifest.json, xfeat.onnx, the matchers).
       models_dir: ../models
-      # 2 intra-op threads per session: the sorting-time path's latency decides a grasp; 1 spends less CPU, more time.
-      threads: 2
+      # 1 intra-op thread per session: prepare and locate run on a core each; a second thread per run costs a third more CPU.
+      threads: 1
       # cpu: the sorter has no accelerator; cuda or tensorrt where the build and machine have one.
       providers: [cpu]
       # lighterglue-belt-d4: LighterGlue stopped after 4 layers and fine-tuned on belt scenes, fastest at equal accuracy.
@@ -258,8 +264,8 @@ locator:
     onnx:
       # The folder gangue models convert writes (manifest.json, superpoint.onnx, superglue.onnx).
       models_dir: ../models/superpoint-superglue
-      # 2 threads per session, as for imssp.
-      threads: 2
+      # 1 thread per session, as for imssp.
+      threads: 1
       # cpu, as for imssp.
       providers: [cpu]
       # superglue: the seed's matcher.

@@ -16,6 +16,7 @@ from appliance.locator.geometry import METHODS
 from appliance.locator.imssp import (
     TURN_MIN_SIMILARITY,
     ImsspLocator,
+    TurnedCopies,
     TurnedFeatures,
     _homography_support,
     _lowpass,
@@ -131,7 +132,7 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
 # A GD-CX mixed pair whose inliers lie on one part of the rock: the homography through them tilts. Refused for
 # its perspective, it gives way to the similarity fit, which localizes the rock.
 def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(imssp: Locator) -> None:
-    pair = make_pair("GD-CX", "mixed", 96)
+    pair = make_pair("GD-CX", "mixed", 107)
     result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert result.found and result.polygon is not None, result.summary()
     assert result.model == "similarity"
@@ -230,25 +231,46 @@ def test_preparation_yields_before_each_turned_extraction(imssp: Locator, render
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     calls: list[float] = []
     prepared = imssp.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
-    # Once before each of the 8 turned extractions (the second opinion is detected only when it is asked).
-    assert len(prepared.features) == 8
-    assert len(calls) == len(prepared.features)
+    # Once before each of the 8 turned probes (the full copies are extracted at sorting time, the second opinion
+    # only when it is asked).
+    copies: TurnedCopies = prepared.features
+    assert len(copies.probes) == 8 and not copies.full
+    assert len(calls) == len(copies.probes)
     plain = imssp.prepare(rec, polygon)
-    for a, b in zip(prepared.features, plain.features, strict=True):
+    for a, b in zip(copies.probes, plain.features.probes, strict=True):
         assert np.array_equal(a.features.keypoints, b.features.keypoints)
+
+
+def test_only_the_copies_the_probes_choose_are_extracted_in_full(imssp: Locator, renderer: SceneRenderer) -> None:
+    """A rock turned by 100 degrees: the probes tell the turn, the copy at 90 degrees is extracted (with at most
+    its neighbour, when the probes cannot tell the two apart) and the rock is found with it."""
+    rec, polygon, sort, truth = render_pair(renderer, 4, 100)
+    prepared = imssp.prepare(rec, polygon, scale_hint=SCALE_HINT)
+    result = imssp.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
+    assert result.found and result.polygon is not None, result.reason
+    assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0
+    copies: TurnedCopies = prepared.features
+    extracted = sorted(copies.angles[i] for i in copies.full)
+    assert 90.0 in extracted and set(extracted) <= {90.0, 135.0}, extracted
+    assert result.timings_ms["copies"] > 0 and result.timings_ms["turn"] > 0
 
 
 def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: SceneRenderer) -> None:
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     prepared = imssp.prepare(rec, polygon)
-    turned: list[TurnedFeatures] = prepared.features
-    assert [t.angle_deg for t in turned] == [0, 45, 90, 135, 180, 225, 270, 315]
+    copies: TurnedCopies = prepared.features
+    assert isinstance(imssp, ImsspLocator)
+    full = [imssp._copy(copies, i) for i in range(len(copies.angles))]
+    assert [t.angle_deg for t in copies.probes] == [0, 45, 90, 135, 180, 225, 270, 315]
+    assert [t.angle_deg for t in full] == [0, 45, 90, 135, 180, 225, 270, 315]
     h, w = rec.shape[:2]
-    for t in turned:
-        assert len(t.features) > 50
+    # A probe's keypoint is a whole pixel at half resolution: up to a pixel off at full resolution, each way.
+    near_mask = cv2.dilate(prepared.mask, np.ones((5, 5), np.uint8))
+    for probe, t in [(True, t) for t in copies.probes] + [(False, t) for t in full]:
+        assert len(t.features) > (20 if probe else 150)
         pts = np.rint(t.keypoints_original).astype(int)
         assert pts[:, 0].min() >= 0 and pts[:, 0].max() < w and pts[:, 1].min() >= 0 and pts[:, 1].max() < h
-        inside = prepared.mask[pts[:, 1], pts[:, 0]] > 0
+        inside = (near_mask if probe else prepared.mask)[pts[:, 1], pts[:, 0]] > 0
         assert inside.mean() > 0.97, (t.angle_deg, inside.mean())
 
 
@@ -404,14 +426,14 @@ def cascade() -> Locator:
     return _imssp_with()  # the first matcher, then the fallback where its matches are weakly supported
 
 
-# GD-CX mixed 96: the first matcher (fine-tuned, 4 layers) leaves too few supported matches to verify a fit;
+# GD-CX mixed 221: the first matcher (fine-tuned, 4 layers) leaves too few supported matches to verify a fit;
 # the cascade runs the published 6 layers there.
 def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None:
-    """GD-CX mixed pair 96 needs the fallback matcher (below). Every mutual match reaches the fit (threshold
+    """GD-CX mixed pair 221 needs the fallback matcher (below). Every mutual match reaches the fit (threshold
     0): counted in the support, the unconfident ones would make the first matcher's matches look supported and
     the fallback would not run; counted as the fit counts them (at or above fit_min_confidence), it runs and
     the rock is found and localized."""
-    pair = make_pair("GD-CX", "mixed", 96)
+    pair = make_pair("GD-CX", "mixed", 221)
     result, err = locate_pair_with(pair)
     assert LocatorSettings().imssp.onnx.match_threshold == 0.0
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
@@ -419,7 +441,7 @@ def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None
 
 
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator) -> None:
-    pair = make_pair("GD-CX", "mixed", 96)
+    pair = make_pair("GD-CX", "mixed", 221)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert not shallow.locate(*args).found
     result = cascade.locate(*args)
@@ -450,12 +472,13 @@ def test_the_placement_gives_the_matcher_more_true_partners_than_similarity_alon
         pair = make_pair("GD-RT", "full", index, TRAIN_SEED_BASE)
         prepared = placed.prepare(pair.recognition, pair.recognition_outline)
         x0, y0, x1, y1 = pair.search_box
-        fs, all_dst, f = placed._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, 1.0)
+        side = placed._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, 1.0)
+        all_dst = side.keypoints
         row = []
         for loc in (placed, plain):
-            copy, _, idx = next(loc._matcher_inputs(prepared.features, fs, all_dst, f))
+            copy, _, idx = next(loc._matcher_inputs(prepared.features, side))
             assert idx is not None and len(idx) == settings.imssp.sorting_preselect
-            truth = project(pair.homography, prepared.features[copy].keypoints_original) - np.array([x0, y0])
+            truth = project(pair.homography, copy.keypoints_original) - np.array([x0, y0])
             dist = np.linalg.norm(all_dst[idx][:, None, :] - truth[None, :, :], axis=2).min(axis=1)
             row.append(int((dist <= 3.0).sum()))
         counts.append(row)
@@ -491,9 +514,10 @@ def test_recognition_features_are_low_passed_only_for_a_coarser_sorting_camera()
         plain = on.prepare(pair.recognition, pair.recognition_outline)
         unchanged = off.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
         finer = on.prepare(pair.recognition, pair.recognition_outline, scale_hint=1.5)
-        assert not np.array_equal(low.features[0].features.descriptors, plain.features[0].features.descriptors)
-        for same in (unchanged, finer):
-            np.testing.assert_array_equal(same.features[0].features.descriptors, plain.features[0].features.descriptors)
+        first = [p.features.probes[0].features.descriptors for p in (low, plain, unchanged, finer)]
+        assert not np.array_equal(first[0], first[1])
+        for same in first[2:]:
+            np.testing.assert_array_equal(same, first[1])
         for name, prepared in (("on", low), ("off", plain)):
             result = on.locate_prepared(prepared, pair.sorting, pair.search_box, pair.scale_hint)
             assert result.found and result.polygon is not None, (index, name, result.reason)
@@ -510,7 +534,8 @@ def test_a_reduced_network_scale_maps_its_keypoints_back_and_still_finds_the_roc
     reduced = ImsspLocator(dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, network_scale=0.8)))
     rec, polygon, sort, truth = render_pair(renderer, 1, 30)
     prepared = reduced.prepare(rec, polygon, scale_hint=SCALE_HINT)
-    for t in prepared.features:
+    copies: TurnedCopies = prepared.features
+    for t in [reduced._copy(copies, i) for i in range(len(copies.angles))]:
         assert t.network_scale == pytest.approx(0.8, abs=0.01)
         pts = np.rint(t.keypoints_original).astype(int)  # recognition pixels, not network pixels
         assert (prepared.mask[pts[:, 1], pts[:, 0]] > 0).mean() > 0.97

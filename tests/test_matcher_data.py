@@ -59,13 +59,13 @@ def test_the_locator_split_gives_what_match_uses() -> None:
     x0, y0, x1, y1 = pair.search_box
     crop = pair.sorting[y0:y1, x0:x1]
     timings: dict[str, float] = {}
-    fs, dst, f = loc._sorting_features(crop, timings, pair.scale_hint, 1.0)
-    assert {"resample", "enhance", "features"} <= set(timings) and 0 < f < 1
-    first, sub, idx = next(iter(loc._matcher_inputs(prepared.features, fs, dst, f)))
-    assert idx is not None and np.array_equal(sub.keypoints, fs.keypoints[idx])
+    side = loc._sorting_features(crop, timings, pair.scale_hint, 1.0)
+    assert {"resample", "enhance", "features"} <= set(timings) and 0 < side.scale < 1
+    first, sub, idx = next(iter(loc._matcher_inputs(prepared.features, side)))
+    assert idx is not None and np.array_equal(sub.keypoints, side.features.keypoints[idx])
     ms = loc._match(prepared, crop, {}, pair.scale_hint)
-    np.testing.assert_array_equal(ms.all_src, prepared.features[first].keypoints_original)
-    np.testing.assert_array_equal(ms.all_dst, dst)
+    np.testing.assert_array_equal(ms.all_src, first.keypoints_original)
+    np.testing.assert_array_equal(ms.all_dst, side.keypoints)
 
 
 def test_benchmark_seeds_and_empty_requests_are_refused() -> None:

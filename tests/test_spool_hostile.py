@@ -451,7 +451,8 @@ JSON_SCALARS = (
     st.none()
     | st.booleans()
     | st.integers(min_value=-(2**80), max_value=2**80)
-    | st.floats(allow_nan=True, allow_infinity=True)
+    # No subnormals: ONNX Runtime, loaded by other tests of the same process, sets flush-to-zero for the process.
+    | st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False)
     | st.text(max_size=12)
 )
 JSON_VALUES = st.recursive(
@@ -536,7 +537,10 @@ def _changed(key: str, value: Any) -> dict[str, Any]:
 ONE_FIELD_CHANGED = st.builds(
     _changed,
     st.sampled_from([*VALID, "target.box", "target.polygon", "notes"]),
-    st.none() | JSON_VALUES | st.lists(st.floats(-10, 500), min_size=1, max_size=4) | st.floats(-10, 500),
+    st.none()
+    | JSON_VALUES
+    | st.lists(st.floats(-10, 500, allow_subnormal=False), min_size=1, max_size=4)
+    | st.floats(-10, 500, allow_subnormal=False),
 )
 
 

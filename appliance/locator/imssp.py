@@ -1,23 +1,26 @@
 """IMSSP locator: improved MSRCR -> learned keypoints/descriptors (XFeat, ONNX) -> attention matcher
 (LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (the shared fit and verification in ``fit``).
 
-Speed by design: everything that depends on the recognition image alone (enhancement, features of the
-image turned by ``rotations_deg``, 45-degree steps by default) is computed once in ``prepare``, when the
-target arrives. At sorting time only the crop around the tracker's prediction is resampled to the
-recognition scale, enhanced and extracted, and matched against the turned copy nearest to the rock's
-turn, estimated from the descriptors alone (see :func:`_turn_order`; its fit also places the copy in the crop,
-and the sorting keypoints near that placement go to the matcher first); the next (up to
-``rotation_candidates``) only when one homography explains too few of the first copy's matches. With
-``onnx.fallback_matcher`` set, a copy whose matches are too weakly supported is matched again by that
-(deeper) matcher before the next copy is tried. When no copy gives a verified target, the classical
-``second_opinion`` (SIFT by default) matches the same search region.
+Speed by design: the learned descriptors tolerate only about 25 degrees of turn, so the recognition image is
+matched as one of its copies turned by ``rotations_deg`` (45-degree steps by default). Extracting every copy
+would cost eight network runs per target; instead ``prepare`` (when the target arrives) enhances the
+recognition image and extracts each turned copy at low resolution only (``turn_probe_scale``: the probes, a
+few ms each on a window around the outline). At sorting time the crop around the tracker's prediction is
+resampled to the recognition scale, enhanced and extracted, once at full and once at the probes' resolution;
+the probes tell the rock's turn (see :func:`_turn_order`), and only the copy nearest that turn is extracted at
+full resolution and matched; the next (up to ``rotation_candidates``) only when one homography explains too
+few of the first copy's matches, and when the probed copies all fail, every copy at full resolution
+(``turn_probe_fallback``). The full copy's similarity fit also places it in the crop: the sorting keypoints
+near that placement go to the matcher first. With ``onnx.fallback_matcher`` set, a copy whose matches are too
+weakly supported is matched again by that (deeper) matcher before the next copy is tried. When no copy gives
+a verified target, the classical ``second_opinion`` (SIFT by default) matches the same search region.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -42,9 +45,41 @@ class TurnedFeatures:
     keypoints already mapped back to the unturned image."""
 
     angle_deg: float
-    features: Features  # keypoints in turned-image pixels (what the matcher needs)
+    features: Features  # keypoints in pixels of the turned window the network saw (what the matcher needs)
     keypoints_original: np.ndarray  # the same keypoints in recognition-image pixels
     network_scale: float = 1.0  # network pixels per recognition pixel of the image they were extracted from
+
+
+@dataclass
+class TurnedCopies:
+    """The recognition side, made once per target: the enhanced image the copies are cut from, the probes
+    (every copy at the probes' resolution) and the full-resolution copies extracted so far (by index into
+    ``angles``; with ``turn_probe_scale`` 0 the probes are the full copies and all of them are here)."""
+
+    image: np.ndarray  # enhanced recognition image at network scale
+    mask: np.ndarray  # the target's mask at the same scale
+    hull: np.ndarray  # the mask's convex hull (px of ``image``): where each turned window is cut
+    scale: tuple[float, float]  # (sx, sy): ``image`` px per recognition px
+    angles: tuple[float, ...]
+    probes: list[TurnedFeatures]
+    probe_scale: float  # probe px per ``image`` px; 0: the probes are the full copies
+    full: dict[int, TurnedFeatures] = field(default_factory=dict)
+
+    @property
+    def network_scale(self) -> float:
+        return min(self.scale)
+
+
+@dataclass
+class SortingSide:
+    """The sorting crop as the networks see it: full-resolution features (keypoints in crop px in
+    ``keypoints``), ``scale`` network px per crop px, and the enhanced crop the probe is made from."""
+
+    features: Features
+    keypoints: np.ndarray
+    scale: float
+    enhanced: np.ndarray
+    probe: tuple[Features, np.ndarray, float] | None = None  # (features, keypoints in crop px, scale), lazily
 
 
 def turn_matrix(angle_deg: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -133,9 +168,7 @@ class ImsspLocator(Locator):
     def _enhance(self, image: np.ndarray) -> np.ndarray:
         return improved_msrcr(image, self.imssp.msrcr) if self.imssp.enhance else image
 
-    def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> list[TurnedFeatures]:
-        # Enhance the whole image (the MSRCR normalisation is global), then extract only around the target:
-        # keypoints off the mask are dropped anyway, and eight turned copies of the full frame cost 3x more.
+    def _prepare_features(self, prepared: PreparedTarget, yield_to: Callable[[], None]) -> TurnedCopies:
         # Where the sorting camera resolves the rock more coarsely than the recognition image (scale hint < 1),
         # its crop reaches the network enlarged, without the finer detail: the recognition image is low-passed
         # to the same detail first, so that both descriptors describe the same thing.
@@ -143,31 +176,74 @@ class ImsspLocator(Locator):
         hint = prepared.scale_hint
         if self.imssp.recognition_lowpass and hint is not None and 0 < hint < 1.0:
             source = _lowpass(source, hint)
-        enhanced = self._enhance(source)
-        x0, y0, x1, y1 = _context_box(prepared.mask, self.imssp.recognition_context_px)
-        image, target_mask = enhanced[y0:y1, x0:x1], prepared.mask[y0:y1, x0:x1]
-        origin = np.array([x0, y0], np.float64)
+        # The whole image is enhanced (the MSRCR normalisation is global); each copy is then cut around the target.
+        image, mask = self._enhance(source), prepared.mask
         if abs(s - 1.0) > 1e-6:
             size = (max(32, round(image.shape[1] * s)), max(32, round(image.shape[0] * s)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-            target_mask = cv2.resize(target_mask, size, interpolation=cv2.INTER_NEAREST)
-        h, w = image.shape[:2]
-        sx, sy = w / (x1 - x0), h / (y1 - y0)
-        k = self.onnx.top_k_recognition
-        out = []
-        for angle in self.imssp.rotations_deg:
-            yield_to()  # one turned extraction (~35 ms) at a time: sorting-time matching goes first
-            img = turn_image(image, angle)
-            # Outside the turned image the canvas is black: the turned mask keeps keypoints off it.
-            mask = turn_image(target_mask, angle, cv2.INTER_NEAREST)
-            f = self.models.extractor.extract(img, top_k=k, mask=mask, pad=self.imssp.pad)
-            unturned = unscale_points(_unturn(f.keypoints.astype(np.float64), angle, w, h), sx, sy)
-            out.append(TurnedFeatures(angle, f, unturned + origin, min(sx, sy)))
-        return out
+            mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+        scale = (image.shape[1] / prepared.image.shape[1], image.shape[0] / prepared.image.shape[0])
+        copies = TurnedCopies(
+            image, mask, _hull(mask), scale, self.imssp.rotations_deg, [], self.imssp.turn_probe_scale
+        )
+        if copies.probe_scale <= 0:  # no probes: every copy at full resolution now
+            for i in range(len(copies.angles)):
+                yield_to()  # one turned extraction at a time: sorting-time matching goes first
+                copies.probes.append(self._copy(copies, i))
+            return copies
+        p = copies.probe_scale
+        small = cv2.resize(
+            image,
+            (max(32, round(image.shape[1] * p)), max(32, round(image.shape[0] * p))),
+            interpolation=cv2.INTER_AREA,
+        )
+        small_mask = cv2.resize(mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+        small_hull = _hull(small_mask)
+        small_scale = (scale[0] * small.shape[1] / image.shape[1], scale[1] * small.shape[0] / image.shape[0])
+        for angle in copies.angles:
+            yield_to()
+            copies.probes.append(
+                self._extract_turned(small, small_mask, small_hull, small_scale, angle, self.imssp.turn_probe_top_k)
+            )
+        return copies
+
+    def _copy(self, copies: TurnedCopies, i: int) -> TurnedFeatures:
+        """The full-resolution copy ``i``, extracted on first use and kept with the target."""
+        if i not in copies.full:
+            copies.full[i] = self._extract_turned(
+                copies.image, copies.mask, copies.hull, copies.scale, copies.angles[i], self.onnx.top_k_recognition
+            )
+        return copies.full[i]
+
+    def _extract_turned(
+        self,
+        image: np.ndarray,
+        mask: np.ndarray,
+        hull: np.ndarray,
+        scale: tuple[float, float],
+        angle: float,
+        top_k: int,
+    ) -> TurnedFeatures:
+        """Features of ``image`` turned by ``angle``, on the window around the turned outline (``hull``), the
+        keypoints mapped back to recognition pixels (``scale``: image px per recognition px)."""
+        img, window_mask, m = _turned_window(image, mask, hull, angle, self.imssp.recognition_context_px)
+        # A window around the outline is mostly target: the small top-K graph, masked after its top-K, still
+        # leaves about the budget inside the outline, and its descriptor sampling costs a quarter. The whole
+        # image (no margin) needs the large graph: most of its top-K lies off the target.
+        small = self.models.sorting_extractor
+        extractor = small if small is not None and self.imssp.recognition_context_px > 0 else self.models.extractor
+        k = min(top_k, extractor.top_k_max)
+        f = extractor.extract(img, top_k=k, mask=window_mask, pad=self.imssp.pad)
+        back = _place(f.keypoints.astype(np.float64), cv2.invertAffineTransform(m))
+        # The matcher sees the keypoints in the whole turned image, as in training: it normalises them by the
+        # image size, and a window a third the size would look three times as large to its attention.
+        canvas, size = turn_matrix(angle, image.shape[1], image.shape[0])
+        f = replace(f, keypoints=_place(back, canvas).astype(np.float32), image_size=size)
+        return TurnedFeatures(angle, f, unscale_points(back, scale[0], scale[1]), min(scale))
 
     def _sorting_features(
         self, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None, network_scale: float
-    ) -> tuple[Features, np.ndarray, float]:
+    ) -> SortingSide:
         """XFeat features of the crop resampled to the recognition features' scale (``network_scale`` network
         pixels per recognition pixel) and enhanced; their keypoints in crop pixels; and the resampling factor
         (network pixels per crop pixel, the smaller axis's)."""
@@ -194,58 +270,139 @@ class ImsspLocator(Locator):
         timings["enhance"] = (t2 - t1) * 1e3
         timings["features"] = (time.perf_counter() - t2) * 1e3
         all_dst = unscale_points(fs.keypoints, fx, fy)
-        return fs, all_dst, min(fx, fy)
+        return SortingSide(fs, all_dst, min(fx, fy), crop)
+
+    def _sorting_probe(self, side: SortingSide, probe_scale: float) -> tuple[Features, np.ndarray, float]:
+        """The crop's features at the probes' resolution (made once per crop): keypoints in crop px, and the
+        network px per crop px."""
+        if side.probe is None:
+            e = side.enhanced
+            small = cv2.resize(
+                e,
+                (max(32, round(e.shape[1] * probe_scale)), max(32, round(e.shape[0] * probe_scale))),
+                interpolation=cv2.INTER_AREA,
+            )
+            extractor = self.models.sorting_extractor or self.models.extractor
+            k = min(self.onnx.top_k_sorting, extractor.top_k_max)
+            # Padded, not shrunk to the network's multiple of 32: on a small image that is a large scale change.
+            f = extractor.extract(small, top_k=k, pad=True)
+            fx = side.scale * small.shape[1] / e.shape[1]
+            fy = side.scale * small.shape[0] / e.shape[0]
+            side.probe = (f, unscale_points(f.keypoints, fx, fy), min(fx, fy))
+        return side.probe
 
     def _matcher_inputs(
-        self, turned: list[TurnedFeatures], fs: Features, all_dst: np.ndarray, f: float
-    ) -> Iterator[tuple[int, Features, np.ndarray | None]]:
-        """What the matcher is given, best turned copy first (up to ``rotation_candidates``): the copy's index,
-        the sorting features (pre-selected) and their indices into ``fs`` (None: all of them)."""
-        # Pre-select the turn from the descriptors alone (under a millisecond per turned copy instead of a
-        # matcher run, 15-35 ms, per turn). 3 network pixels, in sorting pixels.
-        order, sims, fit = _turn_order(turned, fs, all_dst, 3.0 / f)
-        keep_n = self.imssp.sorting_preselect
-        radius = self.imssp.preselect_radius_px / f
-        placement = None  # recognition px -> sorting px, when the turn estimate's fit is strong enough
-        if fit is not None and fit[0] >= self.imssp.preselect_min_evidence and radius > 0:
+        self, copies: TurnedCopies, side: SortingSide, timings: dict[str, float] | None = None
+    ) -> Iterator[tuple[TurnedFeatures, Features, np.ndarray | None]]:
+        """What the matcher is given, best turned copy first: the copy, the sorting features (pre-selected) and
+        their indices into ``side.features`` (None: all of them). Up to ``rotation_candidates`` copies by the
+        probes' evidence; then, with ``turn_probe_fallback``, as many again by every full copy's evidence.
+        ``timings`` gains the ms spent on the sorting probe and the turn estimate ("turn") and on extracting
+        full copies ("copies")."""
+        timings = {} if timings is None else timings
+        t0 = time.perf_counter()
+        fs, all_dst, f = side.features, side.keypoints, side.scale
+        probing = copies.probe_scale > 0
+        # The turn from the probes' descriptors alone (a millisecond per copy instead of a matcher run per turn).
+        # 3 network pixels, in sorting pixels.
+        n = self.imssp.rotation_candidates
+        full_sims: dict[int, np.ndarray] = {}
+        if not probing:
+            order, sims, fit = _turn_order(copies.probes, fs, all_dst, 3.0 / f)
+            full_sims = dict(enumerate(sims))
+            _spent(timings, "turn", t0)
+        else:
+            pfs, pdst, pf = self._sorting_probe(side, copies.probe_scale)
+            order, _, probe_fit = _turn_order(copies.probes, pfs, pdst, 3.0 / pf)
+            _spent(timings, "turn", t0)
+            # The copies the probes cannot tell apart (as near the estimated turn, within TURN_TIE_DEG) are
+            # judged again at full resolution, where the evidence is sharper; the best one's fit places the target.
+            ties = order[:1]
+            if probe_fit is not None:
+                ties = _near_turns(copies.angles, _fit_angle(probe_fit[1]), order)[:n]
+            evidence: dict[int, tuple[int, np.ndarray | None]] = {}
+            for i in ties:
+                t0 = time.perf_counter()
+                t = self._copy(copies, i)
+                _spent(timings, "copies", t0)
+                t0 = time.perf_counter()
+                full_sims[i] = t.features.descriptors @ fs.descriptors.T
+                i0, i1 = _mutual_pairs(full_sims[i])
+                count, _, m = _turn_evidence(t.keypoints_original[i0], all_dst[i1], 3.0 / f)
+                evidence[i] = (count, m)
+                _spent(timings, "turn", t0)
+            ties = sorted(ties, key=lambda i: -evidence[i][0])
+            order = ties + [i for i in order if i not in ties]
+            best = evidence[ties[0]]
+            fit = (best[0], best[1]) if best[1] is not None else None
+        placement = None  # recognition px -> sorting px, when the fit is strong enough
+        if fit is not None and fit[0] >= self.imssp.preselect_min_evidence:
             placement = fit[1]
-        for i in order[: self.imssp.rotation_candidates]:
-            if not 0 < keep_n < len(fs):
-                yield i, fs, None
-                continue
-            # Where the turn estimate's fit puts this copy's keypoints: only a sorting keypoint near one of them
-            # can be a true match. By similarity alone true partners whose descriptors the rock's turn and
-            # light have changed lose their place to clutter. The clutter still fills the budget: the matcher's
-            # attention uses it as context.
-            near = None
-            if placement is not None:
-                near = _near(_place(turned[i].keypoints_original, placement), all_dst, radius)
-            sub, idx = _preselect(sims[i], fs, keep_n, near)
-            yield i, sub, idx
+        tried: list[int] = []
+        for i in order[:n]:
+            t0 = time.perf_counter()
+            t = self._copy(copies, i)
+            _spent(timings, "copies", t0)
+            if i not in full_sims:
+                full_sims[i] = t.features.descriptors @ fs.descriptors.T
+            tried.append(i)
+            yield t, *self._preselected(t, full_sims[i], fs, all_dst, f, placement)
+        if not (probing and self.imssp.turn_probe_fallback):
+            return
+        # The probes misjudged the turn (or the rock is not there): judge every copy at full resolution.
+        t0 = time.perf_counter()
+        full = [self._copy(copies, i) for i in range(len(copies.angles))]
+        _spent(timings, "copies", t0)
+        order, sims, fit = _turn_order(full, fs, all_dst, 3.0 / f)
+        placement = fit[1] if fit is not None and fit[0] >= self.imssp.preselect_min_evidence else None
+        for i in [i for i in order if i not in tried][:n]:
+            yield full[i], *self._preselected(full[i], sims[i], fs, all_dst, f, placement)
+
+    def _preselected(
+        self,
+        t: TurnedFeatures,
+        sim: np.ndarray,
+        fs: Features,
+        all_dst: np.ndarray,
+        f: float,
+        placement: np.ndarray | None,
+    ) -> tuple[Features, np.ndarray | None]:
+        keep_n = self.imssp.sorting_preselect
+        if not 0 < keep_n < len(fs):
+            return fs, None
+        # Where the placement puts this copy's keypoints: only a sorting keypoint near one of them can be a
+        # true match. By similarity alone true partners whose descriptors the rock's turn and light have
+        # changed lose their place to clutter. The clutter still fills the budget: the matcher's attention
+        # uses it as context.
+        radius = self.imssp.preselect_radius_px / f
+        near = None
+        if placement is not None and radius > 0:
+            near = _near(_place(t.keypoints_original, placement), all_dst, radius)
+        return _preselect(sim, fs, keep_n, near)
 
     def _match(
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None
     ) -> MatchSet:
-        turned: list[TurnedFeatures] = prepared.features
-        net = turned[0].network_scale if turned else 1.0
-        fs, all_dst, f = self._sorting_features(sorting_crop, timings, scale_hint, net)
+        copies: TurnedCopies = prepared.features
+        side = self._sorting_features(sorting_crop, timings, scale_hint, copies.network_scale)
+        fs, all_dst = side.features, side.keypoints
         t3 = time.perf_counter()
         empty = np.zeros((0, 2), np.float64)
-        all_src = turned[0].keypoints_original if turned else empty
-        if not turned or len(fs) < 4 or all(len(t.features) < 4 for t in turned):
+        if len(fs) < 4 or all(len(t.features) < 4 for t in copies.probes):
             timings["match"] = 0.0
+            all_src = copies.probes[0].keypoints_original if copies.probes else empty
             return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
-        best: tuple[int, np.ndarray, np.ndarray] | None = None
+        best: tuple[TurnedFeatures, np.ndarray, np.ndarray] | None = None
         best_support = -1
         geometry = self.settings.geometry
         plenty = 2 * geometry.min_inliers  # supported matches enough for a verified fit: no other matcher run
-        for i, sub, idx in self._matcher_inputs(turned, fs, all_dst, f):
+        for t, sub, idx in self._matcher_inputs(copies, side, timings):
             for matcher in (self.models.matcher, self.models.fallback_matcher):
                 if matcher is None:
                     break
                 if matcher is self.models.fallback_matcher and best_support >= plenty:
                     break  # the first matcher's matches suffice: the deeper one only for weak support
-                m = matcher.match_features(turned[i].features, sub)
+                m = matcher.match_features(t.features, sub)
                 pairs = m.matches if idx is None else np.stack([m.matches[:, 0], idx[m.matches[:, 1]]], axis=1)
                 # Judge a turn by how many of its matches one homography explains, not by how many matches
                 # it has: a wrong turn can still give dozens of (inconsistent) matches. Only the matches the
@@ -253,19 +410,19 @@ class ImsspLocator(Locator):
                 # weak first matcher look supported, and the fallback would not run.
                 voting = self._voting(m.confidences)
                 support = _homography_support(
-                    turned[i].keypoints_original[pairs[voting, 0]],
+                    t.keypoints_original[pairs[voting, 0]],
                     all_dst[pairs[voting, 1]],
                     m.confidences[voting],
                     geometry,
                 )
                 if support > best_support:
-                    best, best_support = (i, pairs, m.confidences), support
+                    best, best_support = (t, pairs, m.confidences), support
             if best_support >= plenty:
                 break
-        timings["match"] = (time.perf_counter() - t3) * 1e3
+        # The matcher runs and what decides between them; the turn estimate and the copies are their own stages.
+        timings["match"] = (time.perf_counter() - t3) * 1e3 - timings.get("turn", 0.0) - timings.get("copies", 0.0)
         assert best is not None
-        i, pairs, conf = best
-        t = turned[i]
+        t, pairs, conf = best
         if len(pairs) == 0:
             return MatchSet(empty, empty, np.zeros(0), len(t.features), len(fs), t.keypoints_original, all_dst)
         src = t.keypoints_original[pairs[:, 0]]
@@ -283,6 +440,10 @@ class ImsspLocator(Locator):
             descriptors_src=t.features.descriptors,
             descriptors_dst=fs.descriptors,
         )
+
+
+def _spent(timings: dict[str, float], stage: str, t0: float) -> None:
+    timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
 
 
 def _lowpass(image: np.ndarray, factor: float) -> np.ndarray:
@@ -316,20 +477,38 @@ def _preselect(sim: np.ndarray, sort: Features, n: int, near: np.ndarray | None 
     return sub, idx
 
 
-def _context_box(mask: np.ndarray, context_px: int) -> tuple[int, int, int, int]:
-    """Bounding box (x0, y0, x1, y1) of the mask grown by ``context_px`` (the network's view of the
-    surroundings), at least 32 px a side; the whole image when ``context_px`` is 0 or the mask empty."""
-    h, w = mask.shape[:2]
-    ys, xs = np.nonzero(mask)
-    if context_px <= 0 or len(xs) == 0:
-        return 0, 0, w, h
-    x0, x1 = max(0, int(xs.min()) - context_px), min(w, int(xs.max()) + 1 + context_px)
-    y0, y1 = max(0, int(ys.min()) - context_px), min(h, int(ys.max()) + 1 + context_px)
-    if x1 - x0 < 32:
-        x0, x1 = max(0, min(x0, w - 32)), min(w, max(x1, 32))
-    if y1 - y0 < 32:
-        y0, y1 = max(0, min(y0, h - 32)), min(h, max(y1, 32))
-    return x0, y0, x1, y1
+def _hull(mask: np.ndarray) -> np.ndarray:
+    """Convex hull (N x 2, px) of the mask's pixels; the whole image's corners when the mask is empty."""
+    pts = cv2.findNonZero((mask > 0).astype(np.uint8))
+    if pts is None:
+        h, w = mask.shape[:2]
+        return np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    return cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
+
+
+def _turned_window(
+    image: np.ndarray, mask: np.ndarray, hull: np.ndarray, angle: float, margin_px: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``image`` and ``mask`` turned by ``angle`` and cut to the turned ``hull``'s bounding box grown by
+    ``margin_px`` and then to a multiple of 32 px a side (the network's stride: no resize in the graph), and the
+    2x3 affine taking ``image`` px to window px. ``margin_px`` 0: the whole turned image."""
+    h, w = image.shape[:2]
+    m, size = turn_matrix(angle, w, h)
+    if margin_px > 0:
+        pts = _place(hull, m)
+        lo = np.floor(pts.min(axis=0)) - margin_px
+        side = np.ceil(pts.max(axis=0)) + 1 + margin_px - lo
+        padded = np.maximum(32, np.ceil(side / 32) * 32)
+        lo -= np.floor((padded - side) / 2)
+        m = m.copy()
+        m[:, 2] -= lo
+        size = (int(padded[0]), int(padded[1]))
+    elif angle % 360 == 0:
+        return image, mask, m
+    # Outside the original image the window is 0: the mask keeps keypoints off it.
+    img = cv2.warpAffine(image, m, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    msk = cv2.warpAffine(mask, m, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return img, msk, m
 
 
 def _mutual_pairs(sim: np.ndarray, min_sim: float = TURN_MIN_SIMILARITY) -> tuple[np.ndarray, np.ndarray]:
@@ -405,9 +584,20 @@ def _turn_order(
     count, angle, m = evidence[order[0]]
     if count < 3 or angle is None or m is None:
         return order, sims, None
-    off = [abs((t.angle_deg - angle + 180.0) % 360.0 - 180.0) for t in turned]
-    near = [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
+    near = _near_turns([t.angle_deg for t in turned], angle, order)
     return near + [i for i in order if i not in near], sims, (count, m)
+
+
+def _near_turns(angles: Sequence[float], angle: float, order: Sequence[int]) -> list[int]:
+    """The copies (indices into ``angles``, in the order of ``order``) nearest to the turn ``angle``: the
+    nearest, and any within TURN_TIE_DEG of as near (half-way between two copies either may match better)."""
+    off = [abs((a - angle + 180.0) % 360.0 - 180.0) for a in angles]
+    return [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
+
+
+def _fit_angle(m: np.ndarray) -> float:
+    """The turn (degrees, clockwise on screen, in [0, 360)) of a 2x3 similarity transform."""
+    return float(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360.0)
 
 
 class SuperPointSuperGlueLocator(ImsspLocator):
@@ -416,6 +606,13 @@ class SuperPointSuperGlueLocator(ImsspLocator):
     budgets are ``locator.superpoint_superglue.onnx`` (default: the weights trained in this project)."""
 
     backend_name = "superpoint+superglue"
+
+    def __init__(self, settings: LocatorSettings) -> None:
+        super().__init__(settings)
+        # Whole turned images, every copy when the target arrives, as the seed runs them: on windows around the
+        # outline these networks find fewer unturned rocks (3 of 10 instead of 7 in tests/test_locator_spsg.py's
+        # sweep), and their probes would cost what the copies cost.
+        self.imssp = replace(self.imssp, recognition_context_px=0, turn_probe_scale=0.0)
 
     def _onnx_settings(self, settings: LocatorSettings) -> OnnxSettings:
         return settings.superpoint_superglue.onnx

@@ -161,11 +161,29 @@ class ImsspSettings:
         doc="Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them "
         "(a scale change of up to 31 px per side)",
     )
+    # The network looks a few pixels beyond a keypoint; more context costs pixels without adding matches.
     recognition_context_px: int = setting(
-        0,
-        doc="Recognition features are extracted on the target's bounding box grown by this much (px); "
-        "0 = the whole recognition image",
+        16,
+        doc="Each turned recognition copy is extracted on the turned outline's bounding box grown by this much "
+        "(px, then to a multiple of 32); 0 = the whole turned image",
         min=0,
+    )
+    # Half resolution tells the turn as well as full resolution on all but the harshest pairs, at a quarter the pixels.
+    turn_probe_scale: float = setting(
+        0.5,
+        doc="The probes (every turned copy, extracted when the target arrives to tell the rock's turn at sorting "
+        "time) are made at this fraction of the network scale; only the copies the probes choose are extracted at "
+        "full resolution. 0: every copy at full resolution when the target arrives, no probes",
+        min=0.0,
+        max=1.0,
+    )
+    turn_probe_top_k: int = setting(
+        128, doc="Keypoint budget of each probe (a turn estimate needs a few dozen agreeing pairs)", min=8
+    )
+    turn_probe_fallback: bool = setting(
+        True,
+        doc="When the copies the probes chose give too weakly supported matches, judge every copy at full "
+        "resolution and try the best of the rest (costs up to all the full extractions, on those targets only)",
     )
     second_opinion: Literal["", "sift", "akaze", "orb"] = setting(
         "sift",

@@ -58,10 +58,10 @@ class OnnxSettings:
     """Settings of the ONNX models (wired into the appliance configuration by the locator integration)."""
 
     models_dir: Path = setting(MODELS_DIR, doc="Folder holding manifest.json, xfeat.onnx and lighterglue.onnx")
-    # Two threads: the sorting-time path is the latency that decides whether a grasp is in time; one thread per
-    # run spends about a sixth less CPU for the same results, at about a quarter more wall time per target.
+    # One: the service's prepare and locate threads each run on a core of their own, and a second thread per run
+    # spends about a third more CPU (its hand-offs and spinning) for little less wall time on the small images.
     threads: int = setting(
-        2, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
+        1, doc="ONNX Runtime intra-op threads per session (0: ONNX Runtime's default, all cores)", min=0, max=256
     )
     providers: tuple[str, ...] = setting(
         ("cpu",),

@@ -82,13 +82,13 @@ def pipeline_samples(
         h, w = pair.sorting.shape[:2]
         x0, y0, x1, y1 = pair.search_box
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        net = prepared.features[0].network_scale
-        fs, all_dst, f = locator._sorting_features(pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, net)
-        all_dst = all_dst + np.array([x0, y0], np.float64)
-        for k, (i, sub, idx) in enumerate(locator._matcher_inputs(prepared.features, fs, all_dst, f)):
+        side = locator._sorting_features(
+            pair.sorting[y0:y1, x0:x1], {}, pair.scale_hint, prepared.features.network_scale
+        )
+        all_dst = side.keypoints + np.array([x0, y0], np.float64)
+        for k, (t, sub, idx) in enumerate(locator._matcher_inputs(prepared.features, side)):
             if k >= copies:
                 break
-            t = prepared.features[i]
             out.append(
                 MatcherSample(
                     kpts0=t.features.keypoints,
