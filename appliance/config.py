@@ -12,16 +12,23 @@ from typing import Any, Literal
 
 import yaml
 
-from appliance.base.errors import ConfigError
-from appliance.base.settings import build, setting
+from appliance.base.errors import ConfigError, LocatorError
+from appliance.base.settings import closest, collect, setting
+from appliance.locator.backends import registry as locator_registry
 from appliance.locator.settings import LocatorSettings
+from appliance.models.runtime import OnnxSettings, matcher_name, read_manifest
 from appliance.spool import SpoolSettings
 from appliance.tracker import TrackingSettings
-from drivers.camera.settings import CameraSettings, check_camera_settings
+from drivers.camera.base import registry as camera_registry
+from drivers.camera.settings import CameraSettings, camera_settings_errors
+from drivers.encoder.base import registry as encoder_registry
 from drivers.encoder.settings import EncoderSettings
+from drivers.plc.base import registry as plc_registry
 from drivers.plc.settings import PlcSettings
 
 DEFAULT_STATE_DIR = Path("/var/lib/gangue/state")
+# Registered by the commands that offer it (simulator.delayed_locator): tests and soaks only.
+DELAYED_BACKEND = "delayed"
 
 
 @dataclass(frozen=True)
@@ -84,17 +91,25 @@ class ApplianceConfig:
 
 
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> ApplianceConfig:
-    """Load and validate a configuration file. ``overrides`` is merged over the file (deep)."""
+    """Load and validate a configuration file. ``overrides`` is merged over the file (deep).
+
+    Every error of the file is found before raising: the ConfigError lists them all (``errors``)."""
     path = Path(path)
+    return config_from_dict(read_config_file(path), file=str(path), base_dir=path.parent, overrides=overrides)
+
+
+def read_config_file(path: Path) -> Any:
+    """The parsed YAML of ``path`` (not yet validated); ConfigError if unreadable or not YAML."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:  # a binary/corrupt file is unreadable too
         raise ConfigError(str(path), "", f"cannot read: {getattr(exc, 'strerror', None) or exc}") from exc
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(str(path), "", f"not valid YAML: {exc}") from exc
-    return config_from_dict(data, file=str(path), base_dir=path.parent, overrides=overrides)
+    except (ValueError, RecursionError) as exc:  # an integer beyond Python's digit limit, nesting beyond the stack
+        raise ConfigError(str(path), "", f"not a usable YAML document: {str(exc) or type(exc).__name__}") from exc
 
 
 def config_from_dict(
@@ -106,24 +121,132 @@ def config_from_dict(
         raise ConfigError(file, "", f"top level must be a mapping, got {type(data).__name__}")
     if overrides:
         data = deep_merge(data, overrides)
-    config = build(ApplianceConfig, data, file=file, base_dir=base_dir)
-    _cross_check(config, file)
+    errors: list[ConfigError] = []
+    config = collect(ApplianceConfig, data, file=file, base_dir=base_dir, errors=errors)
+    checked = _Checked.of(config, data, file, base_dir)
+    # A check across keys is left out where one of its keys is bad already (it would judge a default).
+    bad = {e.key for e in errors}
+    for keys, error in [*_cross_check(checked, file), *_name_check(checked, file)]:
+        if not any(_overlaps(k, b) for k in keys for b in bad):
+            errors.append(error)
+    if errors or config is None:
+        raise ConfigError.combine(errors)
     return config
 
 
-def _cross_check(config: ApplianceConfig, file: str) -> None:
-    check_camera_settings(config.camera, file)
+Check = tuple[tuple[str, ...], ConfigError]  # the keys a check reads, and its error
+
+
+@dataclass(frozen=True)
+class _Checked:
+    """The sections the checks across keys and the name checks read: those of the configuration, or, when
+    it could not be built (a required key missing), each section built alone, so its checks still run."""
+
+    camera: CameraSettings
+    encoder: EncoderSettings
+    locator: LocatorSettings
+    plc: PlcSettings
+    classes: dict[str, int]
+
+    @classmethod
+    def of(cls, config: ApplianceConfig | None, data: dict[str, Any], file: str, base_dir: Path | None) -> _Checked:
+        if config is not None:
+            return cls(config.camera, config.encoder, config.locator, config.plc, config.classes)
+        scratch: list[ConfigError] = []  # these errors are reported already, by the whole file's build
+
+        def section(name: str, section_cls: type[Any]) -> Any:
+            built = collect(section_cls, data.get(name), file=file, key=name, base_dir=base_dir, errors=scratch)
+            return built if built is not None else section_cls()  # its errors name the section: checks left out
+
+        return cls(
+            section("camera", CameraSettings),
+            section("encoder", EncoderSettings),
+            section("locator", LocatorSettings),
+            section("plc", PlcSettings),
+            {},  # classes are checked with the configuration only
+        )
+
+
+def _overlaps(key: str, bad: str) -> bool:
+    """``key`` and the bad key ``bad`` are the same setting, or one holds the other."""
+    return any(a == b or a.startswith((f"{b}.", f"{b}[")) for a, b in ((key, bad), (bad, key)))
+
+
+def _cross_check(config: _Checked, file: str) -> list[Check]:
+    camera_keys = ("reconnect_delay_s", "reconnect_delay_max_s", "width", "height", "offset_x", "offset_y")
+    cam = tuple(f"camera.{k}" for k in camera_keys)
+    out: list[Check] = [(cam, e) for e in camera_settings_errors(config.camera, file)]
     if config.plc.modbus.reconnect_delay_max_s < config.plc.modbus.reconnect_delay_s:
-        raise ConfigError(file, "plc.modbus.reconnect_delay_max_s", "must be >= plc.modbus.reconnect_delay_s")
+        keys = ("plc.modbus.reconnect_delay_s", "plc.modbus.reconnect_delay_max_s")
+        out.append((keys, ConfigError(file, keys[1], "must be >= plc.modbus.reconnect_delay_s")))
     for section, bus in (("plc.can", config.plc.can), ("encoder.can", config.encoder.can)):
         if bus.reopen_delay_max_s < bus.reopen_delay_s:
-            raise ConfigError(file, f"{section}.reopen_delay_max_s", f"must be >= {section}.reopen_delay_s")
+            keys = (f"{section}.reopen_delay_s", f"{section}.reopen_delay_max_s")
+            out.append((keys, ConfigError(file, keys[1], f"must be >= {section}.reopen_delay_s")))
     lo, hi = config.locator.geometry.scale_range
     if not 0 < lo < hi:
-        raise ConfigError(file, "locator.geometry.scale_range", f"need 0 < low < high, got [{lo}, {hi}]")
+        key = "locator.geometry.scale_range"
+        out.append(((key,), ConfigError(file, key, f"need 0 < low < high, got [{lo}, {hi}]")))
     for name, code in config.classes.items():
         if not 0 <= code <= 0xFFFF:
-            raise ConfigError(file, f"classes.{name}", f"class code must fit 16 bits, got {code}")
+            error = ConfigError(file, f"classes.{name}", f"class code must fit 16 bits, got {code}")
+            out.append(((f"classes.{name}",), error))
+    return out
+
+
+def _name_check(config: _Checked, file: str) -> list[Check]:
+    """Backend names against their registries, and the locator's model names against the manifest of the
+    backend in use: a misspelt name is refused at load, with the valid names, not once start-up has begun."""
+    out: list[Check] = []
+
+    def name(key: str, kind: str, value: str, valid: list[str]) -> None:
+        if value not in valid:
+            out.append(((key,), ConfigError(file, key, unknown_name(kind, value, valid))))
+
+    name("camera.backend", "camera backend", config.camera.backend, camera_registry.names())
+    name("encoder.backend", "encoder backend", config.encoder.backend, encoder_registry.names())
+    name("plc.backend", "PLC backend", config.plc.backend, plc_registry.names())
+    loc = config.locator
+    locators = locator_registry.names()
+    name("locator.backend", "locator backend", loc.backend, locators)
+    inner = [n for n in locators if n != DELAYED_BACKEND]
+    name("locator.delayed.inner", "locator backend", loc.delayed.inner, inner)
+    used = loc.delayed.inner if loc.backend == DELAYED_BACKEND else loc.backend
+    models = {"imssp": ("locator.imssp.onnx", loc.imssp.onnx)}
+    models["superpoint+superglue"] = ("locator.superpoint_superglue.onnx", loc.superpoint_superglue.onnx)
+    if used in models:
+        out.extend(_model_check(*models[used], file))
+    return out
+
+
+def _model_check(prefix: str, onnx: OnnxSettings, file: str) -> list[Check]:
+    """The matcher names of ``onnx`` against the matchers its manifest lists (the files are verified at start)."""
+    dir_key = f"{prefix}.models_dir"
+    try:
+        manifest = read_manifest(onnx.models_dir)
+    except LocatorError as exc:
+        return [((dir_key,), ConfigError(file, dir_key, str(exc)))]
+    matchers = sorted(n for n, e in manifest["models"].items() if isinstance(e, dict) and e.get("role") == "matcher")
+    out: list[Check] = []
+    for key, wanted in (("matcher", onnx.matcher), ("fallback_matcher", onnx.fallback_matcher)):
+        if key == "fallback_matcher" and not wanted:
+            continue  # empty: no fallback matcher
+        try:
+            matcher_name(onnx.models_dir, manifest, wanted)
+        except LocatorError:
+            where = f"{prefix}.{key}"
+            out.append(((where, dir_key), ConfigError(file, where, unknown_name("matcher model", wanted, matchers))))
+    if onnx.fallback_matcher and onnx.fallback_matcher == onnx.matcher:
+        where = f"{prefix}.fallback_matcher"
+        out.append(((where,), ConfigError(file, where, f'is the matcher itself ({onnx.matcher!r}); "" runs none')))
+    return out
+
+
+def unknown_name(kind: str, value: str, valid: list[str]) -> str:
+    """``unknown <kind> 'x' (did you mean 'y'? valid names: ...)`` for a name that is not among ``valid``."""
+    close = closest(value, valid)
+    hint = f"did you mean {close!r}? " if close else ""
+    return f"unknown {kind} {value!r} ({hint}valid names: {', '.join(sorted(valid)) or 'none'})"
 
 
 def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 
 from appliance.base.errors import CameraTimeoutError
-from drivers.camera.base import Camera, Frame, SoftwareTriggers
+from drivers.camera.base import Camera, Frame, SoftwareTriggers, registry
 from drivers.camera.settings import CameraSettings
 from simulator.camera_hardware import CameraHardware
 from simulator.world import SimWorld
@@ -75,3 +75,8 @@ class SimCamera(Camera):
         image = self.hardware.frame(self._session, travel, placed, timeout_s)
         self._frame_id += 1
         return Frame(image=image, host_time=t_exp, frame_id=self._frame_id, camera_time=t_exp - self.world.belt.t0)
+
+
+# The name a configuration gives the simulated camera (camera.backend: sim, in simulator/demo.yaml): known once
+# the simulator is imported. The demo hands the service its camera, built with the simulated world.
+registry.register(SimCamera.backend_name, SimCamera)

@@ -10,6 +10,7 @@ import pytest
 
 from appliance.base.errors import CameraError, CameraNotFoundError, CameraTimeoutError
 from appliance.cli import main
+from appliance.cli.exits import EX_CONFIG
 from drivers.camera import open_camera
 from drivers.camera.settings import CameraSettings, FileCameraSettings
 
@@ -87,6 +88,6 @@ def test_gangue_camera_grab_with_files(tmp_path: Path, capsys: pytest.CaptureFix
 def test_gangue_camera_grab_names_a_bad_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "cam.yaml"
     cfg.write_text("camera:\n  backend: files\n  widht: 3\n")
-    assert main(["camera", "grab", "--config", str(cfg), "--out", str(tmp_path / "f.png")]) == 2
+    assert main(["camera", "grab", "--config", str(cfg), "--out", str(tmp_path / "f.png")]) == EX_CONFIG
     err = capsys.readouterr().err
     assert "camera.widht" in err and str(cfg) in err

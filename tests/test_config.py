@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -268,3 +269,170 @@ def test_loaded_config_is_frozen(tmp_path: Path) -> None:
     with pytest.raises(TypeError):
         cfg.classes["gangue"] = 5  # type: ignore[index]
     assert isinstance(cfg.locator.geometry.scale_range, tuple)
+
+
+# -- non-finite numbers, every error at once, names checked at load ------------------------------
+
+
+@pytest.mark.parametrize(
+    ("yaml_text", "key", "message"),
+    [
+        (
+            "spool: {directory: /srv/spool, poll_interval_s: .nan}",
+            "spool.poll_interval_s",
+            "nan is not a finite number",
+        ),
+        ("plc: {max_target_age_s: .nan}", "plc.max_target_age_s", "nan is not a finite number"),
+        ("plc: {max_target_age_s: .inf}", "plc.max_target_age_s", "inf is not a finite number"),
+        ("camera: {exposure_us: -.inf}", "camera.exposure_us", "-inf is not a finite number"),
+    ],
+)
+def test_non_finite_number_is_refused_with_its_key(tmp_path: Path, yaml_text: str, key: str, message: str) -> None:
+    # NaN compares false with every bound: a NaN poll interval never polls the spool again, a NaN age never expires.
+    spool = "" if yaml_text.startswith("spool:") else "spool: {directory: /srv/spool}\n"
+    path = tmp_path / "appliance.yaml"
+    path.write_text(f"{spool}calibration: {{file: /srv/cal.yaml}}\n{yaml_text}\n", encoding="utf-8")
+    err = raises_config_error(path, key)
+    assert err.message == message
+    assert str(err) == f"{path}: {key}: {message}"
+
+
+def float_settings(cls: type[Any] = ApplianceConfig, prefix: str = "") -> dict[str, tuple[Any, list[str]]]:
+    """Every setting holding floats -> (a non-finite value for it, the key paths that value is refused at)."""
+    out: dict[str, tuple[Any, list[str]]] = {}
+    for f in dataclasses.fields(cls):
+        key, hint = f"{prefix}{f.name}", typing.get_type_hints(cls)[f.name]
+        args = typing.get_args(hint)
+        if dataclasses.is_dataclass(hint):
+            out.update(float_settings(hint, f"{key}."))  # type: ignore[arg-type]
+        elif hint is float or (float in args and typing.get_origin(hint) is not tuple):
+            out[key] = (float("nan"), [key])
+        elif typing.get_origin(hint) is tuple and args[1:] == (Ellipsis,) and args[0] is float:
+            out[key] = ([1.0, float("inf")], [f"{key}[1]"])
+        elif typing.get_origin(hint) is tuple and float in args:
+            out[key] = ([float("-inf")] * len(args), [f"{key}[{i}]" for i in range(len(args))])
+        else:
+            assert "float" not in str(hint), f"{key}: {hint} needs a case here"
+    return out
+
+
+def test_every_float_setting_refuses_non_finite_numbers_all_reported_at_once(tmp_path: Path) -> None:
+    settings = float_settings()
+    assert {"spool.poll_interval_s", "plc.max_target_age_s", "locator.geometry.scale_range"} <= set(settings)
+    data: dict[str, Any] = MINIMAL
+    for key, (value, _keys) in settings.items():
+        data = with_key(data, key, value)
+    path = write_yaml(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    err = info.value
+    expected = [k for _value, keys in settings.values() for k in keys]
+    assert sorted(e.key for e in err.errors) == sorted(expected)
+    assert all("is not a finite number" in e.message for e in err.errors)
+    lines = str(err).splitlines()
+    assert lines[0] == f"{path}: {len(expected)} configuration errors:"
+    assert sorted(line.split(":")[0].strip() for line in lines[1:]) == sorted(expected)  # one line each, key first
+
+
+def test_errors_of_every_kind_are_reported_together(tmp_path: Path) -> None:
+    data = with_key(MINIMAL, "plc.modbus.prot", 502)
+    data = with_key(data, "encoder.poll_hz", 0)
+    data = with_key(data, "classes", {"gangue": "one", "coal": 2})
+    data = with_key(data, "log_level", "info")
+    data = with_key(data, "camera.width", 640)  # without height: a check across keys
+    data = with_key(data, "locator.backend", "imsp")
+    del data["spool"]
+    path = write_yaml(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    got = {e.key: e.message for e in info.value.errors}
+    assert set(got) == {
+        "plc.modbus.prot", "encoder.poll_hz", "classes.gangue", "log_level", "spool.directory", "camera.width",
+        "locator.backend",
+    }  # fmt: skip
+    assert got["log_level"].endswith("got 'info' (did you mean 'INFO'?)")
+    assert got["spool.directory"] == "required key is missing"
+    assert all(e.file == str(path) for e in info.value.errors)
+
+
+def test_a_check_across_keys_is_left_out_when_one_of_its_keys_is_bad(tmp_path: Path) -> None:
+    data = with_key(MINIMAL, "plc.modbus.reconnect_delay_s", float("nan"))
+    data = with_key(data, "plc.modbus.reconnect_delay_max_s", 0.1)  # below the default 0.2 that stands in for NaN
+    with pytest.raises(ConfigError) as info:
+        load_config(write_yaml(tmp_path, data))
+    assert [e.key for e in info.value.errors] == ["plc.modbus.reconnect_delay_s"]
+
+
+def test_unknown_key_suggests_the_nearest(tmp_path: Path) -> None:
+    err = raises_config_error(
+        write_yaml(tmp_path, with_key(MINIMAL, "tracking.trigger_lin_mm", 3)), "tracking.trigger_lin_mm"
+    )
+    assert err.message.startswith("unknown key (did you mean 'trigger_line_mm'? valid keys here: ")
+    err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, "zzz", 1), "far.yaml"), "zzz")
+    assert "did you mean" not in err.message and "valid keys here: calibration, camera" in err.message
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("locator.backend", "imsp",
+         "unknown locator backend 'imsp' (did you mean 'imssp'? valid names: classical, imssp, superpoint+superglue)"),
+        ("camera.backend", "file",
+         "unknown camera backend 'file' (did you mean 'files'? valid names: aravis, files, v4l2)"),
+        ("plc.backend", "modbustcp",
+         "unknown PLC backend 'modbustcp' (did you mean 'modbus'? valid names: can, modbus)"),
+        ("encoder.backend", "x", "unknown encoder backend 'x' (valid names: can, modbus)"),
+        ("locator.delayed.inner", "clasical",
+         "unknown locator backend 'clasical' (did you mean 'classical'? valid names: classical, imssp, "
+         "superpoint+superglue)"),
+    ],
+)  # fmt: skip
+def test_backend_names_are_checked_at_load(tmp_path: Path, key: str, value: str, message: str) -> None:
+    err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, key, value)), key)
+    assert err.message == message
+
+
+def test_matcher_names_of_the_backend_in_use_are_checked_against_its_manifest(tmp_path: Path) -> None:
+    matchers = "lighterglue, lighterglue-belt-d4, lighterglue-d3, lighterglue-d4"
+    key = "locator.imssp.onnx.matcher"
+    err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, key, "lighterglue-belt")), key)
+    assert (
+        err.message
+        == f"unknown matcher model 'lighterglue-belt' (did you mean 'lighterglue-belt-d4'? valid names: {matchers})"
+    )
+    key = "locator.imssp.onnx.fallback_matcher"
+    err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, key, "lighterglue-belt-d4"), "same.yaml"), key)
+    assert "is the matcher itself" in err.message
+    key = "locator.superpoint_superglue.onnx.matcher"
+    data = with_key(with_key(MINIMAL, key, "superglu"), "locator.backend", "superpoint+superglue")
+    err = raises_config_error(write_yaml(tmp_path, data, "spsg.yaml"), key)
+    assert "did you mean 'superglue'? valid names: superglue" in err.message
+    # The classical backend uses no models: the imssp names are not looked up.
+    data = with_key(with_key(MINIMAL, "locator.imssp.onnx.matcher", "nope"), "locator.backend", "classical")
+    assert load_config(write_yaml(tmp_path, data, "classical.yaml")).locator.imssp.onnx.matcher == "nope"
+
+
+def test_a_models_folder_without_manifest_is_refused_at_load(tmp_path: Path) -> None:
+    key = "locator.imssp.onnx.models_dir"
+    err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, key, str(tmp_path / "none"))), key)
+    assert "model manifest is missing" in err.message
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("spool: {directory: /s}\ncalibration: {file: /c}\nclasses: {gangue: " + "9" * 5000 + "}\n",
+         "Exceeds the limit"),
+        ("x: " + "[" * 20000 + "]" * 20000 + "\n", "not a usable YAML document: maximum recursion depth"),
+        ("spool: {directory: /s}\ncalibration: {file: /c}\n1: 2\n", "1: unknown key"),
+        ("spool: {directory: /s}\ncalibration: {file: /c}\nplc: {max_target_age_s: 1" + "0" * 400 + "}\n",
+         "plc.max_target_age_s: an integer of about 401 digits is not a finite number"),
+        ("spool: {directory: \"/s\\0x\"}\ncalibration: {file: /c}\n", "spool.directory: a path cannot hold a NUL"),
+    ],
+)  # fmt: skip
+def test_hostile_yaml_gives_a_config_error(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "hostile.yaml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert message in str(info.value)

@@ -21,6 +21,7 @@ import pytest
 from service_process import GANGUE, GangueRun, Notifications, StaticSorter, free_port, http_get
 
 from appliance.base.paths import REPO_ROOT
+from appliance.cli.exits import EX_CONFIG
 
 pytestmark = pytest.mark.slow
 
@@ -169,6 +170,7 @@ def test_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     assert "ExecStart=/opt/gangue/bin/gangue run --config /etc/gangue/appliance.yaml" in unit
     required = ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StateDirectory=", "NoNewPrivileges=yes")
     required += ("ProtectSystem=strict", "PrivateTmp=yes", "DeviceAllow=char-video4linux", "IPAddressAllow=")
+    required += (f"RestartPreventExitStatus={EX_CONFIG}",)  # gangue run's exit status for a configuration error
     for key in required:
         assert key in unit, key
     copy = tmp_path / "gangue.service"

@@ -6,6 +6,8 @@ errno. Catch ``GangueError`` at the service boundary; catch a subclass where you
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 
 class GangueError(Exception):
     """Root of every error the appliance raises on purpose."""
@@ -15,14 +17,32 @@ class ConfigError(GangueError):
     """A configuration file is missing, unreadable or holds a bad value.
 
     ``key`` is the dotted path to the offending key (``plc.modbus.port``), empty for the whole file.
+    ``errors`` holds every error found in the file (this one alone, or those ``combine`` joined), so a
+    maintenance engineer fixes them in one pass.
     """
 
-    def __init__(self, file: str, key: str, message: str) -> None:
+    def __init__(self, file: str, key: str, message: str, *, errors: Sequence[ConfigError] = ()) -> None:
         self.file = file
         self.key = key
         self.message = message
-        where = f"{file}: {key}" if key else file
-        super().__init__(f"{where}: {message}")
+        self.errors: tuple[ConfigError, ...] = tuple(errors) or (self,)
+        if errors:
+            lines = "".join(f"\n  {e.key}: {e.message}" if e.key else f"\n  {e.message}" for e in errors)
+            super().__init__(f"{file}: {message}:{lines}")
+        else:
+            where = f"{file}: {key}" if key else file
+            super().__init__(f"{where}: {message}")
+
+    @classmethod
+    def combine(cls, errors: Sequence[ConfigError]) -> ConfigError:
+        """One error for all of ``errors`` (of one file): the error itself when it is alone, otherwise one
+        whose text lists them, one line each, key path first."""
+        if not errors:
+            raise ValueError("ConfigError.combine needs at least one error")
+        if len(errors) == 1:
+            return errors[0]
+        first = errors[0]
+        return cls(first.file, "", f"{len(errors)} configuration errors", errors=errors)
 
 
 class CalibrationError(GangueError):

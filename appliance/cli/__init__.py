@@ -12,12 +12,13 @@ import sys
 from types import ModuleType
 
 from appliance import __version__
-from appliance.base.errors import GangueError
-from appliance.cli import bench, calibrate, camera, demo, enhance, match, models, run, train
+from appliance.base.errors import ConfigError, GangueError
+from appliance.cli import bench, calibrate, camera, config, demo, enhance, match, models, run, train
+from appliance.cli.exits import report_config_error
 from appliance.cli.logs import setup_logging
 
 # In the order `gangue --help` lists them.
-COMMANDS: tuple[ModuleType, ...] = (run, demo, match, enhance, models, train, calibrate, camera, bench)
+COMMANDS: tuple[ModuleType, ...] = (run, config, demo, match, enhance, models, train, calibrate, camera, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc: int = args.func(args)
         return rc
+    except ConfigError as exc:
+        return report_config_error(exc)
     except GangueError as exc:
         print(f"gangue: error: {exc}", file=sys.stderr)
         return 2

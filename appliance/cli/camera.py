@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import cv2
-import yaml
 
 from appliance.base.errors import CameraError, ConfigError
 from appliance.base.settings import build
@@ -22,12 +21,9 @@ def load_camera_settings(path: Path) -> CameraSettings:
 
     Only the camera is checked: commissioning comes before the spool and the calibration exist.
     """
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), "", f"cannot read: {getattr(exc, 'strerror', None) or exc}") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(str(path), "", f"not valid YAML: {exc}") from exc
+    from appliance.config import read_config_file
+
+    data = read_config_file(path)
     if not isinstance(data, dict) or "camera" not in data:
         raise ConfigError(str(path), "camera", "no camera section")
     settings = build(CameraSettings, data["camera"], file=str(path), key="camera", base_dir=path.parent)

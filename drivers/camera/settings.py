@@ -67,11 +67,20 @@ class CameraSettings:
     v4l2: V4l2CameraSettings = field(default_factory=V4l2CameraSettings)
 
 
-def check_camera_settings(camera: CameraSettings, file: str, key: str = "camera") -> None:
-    """Relations between camera keys that single-key bounds cannot express (also used by `gangue camera`)."""
+def camera_settings_errors(camera: CameraSettings, file: str, key: str = "camera") -> list[ConfigError]:
+    """Relations between camera keys that single-key bounds cannot express, each broken one an error."""
+    errors = []
     if camera.reconnect_delay_max_s < camera.reconnect_delay_s:
-        raise ConfigError(file, f"{key}.reconnect_delay_max_s", f"must be >= {key}.reconnect_delay_s")
+        errors.append(ConfigError(file, f"{key}.reconnect_delay_max_s", f"must be >= {key}.reconnect_delay_s"))
     if (camera.width == 0) != (camera.height == 0):
-        raise ConfigError(file, f"{key}.width", "set width and height together (both 0 = the camera's region)")
+        errors.append(ConfigError(file, f"{key}.width", "set width and height together (both 0 = the camera's region)"))
     if camera.width == 0 and (camera.offset_x or camera.offset_y):
-        raise ConfigError(file, f"{key}.offset_x", "a region offset needs width and height")
+        errors.append(ConfigError(file, f"{key}.offset_x", "a region offset needs width and height"))
+    return errors
+
+
+def check_camera_settings(camera: CameraSettings, file: str, key: str = "camera") -> None:
+    """``camera_settings_errors`` raised as one ConfigError (also used by `gangue camera`)."""
+    errors = camera_settings_errors(camera, file, key)
+    if errors:
+        raise ConfigError.combine(errors)
