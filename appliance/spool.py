@@ -4,8 +4,17 @@ Protocol (also in docs/integrator.md): the recognition system writes ``<id>.png`
 (each written under a temporary name and renamed, so a file that exists is complete). The JSON is
 the commit marker. The appliance claims a pair by atomically renaming the JSON and then the image
 into ``claimed/``; when a target is finished both go to ``done/``, or to ``failed/`` together with
-``<id>.reason``. Nothing is deleted. On start, pairs left in ``claimed/`` by a crash go back to the
-inbox so they are processed again.
+``<id>.reason``. On start, pairs left in ``claimed/`` by a crash go back to the inbox so they are
+processed again. Every rename is followed by an fsync of the directories it changed, and every
+``.reason`` file is fsync'ed with its directory (``appliance.base.storage``), so a claim or an outcome
+that the service acted on survives a power cut. A ``.reason`` that cannot be written (a full disk)
+is logged with the reason and counted in ``write_errors``; the pair still moves, and the caller's
+thread carries on (``finish`` never raises).
+
+Retention (``prune``): ``done/`` and ``failed/`` keep outcomes up to an age and a total size each
+(``spool.done_max_age_days`` / ``done_max_mb``, ``failed_...``); the oldest outcomes (by the newest
+mtime of their files) go first. ``pause_claims``: while the disk is short of space the service
+claims nothing new (the pairs wait in the inbox, untouched) and still finishes what it holds.
 
 Every pair is hostile until proven otherwise. The caller's thread (the service's control thread) only
 lists the inbox and renames: at most ``max_claims_per_poll`` pairs per poll, and no more while that
@@ -42,6 +51,7 @@ import numpy as np
 
 from appliance.base.errors import RecognitionInputError
 from appliance.base.settings import setting
+from appliance.base.storage import Storage, StorageSettings, open_storage
 
 log = logging.getLogger("appliance.spool")
 
@@ -95,6 +105,32 @@ class SpoolSettings:
         min=MIN_IMAGE_SIDE * MIN_IMAGE_SIDE,
         max=1 << 30,
     )
+    # A week of done/ pairs covers any audit of a shift; at line rate (a pair is a few hundred KB) the size cap binds.
+    done_max_age_days: float = setting(
+        7.0, doc="Outcomes in done/ older than this are deleted (0: no age limit)", min=0
+    )
+    done_max_mb: float = setting(
+        2048.0, doc="done/ is kept below this many MB, the oldest outcomes deleted first (0: no size limit)", min=0
+    )
+    # Refusals are what an integrator investigates: kept four times as long, in half the space.
+    failed_max_age_days: float = setting(
+        30.0, doc="Outcomes in failed/ older than this are deleted (0: no age limit)", min=0
+    )
+    failed_max_mb: float = setting(
+        1024.0, doc="failed/ is kept below this many MB, the oldest outcomes deleted first (0: no size limit)", min=0
+    )
+    # A minute of line rate overshoots the size cap by little; a scan of done/ takes well under a second.
+    prune_interval_s: float = setting(
+        60.0, doc="How often done/ and failed/ are pruned (also once at start)", min=1, max=86400
+    )
+    # 256 MB is hours of journal and .reason files, and seconds of done/ pairs: room to finish what is held.
+    min_free_mb: float = setting(
+        256.0,
+        doc="Below this much free space on the spool's or the journal's file system: the disk fault bit, and no "
+        "new pair is claimed until there is room again",
+        min=0,
+    )
+    storage: StorageSettings = field(default_factory=StorageSettings)
 
 
 @dataclass(frozen=True)
@@ -134,6 +170,13 @@ class ImageHeader:
 
 
 @dataclass(frozen=True)
+class PruneResult:
+    removed: int  # files
+    freed_bytes: int
+    kept_bytes: dict[str, int]  # subdirectory -> bytes left
+
+
+@dataclass(frozen=True)
 class _Claim:
     tid: str
     json_path: Path
@@ -155,6 +198,12 @@ class SpoolDirectory:
         self._results: list[tuple[_Claim, RecognitionTarget | RecognitionInputError]] = []
         self._outstanding = 0  # claimed, result not yet taken by poll (under _cond)
         self._reader: threading.Thread | None = None  # under _cond
+        self.storage: Storage = open_storage(settings.storage)
+        self.write_errors = 0  # .reason files, renames and syncs that failed (logged), under _errors_lock
+        self._errors_lock = threading.Lock()  # the reader, control, locate and disk threads all write
+        self.pruned_files = 0
+        self.pruned_bytes = 0
+        self._paused = ""  # why claims are paused ("": they are not)
         for sub in SUBDIRS:
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
@@ -176,6 +225,7 @@ class SpoolDirectory:
             recovered.append(tid)
         for png in sorted(claimed.glob("*.png")):  # image claimed, JSON not yet: put it back too
             os.replace(png, self.root / png.name)
+        self.storage.sync_dirs(claimed, self.root)
         if recovered:
             log.warning("recovered %d claimed targets from an earlier run: %s", len(recovered), recovered)
         return recovered
@@ -195,35 +245,136 @@ class SpoolDirectory:
         return targets, failures
 
     def finish(self, target_id: str, ok: bool, reason: str = "") -> None:
-        """Move a claimed pair to ``done/`` or ``failed/`` (with ``<id>.reason``)."""
+        """Move a claimed pair to ``done/`` or ``failed/`` (with ``<id>.reason``), fsync'ed. Never raises:
+        a pair that cannot be moved stays in ``claimed/`` (taken over again at the next start), a reason
+        that cannot be written is in the log; both are counted in ``write_errors``."""
         dest = self.root / ("done" if ok else "failed")
-        suffix = self._free_suffix(dest, target_id)
-        for ext in (".png", ".json"):
-            src = self.root / "claimed" / f"{target_id}{ext}"
-            if _lexists(src):
-                os.replace(src, dest / f"{target_id}{suffix}{ext}")
+        claimed = self.root / "claimed"
         if not ok:
-            self._write_reason(dest / f"{target_id}{suffix}.reason", reason)
             log.warning("target %s failed: %s", target_id, reason)
+        try:
+            suffix = self._free_suffix(dest, target_id)
+            for ext in (".png", ".json"):
+                src = claimed / f"{target_id}{ext}"
+                if _lexists(src):
+                    self.storage.rename(src, dest / f"{target_id}{suffix}{ext}")
+        except OSError as exc:
+            self._write_failed(f"target {target_id}: cannot move it to {dest.name}/", exc)
+            return
+        if not ok:
+            try:
+                self._write_reason(dest / f"{target_id}{suffix}.reason", reason)
+            except OSError as exc:
+                self._write_failed(f"target {target_id}: cannot write its reason in {dest.name}/", exc)
+        try:
+            self.storage.sync_dirs(claimed, dest)
+        except OSError as exc:
+            self._write_failed(f"target {target_id}: cannot sync {dest.name}/", exc)
+
+    def pause_claims(self, reason: str) -> None:
+        """Claim nothing new while ``reason`` is not empty (pairs wait in the inbox); ``poll`` still returns
+        the pairs already claimed. ``""`` resumes."""
+        if reason and not self._paused:
+            log.error("spool %s: claims paused: %s (pairs wait in the inbox)", self.root, reason)
+        elif self._paused and not reason:
+            log.warning("spool %s: claims resumed", self.root)
+        self._paused = reason
+
+    @property
+    def claims_paused(self) -> str:
+        return self._paused
+
+    def prune(self, now_wall: float | None = None) -> PruneResult:
+        """Retention of ``done/`` and ``failed/``: delete outcomes past their age, then the oldest until the
+        directory is within its size. Errors are logged and counted, never raised."""
+        s = self.settings
+        now_wall = time.time() if now_wall is None else now_wall
+        removed = freed = 0
+        kept: dict[str, int] = {}
+        for sub, days, mb in (
+            ("done", s.done_max_age_days, s.done_max_mb),
+            ("failed", s.failed_max_age_days, s.failed_max_mb),
+        ):
+            groups = self._outcomes(self.root / sub)
+            total = sum(size for _, size, _ in groups)
+            horizon = now_wall - days * 86400.0 if days > 0 else -math.inf
+            cap = mb * 1e6 if mb > 0 else math.inf
+            for mtime, size, paths in groups:  # oldest first
+                if mtime >= horizon and total <= cap:
+                    break
+                for path in paths:
+                    try:
+                        os.unlink(path)
+                    except FileNotFoundError:
+                        continue
+                    except OSError as exc:
+                        self._write_failed(f"retention: cannot delete {path}", exc)
+                        continue
+                    removed += 1
+                total -= size
+                freed += size
+            kept[sub] = total
+        self.pruned_files += removed
+        self.pruned_bytes += freed
+        if removed:
+            log.info("retention: deleted %d file(s), %.1f MB from done/ and failed/", removed, freed / 1e6)
+        return PruneResult(removed, freed, kept)
+
+    @staticmethod
+    def _outcomes(directory: Path) -> list[tuple[float, int, list[Path]]]:
+        """The outcomes in ``directory`` (files sharing a stem: <id>[.n].png/.json/.reason) as (newest
+        mtime, bytes, paths), oldest first."""
+        groups: dict[str, list[Any]] = {}
+        try:
+            entries = list(os.scandir(directory))
+        except OSError as exc:
+            log.error("retention: cannot list %s: %s", directory, exc)
+            return []
+        for entry in entries:
+            try:
+                st = entry.stat(follow_symlinks=False)
+            except OSError:
+                continue
+            stem = entry.name.rsplit(".", 1)[0] if "." in entry.name else entry.name
+            g = groups.setdefault(stem, [0.0, 0, []])
+            g[0] = max(g[0], st.st_mtime)
+            g[1] += st.st_size
+            g[2].append(Path(entry.path))
+        return sorted(((g[0], g[1], g[2]) for g in groups.values()), key=lambda g: g[0])
+
+    def _write_failed(self, what: str, exc: OSError) -> None:
+        with self._errors_lock:
+            self.write_errors += 1
+        log.error("spool %s: %s: %s (errno %s)", self.root, what, exc.strerror or exc, exc.errno)
 
     # -- the caller's thread: list, claim, hand over --------------------------------------------
     def _scan(self, now: float, failures: list[SpoolFailure]) -> None:
+        if self._paused:
+            return
         try:
             names = sorted(os.listdir(self.root))
         except OSError as exc:
             log.error("cannot list spool %s: %s", self.root, exc)
             return
+        claims: list[_Claim] = []
+        try:
+            self._scan_names(names, now, failures, claims)
+        finally:
+            for claim in claims:  # the reader syncs the renames to disk before it reads the pair
+                self._submit(claim)
+
+    def _scan_names(self, names: list[str], now: float, failures: list[SpoolFailure], claims: list[_Claim]) -> None:
         handled = 0
         for name in names:
             if handled >= self.settings.max_claims_per_poll:
                 return
             with self._cond:
-                if self._outstanding >= self.settings.max_claims_per_poll:
+                if self._outstanding + len(claims) >= self.settings.max_claims_per_poll:
                     return  # the reader is behind: the rest waits in the inbox
             if not name.endswith(".json") or name.startswith("."):
                 continue
             try:
-                outcome = self._claim(name, now)
+                outcome = self._claim(name, now, claims)
             except OSError as exc:  # the file system refused a rename: skip the pair, try again next poll
                 if name not in self._claim_errors:  # once per name, not at every poll
                     log.error("spool %s: cannot claim %r: %s", self.root, name, exc)
@@ -235,9 +386,9 @@ class SpoolDirectory:
             if isinstance(outcome, SpoolFailure):
                 failures.append(outcome)
 
-    def _claim(self, name: str, now: float) -> SpoolFailure | bool | None:
+    def _claim(self, name: str, now: float, claims: list[_Claim]) -> SpoolFailure | bool | None:
         """One inbox JSON: None (nothing to do yet), a failure (moved to failed/ unclaimed) or True
-        (claimed and handed to the reader)."""
+        (claimed: added to ``claims``, handed to the reader once the renames are synced)."""
         tid = name[: -len(".json")]
         json_path = self.root / name
         png_path = self.root / f"{tid}.png"
@@ -264,7 +415,7 @@ class SpoolDirectory:
             return None
         with contextlib.suppress(FileNotFoundError):  # gone since the check: the reader reports it missing
             os.rename(png_path, claimed_png)
-        self._submit(_Claim(tid, claimed_json, claimed_png, now))
+        claims.append(_Claim(tid, claimed_json, claimed_png, now))
         return True
 
     def _submit(self, claim: _Claim) -> None:
@@ -285,10 +436,7 @@ class SpoolDirectory:
             if isinstance(result, RecognitionTarget):
                 targets.append(result)
                 continue
-            try:
-                self.finish(claim.tid, ok=False, reason=result.message)
-            except OSError as exc:  # it stays in claimed/ and is read again after the next start
-                log.error("target %s failed (%s) and cannot be moved to failed/: %s", claim.tid, result.message, exc)
+            self.finish(claim.tid, ok=False, reason=result.message)  # logs and counts what it cannot do
             failures.append(SpoolFailure(claim.tid, result.message))
 
     # -- the reader thread: read, validate, decode -----------------------------------------------
@@ -303,6 +451,12 @@ class SpoolDirectory:
                         return
                 continue
             result: RecognitionTarget | RecognitionInputError
+            try:
+                # The claim on disk before anything is done with the pair: after a power cut a pair whose
+                # grasp was handed over comes back from claimed/ (flagged recovered), never from the inbox.
+                self.storage.sync_dirs(self.root, self.root / "claimed")
+            except OSError as exc:
+                self._write_failed("cannot sync the claims", exc)
             try:
                 result = self._read(claim)
             except RecognitionInputError as exc:
@@ -336,9 +490,16 @@ class SpoolDirectory:
         for src, ext in ((png_path, ".png"), (json_path, ".json")):
             with contextlib.suppress(FileNotFoundError):
                 os.rename(src, dest / f"{safe}{suffix}{ext}")
-        self._write_reason(dest / f"{safe}{suffix}.reason", reason)
         self._first_seen.pop(tid, None)
         log.warning("target %r failed: %s", tid, reason)
+        try:
+            self._write_reason(dest / f"{safe}{suffix}.reason", reason)
+        except OSError as exc:
+            self._write_failed(f"target {tid!r}: cannot write its reason in failed/", exc)
+        try:
+            self.storage.sync_dirs(self.root, dest)
+        except OSError as exc:
+            self._write_failed("cannot sync failed/", exc)
         return SpoolFailure(tid, reason)
 
     @staticmethod
@@ -350,10 +511,10 @@ class SpoolDirectory:
             n += 1
         return suffix
 
-    @staticmethod
-    def _write_reason(path: Path, reason: str) -> None:
+    def _write_reason(self, path: Path, reason: str) -> None:
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        path.write_text(f"{reason}\nfailed at {stamp}\n", encoding="utf-8", errors="backslashreplace")
+        text = f"{reason}\nfailed at {stamp}\n".encode("utf-8", errors="backslashreplace")
+        self.storage.write_new(path, text, sync_dir=False)  # the caller syncs the directory with its renames
 
 
 # -- reading one file -------------------------------------------------------------------------------

@@ -25,6 +25,27 @@ spool:
   max_image_bytes: 67108864
   # 20 MP is a 5472 x 3648 camera's frame; decoded as BGR it is 60 MB. Checked from the header, before decoding.
   max_image_pixels: 20000000
+  # A week of done/ pairs covers any audit of a shift (0: no age limit).
+  done_max_age_days: 7.0
+  # The cap that binds at line rate (a pair is a few hundred KB): the oldest outcomes are deleted first (0: no limit).
+  done_max_mb: 2048.0
+  # Refusals are what an integrator investigates: kept four times as long as done/ (0: no age limit).
+  failed_max_age_days: 30.0
+  # failed/ in half the space of done/, oldest first (0: no limit).
+  failed_max_mb: 1024.0
+  # Once a minute (and at start): a minute of line rate overshoots the size cap by little.
+  prune_interval_s: 60.0
+  # 256 MB is hours of journal and .reason files: below it the disk fault bit is set and no new pair is claimed.
+  min_free_mb: 256.0
+  storage:
+    # os: the file system; faulty is fault injection for tests and drills (writes fail as on a full disk).
+    backend: os
+    # faulty only: writes fail once this many bytes went through (0: not by count).
+    fail_after_bytes: 0
+    # faulty only: writes fail while this file exists (null: not by file).
+    fail_while: null
+    # faulty only: the error a failing write raises (ENOSPC, EIO, EDQUOT or EROFS).
+    errno: ENOSPC
 
 # --- Calibration -----------------------------------------------------------------------------------
 calibration:
@@ -329,8 +350,22 @@ plc:
   outbox_limit: 256
   # 5 s: set it to the belt travel from the sorting camera to the end of the robot's reach; older targets are dropped.
   max_target_age_s: 5.0
-  # Journal unacknowledged targets under state_dir, so a restart replays them without duplicates.
+  # Journal unacknowledged targets under state_dir, so a restart replays them without duplicates; a target is
+  # written to the PLC only once its journal record is on disk.
   journal: true
+  # A failed journal write is retried (reopened by a compaction) soon: a full disk is often freed in seconds.
+  journal_retry_s: 0.1
+  # ... then every 5 s at most, so a disk that stays full costs no more than one attempt per 5 s.
+  journal_retry_max_s: 5.0
+  journal_storage:
+    # os: the file system; faulty is fault injection for tests and drills (writes fail as on a full disk).
+    backend: os
+    # faulty only: writes fail once this many bytes went through (0: not by count).
+    fail_after_bytes: 0
+    # faulty only: writes fail while this file exists (null: not by file).
+    fail_while: null
+    # faulty only: the error a failing write raises (ENOSPC, EIO, EDQUOT or EROFS).
+    errno: ENOSPC
   modbus:
     # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10

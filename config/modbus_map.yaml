@@ -70,6 +70,8 @@ registers:
       - {bit: 5, name: spool, description: "Recognition spool unreadable"}
       - {bit: 6, name: journal, description: "The delivery journal under state_dir cannot be written, or held corrupt lines at start"}
       - {bit: 7, name: can_bus, description: "CAN bus error frames or bus-off (CAN link or CAN encoder)"}
+      - {bit: 8, name: disk, description: "Free space on the spool's or the journal's file system is below spool.min_free_mb (no new recognition target is claimed meanwhile), or a spool file could not be written"}
+      - {bit: 9, name: stalled, description: "A service thread (pipeline or PLC link) has died or made no progress for service.watchdog_stall_s; the systemd watchdog restarts the service"}
 
   - name: plc_heartbeat
     address: 4

@@ -103,15 +103,17 @@ def test_outbox_refuses_duplicates_and_drops_old_targets(tmp_path: Path) -> None
     assert [d.reason for d in dropped2] == ["outbox_full"]
 
 
-def test_unwritable_state_dir_delivers_anyway(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_unwritable_state_dir_holds_delivery(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     blocker = tmp_path / "not-a-dir"
     blocker.write_text("x")
     caplog.set_level(logging.ERROR, logger="drivers.plc.outbox")
     ob = Outbox(limit=4, max_age_s=10, backend="modbus", journal_path=blocker / "j.jsonl")
     ob.load()
     assert not ob.journal_ok and ob.journal_errors == 1
-    assert "cannot open" in caplog.text and "errno" in caplog.text
-    assert ob.put(make_target(1))[0]
+    assert "cannot read" in caplog.text and "errno" in caplog.text
+    assert ob.put(make_target(1))[0]  # queued in memory, never raised
+    entry, _ = ob.take()
+    assert entry is not None and not ob.assign(entry, 1, 0)  # but not written to the PLC unjournalled
 
 
 # ------------------------------------------------------------------- appliance restart (Modbus)

@@ -12,10 +12,13 @@ Threads, one job each:
 - status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
   link (``appliance/service/status_words.py``), the belt state (no_data / stale / stopped / running) logged on change,
   and the PLC's reset_faults edge applied;
+- disk: retention of the spool's done/ and failed/, and the free-space watch (``appliance/service/disk.py``):
+  below ``spool.min_free_mb`` the ``disk`` fault bit is set and no new pair is claimed;
 - the PLC link's own thread (inside the driver) delivers with the handshake.
 
-Every pipeline thread beats (``progress``) each time round its loop, also while idle; one that has not
-beaten for ``service.watchdog_stall_s`` counts as hung (``stalled``): ``appliance/service/supervisor.py`` then
+Every pipeline thread beats (``progress``) each time round its loop, also while idle, and so does the
+PLC link's thread (``plc-link``); one that has not beaten for ``service.watchdog_stall_s``, or has died,
+counts as hung (``stalled``, the ``stalled`` fault bit): ``appliance/service/supervisor.py`` then
 withholds the systemd watchdog pings and ``/health`` says so. ``metrics`` holds the Prometheus
 counters and histograms fed by the target events (``appliance/service/metrics.py``).
 ``gangue run`` and ``gangue demo`` both run this class; the demo only attaches simulated devices.
@@ -50,8 +53,10 @@ from typing import Any
 import numpy as np
 
 from appliance.base.errors import CameraError, EncoderError, EncoderStaleError, GangueError
+from appliance.base.storage import open_storage
 from appliance.config import ApplianceConfig
 from appliance.locator import LocateResult, Locator, open_locator
+from appliance.service.disk import FILE_SYSTEMS, DiskWatch
 from appliance.service.metrics import (
     INLIER_BUCKETS,
     LATENCY_BUCKETS,
@@ -80,7 +85,9 @@ OVERLOAD_HOLD_S = 1.0  # the overload status bit stays set this long after the l
 COUNT_WAIT_EXTRA_S = 0.05  # a sample taken within max_count_gap_s of the exposure reaches the track this much later
 ESTIMATE_WEIGHT = 0.2  # weight of the newest measurement in the running locate / prepare time estimates
 REFUSALS = ("overload", "stale_encoder")  # targets refused with these reasons are never located
-PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status")
+PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status", "disk")
+LINK_THREAD = "plc-link"  # the PLC link's own thread, in progress() and stalled() beside the pipeline's
+DISK_PERIOD_S = 1.0  # free space measured this often (statvfs: microseconds)
 EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
 STAGES = ("capture", "queue", "match", "write", "ack")
 
@@ -149,6 +156,7 @@ class Service:
         self.calibration = calibration or load_calibration(config.calibration.file)
         self.geometry = BeltGeometry(self.calibration)
         self.spool = SpoolDirectory(config.spool, config.classes, config.tracking.encoder_bits)
+        self.disk = DiskWatch(self.spool, config.state_dir, open_storage(config.plc.journal_storage))
         self.track = EncoderTrack(
             config.tracking.encoder_bits,
             speed_window_s=config.tracking.speed_window_s,
@@ -255,6 +263,7 @@ class Service:
             ("locate", self._locate_loop),
             ("prepare", self._prepare_loop),
             ("status", self._status_loop),
+            ("disk", self._disk_loop),
         ):
             th = threading.Thread(target=fn, name=f"gangue-{name}", daemon=True)
             th.start()
@@ -377,6 +386,16 @@ class Service:
     def belt_state(self) -> BeltState:
         return self._belt_state
 
+    def _disk_loop(self) -> None:
+        while True:
+            self._beat("disk")
+            try:
+                self.disk.check(time.monotonic())
+            except Exception:  # the disk watch must never take the service down
+                log.exception("disk check failed")
+            if self._stop.wait(DISK_PERIOD_S):
+                return
+
     def _status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):
             self._beat("status")
@@ -408,11 +427,16 @@ class Service:
             self._spool_ok = ok
         if not self._spool_ok:
             conditions.add("spool")
+        if self.disk.low:
+            conditions.add("disk")
+        if self.stalled(now):
+            conditions.add("stalled")
         enc_counters = self._encoder.counters() if self._encoder is not None else {}
         for key, value, fault in (
             ("link_bus_errors", stats.bus_errors, "can_bus"),
             ("encoder_bus_errors", enc_counters.get("bus_errors", 0), "can_bus"),
             ("journal_errors", stats.journal_errors, "journal"),
+            ("spool_write_errors", self.spool.write_errors, "disk"),
         ):
             if value > self._seen_errors.get(key, 0):
                 self._fault_event(fault)
@@ -832,12 +856,17 @@ class Service:
         self._beats[name] = time.monotonic()
 
     def progress(self, now: float | None = None) -> dict[str, float]:
-        """Seconds since each pipeline thread last came round its loop (empty before start)."""
+        """Seconds since each pipeline thread, and the PLC link's (``plc-link``, inf once it has died), last
+        came round its loop (empty before start)."""
         now = time.monotonic() if now is None else now
-        return {name: max(0.0, now - t) for name, t in self._beats.items()}
+        out = {name: max(0.0, now - t) for name, t in self._beats.items()}
+        link_age = self._plc.thread_age_s(now) if self._plc is not None and self._beats else None
+        if link_age is not None:
+            out[LINK_THREAD] = link_age
+        return out
 
     def stalled(self, now: float | None = None) -> list[str]:
-        """Pipeline threads that are hung (no beat for watchdog_stall_s) or have died."""
+        """Pipeline threads and the PLC link's that are hung (no beat for watchdog_stall_s) or have died."""
         if not self._ready or self._stop.is_set():
             return []
         limit = self.config.service.watchdog_stall_s
@@ -866,6 +895,8 @@ class Service:
             out.append("journal not writable")
         if not self._spool_ok:
             out.append("spool unreadable")
+        if self.disk.low:
+            out.append(f"disk space low, not claiming: {self.disk.low}")
         return out
 
     def health(self) -> tuple[bool, dict[str, Any]]:
@@ -885,6 +916,12 @@ class Service:
             "busy": dict(self._busy),
             "belt": {"state": self._belt_state, "speed_mm_s": round(self._speed_mm_s(), 2)},
             "camera_ok": self._camera_ok,
+            "disk": {
+                "free_bytes": dict(self.disk.free),
+                "low": self.disk.low,
+                "claims_paused": bool(self.spool.claims_paused),
+                "spool_write_errors": self.spool.write_errors,
+            },
             "status_bits": sorted(words.status_bits),
             "fault_bits": sorted(words.fault_bits),
             "counters": dict(self.counters),
@@ -977,6 +1014,36 @@ class Service:
             ("gangue_plc_journal_errors", "journal_errors", "Journal write failures and corrupt lines since start"),
         ):
             m.add(GaugeMetric(name, doc, plc(attr)))
+        m.add(
+            GaugeMetric(
+                "gangue_disk_free_bytes",
+                "Free bytes on the spool's and the journal's (state_dir) file systems; below spool.min_free_mb: "
+                "the disk fault bit and no new claims",
+                lambda: {(fs,): float(self.disk.free[fs]) for fs in FILE_SYSTEMS if fs in self.disk.free},
+                ["fs"],
+            )
+        )
+        m.add(
+            GaugeMetric(
+                "gangue_spool_claims_paused",
+                "1 while the spool claims nothing new (disk space low)",
+                lambda: float(bool(self.spool.claims_paused)),
+            )
+        )
+        m.add(
+            GaugeMetric(
+                "gangue_spool_write_errors",
+                "Spool renames and .reason files that failed since start (the disk fault bit)",
+                lambda: float(self.spool.write_errors),
+            )
+        )
+        m.add(
+            GaugeMetric(
+                "gangue_spool_retention_deleted_files",
+                "Files deleted from done/ and failed/ by retention since start",
+                lambda: float(self.spool.pruned_files),
+            )
+        )
         m.add(GaugeMetric("gangue_encoder_speed_mm_per_second", "Belt speed from the encoder", self._speed_mm_s))
         m.add(
             GaugeMetric(

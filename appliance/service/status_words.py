@@ -5,8 +5,8 @@ Bit meanings come from the register map, for both links (the CAN heartbeat carri
 signals). ``FaultLatch`` implements the latching rule of the map:
 
 - a fault bit is set as soon as its cause is seen: a *condition* that lasts (encoder link dead,
-  camera failing, journal not writable) or an *event* (targets dropped, a locator failure, CAN bus
-  errors);
+  camera failing, journal not writable, disk space low, a thread hung or dead) or an *event* (targets
+  dropped, a locator failure, CAN bus errors, a spool write that failed);
 - it stays set after the cause is gone, until a rising edge of ``plc_command.reset_faults``;
 - the reset clears every bit whose condition is gone; a condition still present (or an event in the
   same update) keeps its bit set.
@@ -23,7 +23,18 @@ from drivers.plc.register_map import RegisterDef, RegisterMap
 log = logging.getLogger("appliance.service.status_words")
 
 STATUS_BITS = ("running", "ready", "encoder_ok", "camera_ok", "fault", "belt_moving", "delivery_held", "overload")
-FAULT_BITS = ("config", "camera", "encoder", "locator", "targets_dropped", "spool", "journal", "can_bus")
+FAULT_BITS = (
+    "config",
+    "camera",
+    "encoder",
+    "locator",
+    "targets_dropped",
+    "spool",
+    "journal",
+    "can_bus",
+    "disk",
+    "stalled",
+)
 
 
 def _masks(reg: RegisterDef) -> dict[str, int]:

@@ -134,6 +134,11 @@ class PlcLink(ABC):
     def plc_command(self) -> int | None:
         """The PLC's command word (register-map bits of ``plc_command``); None until first heard."""
 
+    def thread_age_s(self, now: float | None = None) -> float | None:
+        """Seconds since the link's own thread last came round its loop, ``math.inf`` once it has died,
+        None when there is no thread to watch (not started, shut down, or a link without one)."""
+        return None
+
     def shutdown(self) -> None:
         """Stop the link thread and close the connection. Safe to call twice."""
         with self._close_lock:

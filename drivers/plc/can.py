@@ -49,7 +49,7 @@ from drivers.plc.dbc import (
     load_dbc,
 )
 from drivers.plc.delivery import DeliveryLink, next_seq
-from drivers.plc.outbox import OutboxEntry
+from drivers.plc.outbox import OutboxEntry, Replay
 from drivers.plc.settings import CanBusSettings, PlcSettings
 
 log = logging.getLogger("drivers.plc.can")
@@ -177,15 +177,18 @@ class CanPlcLink(DeliveryLink):
         self._plc_alive = False
         self._log_malformed = RateLimitedLog(log)
         self._log_bus_error = RateLimitedLog(log)
-        self._replay()
+        with self._lock:
+            self._adopt(self._outbox.load())
 
-    def _replay(self) -> None:
-        replay = self._outbox.load()
+    def _adopt(self, replay: Replay) -> None:
+        """Under the lock: the journal's targets in flight keep their seq; numbering goes on after it."""
         for entry in replay.in_flight:
             assert entry.seq is not None
             self._inflight[entry.seq] = _Pending(entry, entry.seq)
             log.warning("replaying target_id=%s seq=%d from the journal", entry.target.target_id, entry.seq)
-        self._journal_last_seq = replay.last_seq
+        if replay.last_seq is not None or replay.in_flight:
+            self._journal_last_seq = replay.last_seq
+            self._seq_seeded = False  # seed again from the journal and the PLC's last seq
 
     # ---------------------------------------------------------------------------------------- API
 
@@ -329,8 +332,10 @@ class CanPlcLink(DeliveryLink):
                     seq = next_seq(self._seq)
                     while seq in self._inflight:
                         seq = next_seq(seq)
-                    self._seq = seq
-                self._outbox.assign(entry, seq, None)  # on disk before the first frame
+                if not self._outbox.assign(entry, seq, None):  # on disk before the first frame
+                    self._outbox.push_front(entry)  # the journal is failing: sent once it works again
+                    break
+                self._seq = seq
                 p = _Pending(entry, seq)
                 self._inflight[seq] = p
             self._send_target(p)

@@ -6,12 +6,18 @@ status / fault words sent with the heartbeat, the PLC's command word (its ``enab
 delivery), ``wait_idle`` and an orderly shutdown that says what stayed undelivered. A transport
 (``drivers.plc.modbus``, ``drivers.plc.can``) adds its link thread and a few small methods:
 ``_check_target`` (range check in the caller), ``_in_flight_locked`` (how many targets wait for
-an ack), ``_stop_transport`` and, where needed, ``_wake_thread`` / ``_join_timeout_s``.
+an ack), ``_stop_transport``, ``_adopt`` (take over what the journal held) and, where needed,
+``_wake_thread`` / ``_join_timeout_s``.
+
+The link thread calls ``_expire`` every time round its loop and while it waits (at least every
+quarter second): that is its beat (``thread_age_s``, watched by the service like its own threads),
+and where a failing journal is retried (``Outbox.maintain``).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from abc import abstractmethod
@@ -19,8 +25,9 @@ from collections import deque
 from pathlib import Path
 
 from appliance.base.errors import PlcConnectionError
+from appliance.base.storage import open_storage
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLink, PlcLinkStats
-from drivers.plc.outbox import Dropped, Outbox
+from drivers.plc.outbox import Dropped, Outbox, Replay
 from drivers.plc.settings import PlcSettings
 
 SEQ_MAX = 0xFFFF
@@ -49,7 +56,11 @@ class DeliveryLink(PlcLink):
             max_age_s=settings.max_target_age_s,
             backend=self.backend_name,
             journal_path=journal_path,
+            storage=open_storage(settings.journal_storage) if journal_path is not None else None,
+            retry_s=settings.journal_retry_s,
+            retry_max_s=settings.journal_retry_max_s,
         )
+        self._beat_at = 0.0  # time.monotonic() of the link thread's last time round its loop
         self._pending_events: deque[DeliveryEvent] = deque()
         self._written = self._acked = self._reconnects = 0
         self._status = 0
@@ -75,6 +86,11 @@ class DeliveryLink(PlcLink):
     def _stop_transport(self) -> None:
         """After the thread has stopped: close the connection or bus."""
 
+    @abstractmethod
+    def _adopt(self, replay: Replay) -> None:
+        """Take over the journal's targets that had a seq (at start, or on the link thread when a journal
+        that could not be read at start is read at last; nothing new was written meanwhile)."""
+
     def _wake_thread(self) -> None:
         """Cut the link thread's wait short (a target was submitted, or shutdown)."""
 
@@ -88,8 +104,20 @@ class DeliveryLink(PlcLink):
             raise PlcConnectionError("link is shut down", backend=self.backend_name)
         if self._thread is not None:
             return
+        self._beat_at = time.monotonic()
         self._thread = threading.Thread(target=self._run, name=f"plc-{self.backend_name}", daemon=True)
         self._thread.start()
+
+    def thread_age_s(self, now: float | None = None) -> float | None:
+        """Seconds since the link thread last came round its loop; ``math.inf`` once it has died; None
+        before ``start`` and after ``shutdown``."""
+        th = self._thread
+        if th is None or self._stop_requested:
+            return None
+        if not th.is_alive():
+            return math.inf
+        now = time.monotonic() if now is None else now
+        return max(0.0, now - self._beat_at)
 
     def submit(self, target: GraspTarget, *, recovered: bool = False) -> bool:
         self._check_target(target)
@@ -193,7 +221,12 @@ class DeliveryLink(PlcLink):
             self._changed.notify_all()
 
     def _expire(self) -> None:
+        """Link thread, every time round and while waiting: beat, retry a failing journal, age the queue."""
+        self._beat_at = time.monotonic()
         with self._lock:
+            replay = self._outbox.maintain(self._beat_at)
+            if replay is not None:
+                self._adopt(replay)
             self._queue_drops(self._outbox.expire())
 
     def _flush_events(self) -> None:

@@ -23,23 +23,27 @@ drop       id, reason (outbox_full, too_old), t                        it was dr
 *compacted*: rewritten under a temporary name (open + done + submit/assign of what is pending),
 fsync'ed and renamed over the old file; the owner compacts again (``rewrite``) every few thousand
 records, so the journal never grows much beyond what is pending plus the ids finished within
-``done_memory_s``. Lines that cannot be parsed (a write torn by a crash, a
+``done_memory_s``. Lines that cannot be parsed (a write torn by a crash or a full disk, a
 flipped bit) are skipped, logged and counted in ``JournalState.corrupt``; compaction drops them.
+
+Writes go through a ``Storage`` writer (``appliance.base.storage``, ``plc.journal_storage``): every
+append and every compaction is fsync'ed, the compaction's rename with its directory. A write that
+fails closes the file and raises; the owner (``drivers.plc.outbox``) appends nothing more until a
+compaction from its memory has replaced the file, so the file never holds a record after a gap.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
+from appliance.base.storage import AppendFile, Storage
 from drivers.plc.base import GraspTarget
 
 log = logging.getLogger("drivers.plc.journal")
@@ -77,25 +81,34 @@ class JournalCorrupt(ValueError):
 class DeliveryJournal:
     """Append-only journal at ``path``. Not thread-safe: the owning link serialises the calls.
 
-    Every method that writes raises ``OSError`` on failure; the caller decides what that means (the
-    outbox logs it, raises the journal fault bit and carries on delivering from memory).
+    Every method that writes raises ``OSError`` on failure and leaves the journal closed; the caller
+    decides what that means (the outbox raises the journal fault bit, holds new writes to the PLC and
+    retries with a compaction).
     """
 
-    def __init__(self, path: Path, backend: str, *, done_memory_s: float = 3600.0) -> None:
+    def __init__(
+        self, path: Path, backend: str, *, done_memory_s: float = 3600.0, storage: Storage | None = None
+    ) -> None:
         self.path = Path(path)
         self.backend = backend
         self.done_memory_s = done_memory_s
-        self._file: IO[str] | None = None
+        self.storage = storage or Storage()
+        self._file: AppendFile | None = None
 
     # ------------------------------------------------------------------------------------ start
 
     def open(self) -> JournalState:
         """Read, rebuild, compact, and open for appending. Raises ``OSError`` (with errno)."""
+        state = self.read()
+        self.rewrite(state)
+        return state
+
+    def read(self) -> JournalState:
+        """Read and rebuild the state (the file stays closed). Raises ``OSError`` (with errno)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         state = self._read()
         if state.corrupt:
             log.warning("journal %s: skipped %d corrupt line(s)", self.path, state.corrupt)
-        self.rewrite(state)
         if state.pending:
             log.warning(
                 "journal %s: %d target(s) not acknowledged by the PLC before the last stop: %s",
@@ -164,9 +177,10 @@ class DeliveryJournal:
             raise JournalCorrupt(f"unknown op {op!r}")
 
     def rewrite(self, state: JournalState) -> None:
-        """Replace the file by ``state`` (atomically: temporary file, fsync, rename) and append after it."""
+        """Replace the file by ``state`` (atomically: temporary file, fsync, rename, fsync of the directory)
+        and open it for appending. On failure the old file stays as it was, the temporary one is gone."""
         self.close()
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         lines = [{"op": "open", "v": FORMAT_VERSION, "backend": self.backend, "last_seq": state.last_seq,
                   "t": time.time()}]  # fmt: skip
         horizon = time.time() - self.done_memory_s
@@ -176,13 +190,9 @@ class DeliveryJournal:
             lines.append(_submit_record(e.target))
             if e.seq is not None:
                 lines.append({"op": "assign", "id": e.target.target_id, "seq": e.seq, "slot": e.slot})
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write("".join(json.dumps(rec, separators=(",", ":")) + "\n" for rec in lines))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        _fsync_dir(self.path.parent)
-        self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - held open for appends
+        text = "".join(json.dumps(rec, separators=(",", ":")) + "\n" for rec in lines)
+        self.storage.write_atomic(self.path, text.encode("utf-8"))
+        self._file = self.storage.open_append(self.path)
 
     # ---------------------------------------------------------------------------------- records
 
@@ -201,16 +211,21 @@ class DeliveryJournal:
     def _append(self, record: dict[str, Any]) -> None:
         if self._file is None:
             raise OSError(f"journal {self.path} is not open")
-        self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        try:
+            self._file.append((json.dumps(record, separators=(",", ":")) + "\n").encode("utf-8"))
+        except OSError:
+            self.close()  # what reached the file may be a torn line: nothing is appended after it
+            raise
+
+    @property
+    def is_open(self) -> bool:
+        return self._file is not None
 
     def close(self) -> None:
         """Close the file (safe twice)."""
         f, self._file = self._file, None
         if f is not None:
-            with contextlib.suppress(OSError):
-                f.close()
+            f.close()
 
 
 def _submit_record(target: GraspTarget) -> dict[str, Any]:
@@ -246,16 +261,3 @@ def _seq(value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 0xFFFF:
         raise JournalCorrupt(f"bad seq {value!r}")
     return value
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -14,7 +14,8 @@ reported with a "dropped" event (``drivers.plc.outbox``).
 With a journal (``journal_path``) the seq and slot of a target are on disk before its first write;
 after an appliance restart the link puts every journalled target back into the same slot with the
 same seq, reads the slot first, and completes a target the PLC acknowledged meanwhile without
-sending it again.
+sending it again. A target whose seq cannot be journalled (the journal is failing) is not written:
+it stays queued until the journal is writable again (``drivers.plc.outbox``).
 
 ``plc_command.enable`` = 0 holds delivery: nothing new is written into a slot (targets in flight
 still complete their handshake) until enable returns; queued targets keep aging meanwhile.
@@ -36,7 +37,7 @@ from appliance.base.backoff import Backoff
 from appliance.base.errors import PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.delivery import DeliveryLink, next_seq
-from drivers.plc.outbox import OutboxEntry
+from drivers.plc.outbox import OutboxEntry, Replay
 from drivers.plc.register_map import (
     MAX_READ_REGISTERS,
     RegisterDef,
@@ -110,11 +111,11 @@ class ModbusPlcLink(DeliveryLink):
         self._resync = False
         self._heartbeat = 0
         self._next_heartbeat = 0.0
-        self._replay()
+        with self._lock:
+            self._adopt(self._outbox.load())
 
-    def _replay(self) -> None:
-        """Take over the journal of an earlier run: journalled slots first, same slot, same seq."""
-        replay = self._outbox.load()
+    def _adopt(self, replay: Replay) -> None:
+        """Under the lock: take over the journal of an earlier run: journalled slots first, same slot, same seq."""
         for entry in replay.in_flight:
             assert entry.seq is not None
             slot = entry.slot
@@ -282,8 +283,10 @@ class ModbusPlcLink(DeliveryLink):
                     seq = next_seq(self._seq)
                     if seq == st.ack:  # never hand out a seq the slot already shows as acknowledged
                         seq = next_seq(seq)
-                    self._seq = seq
-                self._outbox.assign(entry, seq, i)  # on disk before the PLC can see it
+                if not self._outbox.assign(entry, seq, i):  # on disk before the PLC can see it
+                    self._outbox.push_front(entry)  # the journal is failing: written once it works again
+                    break
+                self._seq = seq
                 inf = _InFlight(entry, seq)
                 self._slots[i] = inf
             self._publish(i, inf)

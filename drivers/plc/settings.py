@@ -8,6 +8,7 @@ from typing import Literal
 
 from appliance.base.paths import CONFIG_DIR
 from appliance.base.settings import setting
+from appliance.base.storage import StorageSettings
 
 BUILTIN_REGISTER_MAP = CONFIG_DIR / "modbus_map.yaml"
 BUILTIN_DBC = CONFIG_DIR / "gangue.dbc"
@@ -66,6 +67,18 @@ class PlcSettings:
         "targets_dropped fault bit and a counter",
         min=0.05,
     )
-    journal: bool = setting(True, doc="Journal unacknowledged targets under state_dir and replay them after a restart")
+    journal: bool = setting(
+        True,
+        doc="Journal unacknowledged targets under state_dir and replay them after a restart; a target is "
+        "written to the PLC only once its journal record is on disk",
+    )
+    # A full disk is freed by retention or an operator within seconds to minutes: retry soon, then every 5 s.
+    journal_retry_s: float = setting(
+        0.1, doc="First wait before a failed journal write is retried (reopen and compaction)", min=0.001, max=60
+    )
+    journal_retry_max_s: float = setting(
+        5.0, doc="Cap of the journal retry wait (exponential backoff)", min=0.001, max=600
+    )
+    journal_storage: StorageSettings = field(default_factory=StorageSettings)
     modbus: ModbusPlcSettings = field(default_factory=ModbusPlcSettings)
     can: CanPlcSettings = field(default_factory=CanPlcSettings)
