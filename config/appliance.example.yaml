@@ -191,6 +191,10 @@ locator:
     recognition_context_px: 16
     # Half-resolution probes of every turned copy tell the rock's turn; only the copies they choose are extracted in full.
     turn_probe_scale: 0.5
+    # The unturned copy ahead: most rocks land about as recognised, and its fit then tells the turn without probes.
+    expected_turn_ahead: true
+    # false: probes only for the rocks the unturned copy cannot place (their sorting time pays, not every target's CPU).
+    turn_probes_ahead: false
     # 128 keypoints a probe: a turn estimate needs a few dozen agreeing pairs.
     turn_probe_top_k: 128
     # true: when the probes' choice is weakly supported, every copy is judged in full (those targets only).

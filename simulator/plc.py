@@ -6,8 +6,8 @@ The server thread runs its own asyncio loop. Its holding registers follow the sh
 
 - The encoder register is computed from the ``encoder`` callable at the moment of each read (a
   ``SimDevice`` action fills it in before the response is built).
-- The robot task polls the mailbox every ``poll_s``: a slot with valid == 1 and seq != ack is
-  latched into ``receipts`` and acknowledged (ack = seq) after ``ack_delay_s``.
+- The robot task polls the mailbox every ``poll_s`` (5 ms, a PLC's scan cycle): a slot with valid == 1 and
+  seq != ack is latched into ``receipts`` and acknowledged (ack = seq) after ``ack_delay_s``.
 - Like a real robot program it remembers, per slot, the last seq it consumed in retentive memory,
   so a slot rewritten with an already consumed seq (after a reconnect or a restart) is only
   re-acknowledged, never received twice (``redelivered`` counts those).
@@ -65,7 +65,7 @@ class SimulatedPlc(SimulatedRobot):
         ack_delay_s: float = 0.0,
         host: str = "127.0.0.1",
         port: int = 0,
-        poll_s: float = 0.002,
+        poll_s: float = 0.005,
         heartbeat_period_s: float = 0.5,
     ) -> None:
         super().__init__(encoder=encoder, ack_delay_s=ack_delay_s, heartbeat_period_s=heartbeat_period_s)
@@ -227,6 +227,7 @@ class SimulatedPlc(SimulatedRobot):
         hb = self.map.register("plc_heartbeat")
         heartbeat, next_heartbeat = 0, 0.0
         pending: dict[int, tuple[int, float]] = {}  # slot -> (seq, ack due); volatile, lost on restart
+        seen: tuple[list[int], bool] | None = None  # the mailbox and ack_enabled at the last full scan
         while True:
             now = time.monotonic()
             if now >= next_heartbeat:
@@ -234,6 +235,13 @@ class SimulatedPlc(SimulatedRobot):
                 await self._set(hb.address, [heartbeat])
                 next_heartbeat = now + self.heartbeat_period_s
             regs = await self._get(box.base_address, box.slots * box.stride)
+            # The robot program reacts to a change of the mailbox (or of its own switch) and to its own timers:
+            # an unchanged mailbox with nothing pending gives the same decisions, so it is not decoded again
+            # (at a 2 ms scan, decoding every slot each time is most of the simulated sorter's CPU).
+            if not pending and seen == (regs, self.ack_enabled):
+                await asyncio.sleep(self.poll_s)
+                continue
+            seen = (regs, self.ack_enabled)
             for slot in range(box.slots):
                 st = box.decode_slot(regs[slot * box.stride : (slot + 1) * box.stride], self.word_order)
                 ack = self._serve_slot(slot, st, pending, now)

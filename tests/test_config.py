@@ -389,7 +389,11 @@ def test_unknown_key_suggests_the_nearest(tmp_path: Path) -> None:
 )  # fmt: skip
 def test_backend_names_are_checked_at_load(tmp_path: Path, key: str, value: str, message: str) -> None:
     err = raises_config_error(write_yaml(tmp_path, with_key(MINIMAL, key, value)), key)
-    assert err.message == message
+    # The product's backends are listed; a test that imported the simulator has registered its own as well.
+    head, _, names = message.partition("valid names: ")
+    got_head, _, got_names = err.message.partition("valid names: ")
+    assert got_head == head, err.message
+    assert set(names.rstrip(")").split(", ")) <= set(got_names.rstrip(")").split(", ")), err.message
 
 
 def test_matcher_names_of_the_backend_in_use_are_checked_against_its_manifest(tmp_path: Path) -> None:

@@ -229,27 +229,51 @@ def test_preparation_yields_before_each_turned_extraction(imssp: Locator, render
     """The service's prepare thread waits in ``yield_to`` while a capture is matched: it must be called
     before every extraction, and what it waits for must not change the result."""
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
-    calls: list[float] = []
-    prepared = imssp.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
-    # Once before each of the 8 turned probes (the full copies are extracted at sorting time, the second opinion
-    # only when it is asked).
-    copies: TurnedCopies = prepared.features
-    assert len(copies.probes) == 8 and not copies.full
-    assert len(calls) == len(copies.probes)
-    plain = imssp.prepare(rec, polygon)
-    for a, b in zip(copies.probes, plain.features.probes, strict=True):
-        assert np.array_equal(a.features.keypoints, b.features.keypoints)
+    settings = LocatorSettings()
+    ahead = ImsspLocator(
+        dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, turn_probes_ahead=True))
+    )
+    for loc, extractions in ((imssp, 1), (ahead, 9)):  # the unturned copy; with the probes ahead, eight more
+        calls: list[float] = []
+        prepared = loc.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
+        copies: TurnedCopies = prepared.features
+        assert sorted(copies.full) == [0] and len(copies.probes) == extractions - 1
+        assert len(calls) == extractions  # the second opinion is detected only when it is asked
+        plain = loc.prepare(rec, polygon)
+        for a, b in zip(
+            copies.probes + [copies.full[0]], plain.features.probes + [plain.features.full[0]], strict=True
+        ):
+            assert np.array_equal(a.features.keypoints, b.features.keypoints)
 
 
-def test_only_the_copies_the_probes_choose_are_extracted_in_full(imssp: Locator, renderer: SceneRenderer) -> None:
-    """A rock turned by 100 degrees: the probes tell the turn, the copy at 90 degrees is extracted (with at most
-    its neighbour, when the probes cannot tell the two apart) and the rock is found with it."""
-    rec, polygon, sort, truth = render_pair(renderer, 4, 100)
+def test_an_unturned_rock_needs_no_probes(imssp: Locator, renderer: SceneRenderer) -> None:
+    """A rock turned by 5 degrees: the unturned copy, extracted ahead, tells the turn; no probe is extracted and
+    no other copy."""
+    rec, polygon, sort, truth = render_pair(renderer, 4, 5)
     prepared = imssp.prepare(rec, polygon, scale_hint=SCALE_HINT)
     result = imssp.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
     assert result.found and result.polygon is not None, result.reason
     assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0
     copies: TurnedCopies = prepared.features
+    assert not copies.probes and sorted(copies.full) == [0]
+
+
+def test_only_the_copies_the_probes_choose_are_extracted_in_full(imssp: Locator, renderer: SceneRenderer) -> None:
+    """A rock turned by 100 degrees, with no copy extracted ahead: the probes tell the turn; the copy at 90
+    degrees is extracted (with at most its neighbour, when the probes cannot tell the two apart) and the rock is
+    found with it."""
+    settings = LocatorSettings()
+    probing = ImsspLocator(
+        dataclasses.replace(settings, imssp=dataclasses.replace(settings.imssp, expected_turn_ahead=False))
+    )
+    rec, polygon, sort, truth = render_pair(renderer, 4, 100)
+    prepared = probing.prepare(rec, polygon, scale_hint=SCALE_HINT)
+    assert not prepared.features.full and not prepared.features.probes
+    result = probing.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
+    assert result.found and result.polygon is not None, result.reason
+    assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0
+    copies: TurnedCopies = prepared.features
+    assert len(copies.probes) == 8
     extracted = sorted(copies.angles[i] for i in copies.full)
     assert 90.0 in extracted and set(extracted) <= {90.0, 135.0}, extracted
     assert result.timings_ms["copies"] > 0 and result.timings_ms["turn"] > 0
@@ -261,6 +285,7 @@ def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: Scen
     copies: TurnedCopies = prepared.features
     assert isinstance(imssp, ImsspLocator)
     full = [imssp._copy(copies, i) for i in range(len(copies.angles))]
+    imssp._probes(copies)
     assert [t.angle_deg for t in copies.probes] == [0, 45, 90, 135, 180, 225, 270, 315]
     assert [t.angle_deg for t in full] == [0, 45, 90, 135, 180, 225, 270, 315]
     h, w = rec.shape[:2]
@@ -514,7 +539,7 @@ def test_recognition_features_are_low_passed_only_for_a_coarser_sorting_camera()
         plain = on.prepare(pair.recognition, pair.recognition_outline)
         unchanged = off.prepare(pair.recognition, pair.recognition_outline, scale_hint=pair.scale_hint)
         finer = on.prepare(pair.recognition, pair.recognition_outline, scale_hint=1.5)
-        first = [p.features.probes[0].features.descriptors for p in (low, plain, unchanged, finer)]
+        first = [p.features.full[0].features.descriptors for p in (low, plain, unchanged, finer)]
         assert not np.array_equal(first[0], first[1])
         for same in first[2:]:
             np.testing.assert_array_equal(same, first[1])

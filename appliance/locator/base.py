@@ -28,6 +28,12 @@ class Locator(ABC):
         # Another locator asked when this one finds no verified target (set by a backend from its settings).
         self.second_opinion: Locator | None = None
 
+    @property
+    def cores_per_call(self) -> int:
+        """Cores one ``prepare`` or ``locate`` call keeps busy. With one, the service prepares the next targets
+        on one core while it matches a capture on the other; with more, preparation waits for the matching."""
+        return 1
+
     def warm_up(self) -> None:
         """Run once on a synthetic pair so the first real target pays no start-up cost."""
         rng = np.random.default_rng(0)

@@ -18,6 +18,7 @@ a verified target, the classical ``second_opinion`` (SIFT by default) matches th
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -143,6 +144,10 @@ class ImsspLocator(Locator):
         """The models this backend runs (XFeat + LighterGlue here)."""
         return settings.imssp.onnx
 
+    @property
+    def cores_per_call(self) -> int:
+        return self.onnx.threads or os.cpu_count() or 1  # 0: ONNX Runtime's default, every core
+
     def warm_up(self) -> None:
         self.models.warm_up()
         super().warm_up()
@@ -191,7 +196,19 @@ class ImsspLocator(Locator):
                 yield_to()  # one turned extraction at a time: sorting-time matching goes first
                 copies.probes.append(self._copy(copies, i))
             return copies
+        if self.imssp.expected_turn_ahead:
+            yield_to()
+            self._copy(copies, _nearest_turn(copies.angles, 0.0))
+        if self.imssp.turn_probes_ahead:
+            self._probes(copies, yield_to)
+        return copies
+
+    def _probes(self, copies: TurnedCopies, yield_to: Callable[[], None] = lambda: None) -> list[TurnedFeatures]:
+        """Every turned copy at the probes' resolution, extracted on first use and kept with the target."""
+        if copies.probes:
+            return copies.probes
         p = copies.probe_scale
+        image, mask, scale = copies.image, copies.mask, copies.scale
         small = cv2.resize(
             image,
             (max(32, round(image.shape[1] * p)), max(32, round(image.shape[0] * p))),
@@ -200,12 +217,14 @@ class ImsspLocator(Locator):
         small_mask = cv2.resize(mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)
         small_hull = _hull(small_mask)
         small_scale = (scale[0] * small.shape[1] / image.shape[1], scale[1] * small.shape[0] / image.shape[0])
+        probes = []
         for angle in copies.angles:
             yield_to()
-            copies.probes.append(
+            probes.append(
                 self._extract_turned(small, small_mask, small_hull, small_scale, angle, self.imssp.turn_probe_top_k)
             )
-        return copies
+        copies.probes = probes
+        return probes
 
     def _copy(self, copies: TurnedCopies, i: int) -> TurnedFeatures:
         """The full-resolution copy ``i``, extracted on first use and kept with the target."""
@@ -303,8 +322,6 @@ class ImsspLocator(Locator):
         t0 = time.perf_counter()
         fs, all_dst, f = side.features, side.keypoints, side.scale
         probing = copies.probe_scale > 0
-        # The turn from the probes' descriptors alone (a millisecond per copy instead of a matcher run per turn).
-        # 3 network pixels, in sorting pixels.
         n = self.imssp.rotation_candidates
         full_sims: dict[int, np.ndarray] = {}
         if not probing:
@@ -312,26 +329,49 @@ class ImsspLocator(Locator):
             full_sims = dict(enumerate(sims))
             _spent(timings, "turn", t0)
         else:
-            pfs, pdst, pf = self._sorting_probe(side, copies.probe_scale)
-            order, _, probe_fit = _turn_order(copies.probes, pfs, pdst, 3.0 / pf)
-            _spent(timings, "turn", t0)
-            # The copies the probes cannot tell apart (as near the estimated turn, within TURN_TIE_DEG) are
-            # judged again at full resolution, where the evidence is sharper; the best one's fit places the target.
-            ties = order[:1]
-            if probe_fit is not None:
-                ties = _near_turns(copies.angles, _fit_angle(probe_fit[1]), order)[:n]
             evidence: dict[int, tuple[int, np.ndarray | None]] = {}
-            for i in ties:
-                t0 = time.perf_counter()
-                t = self._copy(copies, i)
-                _spent(timings, "copies", t0)
-                t0 = time.perf_counter()
-                full_sims[i] = t.features.descriptors @ fs.descriptors.T
-                i0, i1 = _mutual_pairs(full_sims[i])
-                count, _, m = _turn_evidence(t.keypoints_original[i0], all_dst[i1], 3.0 / f)
-                evidence[i] = (count, m)
-                _spent(timings, "turn", t0)
-            ties = sorted(ties, key=lambda i: -evidence[i][0])
+
+            def judge(i: int) -> tuple[int, np.ndarray | None]:
+                """Copy ``i``'s full-resolution evidence (extracted if need be): pairs explained, its fit."""
+                if i not in evidence:
+                    t1 = time.perf_counter()
+                    t = self._copy(copies, i)
+                    _spent(timings, "copies", t1)
+                    t1 = time.perf_counter()
+                    full_sims[i] = t.features.descriptors @ fs.descriptors.T
+                    i0, i1 = _mutual_pairs(full_sims[i])
+                    count, _, m = _turn_evidence(t.keypoints_original[i0], all_dst[i1], 3.0 / f)
+                    evidence[i] = (count, m)
+                    _spent(timings, "turn", t1)
+                return evidence[i]
+
+            order = []
+            ties: list[int] = []
+            # Most rocks land about as they were recognised: where the copy of that turn (extracted ahead) has a
+            # fit trusted enough, its fit tells the turn and the probes are not needed.
+            expected = _nearest_turn(copies.angles, 0.0)
+            if expected in copies.full:
+                count, m = judge(expected)
+                if m is not None and count >= self.imssp.preselect_min_evidence:
+                    angle = _fit_angle(m)
+                    order = sorted(range(len(copies.angles)), key=lambda i: _turn_off(copies.angles[i], angle))
+                    ties = _near_turns(copies.angles, angle, order)[:n]
+            if not order:
+                # The turn from the probes' descriptors (a millisecond per copy instead of a matcher run per
+                # turn); 3 network pixels, in sorting pixels.
+                t1 = time.perf_counter()
+                probes = self._probes(copies)
+                _spent(timings, "copies", t1)
+                t1 = time.perf_counter()
+                pfs, pdst, pf = self._sorting_probe(side, copies.probe_scale)
+                order, _, probe_fit = _turn_order(probes, pfs, pdst, 3.0 / pf)
+                _spent(timings, "turn", t1)
+                ties = order[:1]
+                if probe_fit is not None:
+                    ties = _near_turns(copies.angles, _fit_angle(probe_fit[1]), order)[:n]
+            # The copies neither estimate can tell apart (as near the turn, within TURN_TIE_DEG) are ordered by
+            # their full-resolution evidence; the best one's fit places the target.
+            ties = sorted(ties, key=lambda i: -judge(i)[0])
             order = ties + [i for i in order if i not in ties]
             best = evidence[ties[0]]
             fit = (best[0], best[1]) if best[1] is not None else None
@@ -388,9 +428,9 @@ class ImsspLocator(Locator):
         fs, all_dst = side.features, side.keypoints
         t3 = time.perf_counter()
         empty = np.zeros((0, 2), np.float64)
-        if len(fs) < 4 or all(len(t.features) < 4 for t in copies.probes):
+        if len(fs) < 4:
             timings["match"] = 0.0
-            all_src = copies.probes[0].keypoints_original if copies.probes else empty
+            all_src = self._copy(copies, 0).keypoints_original
             return MatchSet(empty, empty, np.zeros(0), len(all_src), len(fs), all_src, all_dst)
         best: tuple[TurnedFeatures, np.ndarray, np.ndarray] | None = None
         best_support = -1
@@ -591,8 +631,18 @@ def _turn_order(
 def _near_turns(angles: Sequence[float], angle: float, order: Sequence[int]) -> list[int]:
     """The copies (indices into ``angles``, in the order of ``order``) nearest to the turn ``angle``: the
     nearest, and any within TURN_TIE_DEG of as near (half-way between two copies either may match better)."""
-    off = [abs((a - angle + 180.0) % 360.0 - 180.0) for a in angles]
+    off = [_turn_off(a, angle) for a in angles]
     return [i for i in order if off[i] <= min(off) + TURN_TIE_DEG]
+
+
+def _turn_off(a: float, b: float) -> float:
+    """How far apart two turns are (degrees, in [0, 180])."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def _nearest_turn(angles: Sequence[float], angle: float) -> int:
+    """Index of the turn in ``angles`` nearest to ``angle``."""
+    return min(range(len(angles)), key=lambda i: _turn_off(angles[i], angle))
 
 
 def _fit_angle(m: np.ndarray) -> float:

@@ -129,7 +129,10 @@ class ImsspSettings:
         min=0.0,
     )
     preselect_min_evidence: int = setting(
-        10, doc="Pairs the turn estimate's fit needs before its placement orders the pre-selection", min=3
+        10,
+        doc="Pairs a turn estimate's similarity fit needs to be trusted: to place the pre-selection, and (for the "
+        "unturned copy's fit) to tell the turn without the probes",
+        min=3,
     )
     rescale: bool = setting(True, doc="Resample the sorting crop to the recognition image's scale before matching")
     network_scale: float = setting(
@@ -176,6 +179,19 @@ class ImsspSettings:
         "full resolution. 0: every copy at full resolution when the target arrives, no probes",
         min=0.0,
         max=1.0,
+    )
+    # Rocks mostly land about as they were recognised: that copy is usually the one needed, and its fit tells the turn.
+    expected_turn_ahead: bool = setting(
+        True,
+        doc="Extract the unturned copy at full resolution when the target arrives; at sorting time, where its "
+        "similarity fit explains at least preselect_min_evidence pairs, that fit tells the turn and the probes are "
+        "not used",
+    )
+    # Ahead they cost every target their CPU; on demand only the turned rocks pay, in sorting-time latency.
+    turn_probes_ahead: bool = setting(
+        False,
+        doc="Extract the probes when the target arrives (true) or only when the unturned copy cannot tell the "
+        "turn, at sorting time (false)",
     )
     turn_probe_top_k: int = setting(
         128, doc="Keypoint budget of each probe (a turn estimate needs a few dozen agreeing pairs)", min=8

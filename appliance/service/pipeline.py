@@ -706,9 +706,12 @@ class Service:
         return best[1] if best else None
 
     def _yield_to_sorting(self) -> None:
-        """Between two units of a preparation: wait while a capture is queued or being matched (at most
-        PREPARE_YIELD_MAX_S), so that sorting-time matching gets both cores. A preparation is needed
-        only when its rock reaches the camera, seconds later; a capture is needed now."""
+        """Between two units of a preparation: where a locate call keeps more than one core busy, wait while a
+        capture is queued or being matched (at most PREPARE_YIELD_MAX_S), so that sorting-time matching gets
+        them all. A preparation is needed only when its rock reaches the camera, seconds later; a capture is
+        needed now. With one core per call the two run side by side: waiting would leave a core idle."""
+        if self.locator.cores_per_call <= 1:
+            return
         deadline = time.monotonic() + PREPARE_YIELD_MAX_S
         while (self._busy.get("locate") or not self._jobs.empty()) and not self._stop.is_set():
             if time.monotonic() >= deadline:
