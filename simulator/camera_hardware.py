@@ -5,13 +5,20 @@ receives it. The simulated sorting camera and the simulated recognition camera t
 processes of their own (``CameraHardware``), not on the appliance's threads: the demo and the soak
 then measure the appliance, not the renderer.
 
-Each process builds the same scene assets as the simulator from the same seed (``BeltTexture(seed)``,
+Each process builds the same scene assets as the simulator from the same seed (``camera_renderer(seed)``,
 ``RockFactory(seed)``): a rock crosses the pipe as its recipe (kind, id, size), never as pixels, and
 the process rebuilds it once and keeps it. A request names the instant's state exactly (belt travel,
 every visible rock's pose), so a frame shows the world at its trigger instant as an in-process render
-would, pixel for pixel (``sorting_frame`` and ``recognition_shot`` are the functions both run).
-Random draws (lighting jitter, sensor noise) come from a generator per session, kept in the process,
-in request order.
+would, pixel for pixel (``sorting_frame`` and ``recognition_shot`` are the functions both run, on
+``CameraSession``s of the same seed). Random draws (lighting jitter, the offsets into the sensor noise)
+come from a generator per session, kept in the process, in request order.
+
+What a camera's electronics do for free, the processes keep cheap. The renderer is the fast one
+(``SceneRenderer(fast=True)``): vectorised warps that read only the window of the belt tile in view,
+8-bit blends, box-filtered shadows, on one OpenCV thread. A session draws its sensor noise once,
+``NOISE_BANK_EXPOSURES`` exposures' worth, and each exposure reads it from a random offset. The
+photographs are stored PNGs (``PNG_PARAMS``). No frame or photograph is cached: each shows the rocks,
+their poses and the neighbours of its request.
 
 The process is ``python -m simulator.camera_hardware FD`` on one end of a socket pair (a
 ``multiprocessing`` connection): a new interpreter, so nothing of the caller's threads is copied and its
@@ -45,6 +52,7 @@ from simulator.scene import (
     CameraModel,
     Image,
     Lighting,
+    NoiseBank,
     Pose2D,
     Rock,
     RockFactory,
@@ -58,11 +66,27 @@ SORTING_LIGHT = Lighting(gain=0.85, gamma=1.15, gradient=0.25, gradient_angle_de
 RECOGNITION_SIZE = (455, 360)
 RECOGNITION_MM_PER_PX = 0.8
 MAX_ROCKS = 600  # rocks kept built in a camera process (the soak reuses a pool of 80; a demo of 100 has ~450)
-# zlib level 1 with run-length matching: a third of the default's encoding CPU for a file no larger (the
-# sensor noise leaves little to compress), and the same pixels.
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+# Stored and unfiltered (zlib level 0): a fifteenth of level 1's encoding CPU and a fifth of the appliance's
+# decoding, for files of 0.5 MB (the sensor noise left level 1 little to compress); the same pixels.
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+NOISE_BANK_EXPOSURES = 4  # a session's sensor noise, in exposures: every frame reads a stretch of it
 READY_TIMEOUT_S = 120.0  # a cold start imports numpy and OpenCV and builds the belt texture
 BACKEND = "sim"
+
+
+def camera_renderer(seed: int) -> SceneRenderer:
+    """The renderer of a camera process of the demo's ``seed`` (fast warps, see ``SceneRenderer``)."""
+    return SceneRenderer(BeltTexture(seed), fast=True)
+
+
+class CameraSession:
+    """A stream of a camera's random draws (from ``seed``) and its sensor noise, drawn once from the same
+    generator: ``NOISE_BANK_EXPOSURES`` images of ``image_size``."""
+
+    def __init__(self, seed: int, image_size: tuple[int, int]) -> None:
+        self.rng = np.random.default_rng(seed)
+        w, h = image_size
+        self.noise = NoiseBank(self.rng, NOISE_BANK_EXPOSURES * w * h * 3)
 
 
 def sorting_frame(
@@ -70,9 +94,10 @@ def sorting_frame(
     model: CameraModel,
     rocks: Sequence[tuple[Rock, Pose2D]],
     travel_mm: float,
-    rng: np.random.Generator,
+    session: CameraSession,
 ) -> Image:
     """The sorting camera's view at belt travel ``travel_mm``; its lighting varies a little frame to frame."""
+    rng = session.rng
     jitter = rng.normal(size=2)
     base = SORTING_LIGHT
     light = Lighting(
@@ -82,7 +107,7 @@ def sorting_frame(
         gradient_angle_deg=base.gradient_angle_deg + 10 * float(jitter[1]),
         noise_sigma=base.noise_sigma,
     )
-    return renderer.render(model, rocks, travel_mm, light, rng)
+    return renderer.render(model, rocks, travel_mm, light, rng, noise=session.noise)
 
 
 def _crop_camera(rock: Rock, pose: Pose2D, rng: np.random.Generator) -> CameraModel:
@@ -109,14 +134,15 @@ def recognition_shot(
     travel_mm: float,
     offset_mm: float,
     position_noise_mm: float,
-    rng: np.random.Generator,
+    session: CameraSession,
 ) -> tuple[bytes, dict[str, Any]]:
     """The recognition system's photograph of a target (PNG) and what it reports about it: the belt
     position (in the recognition frame, ``offset_mm`` upstream, with its measurement noise), the size and
     the outline in the image's pixels."""
+    rng = session.rng
     cam = _crop_camera(rock, pose, rng)
     light = Lighting.random(rng, strength=0.5)
-    image, polygon = recognition_view(renderer, cam, rock, pose, neighbours, travel_mm, light, rng)
+    image, polygon = recognition_view(renderer, cam, rock, pose, neighbours, travel_mm, light, rng, session.noise)
     rect = rect_pose(pose.transform(rock.outline_mm))
     noise = rng.normal(scale=position_noise_mm, size=2)
     fields = {
@@ -134,11 +160,11 @@ class _Firmware:
     """The camera process's state: the scene assets, the rocks built so far, a generator per session."""
 
     def __init__(self, seed: int, model: CameraModel | None) -> None:
-        self.renderer = SceneRenderer(BeltTexture(seed))
+        self.renderer = camera_renderer(seed)
         self.factory = RockFactory(seed)
         self.model = model
         self.rocks: OrderedDict[int, Rock] = OrderedDict()
-        self.rngs: dict[int, np.random.Generator] = {}
+        self.sessions: dict[int, CameraSession] = {}
 
     def rock(self, recipe: RockRecipe) -> Rock:
         kind, rock_id, size = recipe
@@ -166,14 +192,15 @@ class _Firmware:
                 return
             op = msg[0]
             if op == "session":
-                self.rngs[msg[1]] = np.random.default_rng(msg[2])
+                size = RECOGNITION_SIZE if self.model is None else self.model.image_size
+                self.sessions[msg[1]] = CameraSession(msg[2], size)
             elif op == "rocks":
                 for recipe in msg[1]:
                     self.rock(recipe)
             elif op == "frame":
                 _, key, travel, items = msg
                 assert self.model is not None
-                image = sorting_frame(self.renderer, self.model, self.placed(items), travel, self.rngs[key])
+                image = sorting_frame(self.renderer, self.model, self.placed(items), travel, self.sessions[key])
                 conn.send_bytes(np.ascontiguousarray(image).reshape(-1).data)
             elif op == "recognise":
                 _, key, recipe, pose, neighbours, travel, offset, noise_mm = msg
@@ -185,7 +212,7 @@ class _Firmware:
                     travel,
                     offset,
                     noise_mm,
-                    self.rngs[key],
+                    self.sessions[key],
                 )
                 conn.send(shot)
             elif op == "cpu":
@@ -194,6 +221,9 @@ class _Firmware:
 
 def main(argv: Sequence[str]) -> None:
     """The camera process: serve the connection on file descriptor ``argv[0]`` until told to stop."""
+    # One OpenCV thread: the camera's cores are the appliance's, and a pool's hand-offs on a frame's many
+    # small warps and blends cost more CPU than they save.
+    cv2.setNumThreads(1)
     conn = multiprocessing.connection.Connection(int(argv[0]))
     seed, model = conn.recv()
     _Firmware(seed, model).serve(conn)

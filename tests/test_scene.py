@@ -18,6 +18,7 @@ from simulator.scene import (
     BeltTexture,
     CameraModel,
     Lighting,
+    NoiseBank,
     Pose2D,
     Rock,
     RockFactory,
@@ -38,9 +39,10 @@ SORT_LIGHT = Lighting(gain=0.8, gamma=1.2, gradient=0.3, gradient_angle_deg=30.0
 MOVE = (30.0, -15.0, 35.0)  # target displacement between the views: dx mm, dy mm, dtheta deg
 
 
-@pytest.fixture(scope="module")
-def renderer() -> SceneRenderer:
-    return SceneRenderer(BeltTexture(seed=11))
+@pytest.fixture(scope="module", params=[False, True], ids=["default", "fast"])
+def renderer(request: pytest.FixtureRequest) -> SceneRenderer:
+    """The benchmark datasets' renderer and the simulated cameras' (``fast``): a rock is found in both."""
+    return SceneRenderer(BeltTexture(seed=11), fast=request.param)
 
 
 @dataclass(frozen=True)
@@ -190,6 +192,75 @@ def test_belt_moves_with_offset_and_wraps() -> None:
     assert np.array_equal(a[:, :-20], b[:, 20:])
     assert np.array_equal(a, belt.render(cam, 100.0 + belt.period_mm))
     assert np.array_equal(a, belt.render(cam, 100.0 - 3 * belt.period_mm))
+
+
+def test_fast_belt_is_the_belt_within_a_grey_level() -> None:
+    """The simulated cameras' belt (a window of the tile, constant border) against the wrapping warp, at
+    offsets whose view crosses the tile's seam and at one past a period."""
+    belt = BeltTexture(seed=2, period_mm=800.0, width_mm=600.0)
+    tilted = CameraModel.looking_down((480, 360), (0.0, 0.0), 0.75, tilt_deg=(3.0, 2.0))
+    wide = CameraModel.looking_down((700, 500), (0.0, 0.0), 1.0)  # 700 mm of an 800 mm period
+    for cam in (tilted, wide):
+        for offset in (0.0, 123.4, 399.9, 799.9, 1333.3, -50.0):
+            fast = belt.render(cam, offset, fast=True)
+            diff = np.abs(fast.astype(int) - belt.render(cam, offset))
+            assert diff.max() <= 1 and (diff > 0).mean() < 0.05, (offset, diff.max(), (diff > 0).mean())
+        assert np.array_equal(belt.render(cam, 123.4, fast=True), belt.render(cam, 123.4 + belt.period_mm, fast=True))
+    straight = CameraModel.looking_down((400, 300), (0.0, 0.0), 0.5)
+    a, b = belt.render(straight, 100.0, fast=True), belt.render(straight, 110.0, fast=True)
+    assert np.array_equal(a[:, :-20], b[:, 20:])  # 10 mm of travel, 20 px towards +x
+
+
+def test_fast_renderer_draws_the_same_scene() -> None:
+    """The simulated cameras' renderer (vectorised warps, 8-bit blends) against the default, with the same
+    draws: within two grey levels, and rarely off by any."""
+    belt = BeltTexture(seed=5, period_mm=800.0, width_mm=600.0)
+    factory = RockFactory(4)
+    rocks = [factory.make("gangue", 0), factory.make("coal", 1), factory.make("gangue", 2, size_mm=60.0)]
+    poses = [Pose2D(-60.0, 10.0, 30.0), Pose2D(90.0, -20.0, -75.0), Pose2D(170.0, 120.0, 10.0)]  # one at the edge
+    light = Lighting(gain=0.9, gamma=1.1, gradient=0.2, noise_sigma=0.0, specular=0.3)
+    cam = CameraModel.looking_down((640, 480), (0.0, 0.0), 0.6, tilt_deg=(2.0, -1.0))
+    scene = list(zip(rocks, poses, strict=True))
+    default = SceneRenderer(belt).render(cam, scene, 123.0, light, np.random.default_rng(3))
+    fast = SceneRenderer(belt, fast=True).render(cam, scene, 123.0, light, np.random.default_rng(3))
+    diff = np.abs(fast.astype(int) - default)
+    assert diff.max() <= 2 and (diff > 0).mean() < 0.05, (diff.max(), (diff > 0).mean())
+    bare = SceneRenderer(belt, fast=True).render(cam, [], 123.0, light, np.random.default_rng(3))
+    assert np.abs(fast.astype(int) - bare).max() > 50  # the rocks are there
+    # A camera process renders on one OpenCV thread, the in-process render on the default pool: same pixels.
+    threads = cv2.getNumThreads()
+    try:
+        for n in (1, 2, 3):
+            cv2.setNumThreads(n)
+            again = SceneRenderer(belt, fast=True).render(cam, scene, 123.0, light, np.random.default_rng(3))
+            assert np.array_equal(again, fast), n
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def test_noise_bank_keeps_sigma_and_differs_per_exposure() -> None:
+    flat = np.full((120, 160, 3), 100, dtype=np.uint8)
+    light = Lighting(noise_sigma=3.0)
+    bank = NoiseBank(np.random.default_rng(1), 4 * flat.size)
+    rng = np.random.default_rng(2)
+    frames = [apply_lighting(flat, light, rng, bank).astype(float) for _ in range(4)]
+    for f in frames:
+        assert abs(f.mean() - 100.0) < 0.2 and abs(f.std() - 3.0) < 0.2
+    assert all(not np.array_equal(frames[i], frames[i + 1]) for i in range(3))
+    # The whole-bank table kept for a repeated sigma reads the same samples as a fresh pass over the stretch.
+    again = NoiseBank(np.random.default_rng(1), 4 * flat.size)
+    rng_a, rng_b = np.random.default_rng(7), np.random.default_rng(7)
+    for sigma in (2.0, 2.0, 2.0, 1.5, 2.0):
+        first = bank.noise(rng_a, flat.shape, sigma)
+        assert np.array_equal(first, NoiseBank(np.random.default_rng(1), bank.size).noise(rng_b, flat.shape, sigma))
+        assert np.array_equal(
+            again.noise(np.random.default_rng(0), flat.shape, sigma),
+            again.noise(np.random.default_rng(0), flat.shape, sigma),
+        )
+    with pytest.raises(ValueError, match="cannot hold"):
+        bank.noise(rng, (300, 300, 3), 3.0)
+    with pytest.raises(ValueError, match="positive"):
+        NoiseBank(rng, 0)
 
 
 def test_outline_rect_convention() -> None:

@@ -32,7 +32,7 @@ from simulator.scene.contamination import (
     wetted,
 )
 from simulator.scene.geometry import Pose2D, outline_rect, polygons_overlap
-from simulator.scene.lighting import Lighting, apply_lighting
+from simulator.scene.lighting import Lighting, NoiseBank, apply_lighting
 from simulator.scene.renderer import SceneRenderer
 from simulator.scene.rocks import Rock, RockFactory
 from simulator.scene.views import (
@@ -56,6 +56,7 @@ __all__ = [
     "ForeignMaterial",
     "Image",
     "Lighting",
+    "NoiseBank",
     "ObjectKind",
     "Particles",
     "Pose2D",

@@ -8,6 +8,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from appliance.base.homography import project_points
 from simulator.scene.camera_model import CameraModel
 from simulator.scene.common import _SHIFT, _SHIFT_SCALE, Float32Array, FloatArray, Image
 from simulator.scene.lighting import _gaussian_noise
@@ -64,10 +65,18 @@ class BeltTexture:
         s = px_per_mm
         return np.array([[s, 0.0, -s * b - 0.5], [0.0, s, s * self.width_mm / 2.0 - 0.5], [0.0, 0.0, 1.0]])
 
-    def render(self, camera: CameraModel, belt_offset_mm: float) -> Image:
-        """The bare belt as seen by camera (BGR uint8, a new array)."""
+    def render(self, camera: CameraModel, belt_offset_mm: float, fast: bool = False) -> Image:
+        """The bare belt as seen by camera (BGR uint8, a new array).
+
+        ``fast``: the warp samples the window of the tile the view covers (wrapped round the seams) with a
+        constant border, the case OpenCV vectorises: about a quarter of the wrapping warp's CPU. Its samples
+        differ from the default's by one grey level at a few in a hundred at most (rounding of the
+        coordinates); the benchmark datasets keep the default.
+        """
         ppm, tile = self._level_for(camera.px_per_mm_at(camera.centre_world()))
         m = self.tile_from_world(belt_offset_mm, ppm) @ camera.homography_world_from_img
+        if fast:
+            return _warp_window(tile, m, camera.image_size)
         out = cv2.warpPerspective(
             tile,
             m,
@@ -76,6 +85,39 @@ class BeltTexture:
             borderMode=cv2.BORDER_WRAP,
         )
         return np.asarray(out, dtype=np.uint8)
+
+
+def _warp_window(tile: Image, tile_from_img: FloatArray, size: tuple[int, int]) -> Image:
+    """``warpPerspective`` of a periodic tile (dst -> src map ``tile_from_img``) through the window that the
+    image's corners span, a view of the tile or, across a seam, a wrapped copy of it."""
+    w, h = size
+    corners = project_points(tile_from_img, [[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
+    th, tw = tile.shape[:2]
+    # A homography of a view looking down maps the image to a convex quadrilateral: its corners bound the
+    # samples, and bilinear sampling reads one pixel beyond each.
+    x0, y0 = math.floor(float(corners[:, 0].min())) - 1, math.floor(float(corners[:, 1].min())) - 1
+    x1, y1 = math.ceil(float(corners[:, 0].max())) + 2, math.ceil(float(corners[:, 1].max())) + 2
+    xs, ys = _wrapped_spans(x0, x1, tw), _wrapped_spans(y0, y1, th)
+    if len(xs) == 1 and len(ys) == 1:
+        window = tile[ys[0], xs[0]]
+    else:
+        window = np.concatenate([np.concatenate([tile[r, c] for c in xs], axis=1) for r in ys], axis=0)
+    m = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ tile_from_img
+    out = cv2.warpPerspective(
+        window, m, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
+    )
+    return np.asarray(out, dtype=np.uint8)
+
+
+def _wrapped_spans(lo: int, hi: int, period: int) -> list[slice]:
+    """Slices of [0, period) that, laid end to end, cover positions lo..hi-1 taken modulo period."""
+    spans = []
+    while lo < hi:
+        start = lo % period
+        stop = min(period, start + hi - lo)
+        spans.append(slice(start, stop))
+        lo += stop - start
+    return spans
 
 
 def _draw_wrapped(width: int, x_lo: float, x_hi: float, draw: Callable[[float], None]) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from statistics import NormalDist
@@ -92,10 +93,13 @@ def _illumination_map(width: int, height: int, lighting: Lighting) -> tuple[Imag
     return np.asarray(full, dtype=np.uint8), scale
 
 
+@functools.lru_cache(maxsize=64)
 def _noise_table(sigma: float) -> Image:
-    """128 + sigma * z for 256 equiprobable quantiles z of N(0, 1), rounded: integer sensor noise."""
+    """128 + sigma * z for 256 equiprobable quantiles z of N(0, 1), rounded: integer sensor noise (read-only)."""
     z = np.array([NormalDist().inv_cdf((i + 0.5) / 256.0) for i in range(256)], dtype=np.float64)
-    return np.clip(np.round(128.0 + z / z.std() * sigma), 0, 255).astype(np.uint8)
+    table = np.clip(np.round(128.0 + z / z.std() * sigma), 0, 255).astype(np.uint8)
+    table.setflags(write=False)
+    return table
 
 
 def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> Image:
@@ -108,6 +112,43 @@ def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: flo
     return np.asarray(cv2.LUT(raw, _noise_table(sigma)), dtype=np.uint8)
 
 
+class NoiseBank:
+    """A camera session's sensor noise: raw generator bytes drawn once, read at a random offset per exposure.
+
+    An exposure's noise is the bank's bytes from an offset drawn from the session's generator, through the
+    inverse-CDF table of its sigma (as ``_gaussian_noise``): the same distribution and sigma as fresh draws,
+    a different stretch in every frame, without generating millions of bytes per frame. The table's pass
+    over the whole bank is kept for the sigma asked twice in a row (a sorting camera's fixed sigma).
+    """
+
+    def __init__(self, rng: np.random.Generator, size: int) -> None:
+        if size <= 0:
+            raise ValueError(f"NoiseBank size must be positive, got {size}")
+        raw = rng.bit_generator.random_raw((size + 7) // 8).view(np.uint8)[:size]
+        raw.setflags(write=False)
+        self._raw = raw
+        self._last_sigma: float | None = None
+        self._mapped: tuple[float, Image] | None = None  # (sigma, the whole bank through its table)
+
+    @property
+    def size(self) -> int:
+        return int(self._raw.size)
+
+    def noise(self, rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> Image:
+        """Gaussian noise offset by 128 (uint8) of ``shape``; one draw from ``rng`` picks the offset."""
+        n = int(np.prod(shape))
+        if n > self.size:
+            raise ValueError(f"NoiseBank of {self.size} bytes cannot hold an exposure of {n} samples {shape}")
+        start = int(rng.integers(0, self.size - n + 1))
+        if self._mapped is None or self._mapped[0] != sigma:
+            if self._last_sigma == sigma:
+                self._mapped = (sigma, np.asarray(cv2.LUT(self._raw, _noise_table(sigma)), dtype=np.uint8))
+            self._last_sigma = sigma
+        if self._mapped is not None and self._mapped[0] == sigma:
+            return self._mapped[1][start : start + n].reshape(shape)
+        return np.asarray(cv2.LUT(self._raw[start : start + n], _noise_table(sigma)), dtype=np.uint8).reshape(shape)
+
+
 def _motion_kernel(length_px: float) -> Float32Array:
     """Box of width length_px along x, with fractional end taps."""
     half = max(1, math.ceil((length_px - 1.0) / 2.0))
@@ -115,10 +156,11 @@ def _motion_kernel(length_px: float) -> Float32Array:
     return (taps / taps.sum()).astype(np.float32).reshape(1, -1)
 
 
-def apply_lighting(image: Image, lighting: Lighting, rng: np.random.Generator) -> Image:
+def apply_lighting(image: Image, lighting: Lighting, rng: np.random.Generator, noise: NoiseBank | None = None) -> Image:
     """Illumination, motion blur, sensor noise, tone curve and optional JPEG on a BGR uint8 image.
 
-    Returns a new array. Noise is added before the tone curve, as in a sensor.
+    Returns a new array. Noise is added before the tone curve, as in a sensor; it comes from ``noise``
+    when given (a camera session's bank), else it is drawn from ``rng``.
     """
     h, w = image.shape[:2]
     channels = image.shape[2] if image.ndim == 3 else 1
@@ -135,8 +177,11 @@ def apply_lighting(image: Image, lighting: Lighting, rng: np.random.Generator) -
         kernel = _motion_kernel(lighting.blur_px)
         out = np.asarray(cv2.filter2D(out, -1, kernel, borderType=cv2.BORDER_REFLECT), dtype=np.uint8)
     if lighting.noise_sigma > 0.0:
-        noise = _gaussian_noise(rng, out.shape, lighting.noise_sigma)
-        out = np.asarray(cv2.addWeighted(out, 1.0, noise, 1.0, -128.0), dtype=np.uint8)
+        if noise is None:
+            grain = _gaussian_noise(rng, out.shape, lighting.noise_sigma)
+        else:
+            grain = noise.noise(rng, out.shape, lighting.noise_sigma)
+        out = np.asarray(cv2.addWeighted(out, 1.0, grain, 1.0, -128.0), dtype=np.uint8)
     if lighting.gamma != 1.0 or lighting.offset != 0.0:
         levels = np.arange(256, dtype=np.float64) / 255.0
         lut = np.clip(255.0 * levels**lighting.gamma + lighting.offset, 0.0, 255.0)

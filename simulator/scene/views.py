@@ -12,7 +12,7 @@ import numpy.typing as npt
 from simulator.scene.camera_model import CameraModel
 from simulator.scene.common import Float32Array, FloatArray, Image
 from simulator.scene.geometry import Pose2D, _as_points, _polygon_centroid, polygons_overlap
-from simulator.scene.lighting import Lighting
+from simulator.scene.lighting import Lighting, NoiseBank
 from simulator.scene.renderer import SceneRenderer
 from simulator.scene.rocks import Rock, _shade
 
@@ -26,12 +26,14 @@ def recognition_view(
     belt_offset_mm: float,
     lighting: Lighting,
     rng: np.random.Generator,
+    noise: NoiseBank | None = None,
 ) -> tuple[Image, Float32Array]:
     """The recognition image and the target outline in its pixels, (N, 2) float32.
 
-    The target is drawn last, so clutter never covers it and the outline is its visible boundary.
+    The target is drawn last, so clutter never covers it and the outline is its visible boundary. noise:
+    the camera session's sensor noise (see ``apply_lighting``).
     """
-    image = renderer.render(camera, [*clutter, (rock, pose)], belt_offset_mm, lighting, rng)
+    image = renderer.render(camera, [*clutter, (rock, pose)], belt_offset_mm, lighting, rng, noise=noise)
     outline = camera.world_to_image(pose.transform(rock.outline_mm)).astype(np.float32)
     return image, outline
 
