@@ -8,13 +8,25 @@ import os
 import socket
 import threading
 import time
+import urllib.error
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import yaml
 
+from appliance.base.paths import REPO_ROOT
+from appliance.config import config_from_dict
 from appliance.locator.settings import LocatorSettings
-from appliance.service.metrics import CounterMetric, GaugeMetric, HealthServer, HistogramMetric, MetricsRegistry
+from appliance.service.metrics import (
+    CounterMetric,
+    GaugeMetric,
+    HealthServer,
+    HistogramMetric,
+    MetricsRegistry,
+    is_loopback,
+)
 from appliance.service.pipeline import failure_kind
 from appliance.service.sdnotify import Notifier
 
@@ -85,6 +97,87 @@ def test_health_server_on_loopback() -> None:
         assert info.value.code == 503
     finally:
         srv.stop()
+
+
+def _wait_closed(sock: socket.socket, within_s: float) -> float:
+    """Seconds until the server closed ``sock`` (recv returns b""), failing after ``within_s``."""
+    t0 = time.monotonic()
+    sock.settimeout(within_s)
+    while True:
+        try:
+            data = sock.recv(4096)
+        except ConnectionResetError:
+            return time.monotonic() - t0
+        if not data:
+            return time.monotonic() - t0
+
+
+def _get(url: str) -> bytes:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        body: bytes = r.read()
+        return body
+
+
+@pytest.fixture
+def small_server() -> Iterator[HealthServer]:
+    """Two workers, 0.6 s per connection."""
+    srv = HealthServer("127.0.0.1", 0, lambda: "m 1\n", lambda: (True, {"status": "ok"}), workers=2, timeout_s=0.6)
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def test_silent_and_trickling_clients_are_cut_off_at_the_deadline(small_server: HealthServer) -> None:
+    srv = small_server
+    with (
+        socket.create_connection((srv.host, srv.port)) as silent,
+        socket.create_connection((srv.host, srv.port)) as slow,
+    ):
+        slow.sendall(b"GET /metrics HTTP/1.0\r\n")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0:  # a header byte every 0.1 s: each read is on time, the whole is not
+            try:
+                slow.sendall(b"X")
+            except OSError:
+                break
+            time.sleep(0.1)
+        assert time.monotonic() - t0 < 2.0, "the trickling client was served past its deadline"
+        assert _wait_closed(silent, 3.0) < 2.0
+    assert srv.timed_out >= 1
+    assert _get(f"{srv.url}/metrics") == b"m 1\n"  # both workers free again
+
+
+def test_a_flood_of_connections_creates_no_thread(small_server: HealthServer) -> None:
+    srv = small_server
+    assert _get(f"{srv.url}/metrics") == b"m 1\n"
+    assert len({t.name for t in srv.threads}) == 3  # the accept loop and two workers
+    before = threading.active_count()
+    flood = [socket.create_connection((srv.host, srv.port)) for _ in range(40)]
+    try:
+        for s in flood[2:]:  # the first two hold the workers (they send nothing); the rest are refused at once
+            s.settimeout(3.0)
+            answer = s.recv(200)
+            assert answer.startswith(b"HTTP/1.0 503 ") and answer.endswith(b"busy\n"), answer
+        assert threading.active_count() == before
+        assert srv.refused == 38
+        with pytest.raises(urllib.error.HTTPError) as info:  # still busy: a real client gets its 503 at once
+            urllib.request.urlopen(f"{srv.url}/health", timeout=5)
+        assert info.value.code == 503
+        assert all(_wait_closed(s, 3.0) < 2.0 for s in flood[:2])  # their deadline frees the workers
+    finally:
+        for s in flood:
+            s.close()
+    assert _get(f"{srv.url}/health") == b'{\n "status": "ok"\n}\n'
+    assert threading.active_count() == before
+
+
+def test_endpoint_is_loopback_unless_configured() -> None:
+    config = config_from_dict({"spool": {"directory": "/s"}, "calibration": {"file": "/c.yaml"}}, file="test")
+    assert config.service.http.host == "127.0.0.1"
+    example = yaml.safe_load((REPO_ROOT / "config" / "appliance.example.yaml").read_text(encoding="utf-8"))
+    assert example["service"]["http"]["host"] == "127.0.0.1"
+    assert all(is_loopback(h) for h in ("127.0.0.1", "127.0.0.2", "::1", "localhost"))
+    assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "10.1.2.3", "192.168.0.10", "plc.local"))
 
 
 def test_failure_kinds() -> None:
