@@ -8,6 +8,7 @@
 # Places:
 #   /opt/gangue/                       the application in its own venv (skipped with DESTDIR or NO_VENV=1)
 #   /usr/lib/systemd/system/gangue.service
+#   /usr/lib/systemd/system/gangue-failed.service, /usr/lib/gangue/gangue-failed   its OnFailure= handler
 #   /usr/lib/sysusers.d/gangue.conf    the gangue user (member of video)
 #   /usr/lib/tmpfiles.d/gangue.conf    /var/lib/gangue/{state,spool}, /etc/gangue
 #   /etc/gangue/appliance.yaml         from config/appliance.example.yaml (an existing one is kept; the
@@ -35,6 +36,8 @@ unit_tmp=$(mktemp)
 trap 'rm -f "$unit_tmp"' EXIT
 sed "s#^ExecStart=/opt/gangue/bin/gangue#ExecStart=$PREFIX/bin/gangue#" "$SRC/systemd/gangue.service" >"$unit_tmp"
 inst 0644 "$unit_tmp" "$UNITDIR/gangue.service"
+inst 0644 "$SRC/systemd/gangue-failed.service" "$UNITDIR/gangue-failed.service"
+inst 0755 "$SRC/systemd/gangue-failed" /usr/lib/gangue/gangue-failed
 inst 0644 "$SRC/systemd/gangue.sysusers" /usr/lib/sysusers.d/gangue.conf
 inst 0644 "$SRC/systemd/gangue.tmpfiles" /usr/lib/tmpfiles.d/gangue.conf
 inst 0644 "$SRC/config/modbus_map.yaml" "$ETC/modbus_map.yaml"
