@@ -4,6 +4,8 @@ and the lifecycle of the thread that serves the transport.
 A simulated PLC latches each target it takes into a ``Receipt`` and remembers, in its retentive memory,
 the seqs it consumed: a target offered again with such a seq is counted (``redelivered``: acknowledged
 again, never received twice). Tests and the demo read these to prove "nothing lost, nothing twice".
+With ``record_offers`` on, it also keeps every offer it saw (``offers``), before any de-duplication:
+resends included, so a test can tell a resend the robot only re-acknowledged from a target taken twice.
 """
 
 from __future__ import annotations
@@ -18,6 +20,19 @@ from typing import ClassVar, Self
 
 from drivers.plc.register_map import DecodedTarget
 from simulator import sim_cpu
+
+
+@dataclass(frozen=True)
+class Offer:
+    """One target the robot saw offered (a Modbus slot showing valid with an unacknowledged seq, a committed
+    CAN target), resends included; ``taken``: True a receipt, False a consumed seq re-acknowledged, None
+    incomplete (``target`` None)."""
+
+    seq: int
+    slot: int
+    target: DecodedTarget | None
+    host_time: float
+    taken: bool | None
 
 
 @dataclass(frozen=True)
@@ -51,6 +66,8 @@ class SimulatedRobot(ABC):
         self.heartbeat_period_s = heartbeat_period_s
         self._lock = threading.Lock()
         self._receipts: list[Receipt] = []
+        self.record_offers = False  # off by default: a soak would keep every offer for its whole run
+        self._offers: list[Offer] = []
         self._redelivered = 0
         self._incomplete = 0
         self._restarts = 0
@@ -131,15 +148,20 @@ class SimulatedRobot(ABC):
         """The robot offered a target: True when it takes it (a receipt), False for a seq it consumed before
         (counted in ``redelivered``), None when the target came incomplete (``target`` None, counted)."""
         with self._lock:
+            taken: bool | None
             if self._seen(slot, seq):
                 self._redelivered += 1
-                return False
-            if target is None:
+                taken = False
+            elif target is None:
                 self._incomplete += 1
-                return None
-            self._retain(slot, seq)
-            self._receipts.append(Receipt(seq, slot, target, now))
-            return True
+                taken = None
+            else:
+                self._retain(slot, seq)
+                self._receipts.append(Receipt(seq, slot, target, now))
+                taken = True
+            if self.record_offers:
+                self._offers.append(Offer(seq, slot, target, now, taken))
+            return taken
 
     # ----------------------------------------------------------------------------- observation
 
@@ -159,6 +181,12 @@ class SimulatedRobot(ABC):
         with self._lock:
             out, self._receipts = self._receipts, []
         return out
+
+    @property
+    def offers(self) -> list[Offer]:
+        """Copy of every offer seen while ``record_offers`` is on, in order, resends included."""
+        with self._lock:
+            return list(self._offers)
 
     @property
     def redelivered(self) -> int:
