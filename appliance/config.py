@@ -69,6 +69,24 @@ class ServiceSettings:
         "a frame, and a longer queue would only age targets towards the robot",
         min=1,
     )
+    # One: a second worker locates beside the first on two cores, but starves the encoder and grab threads of the
+    # interpreter lock (stale_encoder refusals); on a machine with cores to spare, more.
+    locate_workers: int = setting(
+        1,
+        doc="Threads locating captures side by side (each one target at a time); the targets of one capture "
+        "can go to two workers",
+        min=1,
+        max=16,
+    )
+    # The interpreter's 5 ms default lets a thread busy in Python hold the encoder and grab threads off that long.
+    gil_switch_interval_ms: float = setting(
+        1.0,
+        doc="How long a Python thread may run before one waiting for the interpreter lock gets it "
+        "(sys.setswitchinterval, process-wide, set at start): shorter keeps encoder samples and triggers on "
+        "time beside the matching threads, at a little more switching",
+        min=0.05,
+        max=100.0,
+    )
 
 
 @dataclass(frozen=True)

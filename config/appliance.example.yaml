@@ -432,6 +432,10 @@ service:
   drain_timeout_s: 10.0
   # 4 captures (each a frame) is about 0.4 s of locating: enough for a burst, short enough that no target ages towards the robot.
   max_queued_captures: 4
+  # 1 worker: on two cores a second starves the encoder and grab threads of the interpreter lock (stale_encoder).
+  locate_workers: 1
+  # 1 ms: a thread busy in Python holds the encoder and grab threads off at most that long (the interpreter's default is 5).
+  gil_switch_interval_ms: 1.0
 
 # --- Persistent state ------------------------------------------------------------------------------
 # The PLC delivery journal (plc-<backend>-journal.jsonl) lives here: writable and surviving reboots.

@@ -10,7 +10,8 @@ tracking:
   search_margin_mm: 70.0
 encoder:
   backend: modbus
-  poll_hz: 250
+  # 100 Hz: 16 mm of belt between samples at the soak's speed, interpolated to well under a millimetre.
+  poll_hz: 100
   modbus:
     host: 127.0.0.1
     timeout_s: 0.5

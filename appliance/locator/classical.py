@@ -5,6 +5,7 @@ The baseline the learned IMSSP backend is measured against, and a fallback that 
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,21 +32,28 @@ class ClassicalLocator(Locator):
 
     def __init__(self, settings: LocatorSettings) -> None:
         super().__init__(settings)
-        cs = settings.classical
-        self._detector: cv2.Feature2D
-        if cs.detector == "akaze":
-            self._detector = cv2.xfeatures2d.AKAZE.create(threshold=cs.akaze_threshold)
-            self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        elif cs.detector == "sift":
-            self._detector = cv2.SIFT.create(nfeatures=cs.max_features)
-            self._matcher = cv2.BFMatcher(cv2.NORM_L2)
-        else:
-            self._detector = cv2.ORB.create(nfeatures=cs.max_features, fastThreshold=cs.fast_threshold)
-            self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        # One detector and matcher per thread: the service locates on several workers at once, and OpenCV does
+        # not promise that one Feature2D object may be used from two threads together.
+        self._local = threading.local()
+
+    def _tools(self) -> tuple[cv2.Feature2D, cv2.DescriptorMatcher]:
+        """This thread's detector and matcher (made on its first use)."""
+        tools: tuple[cv2.Feature2D, cv2.DescriptorMatcher] | None = getattr(self._local, "tools", None)
+        if tools is None:
+            cs = self.settings.classical
+            if cs.detector == "akaze":
+                tools = cv2.xfeatures2d.AKAZE.create(threshold=cs.akaze_threshold), cv2.BFMatcher(cv2.NORM_HAMMING)
+            elif cs.detector == "sift":
+                tools = cv2.SIFT.create(nfeatures=cs.max_features), cv2.BFMatcher(cv2.NORM_L2)
+            else:
+                orb = cv2.ORB.create(nfeatures=cs.max_features, fastThreshold=cs.fast_threshold)
+                tools = orb, cv2.BFMatcher(cv2.NORM_HAMMING)
+            self._local.tools = tools
+        return tools
 
     def _features(self, image: np.ndarray, mask: np.ndarray | None) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        kps, desc = self._detector.detectAndCompute(gray, mask)
+        kps, desc = self._tools()[0].detectAndCompute(gray, mask)
         budget = self.settings.classical.max_features
         if desc is not None and len(kps) > budget:
             order = np.argsort([-k.response for k in kps])[:budget]
@@ -77,7 +85,7 @@ class ClassicalLocator(Locator):
         if d1 is None or d2 is None or len(kp1) < 2 or len(kp2) < 2:
             timings["match"] = 0.0
             return MatchSet(empty, empty, np.zeros(0), len(kp1), len(kp2))
-        pairs = self._matcher.knnMatch(d1, d2, k=2)
+        pairs = self._tools()[1].knnMatch(d1, d2, k=2)
         ratio = self.settings.classical.ratio
         good = [(p[0].queryIdx, p[0].trainIdx, p[0].distance / max(p[1].distance, 1e-6)) for p in pairs if len(p) == 2]
         good = [g for g in good if g[2] < ratio]

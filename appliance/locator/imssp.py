@@ -2,18 +2,20 @@
 (LighterGlue, ONNX) -> matches sorted by confidence for PROSAC (the shared fit and verification in ``fit``).
 
 Speed by design: the learned descriptors tolerate only about 25 degrees of turn, so the recognition image is
-matched as one of its copies turned by ``rotations_deg`` (45-degree steps by default). Extracting every copy
-would cost eight network runs per target; instead ``prepare`` (when the target arrives) enhances the
-recognition image and extracts each turned copy at low resolution only (``turn_probe_scale``: the probes, a
-few ms each on a window around the outline). At sorting time the crop around the tracker's prediction is
-resampled to the recognition scale, enhanced and extracted, once at full and once at the probes' resolution;
-the probes tell the rock's turn (see :func:`_turn_order`), and only the copy nearest that turn is extracted at
-full resolution and matched; the next (up to ``rotation_candidates``) only when one homography explains too
-few of the first copy's matches, and when the probed copies all fail, every copy at full resolution
-(``turn_probe_fallback``). The full copy's similarity fit also places it in the crop: the sorting keypoints
-near that placement go to the matcher first. With ``onnx.fallback_matcher`` set, a copy whose matches are too
-weakly supported is matched again by that (deeper) matcher before the next copy is tried. When no copy gives
-a verified target, the classical ``second_opinion`` (SIFT by default) matches the same search region.
+matched as one of its copies turned by ``rotations_deg`` (45-degree steps by default), each extracted on a
+window around the turned outline. Extracting every copy would cost eight network runs per target. ``prepare``
+(when the target arrives) enhances the recognition image and extracts the unturned copy only
+(``expected_turn_ahead``): most rocks land about as they were recognised. At sorting time the crop around the
+tracker's prediction is resampled to the recognition scale, enhanced and extracted; where the unturned copy's
+similarity fit to it is trusted, that fit tells the turn. Otherwise the probes tell it: every copy and the
+crop at low resolution (``turn_probe_scale``, a few ms each; see :func:`_turn_order`). The copies as near the
+turn as either estimate allows are extracted at full resolution and the one with the most evidence is matched
+first; the next (up to ``rotation_candidates``) only when one homography explains too few of its matches, and
+when those all fail, every copy at full resolution (``turn_probe_fallback``). The best copy's similarity fit
+also places it in the crop: the sorting keypoints near that placement go to the matcher first. With
+``onnx.fallback_matcher`` set, a copy whose matches are too weakly supported is matched again by that (deeper)
+matcher before the next copy is tried. When no copy gives a verified target, the classical ``second_opinion``
+(SIFT by default) matches the same search region.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ Threads, one job each:
 - grab: takes the triggered frames in trigger order (so waiting for a frame's exposure and transfer
   never delays the next trigger) and fixes each frame's encoder count at once, from the samples around
   its exposure (``tracking.max_count_gap_s``; none close enough: the targets are refused, ``stale_encoder``);
-- locate: matches each captured target, converts to belt mm, hands the grasp to the PLC link;
+- locate (``service.locate_workers`` of them: locate, locate2, ...): matches each captured target, converts to
+  belt mm, hands the grasp to the PLC link;
 - prepare: prepares the recognition features of the pending target nearest the trigger line that can
   still be ready before it gets there (the capture prepares the others inline);
 - status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
@@ -42,11 +43,13 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +88,6 @@ OVERLOAD_HOLD_S = 1.0  # the overload status bit stays set this long after the l
 COUNT_WAIT_EXTRA_S = 0.05  # a sample taken within max_count_gap_s of the exposure reaches the track this much later
 ESTIMATE_WEIGHT = 0.2  # weight of the newest measurement in the running locate / prepare time estimates
 REFUSALS = ("overload", "stale_encoder")  # targets refused with these reasons are never located
-PIPELINE_THREADS = ("encoder", "control", "grab", "locate", "prepare", "status", "disk")
 LINK_THREAD = "plc-link"  # the PLC link's own thread, in progress() and stalled() beside the pipeline's
 DISK_PERIOD_S = 1.0  # free space measured this often (statvfs: microseconds)
 EVENT_KINDS = ("claimed", "failed", "triggered", "located", "not_found", "written", "acked", "dropped")
@@ -182,7 +184,9 @@ class Service:
         # (with those triggered and not yet grabbed): a trigger beyond that is refused (overload).
         self._jobs: queue.Queue[_Capture | None] = queue.Queue()
         self._queued_targets = 0  # targets in _jobs and being located (under _lock)
-        self._locate_time = _RunningEstimate()  # seconds per target on the locate thread (prepare inline + match)
+        self._locate_time = _RunningEstimate()  # seconds per target on a locate worker (prepare inline + match)
+        # The locate workers' thread names: locate, locate2, ... (service.locate_workers).
+        self._locate_workers = ["locate"] + [f"locate{k}" for k in range(2, config.service.locate_workers + 1)]
         self._prepare_time = _RunningEstimate()  # seconds per preparation on the prepare thread
         self._last_overload = float("-inf")
         # Preparing recognition features (enhancement, turned copies) runs in its own thread, so a capture
@@ -238,6 +242,7 @@ class Service:
         self._listeners.append(callback)
 
     def start(self) -> None:
+        sys.setswitchinterval(self.config.service.gil_switch_interval_ms / 1e3)
         self._recovered = set(self.spool.recover())
         if self._camera is None:
             self._camera = open_camera(self.config.camera)
@@ -254,17 +259,19 @@ class Service:
         log.info("locator %s warmed up in %.0f ms", self.locator.backend_name, (time.perf_counter() - t0) * 1e3)
         self._ready = True
         self._started_at = time.monotonic()
-        for name in PIPELINE_THREADS:
-            self._beats[name] = self._started_at
-        for name, fn in (
+        workers = [(name, partial(self._locate_loop, name)) for name in self._locate_workers]
+        loops: list[tuple[str, Callable[[], None]]] = [
             ("encoder", self._encoder_loop),
             ("control", self._control_loop),
             ("grab", self._grab_loop),
-            ("locate", self._locate_loop),
+            *workers,
             ("prepare", self._prepare_loop),
             ("status", self._status_loop),
             ("disk", self._disk_loop),
-        ):
+        ]
+        for name, _ in loops:
+            self._beats[name] = self._started_at
+        for name, fn in loops:
             th = threading.Thread(target=fn, name=f"gangue-{name}", daemon=True)
             th.start()
             self._threads.append(th)
@@ -306,7 +313,8 @@ class Service:
                     self._pending_summary(),
                 )
         self._stop.set()
-        self._jobs.put(None)
+        for _ in self._locate_workers:
+            self._jobs.put(None)
         self._prepare_wake.set()
         self._grabs.put(None)
         for th in self._threads:
@@ -635,7 +643,7 @@ class Service:
                 self._refuse(t.target.target_id, "stale_encoder", detail)
         else:
             deadline = frame.host_time + self.config.plc.max_target_age_s
-            per_target = self._locate_time.value
+            per_target = self._locate_time.value / len(self._locate_workers)  # the workers share the queue
             with self._lock:
                 ahead = self._queued_targets
             for t in due:
@@ -713,15 +721,19 @@ class Service:
         if self.locator.cores_per_call <= 1:
             return
         deadline = time.monotonic() + PREPARE_YIELD_MAX_S
-        while (self._busy.get("locate") or not self._jobs.empty()) and not self._stop.is_set():
+        while (self._locating() or not self._jobs.empty()) and not self._stop.is_set():
             if time.monotonic() >= deadline:
                 return
             self._beat("prepare")
             time.sleep(0.002)
 
-    def _locate_loop(self) -> None:
+    def _locating(self) -> bool:
+        """Whether a locate worker is on a target now."""
+        return any(self._busy.get(name) for name in self._locate_workers)
+
+    def _locate_loop(self, name: str) -> None:
         while True:
-            self._beat("locate")
+            self._beat(name)
             try:
                 job = self._jobs.get(timeout=IDLE_BEAT_S)
             except queue.Empty:
@@ -732,9 +744,9 @@ class Service:
                 return
             self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
             for tracked in job.targets:
-                self._beat("locate")
+                self._beat(name)
                 tid = tracked.target.target_id
-                self._busy["locate"] = tid
+                self._busy[name] = tid
                 t0 = time.monotonic()
                 try:
                     if t0 + self._locate_time.value > job.deadline:
@@ -747,7 +759,7 @@ class Service:
                     self._fault_event("locator")
                     self._fail(tid, f"internal error: {exc}")
                 finally:
-                    self._busy.pop("locate", None)
+                    self._busy.pop(name, None)
                     with self._lock:
                         self._in_flight -= 1
                         self._queued_targets -= 1
