@@ -76,13 +76,20 @@ class RegisterRangeError(PlcProtocolError, ValueError):
         super().__init__(f"{field}: {message}", backend="modbus")
 
 
+class RegisterDecodeError(PlcProtocolError, ValueError):
+    """Registers that cannot be decoded: too few or too many for the value, or an unknown word order."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, backend="modbus")
+
+
 # --------------------------------------------------------------------------------------------------
 # Integer <-> registers
 
 
 def _check_word_order(word_order: str) -> None:
     if word_order not in WORD_ORDERS:
-        raise ValueError(f"word order must be one of {', '.join(WORD_ORDERS)}, got {word_order!r}")
+        raise RegisterDecodeError(f"word order must be one of {', '.join(WORD_ORDERS)}, got {word_order!r}")
 
 
 def to_registers(value: int, reg_type: RegType, word_order: WordOrder = "ABCD", *, field: str = "value") -> list[int]:
@@ -105,7 +112,7 @@ def from_registers(registers: Sequence[int], reg_type: RegType, word_order: Word
     _check_word_order(word_order)
     width = WIDTH[reg_type]
     if len(registers) != width:
-        raise ValueError(f"{reg_type} needs {width} register(s), got {len(registers)}")
+        raise RegisterDecodeError(f"{reg_type} needs {width} register(s), got {len(registers)}")
     if width == 1:
         raw = registers[0] & 0xFFFF
     else:
@@ -274,13 +281,13 @@ class Mailbox:
     def decode_block(self, registers: Sequence[int], word_order: WordOrder = "ABCD") -> tuple[int, DecodedTarget]:
         """(seq, payload) from the registers of the seq + payload block."""
         if len(registers) != self.block_length:
-            raise ValueError(f"block needs {self.block_length} registers, got {len(registers)}")
+            raise RegisterDecodeError(f"block needs {self.block_length} registers, got {len(registers)}")
         return self._decode(registers, self.block_offset, word_order)
 
     def decode_slot(self, registers: Sequence[int], word_order: WordOrder = "ABCD") -> SlotState:
         """The whole slot (``stride`` registers from the slot's first address)."""
         if len(registers) < self.stride:
-            raise ValueError(f"slot needs {self.stride} registers, got {len(registers)}")
+            raise RegisterDecodeError(f"slot needs {self.stride} registers, got {len(registers)}")
         seq, target = self._decode(registers, 0, word_order)
         return SlotState(
             seq=seq,
