@@ -187,8 +187,10 @@ locator:
     recognition_lowpass: true
     # false: shrinking to the network's multiple of 32 px (at most 31 px a side) keeps its input smaller than padding.
     pad: false
-    # 16 px around each turned outline: the network's view past a keypoint, without paying for the rest of the image.
-    recognition_context_px: 16
+    # 0: full copies on whole turned images; on windows the network's input normalisation sees mostly rock (GD-PH suffers).
+    recognition_context_px: 0
+    # 16 px around each turned outline for the probes: they only tell the turn, at a quarter the pixels.
+    turn_probe_context_px: 16
     # Half-resolution probes of every turned copy tell the rock's turn; only the copies they choose are extracted in full.
     turn_probe_scale: 0.5
     # The unturned copy ahead: most rocks land about as recognised, and its fit then tells the turn without probes.

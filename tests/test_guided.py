@@ -57,7 +57,7 @@ def test_bad_input_names_what_differs() -> None:
         guided_pairs(H, src, dst, d_src[:3], d_dst, np.zeros(4, bool), np.zeros(5, bool), 2.5, 0.5)
 
 
-@pytest.mark.parametrize("index", [2, 51])
+@pytest.mark.parametrize("index", [2, 96])
 def test_guided_matches_add_correct_final_matches_on_harsh_pairs(index: int) -> None:
     # GD-CX mixed (harsh light, blur, JPEG): the matcher leaves true partners unmatched; guided matching adds
     # correct final matches without moving the outline away from the true one.

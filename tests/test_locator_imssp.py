@@ -129,13 +129,15 @@ def test_the_grasp_rectangle_follows_the_recognition_rectangle(
     assert centre < 1.0 and angle < 0.5, (centre, angle)
 
 
-# A GD-CX mixed pair whose inliers lie on one part of the rock: the homography through them tilts. Refused for
-# its perspective, it gives way to the similarity fit, which localizes the rock.
-def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity(imssp: Locator) -> None:
-    pair = make_pair("GD-CX", "mixed", 107)
-    result = imssp.locate(pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
-    assert result.found and result.polygon is not None, result.summary()
+# A GD-CX mixed pair whose inliers lie on one part of the rock: the homography through them tilts a little
+# (within the default bound). With a bound it exceeds, the homography is refused for its perspective and gives
+# way to the similarity fit, which localizes the rock; without the fallback it is not found.
+def test_a_tilted_fit_from_clustered_inliers_gives_way_to_a_similarity() -> None:
+    pair = make_pair("GD-CX", "mixed", 47)
+    result, _ = locate_pair_with(pair, geometry={"max_perspective_ratio": 1.002})
     assert result.model == "similarity"
+    with pytest.raises(AssertionError, match="perspective"):
+        locate_pair_with(pair, geometry={"max_perspective_ratio": 1.002, "similarity_fallback": False})
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
 
 
@@ -451,14 +453,14 @@ def cascade() -> Locator:
     return _imssp_with()  # the first matcher, then the fallback where its matches are weakly supported
 
 
-# GD-CX mixed 221: the first matcher (fine-tuned, 4 layers) leaves too few supported matches to verify a fit;
+# GD-CX mixed 96: the first matcher (fine-tuned, 4 layers) leaves too few supported matches to verify a fit;
 # the cascade runs the published 6 layers there.
 def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None:
-    """GD-CX mixed pair 221 needs the fallback matcher (below). Every mutual match reaches the fit (threshold
+    """GD-CX mixed pair 96 needs the fallback matcher (below). Every mutual match reaches the fit (threshold
     0): counted in the support, the unconfident ones would make the first matcher's matches look supported and
     the fallback would not run; counted as the fit counts them (at or above fit_min_confidence), it runs and
     the rock is found and localized."""
-    pair = make_pair("GD-CX", "mixed", 221)
+    pair = make_pair("GD-CX", "mixed", 96)
     result, err = locate_pair_with(pair)
     assert LocatorSettings().imssp.onnx.match_threshold == 0.0
     assert localized(*localization_errors(pair.geometry.grasp_from_polygon(result.polygon, result.axis), pair.truth))
@@ -466,7 +468,7 @@ def test_unconfident_matches_do_not_make_a_weak_matcher_look_supported() -> None
 
 
 def test_the_fallback_matcher_finds_what_the_shallow_one_misses(shallow: Locator, cascade: Locator) -> None:
-    pair = make_pair("GD-CX", "mixed", 221)
+    pair = make_pair("GD-CX", "mixed", 96)
     args = (pair.recognition, pair.recognition_outline, pair.sorting, pair.search_box, pair.scale_hint)
     assert not shallow.locate(*args).found
     result = cascade.locate(*args)

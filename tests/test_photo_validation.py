@@ -166,7 +166,7 @@ def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
 ) -> None:
     # Among the most confident matches are near-misses (a blurred edge of the photo): stopping at confidence
     # 0.999, PROSAC keeps a model they support; drawing on to the default confidence, it finds the right one.
-    pair = make_pair("GD-PH", "turned", 52)
+    pair = make_pair("GD-PH", "turned", 11)
     _, default = locate_pair_with(pair)
     _, early = locate_pair_with(pair, geometry={"confidence": 0.999})
     assert default < 1.5 and early > 2.5, (default, early)

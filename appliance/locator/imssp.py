@@ -223,7 +223,15 @@ class ImsspLocator(Locator):
         for angle in copies.angles:
             yield_to()
             probes.append(
-                self._extract_turned(small, small_mask, small_hull, small_scale, angle, self.imssp.turn_probe_top_k)
+                self._extract_turned(
+                    small,
+                    small_mask,
+                    small_hull,
+                    small_scale,
+                    angle,
+                    self.imssp.turn_probe_top_k,
+                    round(self.imssp.turn_probe_context_px * p),
+                )
             )
         copies.probes = probes
         return probes
@@ -232,7 +240,13 @@ class ImsspLocator(Locator):
         """The full-resolution copy ``i``, extracted on first use and kept with the target."""
         if i not in copies.full:
             copies.full[i] = self._extract_turned(
-                copies.image, copies.mask, copies.hull, copies.scale, copies.angles[i], self.onnx.top_k_recognition
+                copies.image,
+                copies.mask,
+                copies.hull,
+                copies.scale,
+                copies.angles[i],
+                self.onnx.top_k_recognition,
+                self.imssp.recognition_context_px,
             )
         return copies.full[i]
 
@@ -244,15 +258,17 @@ class ImsspLocator(Locator):
         scale: tuple[float, float],
         angle: float,
         top_k: int,
+        margin_px: int,
     ) -> TurnedFeatures:
-        """Features of ``image`` turned by ``angle``, on the window around the turned outline (``hull``), the
-        keypoints mapped back to recognition pixels (``scale``: image px per recognition px)."""
-        img, window_mask, m = _turned_window(image, mask, hull, angle, self.imssp.recognition_context_px)
+        """Features of ``image`` turned by ``angle``, on the window around the turned outline (``hull``) grown by
+        ``margin_px`` (0: the whole turned image), the keypoints mapped back to recognition pixels (``scale``:
+        image px per recognition px)."""
+        img, window_mask, m = _turned_window(image, mask, hull, angle, margin_px)
         # A window around the outline is mostly target: the small top-K graph, masked after its top-K, still
         # leaves about the budget inside the outline, and its descriptor sampling costs a quarter. The whole
         # image (no margin) needs the large graph: most of its top-K lies off the target.
         small = self.models.sorting_extractor
-        extractor = small if small is not None and self.imssp.recognition_context_px > 0 else self.models.extractor
+        extractor = small if small is not None and margin_px > 0 else self.models.extractor
         k = min(top_k, extractor.top_k_max)
         f = extractor.extract(img, top_k=k, mask=window_mask, pad=self.imssp.pad)
         back = _place(f.keypoints.astype(np.float64), cv2.invertAffineTransform(m))

@@ -164,11 +164,19 @@ class ImsspSettings:
         doc="Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them "
         "(a scale change of up to 31 px per side)",
     )
-    # The network looks a few pixels beyond a keypoint; more context costs pixels without adding matches.
+    # On windows around the outline the network's input normalisation sees mostly rock, not the belt around it as in
+    # the sorting crop: held-out photographed surfaces (GD-PH) are localized 92.5 % instead of 98.8 %.
     recognition_context_px: int = setting(
+        0,
+        doc="Each full-resolution turned copy is extracted on the turned outline's bounding box grown by this "
+        "much (px, then to a multiple of 32); 0 = the whole turned image",
+        min=0,
+    )
+    # A probe only has to tell the turn: its window costs a quarter of the whole image, at no cost in accuracy.
+    turn_probe_context_px: int = setting(
         16,
-        doc="Each turned recognition copy is extracted on the turned outline's bounding box grown by this much "
-        "(px, then to a multiple of 32); 0 = the whole turned image",
+        doc="The probes are extracted on the turned outline's bounding box grown by this much (px at full "
+        "resolution, then to a multiple of 32 at the probes'); 0 = the whole turned image",
         min=0,
     )
     # Half resolution tells the turn as well as full resolution on all but the harshest pairs, at a quarter the pixels.
