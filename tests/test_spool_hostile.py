@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import struct
 import threading
 import time
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from spool_hostile_cases import CASES, LIVE_CASES, encoded, good_png, grey1_png
 from spool_support import CLASSES, WAIT_S, H, W, doc
 
 from appliance.base.errors import RecognitionInputError
@@ -34,11 +32,7 @@ from appliance.spool import (
 
 @pytest.fixture(scope="module")
 def png() -> bytes:
-    rng = np.random.default_rng(7)
-    image = cv2.GaussianBlur(rng.integers(0, 255, (H, W, 3), dtype=np.uint8), (5, 5), 0)
-    ok, buf = cv2.imencode(".png", image)
-    assert ok
-    return buf.tobytes()
+    return good_png()
 
 
 @pytest.fixture()
@@ -50,248 +44,16 @@ def names(directory: Path) -> set[str]:
     return {p.name for p in directory.iterdir()}
 
 
-def png_chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+EVERY_CASE = {**CASES, **LIVE_CASES}
 
 
-def grey1_png(width: int, height: int) -> bytes:
-    """A valid 1-bit grey PNG, all black: tiny on disk however large (20000 x 20000: ~ 200 KB)."""
-    row = b"\x00" + b"\x00" * ((width + 7) // 8)
-    z = zlib.compressobj(9)
-    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
-    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", ihdr) + png_chunk(b"IDAT", idat) + png_chunk(b"IEND", b"")
-
-
-def encoded(ext: str, image: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(ext, image)
-    assert ok
-    return buf.tobytes()
-
-
-# A hostile case writes its files into the inbox under ``tid`` and returns (name in failed/, words of the reason).
-Case = Callable[[Path, str, bytes], tuple[str, str]]
-
-
-def pair(json_data: bytes | str | dict[str, Any], image: bytes | None = None) -> Case:
-    def make(root: Path, tid: str, png: bytes) -> tuple[str, str]:
-        (root / f"{tid}.png").write_bytes(png if image is None else image)
-        data = json_data if not isinstance(json_data, dict) else json.dumps(json_data)
-        (root / f"{tid}.json").write_bytes(data.encode() if isinstance(data, str) else data)
-        return tid, ""
-
-    return make
-
-
-def words(case: Case, expected: str) -> Case:
-    def make(root: Path, tid: str, png: bytes) -> tuple[str, str]:
-        return case(root, tid, png)[0], expected
-
-    return make
-
-
-def value_case(expected: str, **changes: Any) -> Case:
-    def make(root: Path, tid: str, png: bytes) -> tuple[str, str]:
-        (root / f"{tid}.png").write_bytes(png)
-        text = json.dumps(doc(tid, **changes), allow_nan=True)
-        (root / f"{tid}.json").write_text(text, encoding="utf-8")
-        return tid, expected
-
-    return make
-
-
-def raw_doc(expected: str, old: str, new: str) -> Case:
-    """The good document's JSON text with ``old`` replaced by ``new`` (literals json.dumps never writes)."""
-
-    def make(root: Path, tid: str, png: bytes) -> tuple[str, str]:
-        (root / f"{tid}.png").write_bytes(png)
-        (root / f"{tid}.json").write_text(json.dumps(doc(tid)).replace(old, new), encoding="utf-8")
-        return tid, expected
-
-    return make
-
-
-def special(build: Callable[[Path, str, bytes], str], expected: str) -> Case:
-    def make(root: Path, tid: str, png: bytes) -> tuple[str, str]:
-        return build(root, tid, png), expected
-
-    return make
-
-
-def _fifo_json(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").write_bytes(png)
-    os.mkfifo(root / f"{tid}.json")
-    return tid
-
-
-def _fifo_image(root: Path, tid: str, png: bytes) -> str:
-    os.mkfifo(root / f"{tid}.png")
-    (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-    return tid
-
-
-def _directory_image(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").mkdir()
-    (root / f"{tid}.png" / "inside").write_bytes(png)
-    (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-    return tid
-
-
-def _directory_json(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").write_bytes(png)
-    (root / f"{tid}.json").mkdir()
-    return tid
-
-
-def _symlink_image(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").symlink_to("/etc/passwd")
-    (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-    return tid
-
-
-def _dangling_image(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").symlink_to(root / "nowhere.png")
-    (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-    return tid
-
-
-def _symlink_json(root: Path, tid: str, png: bytes) -> str:
-    (root / f"{tid}.png").write_bytes(png)
-    outside = root.parent / f"{tid}-outside.json"
-    outside.write_text(json.dumps(doc(tid)), encoding="utf-8")
-    (root / f"{tid}.json").symlink_to(outside)
-    return tid
-
-
-def _named(file_id: str, failed_as: str) -> Callable[[Path, str, bytes], str]:
-    def build(root: Path, tid: str, png: bytes) -> str:
-        (root / f"{file_id}.png").write_bytes(png)
-        (root / f"{file_id}.json").write_text(json.dumps(doc(file_id)), encoding="utf-8")
-        return failed_as
-
-    return build
-
-
-def _truncated(ext: str, keep: float) -> Callable[[Path, str, bytes], str]:
-    def build(root: Path, tid: str, png: bytes) -> str:
-        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-        assert image is not None
-        data = encoded(ext, image)
-        (root / f"{tid}.png").write_bytes(data[: int(len(data) * keep)])
-        (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-        return tid
-
-    return build
-
-
-def _corrupt_idat(root: Path, tid: str, png: bytes) -> str:
-    data = bytearray(png)
-    start = data.find(b"IDAT") + 4
-    data[start : start + 64] = bytes(64)  # the compressed stream is garbage; the CRC no longer matches
-    (root / f"{tid}.png").write_bytes(bytes(data))
-    (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-    return tid
-
-
-def _image_as(data: bytes) -> Callable[[Path, str, bytes], str]:
-    def build(root: Path, tid: str, png: bytes) -> str:
-        (root / f"{tid}.png").write_bytes(data)
-        (root / f"{tid}.json").write_text(json.dumps(doc(tid)), encoding="utf-8")
-        return tid
-
-    return build
-
-
-NAN = float("nan")
-GREY = np.full((H, W), 90, np.uint8)
-# An RLE-compressed 8-bit BMP header of 30000 x 30000 (its pixel data cannot be sized from the header).
-HUGE_BMP = b"BM" + struct.pack("<IHHI", 0, 0, 0, 54) + struct.pack("<IiiHHI", 40, 30000, 30000, 1, 8, 1) + bytes(24)
-NESTED = "[" * 100_000 + "]" * 100_000
-
-CASES: dict[str, Case] = {
-    # JSON files
-    "deep-nesting": words(pair('{"id": "x", "extra": ' + NESTED + "}"), "nested 100001 levels deep"),
-    "unterminated-string": words(pair('{"a": "' + "[" * 50 + "}"), "malformed JSON in"),
-    "5000-digit-integer": words(pair('{"encoder_count": ' + "7" * 5000 + "}"), "an integer of 5000 digits"),
-    "negative-long-integer": words(pair('{"x": -' + "1" * 150 + "}"), "an integer of 150 digits"),
-    "empty-json": words(pair(b""), "malformed JSON in {tid}.json: the file is empty"),
-    "json-not-object": words(pair("[1, 2, 3]"), "bad value in {tid}.json: JSON top level must be an object"),
-    "json-string": words(pair('"gangue"'), "top level must be an object, got str"),
-    "json-not-utf8": words(pair(b'{"class": "\xff\xfe"}'), "not UTF-8"),
-    "json-bom": words(pair("\ufeff" + json.dumps(doc("x"))), "malformed JSON in"),
-    "duplicate-key": words(pair('{"class": "gangue", "class": "coal"}'), "duplicate key 'class'"),
-    "nested-duplicate-key": words(
-        pair('{"target": {"box": [1, 2, 3, 4], "box": [0, 0, 9, 9]}}'), "duplicate key 'box'"
-    ),
-    "lone-surrogate-class": words(pair('{"class": "\\ud800"}'), "class '\\ud800' is not one of"),
-    "fifo-json": special(_fifo_json, "malformed JSON in {tid}.json: a FIFO, not a regular file"),
-    "directory-json": special(_directory_json, "a directory, not a regular file"),
-    "symlink-json": special(_symlink_json, "malformed JSON in {tid}.json: a symbolic link, not a regular file"),
-    # values
-    "size-nan": value_case("bad value in {tid}.json: size_mm[0] must be a finite number, got nan", size_mm=[NAN]),
-    "size-huge": value_case("size_mm[1] must lie in [0.001, 10000]", size_mm=[100.0, 1e300]),
-    "size-zero": value_case("size_mm must lie in", size_mm=0),
-    "size-string": value_case("size_mm must be a finite number, got 'big'", size_mm="big"),
-    "mm-per-px-nan": value_case("mm_per_px must be a finite number, got nan", mm_per_px=NAN),
-    "mm-per-px-bool": value_case("mm_per_px must be a finite number, got True", mm_per_px=True),
-    "mm-per-px-negative": value_case("mm_per_px must lie in", mm_per_px=-0.5),
-    "position-inf": value_case(
-        "belt_position_mm.x must be a finite number, got inf", belt_position_mm=[float("inf"), 0]
-    ),
-    "position-huge": value_case("belt_position_mm.y must lie in", belt_position_mm={"x": 1.0, "y": 1e12}),
-    "position-overflow": raw_doc("belt_position_mm.x must be a finite number, got inf", "812.5", "1e400"),
-    "count-big-int": raw_doc("encoder_count must be an integer in [0, 4294967296), got 99999", "123456", "9" * 99),
-    "position-big-int": value_case(
-        "belt_position_mm.x is an integer outside the 64-bit range", belt_position_mm=[2**70, 0]
-    ),
-    "count-nan": value_case("encoder_count must be an integer in [0, 4294967296), got nan", encoder_count=NAN),
-    "box-nan": value_case("target.box[2] must be a finite number", target={"box": [1, 2, NAN, 4]}),
-    "polygon-inf": value_case(
-        "target.polygon[1][0] must be a finite number", target={"polygon": [[0, 0], [float("-inf"), 5], [9, 9]]}
-    ),
-    "polygon-huge": value_case(
-        "target.polygon has 5000 points, more than spool.max_polygon_points (4096)", target={"polygon": [[1, 1]] * 5000}
-    ),
-    "extra-nan-deep": value_case("notes.scores[1] must be a finite number, got nan", notes={"scores": [1.0, NAN]}),
-    "extra-key-odd": value_case("['a b\\n'] must be a finite number", **{"a b\n": float("inf")}),
-    "extra-big-int": value_case("seq is an integer outside the 64-bit range", seq=2**64),
-    "id-not-string": value_case("id 42 does not match the file name", id=42),
-    "id-list": value_case("id ['hostile'] does not match", id=["hostile"]),
-    # file names
-    "trailing-newline-id": special(_named("t1\n", "t1_"), "invalid target id in file name 't1\\n.json'"),
-    "unicode-id": special(_named("tést", "t_st"), "invalid target id in file name 'tést.json'"),
-    "long-id": special(_named("a" * 65, "a" * 64), "invalid target id"),
-    # image files
-    "directory-image": special(_directory_image, "bad image {tid}.png: a directory, not a regular file"),
-    "fifo-image": special(_fifo_image, "bad image {tid}.png: a FIFO, not a regular file"),
-    "symlink-image": special(_symlink_image, "bad image {tid}.png: a symbolic link, not a regular file"),
-    "dangling-symlink-image": special(_dangling_image, "a symbolic link, not a regular file"),
-    "empty-image": special(_image_as(b""), "bad image {tid}.png: the file is empty"),
-    "huge-png": special(
-        _image_as(grey1_png(20000, 20000)), "20000x20000 is 400000000 pixels, more than spool.max_image_pixels"
-    ),
-    "huge-bmp-header": special(_image_as(HUGE_BMP), "30000x30000 is 900000000 pixels"),
-    "tiny-png": special(_image_as(encoded(".png", np.zeros((8, 300), np.uint8))), "image too small: 300x8"),
-    "truncated-png": special(_truncated(".png", 0.6), "PNG without its IEND chunk"),
-    "truncated-jpeg": special(_truncated(".jpg", 0.6), "JPEG without its end-of-image marker"),
-    "corrupt-png-data": special(_corrupt_idat, "unreadable image {tid}.png: the PNG data does not decode"),
-    "png-header-only": special(_image_as(b"\x89PNG\r\n\x1a\n\x00\x00"), "the header is cut short"),
-    "webp": special(_image_as(encoded(".webp", np.full((H, W, 3), 9, np.uint8))), "not a PNG, JPEG, BMP or TIFF file"),
-    "text-as-image": special(_image_as(b"hello, not an image at all"), "unreadable image {tid}.png: not a PNG"),
-    "16-bit-tiff": special(_image_as(encoded(".tiff", GREY.astype(np.uint16) * 256)), "8-bit, the header says 16-bit"),
-    "box-outside-header-size": special(
-        _image_as(encoded(".jpg", np.full((100, 120, 3), 50, np.uint8))), "outside the 120x100 recognition image"
-    ),
-}
-
-
-@pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
+@pytest.mark.parametrize("case", list(EVERY_CASE), ids=list(EVERY_CASE))
 def test_hostile_pair_fails_with_a_reason_and_the_next_good_pair_comes_through(
     spool: SpoolDirectory, png: bytes, case: str
 ) -> None:
     root = spool.root
     tid = "hostile"
-    failed_as, expected = CASES[case](root, tid, png)
+    failed_as, expected = EVERY_CASE[case](root, tid, png)
     expected = expected.replace("{tid}", tid)
     for good in ("good-a", "zz-good"):
         (root / f"{good}.png").write_bytes(png)
