@@ -338,7 +338,9 @@ class SpoolDirectory:
             stem = entry.name.rsplit(".", 1)[0] if "." in entry.name else entry.name
             g = groups.setdefault(stem, [0.0, 0, []])
             g[0] = max(g[0], st.st_mtime)
-            g[1] += st.st_size
+            # What the file holds on disk: a sparse file (a hostile pair can be one) counts its blocks, not the
+            # size it claims, or one such file would make the size cap delete every other outcome.
+            g[1] += min(st.st_size, st.st_blocks * 512)
             g[2].append(Path(entry.path))
         return sorted(((g[0], g[1], g[2]) for g in groups.values()), key=lambda g: g[0])
 

@@ -289,6 +289,24 @@ def test_retention_prunes_by_age_then_by_size_oldest_first(tmp_path: Path) -> No
     assert spool.prune(now).removed == 0
 
 
+def test_a_sparse_file_counts_what_it_holds_on_disk(tmp_path: Path) -> None:
+    """A refused pair whose image claims 64 GB but holds nothing on disk: the size cap of failed/ must not delete
+    every older outcome to make room for it."""
+    settings = SpoolSettings(directory=tmp_path / "spool", failed_max_mb=1)
+    spool = SpoolDirectory(settings, CLASSES)
+    failed = spool.root / "failed"
+    now = time.time()
+    for k in range(3):
+        p = failed / f"old{k}.reason"
+        p.write_text("not found: few_inliers\n")
+        os.utime(p, (now - 3600 * (k + 2), now - 3600 * (k + 2)))
+    with (failed / "bomb.png").open("wb") as f:
+        f.truncate(64 << 30)
+    result = spool.prune(now)
+    assert result.removed == 0
+    assert sorted(p.name for p in failed.iterdir()) == ["bomb.png", "old0.reason", "old1.reason", "old2.reason"]
+
+
 # ----------------------------------------------------------------------------------- the service
 
 
