@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-import time
+from functools import partial
 
 import cv2
 import numpy as np
@@ -237,14 +237,12 @@ def test_preparation_yields_before_each_turned_extraction(imssp: Locator, render
     )
     for loc, extractions in ((imssp, 1), (ahead, 9)):  # the unturned copy; with the probes ahead, eight more
         calls: list[float] = []
-        prepared = loc.prepare(rec, polygon, lambda: calls.append(time.perf_counter()))
+        prepared = loc.prepare(rec, polygon, partial(calls.append, 0.0))
         copies: TurnedCopies = prepared.features
         assert sorted(copies.full) == [0] and len(copies.probes) == extractions - 1
         assert len(calls) == extractions  # the second opinion is detected only when it is asked
-        plain = loc.prepare(rec, polygon)
-        for a, b in zip(
-            copies.probes + [copies.full[0]], plain.features.probes + [plain.features.full[0]], strict=True
-        ):
+        plain: TurnedCopies = loc.prepare(rec, polygon).features
+        for a, b in zip([*copies.probes, copies.full[0]], [*plain.probes, plain.full[0]], strict=True):
             assert np.array_equal(a.features.keypoints, b.features.keypoints)
 
 
