@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import bisect
 import itertools
-import math
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -57,19 +56,10 @@ class EncoderTrack:
     """Thread-safe history of timestamped, unwrapped encoder samples."""
 
     def __init__(
-        self,
-        bits: int = 32,
-        history_s: float = 10.0,
-        speed_window_s: float = 0.5,
-        max_uncertainty_s: float = 1.0,
-        max_uncertainty_counts: float = math.inf,
+        self, bits: int = 32, history_s: float = 10.0, speed_window_s: float = 0.5, max_uncertainty_s: float = 1.0
     ) -> None:
-        """``max_uncertainty_s`` bounds a sample's timestamp uncertainty in time, ``max_uncertainty_counts``
-        in belt travel (uncertainty x the belt's speed): on a fast belt a sample whose time is a little
-        uncertain is far off in position."""
         self.bits = bits
         self.max_uncertainty_s = max_uncertainty_s
-        self.max_uncertainty_counts = max_uncertainty_counts
         self.rejected = 0  # samples dropped for a too uncertain timestamp
         self.modulus = 1 << bits
         self.history_s = history_s
@@ -88,9 +78,6 @@ class EncoderTrack:
         with self._lock:
             if self._times and sample.host_time <= self._times[-1]:
                 return  # out of order or duplicate: the older reading adds nothing
-            if sample.uncertainty_s * self._recent_speed() > self.max_uncertainty_counts:
-                self.rejected += 1
-                return
             if self._last_raw is None:
                 unwrapped = sample.count
             else:
@@ -102,15 +89,6 @@ class EncoderTrack:
             while len(self._times) > 2 and self._times[0] < horizon:
                 self._times.popleft()
                 self._counts.popleft()
-
-    def _recent_speed(self) -> float:
-        """|counts per second| over the last few samples (under the lock): cheap, for the uncertainty bound."""
-        n = len(self._times)
-        if n < 2:
-            return 0.0
-        k = max(0, n - 9)
-        dt = self._times[-1] - self._times[k]
-        return abs(self._counts[-1] - self._counts[k]) / dt if dt > 0 else 0.0
 
     def latest(self) -> tuple[float, int] | None:
         with self._lock:

@@ -81,8 +81,6 @@ encoder:
   poll_hz: 200.0
   # Samples whose round trip / 2 exceeds 2.5 ms are dropped: their timestamp is too uncertain.
   max_sample_uncertainty_s: 0.0025
-  # 3 mm of the 5 mm grasp budget (the locator takes about 1): on a fast belt a slightly late sample is far off.
-  max_sample_uncertainty_mm: 3.0
   modbus:
     # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10

@@ -337,16 +337,3 @@ def test_count_between_samples_only_interpolates_between_close_samples() -> None
     assert track.count_between_samples(11.2, 0.1) is None  # the gap around 11.2 s is too wide to trust
     assert track.count_between_samples(11.2, 1.0) == pytest.approx(start + 8000 + 0.4 * 4000)
     assert track.count_between_samples(10.2, 0.01) is None  # older than the history: not known any more
-
-
-def test_a_sample_too_uncertain_in_belt_travel_is_not_used() -> None:
-    """Half a round trip of 1 ms is 1.65 counts of travel at 1650 counts/s, 5 at 5000: with a bound of 2.5 counts
-    the fast belt's sample is dropped, the slow belt's kept."""
-    for speed, kept in ((1650.0, True), (5000.0, False)):
-        track = EncoderTrack(max_uncertainty_s=0.0025, max_uncertainty_counts=2.5)
-        for k in range(10):
-            track.add(EncoderSample(host_time=k * 0.01, count=round(k * 0.01 * speed)))
-        before = track.rejected
-        track.add(EncoderSample(host_time=0.1, count=round(0.1 * speed), uncertainty_s=0.001))
-        assert (track.rejected == before) is kept, speed
-        assert (track.latest() == (0.1, round(0.1 * speed))) is kept

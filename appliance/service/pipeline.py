@@ -163,7 +163,6 @@ class Service:
             config.tracking.encoder_bits,
             speed_window_s=config.tracking.speed_window_s,
             max_uncertainty_s=config.encoder.max_sample_uncertainty_s,
-            max_uncertainty_counts=config.encoder.max_sample_uncertainty_mm * self.calibration.counts_per_mm,
         )
         self.tracker = Tracker(
             self.track,
