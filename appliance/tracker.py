@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import math
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -66,6 +67,7 @@ class EncoderTrack:
         self.speed_window_s = speed_window_s
         self._times: deque[float] = deque()
         self._counts: deque[int] = deque()
+        self._uncertainties: deque[float] = deque()  # each sample's timestamp uncertainty (s)
         self._last_raw: int | None = None
         self._lock = threading.Lock()
 
@@ -85,10 +87,12 @@ class EncoderTrack:
             self._last_raw = sample.count
             self._times.append(sample.host_time)
             self._counts.append(unwrapped)
+            self._uncertainties.append(sample.uncertainty_s)
             horizon = sample.host_time - self.history_s
             while len(self._times) > 2 and self._times[0] < horizon:
                 self._times.popleft()
                 self._counts.popleft()
+                self._uncertainties.popleft()
 
     def latest(self) -> tuple[float, int] | None:
         with self._lock:
@@ -139,20 +143,39 @@ class EncoderTrack:
             ref_t, ref_c = (self._times[-1], self._counts[-1]) if i > 0 else (self._times[0], self._counts[0])
         return ref_c + self.speed_counts_per_s(ref_t) * (t - ref_t)
 
-    def count_between_samples(self, t: float, max_gap_s: float) -> float | None:
-        """Unwrapped count at host time ``t``, interpolated between the two samples around it when they lie
-        at most ``max_gap_s`` apart; None otherwise (no sample after ``t`` yet, ``t`` older than the
-        history, or the samples too sparse): never extrapolated."""
+    def count_between_samples(self, t: float, max_gap_s: float, max_error_counts: float = math.inf) -> float | None:
+        """Unwrapped count at host time ``t``, interpolated between two samples around it at most
+        ``max_gap_s`` apart whose timestamps are certain to ``max_error_counts`` of belt travel (a sample's
+        time uncertainty x the belt's speed there: on a fast belt a slightly late reading is far off); None
+        when there are no such samples (no sample after ``t`` yet, ``t`` older than the history, the
+        samples too sparse or too uncertain): never extrapolated.
+
+        Samples too uncertain are skipped, not dropped: the next frame may find certain ones around it."""
         with self._lock:
-            i = bisect.bisect_left(self._times, t)
-            if i < len(self._times) and self._times[i] == t:
-                return float(self._counts[i])
-            if not 0 < i < len(self._times):
+            times, counts, unc = self._times, self._counts, self._uncertainties
+            i = bisect.bisect_left(times, t)
+            lo = bisect.bisect_left(times, t - max_gap_s)
+            hi = bisect.bisect_right(times, t + max_gap_s) - 1
+            if hi <= lo or not lo <= i <= hi:
                 return None
-            t0, t1 = self._times[i - 1], self._times[i]
-            if t1 - t0 > max_gap_s:
+            # The belt's speed around t from the outermost samples within the gap: a few milliseconds of
+            # timestamp error over up to 2 x max_gap_s barely move it.
+            speed = abs(counts[hi] - counts[lo]) / (times[hi] - times[lo])
+
+            def certain(j: int) -> bool:
+                return unc[j] * speed <= max_error_counts
+
+            if times[i] == t and certain(i):
+                return float(counts[i])
+            j = i - 1
+            while j >= lo and not certain(j):
+                j -= 1
+            k = i
+            while k <= hi and not certain(k):
+                k += 1
+            if j < lo or k > hi or times[k] - times[j] > max_gap_s:
                 return None
-            c0, c1 = self._counts[i - 1], self._counts[i]
+            t0, t1, c0, c1 = times[j], times[k], counts[j], counts[k]
         return c0 + (c1 - c0) * (t - t0) / (t1 - t0)
 
     def has_sample_after(self, t: float) -> bool:

@@ -81,6 +81,8 @@ encoder:
   poll_hz: 200.0
   # Samples whose round trip / 2 exceeds 2.5 ms are dropped: their timestamp is too uncertain.
   max_sample_uncertainty_s: 0.0025
+  # A frame's count is only as exact as its samples' timestamps: 2.5 mm of travel leaves half the 5 mm grasp budget.
+  max_sample_uncertainty_mm: 2.5
   modbus:
     # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10

@@ -95,3 +95,15 @@ def test_encoder_samples_too_sparse_around_the_exposure_refuse_the_target(tmp_pa
     assert summary["received_by_plc"] == 0, summary
     reasons = _reasons(tmp_path)
     assert len(reasons) == 3 and all(r.startswith("stale_encoder: ") for r in reasons.values()), reasons
+
+
+@pytest.mark.slow
+def test_encoder_samples_whose_timestamps_are_uncertain_in_belt_travel_refuse_the_target(tmp_path: Path) -> None:
+    # Every Modbus poll takes some time, so with no travel allowed for a sample's timestamp uncertainty on a
+    # running belt no frame count is trusted and no grasp is written.
+    settings = {"locator": {"backend": "classical"}, "encoder": {"max_sample_uncertainty_mm": 0.0}}
+    summary = run_demo(targets=2, seed=5, state_dir=tmp_path, quiet=True, settings=settings)
+    assert summary["received_by_plc"] == 0, summary
+    reasons = _reasons(tmp_path)
+    assert len(reasons) == 2, reasons
+    assert all(r.startswith("stale_encoder: ") and "certain to 0 mm" in r for r in reasons.values()), reasons

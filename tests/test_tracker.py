@@ -337,3 +337,29 @@ def test_count_between_samples_only_interpolates_between_close_samples() -> None
     assert track.count_between_samples(11.2, 0.1) is None  # the gap around 11.2 s is too wide to trust
     assert track.count_between_samples(11.2, 1.0) == pytest.approx(start + 8000 + 0.4 * 4000)
     assert track.count_between_samples(10.2, 0.01) is None  # older than the history: not known any more
+
+
+def test_count_between_samples_skips_samples_whose_timestamp_is_too_uncertain_for_the_belt_speed() -> None:
+    track = EncoderTrack(bits=32, history_s=1.0)
+    for i in range(201):  # 10.0 .. 11.0 s, every 5 ms, 8000 counts/s; two slow polls around 10.5025 s
+        track.add(EncoderSample(10.0 + i * 0.005, 1000 + 40 * i, uncertainty_s=0.002 if i in (100, 101) else 0.0001))
+    # 2 ms at 8000 counts/s is 16 counts of travel: too uncertain for a 10-count bound, so the certain
+    # samples 5 ms further out bracket the exposure instead.
+    assert track.count_between_samples(10.5025, 0.02, max_error_counts=10) == pytest.approx(1000 + 4020)
+    assert track.count_between_samples(10.5025, 0.012, max_error_counts=10) is None  # 15 ms apart: too sparse
+    assert track.count_between_samples(10.5025, 0.012, max_error_counts=20) == pytest.approx(1000 + 4020)
+    # A stopped belt makes any timestamp certain in travel.
+    track.add(EncoderSample(11.1, 1000 + 8000, uncertainty_s=0.002))
+    track.add(EncoderSample(11.2, 1000 + 8000, uncertainty_s=0.002))
+    assert track.count_between_samples(11.15, 0.1, max_error_counts=1) == 1000 + 8000
+
+
+def test_a_burst_of_uncertain_samples_does_not_lock_out_later_ones() -> None:
+    track = EncoderTrack(bits=32, history_s=5.0)
+    t = 0.0
+    for i in range(400):  # 2 s at 8000 counts/s, the middle second polled slowly
+        slow = 100 <= i < 300
+        track.add(EncoderSample(t, 40 * i, uncertainty_s=0.002 if slow else 0.0001))
+        t += 0.005
+    assert track.count_between_samples(1.0025, 0.02, max_error_counts=10) is None
+    assert track.count_between_samples(1.8025, 0.02, max_error_counts=10) == pytest.approx(40 * 360.5)

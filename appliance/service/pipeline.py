@@ -623,11 +623,13 @@ class Service:
 
     def _frame_count(self, frame: Frame) -> float | None:
         """The unwrapped encoder count at the frame's exposure, from the samples around it (waiting briefly
-        for the one after it); None when they are not both there within tracking.max_count_gap_s."""
+        for the one after it); None when there are no two within tracking.max_count_gap_s whose timestamps
+        are certain to encoder.max_sample_uncertainty_mm of belt travel."""
         gap = self.config.tracking.max_count_gap_s
+        max_error = self.config.encoder.max_sample_uncertainty_mm * self.calibration.counts_per_mm
         give_up = frame.host_time + gap + COUNT_WAIT_EXTRA_S
         while True:
-            count = self.track.count_between_samples(frame.host_time, gap)
+            count = self.track.count_between_samples(frame.host_time, gap, max_error)
             if count is not None or time.monotonic() >= give_up or self._stop.is_set():
                 return count
             time.sleep(0.001)
@@ -639,7 +641,10 @@ class Service:
         if count is None:
             gap = self.config.tracking.max_count_gap_s
             for t in due:
-                detail = f"no encoder samples within {gap:g} s around the exposure of frame {frame.frame_id}"
+                detail = (
+                    f"no encoder samples within {gap:g} s around the exposure of frame {frame.frame_id} with "
+                    f"timestamps certain to {self.config.encoder.max_sample_uncertainty_mm:g} mm of belt travel"
+                )
                 self._refuse(t.target.target_id, "stale_encoder", detail)
         else:
             deadline = frame.host_time + self.config.plc.max_target_age_s

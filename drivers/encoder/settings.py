@@ -22,5 +22,11 @@ class EncoderSettings:
     max_sample_uncertainty_s: float = setting(
         0.0025, doc="Polled samples whose round trip / 2 exceeds this are not used (timestamp too uncertain)", min=0
     )
+    max_sample_uncertainty_mm: float = setting(
+        2.5,
+        doc="A frame's count comes only from samples whose timestamp uncertainty x the belt speed is at most "
+        "this much belt travel (else stale_encoder)",
+        min=0,
+    )
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
     can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
