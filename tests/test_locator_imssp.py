@@ -91,6 +91,16 @@ def test_finds_a_rock_any_way_up(imssp: Locator, renderer: SceneRenderer, seed: 
     assert result.scores is not None and np.all(np.diff(result.scores[: result.matches]) <= 0)
 
 
+@pytest.mark.parametrize("box", [(1416, 300, 1500, 666), (500, -300, 866, 24)])
+def test_a_search_region_cut_to_a_strip_at_the_edge_of_the_view_is_refused(
+    imssp: Locator, renderer: SceneRenderer, box: tuple[int, int, int, int]
+) -> None:
+    # The view cuts the box to 24 px: too small for the extractor, refused without an error.
+    rec, polygon, sort, _ = render_pair(renderer, 1, 0)
+    result = imssp.locate(rec, polygon, sort, box, SCALE_HINT)
+    assert not result.found and result.reason == "empty_search_region", result.summary()
+
+
 def test_homography_support_counts_the_matches_one_homography_explains() -> None:
     rng = np.random.default_rng(0)
     h = np.array([[0.9, -0.3, 40.0], [0.3, 0.9, -10.0], [2e-4, 0.0, 1.0]])

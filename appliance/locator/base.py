@@ -22,6 +22,8 @@ from appliance.locator.types import Box, LocateResult, MatchSet, MatchStage, Pre
 
 class Locator(ABC):
     backend_name = "abstract"
+    # A search region narrower or lower than this (a target at the edge of the view) has nothing to match.
+    min_search_side_px = 16
 
     def __init__(self, settings: LocatorSettings) -> None:
         self.settings = settings
@@ -107,7 +109,7 @@ class Locator(ABC):
         h, w = sorting.shape[:2]
         x0, y0, x1, y1 = search_box if search_box is not None else (0, 0, w, h)
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        if x1 - x0 < 16 or y1 - y0 < 16:
+        if x1 - x0 < self.min_search_side_px or y1 - y0 < self.min_search_side_px:
             return self._miss("empty_search_region", 0, 0, (0, 0), {"total": elapsed_ms(t0)})
         crop = sorting[y0:y1, x0:x1]
         timings: dict[str, float] = {}

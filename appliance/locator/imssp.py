@@ -34,7 +34,7 @@ from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography, unscale_points
 from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.locator.types import MatchSet, PreparedTarget
-from appliance.models.runtime import Features, OnnxSettings, load_models
+from appliance.models.runtime import MIN_IMAGE_SIDE, Features, OnnxSettings, load_models
 
 # Copies this near the nearest one's turn rank by evidence, not angle: near half-way the farther one can match better.
 TURN_TIE_DEG = 15.0
@@ -121,6 +121,7 @@ def _unturn(points: np.ndarray, angle: float, w: int, h: int) -> np.ndarray:
 
 class ImsspLocator(Locator):
     backend_name = "imssp"
+    min_search_side_px = MIN_IMAGE_SIDE  # the extractor's smallest image
 
     def __init__(self, settings: LocatorSettings) -> None:
         super().__init__(settings)
