@@ -124,6 +124,18 @@ def test_config_check_says_ok_or_lists_every_error(tmp_path: Path) -> None:
     ]
 
 
+def test_config_check_reports_a_settings_class_own_check_at_its_key(tmp_path: Path) -> None:
+    msrcr = "imssp: {msrcr: {weights: [0.5, 0.5]}}"  # two weights for the three default sigmas
+    cfg = calibrated_config(tmp_path, f"locator: {{backend: classical, {msrcr}}}\nplc: {{max_target_age_s: .nan}}\n")
+    out = gangue("config", "check", str(cfg))
+    assert out.returncode == EX_CONFIG, out.stderr
+    assert out.stdout.splitlines() == [
+        f"{cfg}: locator.imssp.msrcr: need one weight per sigma, got (15.0, 80.0, 250.0) / (0.5, 0.5)",
+        f"{cfg}: plc.max_target_age_s: nan is not a finite number",
+    ]
+    assert "Traceback" not in out.stderr
+
+
 def test_config_check_reads_the_files_the_configuration_names(tmp_path: Path) -> None:
     cfg = calibrated_config(tmp_path, f"plc: {{modbus: {{register_map: {tmp_path / 'no-map.yaml'}}}}}\n")
     (tmp_path / "calibration.yaml").write_text("version: 1\n")

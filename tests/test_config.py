@@ -363,6 +363,49 @@ def test_a_check_across_keys_is_left_out_when_one_of_its_keys_is_bad(tmp_path: P
     assert [e.key for e in info.value.errors] == ["plc.modbus.reconnect_delay_s"]
 
 
+MSRCR = "locator.imssp.msrcr"
+
+
+def test_a_settings_class_own_check_is_reported_at_its_section_with_the_other_errors(tmp_path: Path) -> None:
+    data = with_key(MINIMAL, f"{MSRCR}.weights", [0.5, 0.5])  # two weights for the three default sigmas
+    data = with_key(data, "encoder.poll_hz", 0)
+    path = write_yaml(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    got = {e.key: e.message for e in info.value.errors}
+    assert set(got) == {MSRCR, "encoder.poll_hz"}
+    assert got[MSRCR] == "need one weight per sigma, got (15.0, 80.0, 250.0) / (0.5, 0.5)"
+    assert f"\n  {MSRCR}: need one weight per sigma" in str(info.value)
+    assert all(e.file == str(path) for e in info.value.errors)
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"sigmas": [15.0, 80.0], "weights": [1.0]}, "need one weight per sigma, got (15.0, 80.0) / (1.0,)"),
+        ({"sigmas": [], "weights": []}, "need one weight per sigma, got () / ()"),
+        ({"sigmas": [0.0, 80.0], "weights": [0.5, 0.5]}, "sigmas must be > 0, got (0.0, 80.0)"),
+        ({"lclip": 200.0, "hclip": 100.0}, "need 0 <= lclip < hclip <= 255, got 200.0, 100.0"),
+    ],
+)
+def test_every_check_of_the_msrcr_settings_is_a_config_error_at_its_key(
+    tmp_path: Path, values: dict[str, Any], message: str
+) -> None:
+    data = MINIMAL
+    for name, value in values.items():
+        data = with_key(data, f"{MSRCR}.{name}", value)
+    err = raises_config_error(write_yaml(tmp_path, data), MSRCR)
+    assert err.message == message
+
+
+def test_a_settings_class_own_check_is_left_out_when_one_of_its_keys_is_bad(tmp_path: Path) -> None:
+    data = with_key(MINIMAL, f"{MSRCR}.sigmas", "wide")  # refused: the default three sigmas stand in for it
+    data = with_key(data, f"{MSRCR}.weights", [0.5, 0.5])
+    with pytest.raises(ConfigError) as info:
+        load_config(write_yaml(tmp_path, data))
+    assert [e.key for e in info.value.errors] == [f"{MSRCR}.sigmas"]
+
+
 def test_unknown_key_suggests_the_nearest(tmp_path: Path) -> None:
     err = raises_config_error(
         write_yaml(tmp_path, with_key(MINIMAL, "tracking.trigger_lin_mm", 3)), "tracking.trigger_lin_mm"

@@ -209,9 +209,6 @@ def test_config_with_any_values_loads_or_refuses(changes: list[tuple[tuple[Any, 
     except ConfigError as exc:
         assert exc.file == "fuzz.yaml" and all(e.message for e in exc.errors)
         return
-    except GangueError as exc:  # a settings class's own cross-field check (MsrcrSettings: weights per sigma)
-        assert str(exc)
-        return
     assert isinstance(config, ApplianceConfig)
 
 

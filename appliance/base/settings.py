@@ -2,7 +2,8 @@
 
 Every section of the configuration is a frozen dataclass whose fields carry a default, a one-line
 doc and optional bounds. ``build`` walks a mapping against such a class, rejects unknown keys and
-names the file and the dotted key path of anything that is wrong.
+names the file and the dotted key path of anything that is wrong: a class's own check across its fields
+(``__post_init__`` raising ValueError or GangueError) is reported at the key path of its section.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
-from appliance.base.errors import ConfigError
+from appliance.base.errors import ConfigError, GangueError
 
 T = TypeVar("T")
 
@@ -87,6 +88,7 @@ def _build(cls: type[T], data: Any, key: str, ctx: _Context) -> T:
         raise ctx.error(key, f"expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    known = len(ctx.errors)  # errors found before this section's own
     for name in sorted(set(data) - set(fields), key=str):
         close = closest(str(name), list(fields))
         hint = f"did you mean {close!r}? " if close else ""
@@ -125,7 +127,15 @@ def _build(cls: type[T], data: Any, key: str, ctx: _Context) -> T:
                 failed = True
     if failed:
         raise _Invalid
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (GangueError, ValueError) as exc:  # the class's own check across its fields (__post_init__)
+        if len(ctx.errors) > known:
+            raise _Invalid from None  # it judged a default standing in for a bad value, reported already
+        message = str(exc).removeprefix(f"{cls.__name__}: ") or type(exc).__name__
+        raise ctx.error(key, message) from None
 
 
 def closest(name: str, valid: list[str]) -> str | None:
