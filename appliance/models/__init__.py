@@ -10,9 +10,8 @@ Importing this package imports neither torch nor onnxruntime.
 
 from __future__ import annotations
 
-from pathlib import Path
+from appliance.base.paths import MODELS_DIR  # the shipped models (source tree or installed wheel)
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"  # the repository's shipped models
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = 1
 EXTRACTOR_NAME = "xfeat"
