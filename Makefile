@@ -12,13 +12,16 @@ CONSTRAINTS := constraints.txt
 # camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv.
 APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config
 
-.PHONY: demo test test-export lint typecheck venv system-packages clean doc-tables install lock
+# NO_APT=1: leave the system's packages alone (make says what it would have installed).
+NO_APT ?=
+
+.PHONY: demo test test-export lint typecheck venv system-packages clean doc-tables install lock dist
 
 # Order-only on system-packages: PyGObject (the aravis extra) builds against Debian's headers. Without
 # them (not root, no apt) the rest installs and the Aravis tests skip, or fail under CI.
 $(STAMP): pyproject.toml $(CONSTRAINTS) | system-packages
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q --upgrade pip 'setuptools>=77'
 	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev,aravis]' || { echo "note: the aravis extra (PyGObject) did not install; GenICam cameras unavailable"; $(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev]'; }
 	touch $(STAMP)
 
@@ -28,7 +31,10 @@ system-packages:
 	@if [ -n "$(APT_PACKAGES)" ]; then \
 	  missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	  if [ -n "$$missing" ]; then \
-	    if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    if [ -n "$(NO_APT)" ]; then \
+	      echo "NO_APT=1: not installing the missing Debian packages:$$missing (tests that need them skip outside CI)"; \
+	    elif command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	      echo "apt-get install:$$missing (Debian packages the tests use; NO_APT=1 skips this)"; \
 	      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	    else echo "note: missing Debian packages:$$missing (tests that need them skip outside CI)"; fi; \
 	  fi; \
@@ -50,6 +56,16 @@ test: $(STAMP) system-packages lint
 # place them (systemd/install.sh; DESTDIR=... stages a tree, PREFIX=/opt/gangue is the app's venv).
 install:
 	DESTDIR="$(DESTDIR)" PREFIX="$(or $(PREFIX),/opt/gangue)" PYTHON="$(PYTHON)" sh systemd/install.sh
+
+# The wheel (models, configuration example, register map and DBC inside: setup.py) and the offline bundle
+# dist/gangue-<version>-bundle.tar.gz: that wheel, a wheelhouse of every dependency at its constraints.txt
+# version (downloaded here, for this machine's Python and architecture), the units and systemd/install.sh,
+# which installs it on a sorter without network access (tools/bundle.py).
+dist: $(STAMP)
+	rm -rf build dist/wheelhouse dist/gangue_appliance-*.whl dist/gangue-*
+	$(PY) -m pip wheel -q --no-deps --no-build-isolation -w dist .
+	$(PY) -m pip download -q --only-binary=:all: -c $(CONSTRAINTS) -d dist/wheelhouse dist/gangue_appliance-*.whl
+	$(PY) tools/bundle.py --wheelhouse dist/wheelhouse --out dist
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -2,8 +2,13 @@
 # Install the gangue appliance as a package would (run as root, or with DESTDIR to stage a package).
 #
 #   sudo make install                      # or: sudo systemd/install.sh
+#   sudo gangue-<version>/systemd/install.sh   # from the offline bundle of `make dist`: no network needed
 #   make install DESTDIR=/tmp/stage        # staged tree only (no venv, no systemctl), for packaging
 #   sudo systemctl enable --now gangue
+#
+# From the source tree the venv is installed from the package index; from a bundle (a wheelhouse/ next
+# to systemd/) from its wheels only (pip --no-index). The venv sees the system's site packages: Debian's
+# python3-gi with gir1.2-aravis-0.8 gives GenICam cameras, so PYTHON must be the python3 they are for.
 #
 # Places:
 #   /opt/gangue/                       the application in its own venv (skipped with DESTDIR or NO_VENV=1)
@@ -26,6 +31,17 @@ NO_VENV=${NO_VENV:-}
 UNITDIR=/usr/lib/systemd/system
 ETC=/etc/gangue
 SHARE=/usr/share/gangue
+WHEELHOUSE="$SRC/wheelhouse"
+
+if [ -z "$DESTDIR" ] && [ -z "$NO_VENV" ] && [ -d "$WHEELHOUSE" ]; then
+    # Compiled wheels (numpy, OpenCV, ONNX Runtime) run on the Python and machine they were built for.
+    want=$(cat "$WHEELHOUSE/TARGET")
+    have=$("$PYTHON" -c 'import platform, sys; print(f"cp{sys.version_info.major}{sys.version_info.minor} {platform.machine()}")')
+    if [ "$want" != "$have" ]; then
+        echo "error: $WHEELHOUSE holds wheels for $want, but $PYTHON is $have (build the bundle on a machine like this one)" >&2
+        exit 1
+    fi
+fi
 
 inst() { # mode src dest
     install -D -m "$1" "$2" "$DESTDIR$3"
@@ -68,14 +84,33 @@ rm -f "$conf_tmp"
 
 if [ -n "$DESTDIR" ] || [ -n "$NO_VENV" ]; then
     echo "staged only: install the application on the target with"
-    echo "  $PYTHON -m venv $PREFIX && $PREFIX/bin/pip install -c $SHARE/constraints.txt gangue-appliance (wheel of this tree: pip wheel $SRC)"
+    echo "  $PYTHON -m venv --system-site-packages $PREFIX &&"
+    echo "  $PREFIX/bin/pip install --no-index --find-links WHEELHOUSE -c $SHARE/constraints.txt gangue-appliance"
+    echo "  (WHEELHOUSE: the wheelhouse/ of the bundle of \`make dist\`)"
     exit 0
 fi
-test -x "$PREFIX/bin/python" || "$PYTHON" -m venv "$PREFIX"
-"$PREFIX/bin/pip" install -q --upgrade pip
-# The exact versions the tests passed with (constraints.txt, `make lock`), not whatever is newest today.
-"$PREFIX/bin/pip" install -q -c "$SRC/constraints.txt" "$SRC"
+if ! test -x "$PREFIX/bin/python"; then
+    "$PYTHON" -m venv --system-site-packages "$PREFIX" || {
+        echo "error: $PYTHON -m venv failed (Debian: the python3-venv package)" >&2
+        exit 1
+    }
+fi
+# The exact versions the tests passed with (constraints.txt, `make lock`), not whatever is newest today;
+# they go into the venv ahead of any the system has.
+if [ -d "$WHEELHOUSE" ]; then
+    "$PREFIX/bin/pip" install -q --no-index --find-links "$WHEELHOUSE" -c "$SRC/constraints.txt" --upgrade \
+        "$WHEELHOUSE"/gangue_appliance-*.whl
+else
+    "$PREFIX/bin/pip" install -q --upgrade pip
+    "$PREFIX/bin/pip" install -q -c "$SRC/constraints.txt" "$SRC"
+fi
 echo "installed the application into $PREFIX"
+if "$PREFIX/bin/python" -c 'import gi; gi.require_version("Aravis", "0.8"); from gi.repository import Aravis' 2>/dev/null; then
+    echo "GenICam cameras: Aravis 0.8 through the system's python3-gi"
+else
+    echo "note: no GenICam cameras (camera.backend: aravis): install Debian's python3-gi and gir1.2-aravis-0.8"
+    echo "      for $PYTHON, then run this again; V4L2 cameras work without them"
+fi
 if command -v systemd-sysusers >/dev/null 2>&1; then systemd-sysusers /usr/lib/sysusers.d/gangue.conf; fi
 if command -v systemd-tmpfiles >/dev/null 2>&1; then systemd-tmpfiles --create /usr/lib/tmpfiles.d/gangue.conf; fi
 if [ -d /run/systemd/system ]; then systemctl daemon-reload; fi
