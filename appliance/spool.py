@@ -5,16 +5,20 @@ Protocol (also in docs/integrator.md): the recognition system writes ``<id>.png`
 the commit marker. The appliance claims a pair by atomically renaming the JSON and then the image
 into ``claimed/``; when a target is finished both go to ``done/``, or to ``failed/`` together with
 ``<id>.reason``. On start, pairs left in ``claimed/`` by a crash go back to the inbox so they are
-processed again. Every rename is followed by an fsync of the directories it changed, and every
-``.reason`` file is fsync'ed with its directory (``appliance.base.storage``), so a claim or an outcome
-that the service acted on survives a power cut. A ``.reason`` that cannot be written (a full disk)
-is logged with the reason and counted in ``write_errors``; the pair still moves, and the caller's
-thread carries on (``finish`` never raises).
+processed again. What no pair takes (an image whose JSON has not come; any name but ``<id>.png`` /
+``<id>.json``, a temporary name left behind, a directory or a FIFO among them) goes to ``failed/`` with a
+``.reason`` once it has stood in the inbox unchanged for ``spool.orphan_after_s``, as ``<id>.png`` or
+``<safe name>.junk``; it is judged by lstat alone, never opened or followed. Every rename is followed
+by an fsync of the directories it changed, and every ``.reason`` file is fsync'ed with its directory
+(``appliance.base.storage``), so a claim or an outcome that the service acted on survives a power cut.
+A ``.reason`` that cannot be written (a full disk) is logged with the reason and counted in
+``write_errors``; the pair still moves, and the caller's thread carries on (``finish`` never raises).
 
 Retention (``prune``): ``done/`` and ``failed/`` keep outcomes up to an age and a total size each
 (``spool.done_max_age_days`` / ``done_max_mb``, ``failed_...``); the oldest outcomes (by the newest
-mtime of their files) go first. ``pause_claims``: while the disk is short of space the service
-claims nothing new (the pairs wait in the inbox, untouched) and still finishes what it holds.
+mtime of their files) go first, a directory refused whole with all it holds. ``pause_claims``: while
+the disk is short of space the service claims nothing new (the pairs wait in the inbox, untouched)
+and still finishes what it holds.
 
 Every pair is hostile until proven otherwise. The caller's thread (the service's control thread) only
 lists the inbox and renames: at most ``max_claims_per_poll`` pairs per poll, and no more while that
@@ -37,6 +41,7 @@ import math
 import os
 import queue
 import re
+import shutil
 import stat
 import struct
 import threading
@@ -57,6 +62,9 @@ log = logging.getLogger("appliance.spool")
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # matched in full (re.fullmatch)
 SUBDIRS = ("claimed", "done", "failed")
+# Never taken for a stray file: the spool's own directories, and a file system's own when the spool is one.
+NOT_STRAY = frozenset((*SUBDIRS, "lost+found"))
+ID_CHARS = "1-64 characters of A-Z a-z 0-9 . _ -"  # what ID_PATTERN takes, as a reason says it
 READER_IDLE_S = 1.0  # the reader thread ends after this long without work; the next claim starts it again
 MIN_IMAGE_SIDE = 16  # a recognition image narrower than this holds no features to match
 MAX_BELT_MM = 1e6  # a belt position beyond a kilometre is a unit or encoding error upstream
@@ -76,6 +84,13 @@ class SpoolSettings:
     # The image is written before its JSON; 2 s covers a slow network file system.
     image_wait_s: float = setting(
         2.0, doc="A JSON whose image has not appeared after this long fails as 'missing image'", min=0
+    )
+    # A writer renames each file into place in milliseconds; a minute unchanged is a file nobody completes.
+    orphan_after_s: float = setting(
+        60.0,
+        doc="An image whose JSON has not come, or a file that is not <id>.png / <id>.json (a temporary name "
+        "included), left unchanged this long goes to failed/ with a reason (at most max_claims_per_poll a poll)",
+        min=1,
     )
     # 8 per 20 ms poll is 400 pairs/s, far above any line rate; a backlog is taken a few images at a time.
     max_claims_per_poll: int = setting(
@@ -191,6 +206,8 @@ class SpoolDirectory:
         self.classes = dict(classes)
         self.encoder_modulus = 1 << encoder_bits
         self._first_seen: dict[str, float] = {}
+        # Inbox files that are not a pair's: name -> (first seen, lstat signature); the clock restarts on a change.
+        self._strays: dict[str, tuple[float, tuple[int, ...]]] = {}
         self._claim_errors: set[str] = set()  # inbox names a claim failed for (logged once)
         # Claimed pairs go to the reader thread through _work; what it made of them comes back in _results.
         self._cond = threading.Condition()
@@ -304,7 +321,7 @@ class SpoolDirectory:
                     break
                 for path in paths:
                     try:
-                        os.unlink(path)
+                        _remove(path)
                     except FileNotFoundError:
                         continue
                     except OSError as exc:
@@ -364,6 +381,7 @@ class SpoolDirectory:
         finally:
             for claim in claims:  # the reader syncs the renames to disk before it reads the pair
                 self._submit(claim)
+        self._sweep(names, now, failures)
 
     def _scan_names(self, names: list[str], now: float, failures: list[SpoolFailure], claims: list[_Claim]) -> None:
         handled = 0
@@ -378,9 +396,7 @@ class SpoolDirectory:
             try:
                 outcome = self._claim(name, now, claims)
             except OSError as exc:  # the file system refused a rename: skip the pair, try again next poll
-                if name not in self._claim_errors:  # once per name, not at every poll
-                    log.error("spool %s: cannot claim %r: %s", self.root, name, exc)
-                    self._claim_errors.add(name)
+                self._log_once(name, f"cannot claim {name!r}", exc)
                 continue
             if outcome is None:
                 continue
@@ -395,7 +411,7 @@ class SpoolDirectory:
         json_path = self.root / name
         png_path = self.root / f"{tid}.png"
         if not ID_PATTERN.fullmatch(tid):
-            reason = f"invalid target id in file name {_show(name)}: 1-64 characters of A-Z a-z 0-9 . _ -"
+            reason = f"invalid target id in file name {_show(name)}: {ID_CHARS}"
             return self._fail_unclaimed(tid, json_path, png_path, reason)
         if not _lexists(json_path):
             return None  # gone since the listing
@@ -419,6 +435,52 @@ class SpoolDirectory:
             os.rename(png_path, claimed_png)
         claims.append(_Claim(tid, claimed_json, claimed_png, now))
         return True
+
+    def _sweep(self, names: list[str], now: float, failures: list[SpoolFailure]) -> None:
+        """Move to failed/ what no pair will take: an image whose JSON has not come and any file that is not
+        ``<id>.png`` / ``<id>.json``, once unchanged for ``orphan_after_s``. Age is the spool's own clock since
+        it first saw the file (an mtime can be kept by a copy or set by another host's clock), restarted when
+        the file's lstat changes (still being written). lstat only: nothing is followed or opened."""
+        present = set(names)
+        strays = [n for n in names if _is_stray(n, present)]
+        seen, self._strays = self._strays, {}
+        moved, budget = 0, self.settings.max_claims_per_poll
+        for name in strays:
+            first = seen.get(name)
+            if first is not None and (now - first[0] < self.settings.orphan_after_s or moved >= budget):
+                self._strays[name] = first  # not old enough, or its turn comes at a later poll
+                continue
+            try:
+                sig = _signature(os.lstat(self.root / name))
+            except FileNotFoundError:
+                continue  # gone since the listing
+            except OSError as exc:
+                self._log_once(name, f"cannot stat {name!r}", exc)
+                continue
+            if first is None or first[1] != sig:
+                self._strays[name] = (now, sig)  # new, or changed since: the clock starts again
+                continue
+            tid = _image_id(name)
+            if tid is not None and _lexists(self.root / f"{tid}.json"):
+                continue  # its JSON came since the listing: the next poll claims the pair
+            reason = _stray_reason(name, sig[0], now - first[0])
+            try:  # only the file judged here moves: a JSON that comes later fails as 'missing image'
+                if tid is not None:
+                    failure = self._fail_files(tid, [(self.root / name, ".png")], reason)
+                else:
+                    failure = self._fail_files(name, [(self.root / name, ".junk")], reason)
+            except OSError as exc:  # the file system refused the rename: tried again after another grace
+                self._log_once(name, f"cannot move {name!r} to failed/", exc)
+                self._strays[name] = (now, sig)
+                continue
+            if failure is not None:
+                moved += 1
+                failures.append(failure)
+
+    def _log_once(self, name: str, what: str, exc: OSError) -> None:
+        if name not in self._claim_errors:  # once per name, not at every poll
+            log.error("spool %s: %s: %s", self.root, what, exc)
+            self._claim_errors.add(name)
 
     def _submit(self, claim: _Claim) -> None:
         with self._cond:
@@ -485,14 +547,24 @@ class SpoolDirectory:
         return RecognitionTarget(image=image, claimed_at=claim.claimed_at, **fields)
 
     # -- internals ----------------------------------------------------------------------------
-    def _fail_unclaimed(self, tid: str, json_path: Path, png_path: Path, reason: str) -> SpoolFailure:
+    def _fail_unclaimed(self, tid: str, json_path: Path, png_path: Path, reason: str) -> SpoolFailure | None:
+        self._first_seen.pop(tid, None)
+        return self._fail_files(tid, [(png_path, ".png"), (json_path, ".json")], reason)
+
+    def _fail_files(self, tid: str, files: list[tuple[Path, str]], reason: str) -> SpoolFailure | None:
+        """Move ``files`` (path, extension there) from the inbox to failed/ under one safe name beside
+        ``<name>.reason``; what is gone already is skipped (None: all of them). Nothing is opened or deleted."""
         dest = self.root / "failed"
-        safe = tid if ID_PATTERN.fullmatch(tid) else re.sub(r"[^A-Za-z0-9._-]", "_", tid)[:64] or "unnamed"
+        safe = tid if ID_PATTERN.fullmatch(tid) else re.sub(r"[^A-Za-z0-9._-]", "_", tid).lstrip(".")[:64]
+        safe = safe or "unnamed"
         suffix = self._free_suffix(dest, safe)
-        for src, ext in ((png_path, ".png"), (json_path, ".json")):
+        moved = 0
+        for src, ext in files:
             with contextlib.suppress(FileNotFoundError):
                 os.rename(src, dest / f"{safe}{suffix}{ext}")
-        self._first_seen.pop(tid, None)
+                moved += 1
+        if not moved:
+            return None  # all gone since the listing: nothing to give a reason for
         log.warning("target %r failed: %s", tid, reason)
         try:
             self._write_reason(dest / f"{safe}{suffix}.reason", reason)
@@ -508,7 +580,7 @@ class SpoolDirectory:
     def _free_suffix(dest: Path, tid: str) -> str:
         """Never overwrite an earlier outcome of the same id: add a numeric suffix instead."""
         suffix, n = "", 1
-        while any(_lexists(dest / f"{tid}{suffix}{ext}") for ext in (".json", ".png", ".reason")):
+        while any(_lexists(dest / f"{tid}{suffix}{ext}") for ext in (".json", ".png", ".junk", ".reason")):
             suffix = f".{n}"
             n += 1
         return suffix
@@ -528,6 +600,48 @@ _READ_CHUNK = 1 << 20
 def _lexists(path: Path) -> bool:
     """True for anything at ``path``, a dangling symlink included (Path.exists follows links)."""
     return os.path.lexists(path)
+
+
+def _remove(path: Path) -> None:
+    """Delete an outcome's file; a directory (a refused one, moved there whole) with all it holds."""
+    try:
+        os.unlink(path)  # a symlink is removed itself, never followed
+    except IsADirectoryError:
+        shutil.rmtree(path)  # never follows a link inside it
+
+
+def _is_stray(name: str, present: set[str]) -> bool:
+    """``name`` in the inbox is neither a JSON (claimed or refused by the claim) nor the image of one."""
+    if name in NOT_STRAY:
+        return False
+    if name.endswith(".json") and not name.startswith("."):
+        return False
+    return not (name.endswith(".png") and f"{name[: -len('.png')]}.json" in present)
+
+
+def _signature(st: os.stat_result) -> tuple[int, ...]:
+    """What changes while a file is written, renamed over or replaced (lstat: a link is not followed)."""
+    return (st.st_mode, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _image_id(name: str) -> str | None:
+    """The id of ``<id>.png``, None for any other name."""
+    tid = name[: -len(".png")]
+    return tid if name.endswith(".png") and ID_PATTERN.fullmatch(tid) else None
+
+
+def _stray_reason(name: str, mode: int, age_s: float) -> str:
+    kind = "" if stat.S_ISREG(mode) else f", {_file_kind(mode)}"
+    tid = _image_id(name)
+    if tid is not None:
+        return f"image without its JSON for {age_s:.0f} s ({tid}.json never came{kind})"
+    if name.startswith("."):
+        why = f"a temporary name left unchanged for {age_s:.0f} s"
+    elif name.endswith(".png"):
+        why = f"an <id> is {ID_CHARS}"
+    else:
+        why = "the spool takes <id>.png and <id>.json only"
+    return f"not a spool file name: {_show(name)} ({why}{kind})"
 
 
 def _file_kind(mode: int) -> str:

@@ -13,6 +13,8 @@ spool:
   poll_interval_s: 0.02
   # The image is written before its JSON; 2 s covers a slow network file system, then "missing image".
   image_wait_s: 2.0
+  # A writer renames each file into place in milliseconds: a lone image or stray file a minute unchanged goes to failed/.
+  orphan_after_s: 60.0
   # 8 per 20 ms poll is 400 pairs/s, far above any line rate; a backlog is taken a few images at a time.
   max_claims_per_poll: 8
   # 1 MB is far above any real recognition JSON: larger files are refused (failed/) rather than parsed.

@@ -267,10 +267,10 @@ def test_image_that_arrives_late_but_in_time_is_claimed(spool: SpoolDirectory, p
     assert names(root) == {"late.json"}
 
 
-def test_image_without_json_waits_untouched(spool: SpoolDirectory, photo: np.ndarray) -> None:
+def test_image_without_json_waits_untouched_within_orphan_after_s(spool: SpoolDirectory, photo: np.ndarray) -> None:
     assert cv2.imwrite(str(spool.root / "pending.png"), photo)
     assert spool.poll(now=0.0, wait_s=WAIT_S) == ([], [])
-    assert spool.poll(now=1e6, wait_s=WAIT_S) == ([], [])
+    assert spool.poll(now=spool.settings.orphan_after_s - 0.1, wait_s=WAIT_S) == ([], [])
     assert names(spool.root) == {"pending.png"}
 
 
@@ -281,7 +281,7 @@ def test_temporary_files_are_ignored(spool: SpoolDirectory, photo: np.ndarray) -
     (root / ".hidden.json").write_text(json.dumps(doc("hidden")), encoding="utf-8")
     (root / "y.json.tmp").write_text("{", encoding="utf-8")
     before = names(root)
-    for now in (0.0, 10.0, 100.0):
+    for now in (0.0, 10.0, spool.settings.orphan_after_s - 0.1):  # what stays longer: test_spool_strays.py
         assert spool.poll(now=now, wait_s=WAIT_S) == ([], [])
     assert names(root) == before
     for sub in ("claimed", "done", "failed"):
