@@ -270,6 +270,8 @@ locator:
       search_px: 4
       # Correlation peaks below 0.6 are not trusted: the match stays unrefined.
       min_ncc: 0.6
+      # The 48 best inliers fix the refit as well as all of them; refinement costs per match.
+      max_matches: 48
     guided:
       # After verification, keypoint pairs the homography and the descriptors agree on join the result: more final matches.
       enabled: true

@@ -106,6 +106,7 @@ class Tally:
         self.seq_to_id: dict[int, str] = {}
         self.latency_ms = array("f")
         self.match_ms = array("f")
+        self.stage_ms: dict[str, float] = {}  # sums over located targets of each locator stage's time
         self.refused: dict[str, str] = {}  # target id -> why it went to failed/ (refused targets only)
         self.acked_twice = 0
         self.replayed = 0
@@ -126,7 +127,10 @@ class Tally:
                 if ev.data.get("replayed"):
                     self.replayed += 1
             elif ev.kind == "located":
-                self.match_ms.append(float(ev.data.get("timings_ms", {}).get("total", 0.0)))
+                timings = ev.data.get("timings_ms", {})
+                self.match_ms.append(float(timings.get("total", 0.0)))
+                for k, v in timings.items():
+                    self.stage_ms[k] = self.stage_ms.get(k, 0.0) + float(v)
             elif ev.kind in ("failed", "not_found"):
                 self.refused[ev.target_id] = refusal_kind(ev.kind, str(ev.data.get("reason", "")))
 
@@ -329,6 +333,7 @@ def run_soak(
         "p99_latency_ms": _pct(tally.latency_ms, 99),
         "p50_match_ms": _pct(tally.match_ms, 50),
         "p99_match_ms": _pct(tally.match_ms, 99),
+        "match_stage_mean_ms": {k: round(v / len(tally.match_ms), 2) for k, v in sorted(tally.stage_ms.items())},
         "median_error_mm": _pct(errors, 50),
         "p95_error_mm": _pct(errors, 95),
         "max_error_mm": round(float(max(errors)), 2) if errors else None,

@@ -9,8 +9,10 @@ import skimage.data
 
 from appliance.base.settings import build
 from appliance.locator import open_locator
-from appliance.locator.geometry import _parabola, ncc_maps, project, refine_matches_ncc
-from appliance.locator.settings import LocatorSettings
+from appliance.locator.fit import refine_fit
+from appliance.locator.geometry import HomographyFit, _parabola, ncc_maps, project, refine_matches_ncc
+from appliance.locator.settings import GeometrySettings, LocatorSettings, MatchRefineSettings
+from appliance.locator.types import PreparedTarget
 
 # Recognition -> sorting: about 2 sorting pixels per recognition pixel, turned 20 degrees, shifted.
 ANGLE = np.deg2rad(20.0)
@@ -108,3 +110,24 @@ def test_imssp_with_refinement_localizes_better(images: tuple[np.ndarray, np.nda
         errors[enabled] = float(np.abs(result.polygon - truth).max())
     assert errors[True] < 1.0
     assert errors[True] < errors[False]
+
+
+def test_the_refit_uses_only_the_best_inliers_up_to_the_cap(images: tuple[np.ndarray, np.ndarray]) -> None:
+    # Matches best first: the first 48 exact, the rest 2.5 px off (inside the 3 px inlier threshold). Capped,
+    # the refit comes from the exact ones only; with every inlier it is pulled towards the others.
+    recognition, sorting = images
+    rng = np.random.default_rng(4)
+    src = rng.uniform([60, 60], [395, 300], (120, 2))
+    dst = project(H_TRUE, src)
+    dst[48:] += np.array([2.5, 0.0])
+    outline = np.array([[40, 40], [415, 40], [415, 320], [40, 320]], np.float64)
+    prepared = PreparedTarget(recognition, outline, np.full(recognition.shape[:2], 255, np.uint8))
+    fit = HomographyFit(H_TRUE.copy(), np.ones(len(src), bool), None)
+    geometry = GeometrySettings()
+    errors = {}
+    for cap in (48, 0):
+        refine = MatchRefineSettings(max_matches=cap)
+        _, _, got = refine_fit(prepared, sorting, (0, 0, 1440, 1080), src, dst, fit, refine, geometry)
+        assert got.homography is not None and got.reason is None
+        errors[cap] = float(np.linalg.norm(project(got.homography, outline) - project(H_TRUE, outline), axis=1).max())
+    assert errors[48] < 0.5 < errors[0], errors

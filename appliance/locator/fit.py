@@ -141,13 +141,17 @@ def refine_fit(
     region = sorting[by0 : min(sorting.shape[0], y1 + pad), bx0 : min(sorting.shape[1], x1 + pad)]
     offset = np.array([bx0, by0], np.float64)
     shift = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64)
+    which = fit.inlier_mask
+    if refine.max_matches and int(which.sum()) > refine.max_matches:
+        which = np.zeros_like(which)
+        which[np.flatnonzero(fit.inlier_mask)[: refine.max_matches]] = True
     got = refine_matches_ncc(
         prepared.grey32,
         to_grey32(region),
         shift @ fit.homography,
         src,
         dst - offset,
-        fit.inlier_mask,
+        which,
         refine.patch_px,
         refine.search_px,
         refine.min_ncc,
@@ -156,7 +160,7 @@ def refine_fit(
     again = refit_homography(
         src2,
         dst2,
-        fit.inlier_mask,
+        which,
         geometry,
         prepared.polygon,
         select=(src, dst),

@@ -84,6 +84,12 @@ class MatchRefineSettings:
     patch_px: int = setting(15, doc="Side of the patch searched for, in sorting pixels (odd)", min=5, max=63)
     search_px: int = setting(4, doc="Search radius around the fitted position, in sorting pixels", min=1, max=16)
     min_ncc: float = setting(0.6, doc="Weaker correlation peaks keep the match unrefined", min=-1, max=1)
+    max_matches: int = setting(
+        48,
+        doc="Refine and refit on at most this many inliers, the matcher's best first (refinement costs per match; "
+        "0: all of them)",
+        min=0,
+    )
 
 
 @dataclass(frozen=True)
