@@ -202,6 +202,9 @@ def _session(
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
+    # The memory-pattern planner keeps a plan for every input shape it has seen, and every crop has its own
+    # shape: the process grew 134 -> 180 MB over 400 shapes with it, stayed at 136 MB without, at the same speed.
+    so.enable_mem_pattern = False
     # Flush denormals to zero: attention softmaxes underflow into the denormal range, where the CPU is
     # several times slower (LighterGlue at 512 x 512 keypoints takes about 4 times as long without this).
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
