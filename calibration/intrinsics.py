@@ -22,6 +22,7 @@ import numpy as np
 import yaml
 
 from appliance.base.errors import CalibrationError
+from appliance.base.textfile import read_problem, yaml_problem
 from calibration.boards import BoardSpec, Detection, check_image
 from calibration.model import FORMAT_VERSION, Intrinsics
 
@@ -233,9 +234,9 @@ def load_intrinsics(path: str | Path) -> IntrinsicsFile:
     try:
         data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(where, f"cannot read intrinsics: {getattr(exc, 'strerror', None) or exc}") from exc
+        raise CalibrationError(where, f"cannot read intrinsics: {read_problem(exc)}") from exc
     except yaml.YAMLError as exc:
-        raise CalibrationError(where, f"not valid YAML: {exc}") from exc
+        raise CalibrationError(where, f"not valid YAML: {yaml_problem(exc)}") from exc
     if not isinstance(data, dict):
         raise CalibrationError(where, "top level must be a mapping")
     if data.get("version") != FORMAT_VERSION:

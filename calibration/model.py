@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from appliance.base.errors import CalibrationError
+from appliance.base.textfile import read_problem, yaml_problem
 
 FORMAT_VERSION = 1
 
@@ -139,11 +140,11 @@ def load_calibration(path: str | Path) -> SortingCalibration:
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:  # a binary/corrupt file is unreadable too
-        raise CalibrationError(str(path), f"cannot read calibration: {getattr(exc, 'strerror', None) or exc}") from exc
+        raise CalibrationError(str(path), f"cannot read calibration: {read_problem(exc)}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise CalibrationError(str(path), f"not valid YAML: {exc}") from exc
+        raise CalibrationError(str(path), f"not valid YAML: {yaml_problem(exc)}") from exc
     return calibration_from_dict(data, source=str(path))
 
 

@@ -22,6 +22,7 @@ from typing import Any, Literal, cast, get_args
 import yaml
 
 from appliance.base.errors import ConfigError, PlcProtocolError
+from appliance.base.textfile import read_problem, yaml_problem
 from drivers.plc.base import GraspTarget
 from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
 
@@ -351,12 +352,12 @@ def load_register_map(path: str | Path = BUILTIN_REGISTER_MAP) -> RegisterMap:
     file = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(file, "", f"cannot read register map: {exc.strerror or exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(file, "", f"cannot read register map: {read_problem(exc)}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(file, "", f"not valid YAML: {exc}") from exc
+        raise ConfigError(file, "", f"not valid YAML: {yaml_problem(exc)}") from exc
     return register_map_from_dict(data, file=file)
 
 
