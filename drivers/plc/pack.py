@@ -569,14 +569,16 @@ def integrator_note(src: PackSources) -> str:
         "",
         "**Siemens S7-1200 / S7-1500 (TIA Portal).**",
         "- `MB_SERVER`: point `MB_HOLD_REG` at the array that is `Regs` (a global DB holding "
-        f"`ARRAY[0..{size - 1}] OF WORD`; on an S7-1200 the DB must not be optimised); register 0 is 40001. "
+        f"`ARRAY[0..{size - 1}] OF WORD`; older S7-1200 firmware wants optimised block access off for it); "
+        "register 0 is 40001. "
         "Pass the same array to the FB's `Regs` (SCL passes it as InOut). Call `MB_SERVER` every scan, with "
         "`DISCONNECT` FALSE and the connection on port 502 (or the port of `plc.modbus.port`).",
         "- Port the file to SCL: `FUNCTION_BLOCK` and `TYPE` become an SCL FB and PLC data types (UDTs); "
         "`VAR RETAIN` becomes a retentive section of the instance DB (set Retain on `LastSeq` and `LastTaken`); "
         "TON and R_TRIG are IEC timers / edge instances as multi-instances.",
-        "- `MB_CLIENT` serves a PLC that polls a Modbus server instead: read the appliance's registers and "
-        "the slots with `MB_MODE` 0 (function 3) into `Regs`, write the PLC's registers and each `ack` "
+        "- `MB_CLIENT` serves where the registers live in another Modbus server (a gateway, say): read the "
+        "appliance's registers and the slots with `MB_MODE` 0 (function 3) into `Regs`, write the PLC's "
+        "registers and each `ack` "
         "with `MB_MODE` 1 (function 16), `MB_DATA_ADDR` = 40001 + address, `MB_DATA_LEN` = the count. Write "
         "an `ack` only after the read of that slot that showed the seq.",
         "",
@@ -586,8 +588,8 @@ def integrator_note(src: PackSources) -> str:
         f"`INT[{size}]` tag (register 0 = 40001) and pass that tag as `Regs`.",
         "- Port the FB to an Add-On Instruction: `Regs` as an InOut parameter (INT array, the values are the "
         "16-bit registers), the TYPEs as user-defined types, `LastSeq` and `LastTaken` as local tags "
-        "(Logix tags keep their values across a power cycle), TON as a TIMER with `.PRE` in ms, R_TRIG as "
-        "a one-shot (ONS / OSR).",
+        "(Logix tags keep their values across a power cycle), TON as a Logix timer (TONR in ST, preset in ms), "
+        "R_TRIG as a rising one-shot (OSRI in ST).",
         "- A client-side module (a MSG-based Modbus client) polls and writes as with `MB_CLIENT` above.",
         "",
         "## Handshake in short",
