@@ -13,16 +13,34 @@ from types import ModuleType
 
 from appliance import __version__
 from appliance.base.errors import ConfigError, GangueError
-from appliance.cli import bench, calibrate, camera, config, demo, enhance, match, models, run, train
-from appliance.cli.exits import report_config_error
+from appliance.cli import bench, calibrate, camera, config, demo, enhance, match, models, plc, run, status, train
+from appliance.cli.exits import EXIT_ERROR, EXIT_INTERRUPTED, exit_status_table, report_config_error
 from appliance.cli.logs import setup_logging
 
 # In the order `gangue --help` lists them.
-COMMANDS: tuple[ModuleType, ...] = (run, config, demo, match, enhance, models, train, calibrate, camera, bench)
+COMMANDS: tuple[ModuleType, ...] = (
+    run,
+    status,
+    config,
+    plc,
+    demo,
+    match,
+    enhance,
+    models,
+    train,
+    calibrate,
+    camera,
+    bench,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gangue", description="Gangue sorter vision appliance")
+    p = argparse.ArgumentParser(
+        prog="gangue",
+        description="Gangue sorter vision appliance",
+        epilog=exit_status_table(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--version", action="version", version=f"gangue {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for command in COMMANDS:
@@ -41,4 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         return report_config_error(exc)
     except GangueError as exc:
         print(f"gangue: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("gangue: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
