@@ -488,8 +488,11 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
     """cv2.imwrite that fails loudly (it returns False, or raises, depending on the cause)."""
     try:
         ok = cv2.imwrite(str(path), image)
-    except cv2.error as exc:
-        raise GangueError(f"{path}: cannot write image: {exc}") from exc
+    except cv2.error as exc:  # its text spans lines; .err is OpenCV's reason alone
+        reason = getattr(exc, "err", "") or " ".join(str(exc).split())
+        if "could not find a writer" in reason:
+            reason = f"no image format for {Path(path).suffix or 'a name without an extension'!r} (use .png)"
+        raise GangueError(f"{path}: cannot write image: {reason}") from exc
     if not ok:
         raise GangueError(f"{path}: cannot write image")
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from appliance.base.errors import CalibrationError
+from appliance.cli.exits import EXIT_OK
 
 DEFAULT_DICT = "DICT_5X5_100"
 
@@ -88,7 +89,7 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
         raise CalibrationError(patterns, f"{refusal}; nothing written to {out} (see {report})")
     save_fragment(result, out)
     print(f"wrote {out}")
-    return 0
+    return EXIT_OK
 
 
 def _refuse_full_calibration(out: Path) -> None:
@@ -198,7 +199,7 @@ def cmd_belt(args: argparse.Namespace) -> int:
         f"wrote {out} ({'updated' if base else 'new'}: {cal.counts_per_mm:g} counts/mm, "
         f"recognition offset {cal.recognition_offset_mm:g} mm)"
     )
-    return 0
+    return EXIT_OK
 
 
 # --- encoder ---------------------------------------------------------------------------------------------
@@ -239,7 +240,7 @@ def cmd_encoder(args: argparse.Namespace) -> int:
     if args.out is not None:
         update_encoder(Path(args.out), scale)
         print(f"wrote {args.out} (encoder.counts_per_mm updated)")
-    return 0
+    return EXIT_OK
 
 
 # --- check / set -----------------------------------------------------------------------------------------
@@ -254,7 +255,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(json.dumps(summary.as_dict(), indent=2))
     else:
         print(format_check(summary))
-    return 0
+    return EXIT_OK
 
 
 def cmd_set(args: argparse.Namespace) -> int:
@@ -272,7 +273,7 @@ def cmd_set(args: argparse.Namespace) -> int:
         f"wrote {args.calibration}: {cal.counts_per_mm:g} counts/mm, recognition offset "
         f"{cal.recognition_offset_mm:g} mm, recognition image {rec} mm/px"
     )
-    return 0
+    return EXIT_OK
 
 
 # --- parser ----------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import cv2
 
 from appliance.base.errors import CameraError, ConfigError
 from appliance.base.settings import build
+from appliance.cli.exits import EXIT_OK
 from drivers.camera.base import registry
 from drivers.camera.settings import CameraSettings, check_camera_settings
 
@@ -50,7 +51,7 @@ def cmd_camera_list(args: argparse.Namespace) -> int:
     inv = camera_inventory()
     if args.json:
         print(json.dumps(inv))
-        return 0
+        return EXIT_OK
     ara = inv["aravis"]
     if not ara["available"]:
         print(f"aravis: unavailable: {ara['reason']}")
@@ -63,7 +64,7 @@ def cmd_camera_list(args: argparse.Namespace) -> int:
         print("v4l2: no /dev/video* device")
     for dev in inv["v4l2"]["devices"]:
         print(f"v4l2: {dev}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_camera_grab(args: argparse.Namespace) -> int:
@@ -95,7 +96,7 @@ def cmd_camera_grab(args: argparse.Namespace) -> int:
     if applied:
         summary["applied"] = applied
     print(json.dumps(summary))
-    return 0
+    return EXIT_OK
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 
 from appliance.base.errors import CalibrationError, ConfigError
-from appliance.cli.exits import EX_CONFIG
+from appliance.cli.exits import EX_CONFIG, EXIT_OK
 
 
 def check_config(path: Path) -> list[str]:
@@ -55,7 +55,7 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     problems = check_config(args.file)
     if not problems:
         print(f"{args.file}: ok")
-        return 0
+        return EXIT_OK
     for line in problems:
         print(line)
     return EX_CONFIG

@@ -4,15 +4,46 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
+from appliance.base.errors import GangueError
 from appliance.base.memory import tune_malloc
+from appliance.cli.args import positive_float, positive_int
+from appliance.cli.exits import EXIT_FAILED, EXIT_OK
+
+
+def check_set_values(items: list[str] | None) -> None:
+    """Each ``--set KEY=VALUE``'s value parses as YAML, or a GangueError names the item and the problem."""
+    import yaml
+
+    from appliance.base.textfile import yaml_problem
+
+    for item in items or ():
+        try:
+            yaml.safe_load(item.partition("=")[2])
+        except yaml.YAMLError as exc:
+            raise GangueError(f"--set {item!r}: the value is not valid YAML: {yaml_problem(exc)}") from None
+
+
+def check_state_dir(path: Path | None) -> None:
+    """``--state-dir`` exists or can be made, and is a directory the demo can write."""
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GangueError(f"--state-dir {path}: cannot create: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise GangueError(f"--state-dir {path}: not writable")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from simulator.demo import parse_settings
 
+    check_set_values(args.set)
+    check_state_dir(args.state_dir)
     tune_malloc()  # as gangue run does (appliance/base/memory.py)
     common: dict[str, Any] = dict(
         seed=args.seed,
@@ -29,19 +60,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
         soak = run_soak(parse_duration(args.soak), rate=args.rate, **common)
         print(json.dumps(soak, sort_keys=False))
-        return 0 if soak["pass"] else 1
+        return EXIT_OK if soak["pass"] else EXIT_FAILED
     from simulator.demo import run_demo
 
     summary = run_demo(targets=args.targets, **common)
     for key in ("written_encoder_counts", "errors_mm"):  # kept for tests; too long for the last line
         summary.pop(key, None)
     print(json.dumps(summary, sort_keys=False))
-    return 0 if summary["lost"] == 0 and summary["duplicated"] == 0 else 1
+    return EXIT_OK if summary["lost"] == 0 and summary["duplicated"] == 0 else EXIT_FAILED
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = subparsers.add_parser("demo", help="run the service against the built-in simulated sorter")
-    demo.add_argument("--targets", type=int, default=50, help="number of recognised targets (default 50)")
+    demo.add_argument("--targets", type=positive_int, default=50, help="number of recognised targets (default 50)")
     demo.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
     demo.add_argument("--state-dir", type=Path, default=None, help="keep spool and calibration here")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -56,7 +87,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "no-ack-burst, appliance-restart, camera-drop, corrupt-recognition, slow-match, or all",
     )
     demo.add_argument(
-        "--fault-interval", type=float, default=4.0, metavar="S", help="seconds between injected faults (default 4)"
+        "--fault-interval",
+        type=positive_float,
+        default=4.0,
+        metavar="S",
+        help="seconds between injected faults (default 4)",
     )
     # Soak: an endless belt instead of a fixed number of targets
     demo.add_argument(
@@ -67,7 +102,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "throughput, p99 latency and RSS growth (exit 1 unless all pass)",
     )
     demo.add_argument(
-        "--rate", type=float, default=11.0, help="soak: recognised targets per second (belt speed; default 11)"
+        "--rate", type=positive_float, default=11.0, help="soak: recognised targets per second (belt speed; default 11)"
     )
     demo.add_argument(
         "--set",

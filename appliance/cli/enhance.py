@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from appliance.base.errors import GangueError
+from appliance.cli.exits import EXIT_OK
 
 
 def cmd_enhance(args: argparse.Namespace) -> int:
@@ -38,7 +39,7 @@ def cmd_enhance(args: argparse.Namespace) -> int:
     write_image(out, enhanced)
     for path in written:
         print(f"wrote {path}")
-    return 0
+    return EXIT_OK
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

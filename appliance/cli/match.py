@@ -5,29 +5,53 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from appliance.base.errors import GangueError
+from appliance.base.textfile import read_problem
+from appliance.cli.exits import EXIT_NOT_FOUND, EXIT_OK
+
+
+def read_image(path: Path) -> np.ndarray:
+    """A colour image, or a GangueError naming the file (OpenCV itself only warns on stderr)."""
+    import cv2
+
+    if not path.is_file():
+        raise GangueError(f"{path}: no such image file")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise GangueError(f"{path}: cannot read image (not an image file OpenCV can decode?)")
+    return img
+
+
+def read_target(path: Path) -> dict[str, Any]:
+    """The recognition JSON of ``--target``: a JSON object, or a GangueError naming the file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GangueError(f"--target {path}: cannot read: {read_problem(exc)}") from None
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise GangueError(f"--target {path}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise GangueError(f"--target {path}: expected a JSON object (a recognition target), got {type(doc).__name__}")
+    return doc
 
 
 def cmd_match(args: argparse.Namespace) -> int:
-    import cv2
-    import numpy as np
-
     from appliance.config import load_config
     from appliance.locator import open_locator
     from appliance.locator.settings import LocatorSettings
     from appliance.spool import parse_recognition
 
     settings = load_config(args.config).locator if args.config else LocatorSettings()
-    rec = cv2.imread(str(args.recognition), cv2.IMREAD_COLOR)
-    sort = cv2.imread(str(args.sorting), cv2.IMREAD_COLOR)
-    for path, img in ((args.recognition, rec), (args.sorting, sort)):
-        if img is None:
-            raise GangueError(f"{path}: cannot read image")
-    assert rec is not None and sort is not None
+    rec, sort = read_image(args.recognition), read_image(args.sorting)
     if args.target is not None:
-        doc = json.loads(Path(args.target).read_text(encoding="utf-8"))
-        polygon = parse_recognition(doc, Path(args.target).stem, rec, {doc.get("class", "gangue"): 1}).polygon
+        doc = read_target(args.target)
+        polygon = parse_recognition(doc, args.target.stem, rec, {doc.get("class", "gangue"): 1}).polygon
     else:
         h, w = rec.shape[:2]
         polygon = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float32)
@@ -53,7 +77,7 @@ def cmd_match(args: argparse.Namespace) -> int:
             )
         else:
             print(f"not found: {result.reason} ({result.inliers}/{result.matches} inliers)")
-    return 0 if result.found else 3
+    return EXIT_OK if result.found else EXIT_NOT_FOUND
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from appliance.cli.exits import EXIT_FAILED, EXIT_OK
+
 
 def cmd_models_export(args: argparse.Namespace) -> int:
     from lab.models.export import export_models
@@ -24,7 +26,7 @@ def cmd_models_export(args: argparse.Namespace) -> int:
         progress=progress,
     )
     _print_models(args.out, manifest)
-    return 0
+    return EXIT_OK
 
 
 def cmd_models_finetune(args: argparse.Namespace) -> int:
@@ -53,12 +55,12 @@ def cmd_models_finetune(args: argparse.Namespace) -> int:
     if args.no_export:
         names = " ".join(map(str, written))
         print(f"checkpoints {names}; export them with: gangue models export --finetuned {names}")
-        return 0
+        return EXIT_OK
     # Every checkpoint of that folder (the one just written among them), with the published models.
     manifest = export_models(args.out, finetuned=finetuned_checkpoints(args.checkpoints), progress=_models_progress)
     _print_models(args.out, manifest)
     print(f"use one: locator.imssp.onnx.matcher: {written[0].stem}")
-    return 0
+    return EXIT_OK
 
 
 def _level_arg(text: str) -> tuple[str, str]:
@@ -90,7 +92,7 @@ def cmd_models_export_spsg(args: argparse.Namespace) -> int:
         progress=_models_progress,
     )
     _print_models(args.out, manifest)
-    return 0
+    return EXIT_OK
 
 
 def cmd_models_convert(args: argparse.Namespace) -> int:
@@ -104,7 +106,7 @@ def cmd_models_convert(args: argparse.Namespace) -> int:
     )
     _print_models(args.out, manifest)
     print(f"use it: locator.backend: superpoint+superglue, locator.superpoint_superglue.onnx.models_dir: {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_models_list(args: argparse.Namespace) -> int:
@@ -113,8 +115,8 @@ def cmd_models_list(args: argparse.Namespace) -> int:
     manifest = read_manifest(args.dir)
     if args.json:
         print(json.dumps(manifest, indent=2))
-        return 0
-    return 0 if _print_models(args.dir, manifest) else 1
+        return EXIT_OK
+    return EXIT_OK if _print_models(args.dir, manifest) else EXIT_FAILED
 
 
 def _print_models(models_dir: Path, manifest: dict[str, object]) -> bool:

@@ -11,7 +11,7 @@ from types import FrameType
 
 from appliance.base.errors import BackendUnavailableError, CalibrationError, ConfigError, LocatorError
 from appliance.base.memory import tune_malloc
-from appliance.cli.exits import report_config_error
+from appliance.cli.exits import EXIT_OK, report_config_error
 from appliance.cli.logs import setup_logging
 
 log = logging.getLogger("appliance.cli")
@@ -66,7 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     while not stop.wait(1.0):  # a timed wait: signal handlers run in the main thread between waits
         pass
     supervisor.stop()
-    return 0
+    return EXIT_OK
 
 
 def refuse(path: Path, error: ConfigError) -> int:
