@@ -24,6 +24,7 @@ from pathlib import Path
 from appliance.base.errors import ConfigError, GangueError
 from appliance.cli.args import positive_float
 from appliance.cli.exits import EX_UNAVAILABLE, EXIT_ERROR, EXIT_FAILED, EXIT_OK
+from appliance.cli.plc_pack import register_pack
 from drivers.plc.register_map import Mailbox, RegisterDef, RegisterMap, from_registers, load_register_map
 from drivers.plc.settings import PlcSettings, WordOrder
 
@@ -193,7 +194,9 @@ def cmd_plc_probe(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    plc = subparsers.add_parser("plc", help="commission the PLC link: probe the configured PLC (read-only)")
+    plc = subparsers.add_parser(
+        "plc", help="commission the PLC link: probe the configured PLC (read-only), write the PLC integrator pack"
+    )
     sub = plc.add_subparsers(dest="plc_command", required=True)
     probe = sub.add_parser(
         "probe",
@@ -212,3 +215,4 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--timeout", type=positive_float, default=None, metavar="S", help="per request (default plc.modbus.timeout_s)"
     )
     probe.set_defaults(func=cmd_plc_probe)
+    register_pack(sub)
