@@ -78,6 +78,12 @@ class ServiceSettings:
         min=1,
         max=16,
     )
+    prepare_thread_locates: bool = setting(
+        True,
+        doc="The preparation thread locates a capture that waits for a locate worker before it prepares the next "
+        "target (a target it leaves unprepared is prepared by its capture): with one core per locator call, "
+        "both cores serve the sorting-time path when that is behind",
+    )
     # The interpreter's 5 ms default lets a thread busy in Python hold the encoder and grab threads off that long.
     gil_switch_interval_ms: float = setting(
         1.0,

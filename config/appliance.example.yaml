@@ -442,6 +442,8 @@ service:
   max_queued_captures: 4
   # 1 worker: on two cores a second starves the encoder and grab threads of the interpreter lock (stale_encoder).
   locate_workers: 1
+  # The preparation thread's core helps the locate worker whenever captures wait: a capture is needed now.
+  prepare_thread_locates: true
   # 1 ms: a thread busy in Python holds the encoder and grab threads off at most that long (the interpreter's default is 5).
   gil_switch_interval_ms: 1.0
 

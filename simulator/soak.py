@@ -25,7 +25,9 @@ pipeline drains, and the summary reports:
   cameras render in processes of their own (``simulator/camera_hardware.py``), as real cameras do in
   their own hardware, so the appliance's threads do no rendering. ``cpu_s_per_located``: the same CPU
   over the located targets; ``cpu_s_simulator`` and ``cpu_s_cameras`` are the rest;
-- ``pass``: lost = 0, duplicated = 0, acked_per_s >= ``min_rate`` and RSS growth <= 5 %.
+- ``pass``: lost = 0, duplicated = 0, max_error_mm <= 5, acked_per_s >= ``min_rate`` (default: 95 % of a
+  feed of up to 10 targets a second, 9 a second from a faster feed: what a sorter line needs, the rest may
+  be refused) and RSS growth <= 5 % (10 % from a feed above 10 a second, where most targets are refused).
 
 Only the per-target outcome is kept (a bit mask, not every event), so the soak's own bookkeeping
 does not grow like a leak would.
@@ -78,6 +80,10 @@ ROW_V_MM = (-150.0, 150.0)  # each row: two targets side by side across the belt
 LEAD_MM = 2500.0  # rocks are placed this far upstream of the recognition line
 FORGET_BEYOND_MM = 8000.0  # rocks past this world x are forgotten (far enough for a frame rendered late)
 MAX_RSS_GROWTH_PCT = 5.0
+MAX_RSS_GROWTH_PCT_OVERFED = 10.0  # a feed above LINE_RATE: refusing most targets churns more memory
+MAX_ERROR_MM = 5.0  # the robot's grasp tolerance: a grasp further off is a wrong grasp
+LINE_RATE = 10.0  # targets per second one appliance must keep up with
+OVERFED_MIN_RATE = 9.0  # delivered when fed faster than LINE_RATE
 START_S = 2.0
 
 
@@ -159,7 +165,7 @@ def run_soak(
     faults: str | None = None,
     fault_interval_s: float = 4.0,
     warmup_s: float | None = None,
-    min_rate: float = 10.0,
+    min_rate: float | None = None,
     settings: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     fault_names = parse_faults(faults)
@@ -349,11 +355,16 @@ def run_soak(
     }
     summary.update(cpu_summary(cpu, len(ids), len(located), cameras0, cameras1))
     summary.update(run.summary(faults_left))
+    overfed = rate > LINE_RATE
+    if min_rate is None:
+        min_rate = OVERFED_MIN_RATE if overfed else 0.95 * rate
+    summary["min_rate"] = round(min_rate, 2)
     summary["pass"] = bool(
         summary["lost"] == 0
         and summary["duplicated"] == 0
+        and (summary["max_error_mm"] or 0.0) <= MAX_ERROR_MM
         and summary["acked_per_s"] >= min_rate
-        and growth <= MAX_RSS_GROWTH_PCT
+        and growth <= (MAX_RSS_GROWTH_PCT_OVERFED if overfed else MAX_RSS_GROWTH_PCT)
         and (not corrupt.ids or summary["corrupt_moved_aside"] == len(corrupt.ids))
     )
     setup.cleanup()

@@ -46,9 +46,10 @@ def test_refusal_reasons_are_their_own_metric_kind() -> None:
 
 @pytest.mark.slow
 def test_a_locator_slower_than_the_belt_refuses_what_it_cannot_do_in_time(tmp_path: Path) -> None:
-    # A target every ~0.8 s, 1.2 s of matching each: the locator cannot keep up. Each target must be
-    # handed over within 2.5 s of its image (plc.max_target_age_s: then it reaches the robot).
-    settings = {"locator": _delayed(1.2), "plc": {"max_target_age_s": 2.5}}
+    # A target every ~0.8 s, 2 s of matching each: even with the prepare thread locating beside the locate
+    # worker the locator cannot keep up. Each target must be handed over within 2.5 s of its image
+    # (plc.max_target_age_s: then it reaches the robot).
+    settings = {"locator": _delayed(2.0), "plc": {"max_target_age_s": 2.5}}
     # corrupt-recognition, never due in this run: the demo then reports the status bits the PLC saw.
     summary = run_demo(
         targets=12,
@@ -72,10 +73,10 @@ def test_a_locator_slower_than_the_belt_refuses_what_it_cannot_do_in_time(tmp_pa
 
 @pytest.mark.slow
 def test_a_frame_located_long_after_its_exposure_keeps_the_count_of_its_exposure(tmp_path: Path) -> None:
-    # 2.5 s per target, a deep queue and a robot far away: the last targets are located more than the
-    # encoder history (10 s) after their exposure. Their count was fixed when the frame arrived.
+    # 5 s per target on two locating threads, a deep queue and a robot far away: the last targets are located
+    # more than the encoder history (10 s) after their exposure. Their count was fixed when the frame arrived.
     settings = {
-        "locator": _delayed(2.5),
+        "locator": _delayed(5.0),
         "plc": {"max_target_age_s": 60.0},
         "service": {"max_queued_captures": 50},
     }

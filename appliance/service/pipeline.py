@@ -648,7 +648,7 @@ class Service:
                 self._refuse(t.target.target_id, "stale_encoder", detail)
         else:
             deadline = frame.host_time + self.config.plc.max_target_age_s
-            per_target = self._locate_time.value / len(self._locate_workers)  # the workers share the queue
+            per_target = self._locate_time.value / self._locating_threads()  # the threads share the queue
             with self._lock:
                 ahead = self._queued_targets
             for t in due:
@@ -664,6 +664,7 @@ class Service:
         if keep:
             assert count is not None
             self._jobs.put(_Capture(frame, keep, trigger_time, grabbed, count, deadline))
+            self._prepare_wake.set()  # the prepare thread takes it if the locate workers are busy
 
     def _refuse(self, target_id: str, reason: str, detail: str) -> None:
         """A target not located on purpose (``REFUSALS``): failed/ with the reason, counted, never written."""
@@ -679,6 +680,8 @@ class Service:
             if self._stop.is_set():
                 return
             self._prepare_wake.clear()
+            if self._take_waiting_capture():
+                continue
             tracked = self._next_to_prepare(time.monotonic())
             if tracked is None:
                 self._prepare_wake.wait(IDLE_BEAT_S)
@@ -732,6 +735,11 @@ class Service:
             self._beat("prepare")
             time.sleep(0.002)
 
+    def _locating_threads(self) -> int:
+        """Threads that take captures off the queue: the locate workers, and the prepare thread when it helps."""
+        helps = self.config.service.prepare_thread_locates and self.locator.cores_per_call <= 1
+        return len(self._locate_workers) + int(helps)
+
     def _locating(self) -> bool:
         """Whether a locate worker is on a target now."""
         return any(self._busy.get(name) for name in self._locate_workers)
@@ -747,27 +755,47 @@ class Service:
                 # Stopped (after the drain, if any): what is left stays claimed in the spool and is
                 # returned to the inbox at the next start, as after a crash.
                 return
-            self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
-            for tracked in job.targets:
-                self._beat(name)
-                tid = tracked.target.target_id
-                self._busy[name] = tid
-                t0 = time.monotonic()
-                try:
-                    if t0 + self._locate_time.value > job.deadline:
-                        self._refuse(tid, "overload", "it could not be located before its deadline")
-                    else:
-                        self._locate_one(job, tracked)
-                        self._locate_time.add(time.monotonic() - t0)
-                except Exception as exc:  # a bug on one target must not kill the pipeline
-                    log.exception("target %s: locate failed", tid)
-                    self._fault_event("locator")
-                    self._fail(tid, f"internal error: {exc}")
-                finally:
-                    self._busy.pop(name, None)
-                    with self._lock:
-                        self._in_flight -= 1
-                        self._queued_targets -= 1
+            self._locate_job(name, job)
+
+    def _take_waiting_capture(self) -> bool:
+        """Prepare thread: locate a capture that waits for a locate worker, if there is one (True when it did).
+        A capture is needed now, a preparation only when its rock reaches the camera; a target left
+        unprepared is prepared by its capture, so the two cores both serve the sorting-time path when it is
+        the one behind."""
+        if not self.config.service.prepare_thread_locates or self.locator.cores_per_call > 1:
+            return False
+        try:
+            job = self._jobs.get_nowait()
+        except queue.Empty:
+            return False
+        if job is None:  # a locate worker's stop: it is theirs
+            self._jobs.put(None)
+            return False
+        self._locate_job("prepare", job)
+        return True
+
+    def _locate_job(self, name: str, job: _Capture) -> None:
+        self._m_stage.observe(max(0.0, time.monotonic() - job.grabbed_at), "queue")
+        for tracked in job.targets:
+            self._beat(name)
+            tid = tracked.target.target_id
+            self._busy[name] = tid
+            t0 = time.monotonic()
+            try:
+                if t0 + self._locate_time.value > job.deadline:
+                    self._refuse(tid, "overload", "it could not be located before its deadline")
+                else:
+                    self._locate_one(job, tracked)
+                    self._locate_time.add(time.monotonic() - t0)
+            except Exception as exc:  # a bug on one target must not kill the pipeline
+                log.exception("target %s: locate failed", tid)
+                self._fault_event("locator")
+                self._fail(tid, f"internal error: {exc}")
+            finally:
+                self._busy.pop(name, None)
+                with self._lock:
+                    self._in_flight -= 1
+                    self._queued_targets -= 1
 
     def search_box(
         self, tracked: TrackedTarget, count: float, image_size: tuple[int, int]
