@@ -14,6 +14,7 @@ import yaml
 
 from appliance.base.errors import ConfigError, LocatorError
 from appliance.base.settings import closest, collect, setting
+from appliance.base.textfile import read_problem, yaml_problem
 from appliance.locator.backends import registry as locator_registry
 from appliance.locator.settings import LocatorSettings
 from appliance.models.runtime import OnnxSettings, matcher_name, read_manifest
@@ -127,11 +128,11 @@ def read_config_file(path: Path) -> Any:
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:  # a binary/corrupt file is unreadable too
-        raise ConfigError(str(path), "", f"cannot read: {getattr(exc, 'strerror', None) or exc}") from exc
+        raise ConfigError(str(path), "", f"cannot read: {read_problem(exc)}") from exc
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(str(path), "", f"not valid YAML: {exc}") from exc
+        raise ConfigError(str(path), "", f"not valid YAML: {yaml_problem(exc)}") from exc
     except (ValueError, RecursionError) as exc:  # an integer beyond Python's digit limit, nesting beyond the stack
         raise ConfigError(str(path), "", f"not a usable YAML document: {str(exc) or type(exc).__name__}") from exc
 

@@ -483,3 +483,12 @@ def test_hostile_yaml_gives_a_config_error(tmp_path: Path, text: str, message: s
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert message in str(info.value)
+
+
+def test_a_file_that_is_not_yaml_is_refused_on_one_line_with_its_line_and_column(tmp_path: Path) -> None:
+    path = tmp_path / "appliance.yaml"
+    path.write_text("spool:\n  poll_interval_s: [0.1,\nplc: {}\n", encoding="utf-8")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert "\n" not in message and "not valid YAML" in message and "at line 4, column 1" in message, message
