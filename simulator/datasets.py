@@ -17,6 +17,13 @@ Datasets (named after the seed's, Section "Experiment"; each level is one test c
   (simulator.photos: Debian's opencv-doc images, other scikit-image photos), at "plain" (50 cm, 0 deg),
   "turned" (0..360 deg), "scaled" (50-80 cm, 0.5-0.9 alpha drawn) and "mixed" (GD-CX mixed's conditions).
   It checks that a matcher tuned on the simulator's rocks is not merely tuned to their textures.
+- The harder levels (CHALLENGE_DATASETS, not in DATASETS; simulator.hard_scenes has their pieces), each ending
+  with "absent": its hardest level's scene without the target in the sorting image (picked or fell off):
+  GD-SL large slip (the rock 0.22-0.3 m / 0.3-1 m from its prediction, outside the search box, the camera at
+  80 cm zoomed out just enough to hold it); GD-OC rocks lying on the target, hiding 10-30 % / 30-60 % of it;
+  GD-LA 2-4 look-alikes (kind, size, elongation) within two rock widths / touching; GD-DU dust coat and haze,
+  water film, motion blur of a 2-4 m/s belt over a 1/4000-1/250 s exposure, and all three. Each has a
+  held-out twin NAME-HO (Dataset.held_out: the same levels from its own random streams) nothing is tuned on.
 
 Cameras and conventions (world = the sorting camera's belt frame, mm, x along travel, y across, as in scene.py):
 
@@ -61,6 +68,7 @@ import numpy as np
 from appliance.tracker import TrackingSettings
 from calibration.belt_geometry import BeltGeometry, GraspPose, rect_pose
 from calibration.model import SortingCalibration
+from simulator.hard_scenes import add_haze, dust_coat, log_uniform, motion_blur_px, place_occluders
 from simulator.photos import clear_cache as clear_photo_cache
 from simulator.photos import validation_photos
 from simulator.recognition import RECOGNITION_MM_PER_PX, RECOGNITION_SIZE
@@ -78,6 +86,7 @@ from simulator.scene import (
     RockFactory,
     RockKind,
     SceneRenderer,
+    apply_lighting,
     dusted,
     make_foreign_object,
     outline_rect,
@@ -103,6 +112,7 @@ SLIP_MM, DRIFT_MM, TURN_DEG, CLIP_SIGMA = 15.0, 10.0, 4.0, 2.5
 RECOGNITION_NOISE_MM = 3.0
 ROBOT_POSITION_MM = 10.0
 BELT_COVER = 0.22
+HIDDEN_MARGIN = 0.02  # GD-OC aims this far inside its level's range: the placement lands within 1 % of the aim
 
 
 def sorting_mm_per_px(distance_cm: float, alpha: float = 1.0) -> float:
@@ -130,6 +140,14 @@ class Level:
     foreign: bool = False
     harsh: bool = False  # harsher lighting, blur and JPEG
     photo: bool = False  # every rock dressed in a real photograph (simulator.photos), the GD-PH validation set
+    absent: bool = False  # the target is not in the sorting image (picked or fell off): the right answer is none
+    slip_mm: tuple[float, float] | None = None  # GD-SL: the rock this far from its prediction (uniform)
+    hidden: tuple[float, float] | None = None  # GD-OC: fraction of the target under rocks lying on it (uniform)
+    look_alike_gap: tuple[float, float] | None = None  # GD-LA: look-alikes this many rock widths off the target
+    dust: bool = False  # GD-DU: dust coat on the rocks, more at the sorting camera, and dust haze in its image
+    water_film: bool = False  # GD-DU: the target and its neighbours wet at the sorting camera (dust sprays)
+    speed_mps: tuple[float, float] | None = None  # GD-DU: belt speed (uniform) ...
+    exposure_s: tuple[float, float] | None = None  # ... and exposure (log-uniform): blur = speed x exposure
 
     def describe(self) -> str:
         def vals(v: tuple[float, ...], unit: str) -> str:
@@ -142,6 +160,26 @@ class Level:
             extra.append("harsh light/blur/JPEG")
         if self.photo:
             extra.append("photographed surfaces")
+        if self.slip_mm is not None:
+            lo, hi = self.slip_mm
+            extra.append(f"rock {lo / 1000:g}-{hi / 1000:g} m from its prediction, camera zoomed out to hold it")
+        if self.hidden is not None:
+            extra.append(f"{100 * self.hidden[0]:g}-{100 * self.hidden[1]:g} % of the target under rocks on it")
+        if self.look_alike_gap is not None:
+            lo, hi = self.look_alike_gap
+            gap = "touching" if hi == 0 else f"{lo:g}-{hi:g} rock widths off"
+            extra.append(f"2-4 look-alikes (same kind, size, texture family) {gap}")
+        if self.dust:
+            extra.append("dust coat and haze")
+        if self.water_film:
+            extra.append("water film")
+        if self.speed_mps is not None and self.exposure_s is not None:
+            extra.append(
+                f"motion blur {self.speed_mps[0]:g}-{self.speed_mps[1]:g} m/s x "
+                f"1/{1 / self.exposure_s[0]:.0f}-1/{1 / self.exposure_s[1]:.0f} s"
+            )
+        if self.absent:
+            extra.append("target absent from the sorting image")
         return ", ".join([vals(self.distances_cm, " cm"), vals(self.alphas, " alpha"), rot, *extra])
 
 
@@ -151,6 +189,7 @@ class Dataset:
     title: str
     code: int  # part of every random stream: datasets do not share scenes
     levels: tuple[Level, ...]
+    held_out: bool = False  # a split that nothing is tuned or trained on (reported, never optimised against)
 
     def level(self, name: str) -> Level:
         for lv in self.levels:
@@ -218,7 +257,8 @@ VALIDATION_DATASETS: dict[str, Dataset] = {
             "GD-PH",
             "photographed surfaces (held out)",
             5,
-            (
+            held_out=True,
+            levels=(
                 Level("plain", photo=True),
                 Level("turned", rotation_deg=(0.0, 360.0), photo=True),
                 Level("scaled", distances_cm=(50.0, 60.0, 70.0, 80.0), alphas=(0.5, 0.7, 0.9), photo=True),
@@ -229,12 +269,96 @@ VALIDATION_DATASETS: dict[str, Dataset] = {
 }
 
 
+SLIP_ALPHAS = (1.0, 0.9, 0.7, 0.5, 0.4)  # GD-SL zooms out only as far as holding the rock needs (0.4: 1 m off)
+SLIP_SPREAD_DEG = 25.0  # a large slip runs along travel, leading or lagging, within this of the belt's axis
+SLIP_DISTANCE_CM = 80.0  # the sorting camera's highest, widest view
+DU_SPEED_MPS = (2.0, 4.0)
+DU_EXPOSURE_S = (1 / 4000, 1 / 250)
+
+
+def _challenge_levels(family: str) -> tuple[Level, ...]:
+    """The levels of one harder dataset; each ends with its absent-target variant."""
+    if family == "GD-SL":
+        far = Level("far", distances_cm=(SLIP_DISTANCE_CM,), alphas=SLIP_ALPHAS, slip_mm=(300.0, 1000.0))
+        return (
+            # 220 mm within 25 deg of travel puts the centre beyond the search box's half-size (95 + 90 mm at most).
+            Level("outside", distances_cm=(SLIP_DISTANCE_CM,), alphas=SLIP_ALPHAS, slip_mm=(220.0, 300.0)),
+            far,
+            dataclasses.replace(far, name="absent", absent=True),
+        )
+    if family == "GD-OC":
+        stacked = Level("stacked", hidden=(0.30, 0.60))
+        return (
+            Level("overlap", hidden=(0.10, 0.30)),
+            stacked,
+            dataclasses.replace(stacked, name="absent", absent=True),
+        )
+    if family == "GD-LA":
+        near = Level("near", look_alike_gap=(0.0, 2.0))
+        return (
+            near,
+            Level("touching", look_alike_gap=(0.0, 0.0)),
+            dataclasses.replace(near, name="absent", absent=True),
+        )
+    if family == "GD-DU":
+        mixed = Level("mixed", dust=True, water_film=True, speed_mps=DU_SPEED_MPS, exposure_s=DU_EXPOSURE_S)
+        return (
+            Level("dust", dust=True),
+            Level("water-film", water_film=True),
+            Level("blur", speed_mps=DU_SPEED_MPS, exposure_s=DU_EXPOSURE_S),
+            mixed,
+            dataclasses.replace(mixed, name="absent", absent=True),
+        )
+    raise KeyError(family)
+
+
+_CHALLENGES = (
+    ("GD-SL", "large slip and drift", 6),
+    ("GD-OC", "occluded: touching, overlapping and stacked rocks", 7),
+    ("GD-LA", "look-alike neighbours", 8),
+    ("GD-DU", "dust, water film and motion blur", 9),
+)
+HELD_OUT_SUFFIX = "-HO"
+HELD_OUT_CODE_OFFSET = 10  # the held-out split's own random streams: other scenes, the same conditions
+
+# The harder levels: selectable by name (gangue bench --datasets GD-SL ...), not in the default run, and no
+# training data generator renders them (that iterates DATASETS). Each has a held-out twin, NAME-HO: the same
+# levels drawn from other random streams, which nothing is tuned on.
+CHALLENGE_DATASETS: dict[str, Dataset] = {
+    d.name: d
+    for d in (
+        *(Dataset(name, title, code, _challenge_levels(name)) for name, title, code in _CHALLENGES),
+        *(
+            Dataset(
+                name + HELD_OUT_SUFFIX,
+                f"{title} (held out)",
+                code + HELD_OUT_CODE_OFFSET,
+                _challenge_levels(name),
+                held_out=True,
+            )
+            for name, title, code in _CHALLENGES
+        ),
+    )
+}
+
+
+def all_datasets() -> dict[str, Dataset]:
+    """Every dataset by name: the seed's four, the validation set, the harder levels and their held-out splits."""
+    return {**DATASETS, **VALIDATION_DATASETS, **CHALLENGE_DATASETS}
+
+
+def held_out_datasets() -> list[str]:
+    """The datasets nothing is tuned or trained on."""
+    return [name for name, ds in all_datasets().items() if ds.held_out]
+
+
 def get_dataset(name: str) -> Dataset:
-    """A dataset by name (case-insensitive), the seed's or a validation set; the error lists the valid names."""
-    for key, ds in {**DATASETS, **VALIDATION_DATASETS}.items():
+    """A dataset by name (case-insensitive), the seed's, a validation set or a harder one; the error lists the
+    valid names."""
+    for key, ds in all_datasets().items():
         if key.lower() == name.strip().lower():
             return ds
-    valid = ", ".join([*DATASETS, *VALIDATION_DATASETS])
+    valid = ", ".join(all_datasets())
     raise KeyError(f"unknown dataset {name!r}; valid datasets: {valid}")
 
 
@@ -280,6 +404,13 @@ class PairScene:
     predicted_mm: tuple[float, float]  # where the tracker expects the target centre (sorting belt frame)
     size_mm: tuple[float, float]  # recognised length, width (what the recognition JSON carries)
     disturbance: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))  # slip mm, drift mm, turn deg
+    target_absent: bool = False  # the target is not drawn in the sorting view (picked or fell off)
+    sorting_over: tuple[tuple[Rock, Pose2D], ...] = ()  # rocks lying on the target, drawn after it (GD-OC)
+    hidden_fraction: float = 0.0  # of the target's belt area, under sorting_over
+    look_alikes: tuple[tuple[Rock, Pose2D], ...] = ()  # GD-LA's look-alikes in the sorting view (also in clutter)
+    haze: float = 0.0  # mean dust veil over the sorting image (GD-DU)
+    speed_mps: float | None = None  # GD-DU's belt speed and exposure: sorting_lighting.blur_px is their blur
+    exposure_s: float | None = None
 
     @property
     def homography(self) -> FloatArray:
@@ -298,6 +429,11 @@ class PairScene:
         li = get_dataset(self.dataset).level_index(self.level)
         return np.random.default_rng([*base, 7, li]), np.random.default_rng([*base, 8, li])
 
+    @property
+    def haze_stream(self) -> np.random.Generator:
+        base = _stream_base(self.seed, get_dataset(self.dataset), self.index)
+        return np.random.default_rng([*base, 9, get_dataset(self.dataset).level_index(self.level)])
+
 
 @dataclass(frozen=True, eq=False)
 class Pair:
@@ -315,6 +451,12 @@ class Pair:
     @property
     def key(self) -> str:
         return f"{self.scene.dataset}/{self.scene.level}/{self.scene.index:04d}"
+
+    @property
+    def target_absent(self) -> bool:
+        """The target is not in the sorting image: the truth fields say where it would have been; a method must
+        report it not found."""
+        return self.scene.target_absent
 
     @property
     def sorting_camera(self) -> CameraModel:
@@ -406,7 +548,7 @@ class _Assets:
         key = (kind, rock_id, size_mm, aspect)
         rock = self._targets.get(key)
         if rock is None:
-            if len(self._targets) >= 8:  # the levels of one index come together: a few suffice
+            if len(self._targets) >= 16:  # the levels of one index come together: its target and look-alikes
                 self._targets.pop(next(iter(self._targets)))
             rock = self.factory.make(kind, rock_id, size_mm=size_mm, aspect=aspect)
             self._targets[key] = rock
@@ -495,6 +637,12 @@ def _region_half_size(ds: Dataset) -> tuple[float, float]:
     return w * mpp / 2.0 + 120.0, h * mpp / 2.0 + 120.0
 
 
+def _in_view(cam: CameraModel, outline_world: FloatArray, margin_px: float) -> bool:
+    px = cam.world_to_image(outline_world)
+    w, h = cam.image_size
+    return bool(px.min() >= margin_px and px[:, 0].max() <= w - 1 - margin_px and px[:, 1].max() <= h - 1 - margin_px)
+
+
 def _footprint_box(cam: CameraModel, margin_mm: float) -> tuple[FloatArray, FloatArray]:
     fp = cam.footprint_world()
     return fp.min(axis=0) - margin_mm, fp.max(axis=0) + margin_mm
@@ -503,6 +651,33 @@ def _footprint_box(cam: CameraModel, margin_mm: float) -> tuple[FloatArray, Floa
 def _near(box: tuple[FloatArray, FloatArray], x: float, y: float, r: float) -> bool:
     lo, hi = box
     return bool(lo[0] - r <= x <= hi[0] + r and lo[1] - r <= y <= hi[1] + r)
+
+
+def _touching_in_both(
+    anchors: tuple[FloatArray, FloatArray],
+    rec_pose: Pose2D,
+    rock: Rock,
+    rngs: tuple[np.random.Generator, np.random.Generator],
+    jostle: tuple[float, float],
+    gap_mm: float,
+    avoid: tuple[list[FloatArray], list[FloatArray]],
+) -> tuple[Pose2D, Pose2D]:
+    """A rock against the target (within gap_mm) in the recognition view, then in the sorting view on the
+    same side with its own turn and direction jostled (sigmas, deg); rngs: the scene's and the sorting view's
+    draws. RuntimeError when there is no room."""
+    rng, rng_sort = rngs
+    p_rec = place_touching(anchors[0], rock, rng, gap_mm=gap_mm, avoid=avoid[0])
+    direction = math.degrees(math.atan2(p_rec.y_mm - rec_pose.y_mm, p_rec.x_mm - rec_pose.x_mm))
+    p_sort = place_touching(
+        anchors[1],
+        rock,
+        rng_sort,
+        theta_deg=p_rec.theta_deg + float(rng.normal(0.0, jostle[0])),
+        direction_deg=direction + float(rng.normal(0.0, jostle[1])),
+        gap_mm=gap_mm,
+        avoid=avoid[1],
+    )
+    return p_rec, p_sort
 
 
 def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScene:
@@ -542,6 +717,14 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
         float(r_scene.uniform(-180.0, 180.0)),
     )
     slip, drift, turn = (_clipped_normal(r_scene, s) for s in (SLIP_MM, DRIFT_MM, TURN_DEG))
+    if lv.slip_mm is not None:  # GD-SL: a slip the tracker did not see, along travel, leading or lagging
+        r_sl = np.random.default_rng([*base, 20, li])
+        far = float(r_sl.uniform(*lv.slip_mm))
+        heading = math.radians(float(r_sl.uniform(-SLIP_SPREAD_DEG, SLIP_SPREAD_DEG)))
+        if r_sl.random() < 0.5:
+            heading += math.pi
+        slip += far * math.cos(heading)
+        drift += far * math.sin(heading)
     sort_pose = rec_pose.moved(slip, drift, turn + rotation)
     t_rec = target.outline_world(rec_pose)
     t_sort = target.outline_world(sort_pose)
@@ -558,6 +741,15 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
     sort_cam = CameraModel.looking_down(
         SORTING_SIZE, (float(at[0]), float(at[1])), mpp, tilt_deg=tilt, distance_mm=distance * 10.0
     )
+    if lv.slip_mm is not None:  # zoomed out only as far as holding the whole rock needs
+        for alpha in sorted(lv.alphas, reverse=True):
+            mpp = sorting_mm_per_px(distance, alpha)
+            sort_cam = CameraModel.looking_down(
+                SORTING_SIZE, (float(at[0]), float(at[1])), mpp, tilt_deg=tilt, distance_mm=distance * 10.0
+            )
+            if _in_view(sort_cam, t_sort, 20.0):
+                break
+        conditions = Conditions(distance, alpha, rotation, mpp)
 
     # Rocks touching the target in both views, jostled in between: same side, own small turn.
     rec_group: list[tuple[Rock, Pose2D]] = []
@@ -613,15 +805,8 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
             others_sort = [r.outline_world(p) for r, p in sort_group]
             try:
                 if k < touching:
-                    p_rec = place_touching(t_rec, obj, r_f, avoid=others_rec)
-                    direction = math.degrees(math.atan2(p_rec.y_mm - rec_pose.y_mm, p_rec.x_mm - rec_pose.x_mm))
-                    p_sort = place_touching(
-                        t_sort,
-                        obj,
-                        r_ft,
-                        theta_deg=p_rec.theta_deg + float(r_f.normal(0.0, 8.0)),
-                        direction_deg=direction + float(r_f.normal(0.0, 10.0)),
-                        avoid=others_sort,
+                    p_rec, p_sort = _touching_in_both(
+                        (t_rec, t_sort), rec_pose, obj, (r_f, r_ft), (8.0, 10.0), 0.0, (others_rec, others_sort)
                     )
                 else:
                     d = float(r_f.uniform(140.0, 380.0))
@@ -639,6 +824,55 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
                 continue
             rec_group.append((obj, p_rec))
             sort_group.append((obj, p_sort))
+
+    # GD-LA: rocks of the target's kind, size and elongation (its texture family) close by, in both views,
+    # jostled between them like the touching rocks.
+    look_alikes: list[tuple[Rock, Pose2D]] = []
+    if lv.look_alike_gap is not None:
+        r_la = np.random.default_rng([*base, 21, li])
+        r_lat = np.random.default_rng([*base, 22, li])
+        for k in range(int(r_la.integers(2, 5))):
+            twin = assets.target(kind, 10_000_000 + ds.code * 1_000_000 + index * 8 + k, size, aspect)
+            gap = float(r_la.uniform(*lv.look_alike_gap)) * width
+            avoid = ([r.outline_world(p) for r, p in rec_group], [r.outline_world(p) for r, p in sort_group])
+            try:
+                p_rec, p_sort = _touching_in_both(
+                    (t_rec, t_sort), rec_pose, twin, (r_la, r_lat), (6.0, 10.0), gap, avoid
+                )
+            except RuntimeError:
+                continue
+            rec_group.append((twin, p_rec))
+            sort_group.append((twin, p_sort))
+            look_alikes.append((twin, p_sort))
+
+    # GD-OC: rocks that rolled onto the target between the cameras, hiding a drawn fraction of it; the
+    # truth outline stays the whole rock.
+    over: list[tuple[Rock, Pose2D]] = []
+    hidden = 0.0
+    if lv.hidden is not None:
+        r_oc = np.random.default_rng([*base, 23, li])
+        goal = float(r_oc.uniform(lv.hidden[0] + HIDDEN_MARGIN, lv.hidden[1] - HIDDEN_MARGIN))
+        fits = [i for i, s in enumerate(assets.pool_sizes) if 0.6 * size <= s <= 1.1 * size]
+        fits = fits or sorted(range(_POOL_SIZE), key=lambda i: -assets.pool_sizes[i])[:8]
+        rocks = [assets.clutter(fits[int(r_oc.integers(0, len(fits)))]) for _ in range(int(r_oc.integers(1, 3)))]
+        over, hidden = place_occluders(t_sort, rocks, r_oc, goal)
+
+    # GD-DU: dust on the rocks (shared, and more by the sorting camera), sprays wetting them there.
+    haze = 0.0
+    speed: float | None = None
+    exposure: float | None = None
+    if lv.dust or lv.water_film or lv.speed_mps is not None:
+        r_du = np.random.default_rng([*base, 24, li])
+        if lv.dust:
+            t_rec_surface = dust_coat(t_rec_surface, r_du, float(r_du.uniform(0.05, 0.2)))
+            t_sort_surface = dust_coat(t_rec_surface, r_du, float(r_du.uniform(0.15, 0.35)))
+            haze = float(r_du.uniform(0.08, 0.25))
+        if lv.water_film:
+            t_sort_surface = wetted(t_sort_surface, float(r_du.uniform(0.6, 0.8)))
+            sort_group = [(wetted(r), p) for r, p in sort_group]
+        if lv.speed_mps is not None and lv.exposure_s is not None:
+            speed = float(r_du.uniform(*lv.speed_mps))
+            exposure = log_uniform(r_du, *lv.exposure_s)
 
     # Scattered clutter over the belt: circles keep rocks mostly apart (a few overlap, as on a loaded belt);
     # exact outlines keep them off the target and its group in both views.
@@ -688,6 +922,10 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
         if in_sort:
             sort_clutter.insert(0, (rock, p_sort))
 
+    recognition_lighting = _lighting(r_light, sorting=False, harsh=lv.harsh)
+    sorting_lighting = _lighting(r_light, sorting=True, harsh=lv.harsh)
+    if speed is not None and exposure is not None:  # the belt's travel during the exposure, along image x
+        sorting_lighting = dataclasses.replace(sorting_lighting, blur_px=motion_blur_px(speed, exposure, mpp))
     return PairScene(
         dataset=ds.name,
         level=lv.name,
@@ -703,13 +941,20 @@ def build_scene(dataset: str, level: str, index: int, seed: int = 0) -> PairScen
         sorting_pose=sort_pose,
         recognition_clutter=tuple(rec_clutter),
         sorting_clutter=tuple(sort_clutter),
-        recognition_lighting=_lighting(r_light, sorting=False, harsh=lv.harsh),
-        sorting_lighting=_lighting(r_light, sorting=True, harsh=lv.harsh),
+        recognition_lighting=recognition_lighting,
+        sorting_lighting=sorting_lighting,
         belt_offset_mm=belt_offset,
         contamination=contamination,
         predicted_mm=predicted,
         size_mm=size_mm,
         disturbance=(slip, drift, turn),
+        target_absent=lv.absent,
+        sorting_over=tuple(over),
+        hidden_fraction=hidden,
+        look_alikes=tuple(look_alikes),
+        haze=haze,
+        speed_mps=speed,
+        exposure_s=exposure,
     )
 
 
@@ -725,14 +970,24 @@ def render_scene(scene: PairScene, renderer: SceneRenderer | None = None) -> Pai
         r_rec,
         scene.contamination,
     )
+    target = [] if scene.target_absent else [(scene.target_sorting, scene.sorting_pose)]
+    lighting = scene.sorting_lighting
+    if scene.haze > 0.0:  # the dust veils the scene before the camera compresses it
+        lighting = dataclasses.replace(lighting, jpeg_quality=None)
     sort = renderer.render(
         scene.sorting_camera,
-        [*scene.sorting_clutter, (scene.target_sorting, scene.sorting_pose)],
+        [*scene.sorting_clutter, *target, *scene.sorting_over],
         scene.belt_offset_mm,
-        scene.sorting_lighting,
+        lighting,
         r_sort,
         scene.contamination,
     )
+    if scene.haze > 0.0:
+        sort = add_haze(sort, scene.haze_stream, scene.haze)
+        if scene.sorting_lighting.jpeg_quality is not None:
+            sort = apply_lighting(
+                sort, Lighting(noise_sigma=0.0, jpeg_quality=scene.sorting_lighting.jpeg_quality), r_sort
+            )
     outline_mm = scene.target_sorting.outline_mm
     rec_outline = scene.recognition_camera.world_to_image(scene.recognition_pose.transform(outline_mm))
     sort_world = scene.sorting_pose.transform(outline_mm)

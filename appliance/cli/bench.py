@@ -38,7 +38,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     bench.add_argument("--quick", action="store_true", help="a few pairs per level (CI) instead of the full 200")
     bench.add_argument("--methods", nargs="+", help="methods by name (default: every available one)")
     bench.add_argument(
-        "--datasets", nargs="+", help="GD-OT, GD-ST, GD-RT, GD-CX (default: all four); GD-PH: held-out photo surfaces"
+        "--datasets",
+        nargs="+",
+        help="GD-OT, GD-ST, GD-RT, GD-CX (default: all four); GD-PH: held-out photo surfaces; GD-SL, GD-OC, GD-LA, "
+        "GD-DU: the harder levels (NAME-HO: their held-out splits)",
     )
     bench.add_argument("--json", type=Path, help="write every table, the P-R curves and the run's metadata as JSON")
     bench.add_argument("--plots", type=Path, help="write P-R curves and match pictures (PNG) into this folder")
