@@ -20,6 +20,11 @@ Definitions (each pair has a true homography H, recognition px -> sorting px, ex
 - Localization: the result outline is mapped to the belt and its minimum-area rectangle compared with the
   truth: success when the centre is within 5 mm and the long-side angle within 2 deg (modulo 180 deg).
   Centre errors are reported over the pairs where the method output a target.
+- Wrong: found, but not localized (the centre more than 5 mm or the angle more than 2 deg off): a grasp sent to
+  the wrong place. found = localized + wrong, pair by pair.
+- Absent-target pairs (the target is not in the sorting image): the only right answer is not found; a found
+  one is a false find. Found, localized, wrong, P, R, P_put, the P-R curve and the errors are over the pairs
+  that hold their target; false finds over the absent-target ones; times over every pair.
 """
 
 from __future__ import annotations
@@ -196,6 +201,7 @@ class PairMetrics:
     centre_error_mm: float | None
     angle_error_deg: float | None
     time_ms: float
+    absent: bool = False  # the target is not in the sorting image: found is a false find
 
     @property
     def precision(self) -> float:
@@ -213,7 +219,17 @@ class PairMetrics:
 
     @property
     def success(self) -> bool:
-        return self.found and localized(self.centre_error_mm, self.angle_error_deg)
+        return self.found and not self.absent and localized(self.centre_error_mm, self.angle_error_deg)
+
+    @property
+    def wrong(self) -> bool:
+        """Found, with the target there, but off by more than the grasp tolerance."""
+        return self.found and not self.absent and not localized(self.centre_error_mm, self.angle_error_deg)
+
+    @property
+    def false_find(self) -> bool:
+        """Found where the target is absent."""
+        return self.found and self.absent
 
 
 @dataclass(frozen=True)
@@ -233,12 +249,18 @@ def score_pair(
     truth: GraspPose,
     geometry: BeltGeometry,
     threshold_px: float = MATCH_THRESHOLD_PX,
+    absent: bool = False,
 ) -> tuple[PairMetrics, ScoredMatches]:
-    """Metrics of one locator result against the pair's ground truth."""
+    """Metrics of one locator result against the pair's ground truth.
+
+    absent: the target is not in the sorting image (homography, outline and truth say where it would have
+    been): no match is correct and nothing is available (N_P = 0)."""
     empty = np.zeros((0, 2))
     src = empty if result.src is None else np.asarray(result.src, dtype=np.float64).reshape(-1, 2)
     dst = empty if result.dst is None else np.asarray(result.dst, dtype=np.float64).reshape(-1, 2)
     correct = correct_matches(homography, src, dst, threshold_px)
+    if absent:
+        correct[:] = False
     on_target = inside_polygon(src, outline_src) if len(src) else np.zeros(0, dtype=bool)
     # Guided matches (the last result.guided) are final matches, not putative ones: P_put and the P-R curve,
     # which sweep the matcher's confidence, leave them out.
@@ -247,7 +269,9 @@ def score_pair(
     if result.found and result.inlier_mask is not None and len(result.inlier_mask) == len(src):
         final = np.asarray(result.inlier_mask, dtype=bool).ravel()
     n_p: int | None = None
-    if result.all_src is not None and result.all_dst is not None:
+    if absent:
+        n_p = 0
+    elif result.all_src is not None and result.all_dst is not None:
         n_p = available_correspondences(homography, result.all_src, result.all_dst, outline_src, threshold_px)
     centre_err: float | None = None
     angle_err: float | None = None
@@ -265,6 +289,7 @@ def score_pair(
         centre_error_mm=centre_err,
         angle_error_deg=angle_err,
         time_ms=float(result.timings_ms.get("total", math.nan)),
+        absent=absent,
     )
     scores = (
         np.zeros(len(src), dtype=np.float32)
@@ -329,6 +354,9 @@ class Summary:
     time_p95_ms: float | None
     time_p99_ms: float | None
     ap: float | None = None
+    wrong_rate: float | None = None  # found but off, over the pairs that hold their target
+    false_find_rate: float | None = None  # found, over the absent-target pairs (None: there are none)
+    absent_pairs: int = 0
 
 
 def _mean(values: Sequence[float]) -> float | None:
@@ -336,19 +364,22 @@ def _mean(values: Sequence[float]) -> float | None:
 
 
 def summarise(metrics: Sequence[PairMetrics], curve: PRCurve | None = None) -> Summary:
-    recalls = [r for r in (m.recall for m in metrics) if r is not None]
-    putative = [p for p in (m.precision_putative for m in metrics) if p is not None]
-    centre = [m.centre_error_mm for m in metrics if m.centre_error_mm is not None]
-    angle = [m.angle_error_deg for m in metrics if m.angle_error_deg is not None]
+    """Means and rates over a set of pairs; curve: its P-R curve (over the pairs that hold their target)."""
+    present = [m for m in metrics if not m.absent]
+    absent = [m for m in metrics if m.absent]
+    recalls = [r for r in (m.recall for m in present) if r is not None]
+    putative = [p for p in (m.precision_putative for m in present) if p is not None]
+    centre = [m.centre_error_mm for m in present if m.centre_error_mm is not None]
+    angle = [m.angle_error_deg for m in present if m.angle_error_deg is not None]
     times = [m.time_ms for m in metrics if not math.isnan(m.time_ms)]
-    n = len(metrics)
+    n = len(present)
     return Summary(
-        pairs=n,
-        precision=_mean([m.precision for m in metrics]),
+        pairs=len(metrics),
+        precision=_mean([m.precision for m in present]),
         recall=_mean(recalls),
         precision_putative=_mean(putative),
-        found_rate=sum(m.found for m in metrics) / n if n else None,
-        success_rate=sum(m.success for m in metrics) / n if n else None,
+        found_rate=sum(m.found for m in present) / n if n else None,
+        success_rate=sum(m.success for m in present) / n if n else None,
         centre_median_mm=percentile(centre, 50),
         centre_p95_mm=percentile(centre, 95),
         angle_median_deg=percentile(angle, 50),
@@ -357,4 +388,7 @@ def summarise(metrics: Sequence[PairMetrics], curve: PRCurve | None = None) -> S
         time_p95_ms=percentile(times, 95),
         time_p99_ms=percentile(times, 99),
         ap=None if curve is None else curve.ap,
+        wrong_rate=sum(m.wrong for m in present) / n if n else None,
+        false_find_rate=sum(m.false_find for m in absent) / len(absent) if absent else None,
+        absent_pairs=len(absent),
     )

@@ -51,8 +51,13 @@ class Row:
     summary: Summary
 
 
+def _present(records: Sequence[PairRecord]) -> list[PairRecord]:
+    """The pairs that hold their target: the P-R curve is over these (absent-target pairs count false finds)."""
+    return [r for r in records if not r.metrics.absent]
+
+
 def _summary(records: Sequence[PairRecord]) -> Summary:
-    return summarise([r.metrics for r in records], pr_curve([r.scored for r in records]))
+    return summarise([r.metrics for r in records], pr_curve([r.scored for r in _present(records)]))
 
 
 def level_rows(run: BenchRun) -> list[Row]:
@@ -71,7 +76,7 @@ def method_rows(run: BenchRun) -> list[Row]:
 
 
 def curves(run: BenchRun, dataset: str | None = None) -> dict[str, PRCurve]:
-    return {m.name: pr_curve([r.scored for r in run.select(m.name, dataset)]) for m in run.methods}
+    return {m.name: pr_curve([r.scored for r in _present(run.select(m.name, dataset))]) for m in run.methods}
 
 
 def prepare_p50(run: BenchRun, method: str) -> float | None:
@@ -90,6 +95,13 @@ def _pct(v: float | None) -> str:
 
 def _num(v: float | None, digits: int = 1) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _false_finds(s: Summary) -> str:
+    """k/N found of the N absent-target pairs, "-" where there are none."""
+    if not s.absent_pairs or s.false_find_rate is None:
+        return "-"
+    return f"{round(s.false_find_rate * s.absent_pairs)}/{s.absent_pairs}"
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -112,11 +124,12 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 LEVEL_HEADER = (
-    "level", "method", "pairs", "P %", "R %", "P_put %", "found %", "success %",
+    "level", "method", "pairs", "P %", "R %", "P_put %", "found %", "success %", "wrong %", "false finds",
     "err p50 mm", "err p95 mm", "t p50 ms", "t p95 ms", "t p99 ms",
 )  # fmt: skip
 SUMMARY_HEADER = (
-    "method", "pairs", "P %", "R %", "AP", "found %", "success %", "err p50 mm", "err p95 mm",
+    "method", "pairs", "P %", "R %", "AP", "found %", "success %", "wrong %", "false finds", "err p50 mm",
+    "err p95 mm",
     "t mean ms", "t p50 ms", "t p95 ms", "t p99 ms", "prep p50 ms",
 )  # fmt: skip
 
@@ -128,8 +141,9 @@ def level_table(rows: Sequence[Row]) -> str:
         cells.append(
             [
                 r.level, r.method, str(s.pairs), _pct(s.precision), _pct(s.recall), _pct(s.precision_putative),
-                _pct(s.found_rate), _pct(s.success_rate), _num(s.centre_median_mm, 2), _num(s.centre_p95_mm, 2),
-                _num(s.time_p50_ms), _num(s.time_p95_ms), _num(s.time_p99_ms),
+                _pct(s.found_rate), _pct(s.success_rate), _pct(s.wrong_rate), _false_finds(s),
+                _num(s.centre_median_mm, 2), _num(s.centre_p95_mm, 2), _num(s.time_p50_ms), _num(s.time_p95_ms),
+                _num(s.time_p99_ms),
             ]
         )  # fmt: skip
     return _table(LEVEL_HEADER, cells)
@@ -142,8 +156,9 @@ def summary_table(run: BenchRun) -> str:
         cells.append(
             [
                 r.method, str(s.pairs), _pct(s.precision), _pct(s.recall), _num(s.ap, 3), _pct(s.found_rate),
-                _pct(s.success_rate), _num(s.centre_median_mm, 2), _num(s.centre_p95_mm, 2), _num(s.time_mean_ms),
-                _num(s.time_p50_ms), _num(s.time_p95_ms), _num(s.time_p99_ms), _num(prepare_p50(run, r.method)),
+                _pct(s.success_rate), _pct(s.wrong_rate), _false_finds(s), _num(s.centre_median_mm, 2),
+                _num(s.centre_p95_mm, 2), _num(s.time_mean_ms), _num(s.time_p50_ms), _num(s.time_p95_ms),
+                _num(s.time_p99_ms), _num(prepare_p50(run, r.method)),
             ]
         )  # fmt: skip
     return _table(SUMMARY_HEADER, cells)
@@ -157,7 +172,10 @@ DEFINITIONS = (
     "other (a maximum matching); both are means over pairs. P_put: precision of "
     "all putative matches (before the robust fit). AP: area under the pooled P-R curve (threshold swept over putative "
     f"matches). success: centre within {CENTRE_THRESHOLD_MM:g} mm on the belt and angle within "
-    f"{ANGLE_THRESHOLD_DEG:g} deg (modulo 180). err: centre error on the belt over pairs with an output. "
+    f"{ANGLE_THRESHOLD_DEG:g} deg (modulo 180). wrong: found but not localized (a grasp sent to the wrong "
+    "place; found = success + wrong). false finds: found / pairs of an absent-target level (the target is "
+    "not in the sorting image; the right answer is not found); those pairs are left out of P, R, P_put, AP, "
+    "found, success, wrong and err, and kept in the times. err: centre error on the belt over pairs with an output. "
     "t: matching time on the sorting-time path (timings_ms total); prep: preparing the recognition target, "
     "done when it arrives, as in the service."
 )

@@ -212,7 +212,12 @@ def run_bench(
                         for (method, _), done_pair in zip(group, located, strict=True):
                             result = done_pair.result
                             metrics, scored = score_pair(
-                                result, pair.homography, pair.recognition_outline, pair.truth, pair.geometry
+                                result,
+                                pair.homography,
+                                pair.recognition_outline,
+                                pair.truth,
+                                pair.geometry,
+                                absent=pair.target_absent,
                             )
                             run.records.append(
                                 PairRecord(

@@ -102,6 +102,7 @@ def _metrics_to_json(m: PairMetrics) -> dict[str, Any]:
         "centre_error_mm": _num(m.centre_error_mm),
         "angle_error_deg": _num(m.angle_error_deg),
         "time_ms": _num(m.time_ms),
+        "absent": m.absent,
     }
 
 
@@ -119,6 +120,7 @@ def _metrics_from_json(d: Mapping[str, Any]) -> PairMetrics:
         centre_error_mm=_unnum(d["centre_error_mm"]),
         angle_error_deg=_unnum(d["angle_error_deg"]),
         time_ms=math.nan if time_ms is None else time_ms,
+        absent=bool(d.get("absent", False)),  # a record may leave it out: the target was there
     )
 
 
