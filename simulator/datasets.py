@@ -162,7 +162,7 @@ class Level:
             extra.append("photographed surfaces")
         if self.slip_mm is not None:
             lo, hi = self.slip_mm
-            extra.append(f"rock {lo / 1000:g}-{hi / 1000:g} m from its prediction, camera zoomed out to hold it")
+            extra.append(f"rock {lo / 1000:g}-{hi / 1000:g} m from its prediction")
         if self.hidden is not None:
             extra.append(f"{100 * self.hidden[0]:g}-{100 * self.hidden[1]:g} % of the target under rocks on it")
         if self.look_alike_gap is not None:
@@ -180,7 +180,10 @@ class Level:
             )
         if self.absent:
             extra.append("target absent from the sorting image")
-        return ", ".join([vals(self.distances_cm, " cm"), vals(self.alphas, " alpha"), rot, *extra])
+        alphas = vals(self.alphas, " alpha")
+        if self.slip_mm is not None and len(self.alphas) > 1:  # GD-SL fits the zoom, it does not draw it
+            alphas = "/".join(f"{x:g}" for x in self.alphas) + " alpha (the first that holds the rock)"
+        return ", ".join([vals(self.distances_cm, " cm"), alphas, rot, *extra])
 
 
 @dataclass(frozen=True)
