@@ -86,14 +86,21 @@ def test_a_registered_backend_without_preset_joins_by_name(extra_backend: str) -
     assert "classical" not in methods  # classical has presets: it runs through them
 
 
-def test_runner_and_report_in_process(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def orb_run() -> tuple[BenchRun, list[np.ndarray]]:
+    """One in-process run of orb-prosac on GD-OT, 1 pair per level, for the module's tests to read (a test
+    that changes it changes a copy), and the match picture its ``on_pair`` hook drew of the first pair."""
     pictures: list[np.ndarray] = []
 
     def hook(pair: Pair, method: Method, result: LocateResult, metrics: PairMetrics) -> None:
         if pair.scene.index == 0 and len(pictures) < 1:
             pictures.append(report.match_picture(pair, method.name, result, metrics))
 
-    run = run_bench([get_method("orb-prosac")], ["GD-OT"], 1, progress=False, on_pair=hook)
+    return run_bench([get_method("orb-prosac")], ["GD-OT"], 1, progress=False, on_pair=hook), pictures
+
+
+def test_runner_and_report_in_process(orb_run: tuple[BenchRun, list[np.ndarray]], tmp_path: Path) -> None:
+    run, pictures = orb_run
     assert len(run.records) == 4 and {r.level for r in run.records} == {"80cm", "70cm", "60cm", "50cm"}
     assert all(r.metrics.time_ms > 0 for r in run.records)
     text = report.format_report(run)
@@ -249,17 +256,26 @@ def test_methods_differing_only_in_the_estimator_share_one_match_stage() -> None
     assert accuracy(shared) == accuracy(alone) and len(shared.records) == 8
 
 
-def test_saved_run_is_gzipped_json_and_loads_back(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess[str]]:
+    """``gangue bench --pairs 2 --methods orb-prosac --datasets GD-OT --save-run run.json.gz``, run once for the
+    module's tests of saved runs (they read the file, none changes it): the file and the command's output."""
+    saved = tmp_path_factory.mktemp("saved") / "run.json.gz"
+    out = gangue(
+        "bench", "--pairs", "2", "--methods", "orb-prosac", "--datasets", "GD-OT", "--quiet", "--save-run", str(saved)
+    )
+    return saved, out
+
+
+def test_saved_run_is_gzipped_json_and_loads_back(saved_run: tuple[Path, subprocess.CompletedProcess[str]]) -> None:
     import gzip
 
-    saved = tmp_path / "run.json.gz"
-    out = gangue(
-        "bench", "--pairs", "1", "--methods", "orb-prosac", "--datasets", "GD-OT", "--quiet", "--save-run", str(saved)
-    )
+    saved, out = saved_run
     assert out.returncode == 0, out.stderr
     doc = json.loads(gzip.decompress(saved.read_bytes()))  # really gzip, really JSON
     assert (doc["format"], doc["version"], doc["partial"]) == ("gangue-bench-run", 1, False)
-    assert [m["name"] for m in doc["run"]["methods"]] == ["orb-prosac"] and len(doc["run"]["records"]) == 4
+    # GD-OT's 4 levels, 2 pairs each.
+    assert [m["name"] for m in doc["run"]["methods"]] == ["orb-prosac"] and len(doc["run"]["records"]) == 8
     again = gangue("bench", "--load-run", str(saved))
     assert again.returncode == 0, again.stderr
     assert "orb-prosac" in again.stdout and "### Summary" in again.stdout
@@ -268,13 +284,13 @@ def test_saved_run_is_gzipped_json_and_loads_back(tmp_path: Path) -> None:
     assert again.stdout.split("### Summary")[1].split("(1 datasets")[0] == tables
 
 
-def test_saved_run_round_trip_is_exact(tmp_path: Path) -> None:
+def test_saved_run_round_trip_is_exact(orb_run: tuple[BenchRun, list[np.ndarray]], tmp_path: Path) -> None:
     """Every record, score and flag of a run comes back equal, NaN times and scores included."""
     import math
 
     from lab.bench.saved import read_run, write_run
 
-    run = run_bench([get_method("orb-prosac")], ["GD-OT"], 1, progress=False)
+    run = copy.deepcopy(orb_run[0])
     first = run.records[0]
     odd = np.asarray(first.scored.scores, dtype=np.float32).copy()
     if len(odd):
@@ -312,10 +328,10 @@ def test_saved_run_round_trip_is_exact(tmp_path: Path) -> None:
         assert report.format_report(back.run) == report.format_report(run)
 
 
-def test_bench_resume_continues_a_saved_checkpoint(tmp_path: Path) -> None:
+def test_bench_resume_continues_a_saved_checkpoint(orb_run: tuple[BenchRun, list[np.ndarray]], tmp_path: Path) -> None:
     from lab.bench.saved import read_run, write_run
 
-    run = run_bench([get_method("orb-prosac")], ["GD-OT"], 1, progress=False)
+    run = copy.deepcopy(orb_run[0])
     run.records = run.records[:2]  # a checkpoint: two of the four pairs done
     meta = report.run_meta(run, "gangue bench first", datetime.datetime.now(datetime.UTC), [0.0])
     checkpoint = tmp_path / "run.json.gz"
@@ -354,15 +370,14 @@ def test_saved_runs_of_another_kind_are_refused(tmp_path: Path) -> None:
     assert out.returncode == 2 and "pickles are not loaded" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_compare_reports_each_level_and_the_changed_pairs(tmp_path: Path) -> None:
+def test_compare_reports_each_level_and_the_changed_pairs(
+    saved_run: tuple[Path, subprocess.CompletedProcess[str]], tmp_path: Path
+) -> None:
     """gangue bench --compare: two saved runs of the same pairs, level by level; a pair whose outcome differs is
     listed. The second run is the first with one pair's result taken away (not found, no final matches)."""
     from lab.bench.saved import read_run, write_run
 
-    before = tmp_path / "before.json.gz"
-    out = gangue(
-        "bench", "--pairs", "2", "--methods", "orb-prosac", "--datasets", "GD-OT", "--quiet", "--save-run", str(before)
-    )
+    before, out = saved_run
     assert out.returncode == 0, out.stderr
     saved = read_run(before)
     run = saved.run
