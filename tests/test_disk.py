@@ -335,9 +335,9 @@ def test_low_disk_raises_the_fault_and_pauses_claims(tmp_path: Path) -> None:
     assert "below spool.min_free_mb (256)" in svc.disk.low and svc.spool.claims_paused
     assert svc.spool.poll(wait_s=0.2) == ([], [])
     assert (svc.spool.root / "r1.json").exists()  # waits in the inbox, untouched
-    text = svc.metrics.render()
-    assert 'gangue_disk_free_bytes{fs="spool"} 0' in text and "gangue_spool_claims_paused 1" in text
-    assert f'gangue_disk_free_bytes{{fs="state"}} {svc.disk.free["state"]}' in text and svc.disk.free["state"] > 0
+    m = svc.metrics
+    assert m.sample("gangue_disk_free_bytes", {"fs": "spool"}) == 0 and m.sample("gangue_spool_claims_paused") == 1
+    assert m.sample("gangue_disk_free_bytes", {"fs": "state"}) == svc.disk.free["state"] > 0
 
     full.unlink()
     svc.disk.check(time.monotonic())
@@ -393,7 +393,7 @@ def test_a_dead_plc_link_thread_is_a_stall(tmp_path: Path) -> None:
             healthy, doc_ = svc.health()
             assert not healthy and doc_["status"] == "hung" and doc_["stalled_threads"] == [LINK_THREAD]
             assert wait_until(lambda: "stalled" in svc.status().fault_bits, 5)
-            assert 'gangue_fault_bit{bit="stalled"} 1' in svc.metrics.render()
+            assert 'gangue_fault_bit{bit="stalled"} 1.0' in svc.metrics.render()
             time.sleep(0.5)
             assert sup.pings == 0  # the watchdog pings are withheld: systemd restarts the service
             assert sup.status_line().startswith(f"hung: no progress in {LINK_THREAD}")

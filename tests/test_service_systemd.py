@@ -83,14 +83,14 @@ def test_ready_watchdog_health_metrics_and_stopping(sorter: StaticSorter, notify
         assert doc["counters"]["acked"] >= 3 and doc["stalled_threads"] == []
         code, text = http_get(port, "/metrics")
         assert code == 200
-        assert 'gangue_targets_total{event="acked"} 3' in text
-        assert "gangue_plc_link_up 1" in text
-        assert 'gangue_stage_latency_seconds_count{stage="match"} 3' in text
-        assert "gangue_match_inliers_count 3" in text
-        assert 'gangue_targets_located_total{by="primary"} 3' in text
-        assert 'gangue_targets_located_total{by="second_opinion"} 0' in text
+        assert 'gangue_targets_total{event="acked"} 3.0' in text
+        assert "gangue_plc_link_up 1.0" in text
+        assert 'gangue_stage_latency_seconds_count{stage="match"} 3.0' in text
+        assert "gangue_match_inliers_count 3.0" in text
+        assert 'gangue_targets_located_total{by="primary"} 3.0' in text
+        assert 'gangue_targets_located_total{by="second_opinion"} 0.0' in text
         assert "# TYPE gangue_stage_latency_seconds histogram" in text
-        assert "gangue_encoder_speed_mm_per_second" in text
+        assert "gangue_encoder_speed_meters_per_second" in text and "process_resident_memory_bytes" in text
         assert http_get(port, "/nothing")[0] == 404
     finally:
         rc = run.terminate()

@@ -1,11 +1,18 @@
 """Service metrics in the Prometheus text format, and the local HTTP endpoint that serves them.
 
-A few dozen lines of our own rather than ``prometheus_client``: three metric types are needed
-(counter, gauge, histogram, each with labels), the text format is small and stable
-(https://prometheus.io/docs/instrumenting/exposition_formats/), and the appliance keeps one
-dependency less. The endpoint is the standard library's ``HTTPServer`` with a fixed pool of
-worker threads, bound to 127.0.0.1 unless configured otherwise (any other address is logged as a
-warning: the endpoint has no authentication):
+The metrics are ``prometheus_client``'s (the Prometheus project's own client): counters, histograms and
+the exposition come from it, and so do the standard process metrics (``process_resident_memory_bytes``,
+``process_cpu_seconds_total``, ``process_open_fds``, ``process_start_time_seconds``, ...), the
+interpreter's (``python_info``) and the garbage collector's (``python_gc_*``). Each ``Service`` has a
+``MetricsRegistry`` of its own, with those collectors on it, never the library's global registry: two
+services in one process (the tests, the demo's restarts) do not collide. The classes here keep the
+appliance's calls small: ``CounterMetric``/``HistogramMetric`` are fed by the pipeline,
+``GaugeMetric``/``CallbackCounter`` read a value at every scrape. The library's ``*_created``
+series are left out: every series exposed is one of the documented names.
+
+The endpoint is the standard library's ``HTTPServer`` with a fixed pool of worker threads, bound to
+127.0.0.1 unless configured otherwise (any other address is logged as a warning: the endpoint has no
+authentication):
 
 - ``GET /metrics``: Prometheus text format 0.0.4;
 - ``GET /health``: a JSON document (200 when healthy, 503 when degraded or hung);
@@ -24,21 +31,34 @@ import contextlib
 import ipaddress
 import json
 import logging
-import math
 import queue
 import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from http.server import BaseHTTPRequestHandler, HTTPServer
-from typing import Any
+from typing import Any, TypeVar
+
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    GCCollector,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
+from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
+from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
 
 log = logging.getLogger("appliance.service.metrics")
 
 LabelValues = tuple[str, ...]
-# Seconds: from a few milliseconds (one request) to tens of seconds (a target held by a PLC outage).
-LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+# Seconds, from a few milliseconds (one request) to tens of seconds (a target held by a PLC outage); finer
+# from 50 to 350 ms, where one match (tens of ms) and trigger to written (a few hundred) lie on a 2-core CPU.
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.35, 0.5, 0.75, 1.0, 2.5, 5.0, 10.0, 30.0)
 INLIER_BUCKETS = (4, 8, 12, 16, 24, 32, 48, 64, 96, 128, 256, 512)
+CONTENT_TYPE = CONTENT_TYPE_PLAIN_0_0_4  # generate_latest's text for ASCII names is format 0.0.4 (any Prometheus)
 # A scrape or a health probe is a few kilobytes on a local link: 5 s is ample for a real client.
 REQUEST_TIMEOUT_S = 5.0
 # Prometheus, a health probe and an operator's curl at once, with room to spare.
@@ -48,88 +68,111 @@ _BUSY = (  # the answer to a connection beyond HTTP_WORKERS, sent from the accep
 )
 
 
-def _escape(value: str) -> str:
-    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
-
-
-def _fmt(value: float) -> str:
-    if math.isinf(value):
-        return "+Inf" if value > 0 else "-Inf"
-    if math.isnan(value):
-        return "NaN"
-    if float(value).is_integer() and abs(value) < 1e15:
-        return str(int(value))
-    return repr(float(value))
-
-
-def _labels(names: Sequence[str], values: Sequence[str], extra: str = "") -> str:
-    parts = [f'{n}="{_escape(v)}"' for n, v in zip(names, values, strict=True)]
-    if extra:
-        parts.append(extra)
-    return "{" + ",".join(parts) + "}" if parts else ""
+def _without_created(families: Iterable[Metric]) -> list[Metric]:
+    """The families with the library's ``*_created`` samples (time of the first observation) taken out."""
+    out = list(families)
+    for family in out:
+        family.samples = [s for s in family.samples if not s.name.endswith("_created")]
+    return out
 
 
 class _Metric:
-    kind = "untyped"
+    """One metric family: a collector for ``MetricsRegistry.add``."""
 
     def __init__(self, name: str, doc: str, labels: Sequence[str] = ()) -> None:
+        if not doc.strip():
+            raise ValueError(f"metric {name}: no help text (every metric is documented)")
         self.name = name
         self.doc = doc
         self.label_names = tuple(labels)
-        self._lock = threading.Lock()
 
-    def header(self) -> list[str]:
-        return [f"# HELP {self.name} {self.doc}", f"# TYPE {self.name} {self.kind}"]
+    def describe(self) -> list[Metric]:
+        """The family without samples: what the registry checks names against, without reading a value."""
+        raise NotImplementedError
 
-    def render(self) -> list[str]:
+    def collect(self) -> list[Metric]:
         raise NotImplementedError
 
 
 class CounterMetric(_Metric):
-    kind = "counter"
+    """A counter the pipeline increments; ``name`` is its exposition name and ends in ``_total``.
+    ``initial``: label values exposed at 0 before their first event."""
 
     def __init__(self, name: str, doc: str, labels: Sequence[str] = (), initial: Iterable[LabelValues] = ()) -> None:
-        super().__init__(name, doc, labels)
-        self._values: dict[LabelValues, float] = {tuple(v): 0.0 for v in initial}
+        super().__init__(_counter_name(name), doc, labels)
+        self._counter = Counter(name, doc, self.label_names, registry=None)
+        for values in initial:
+            self._counter.labels(*values)
 
     def inc(self, *labels: str, amount: float = 1.0) -> None:
-        with self._lock:
-            self._values[labels] = self._values.get(labels, 0.0) + amount
+        (self._counter.labels(*labels) if labels else self._counter).inc(amount)
 
     def value(self, *labels: str) -> float:
-        with self._lock:
-            return self._values.get(labels, 0.0)
+        want = dict(zip(self.label_names, labels, strict=True))
+        for family in self._counter.collect():
+            for s in family.samples:
+                if s.name == self.name and s.labels == want:
+                    return float(s.value)
+        return 0.0
 
-    def render(self) -> list[str]:
-        with self._lock:
-            items = sorted(self._values.items())
-        return self.header() + [f"{self.name}{_labels(self.label_names, k)} {_fmt(v)}" for k, v in items]
+    def describe(self) -> list[Metric]:
+        return list(self._counter.describe())
+
+    def collect(self) -> list[Metric]:
+        return _without_created(self._counter.collect())
 
 
-class GaugeMetric(_Metric):
-    """A gauge read from ``fn`` at every scrape: {label values: value}, or a single number."""
+Reading = Callable[[], float | dict[LabelValues, float]]
 
-    kind = "gauge"
 
-    def __init__(
-        self, name: str, doc: str, fn: Callable[[], float | dict[LabelValues, float]], labels: Sequence[str] = ()
-    ) -> None:
+class _ReadMetric(_Metric):
+    """A metric read from ``fn`` at every scrape: {label values: value}, or a single number. A reading that
+    fails leaves the metric out of that scrape (a scrape never fails for one reading)."""
+
+    _family: type[GaugeMetricFamily] | type[CounterMetricFamily]
+
+    def __init__(self, name: str, doc: str, fn: Reading, labels: Sequence[str] = ()) -> None:
         super().__init__(name, doc, labels)
         self._fn = fn
 
-    def render(self) -> list[str]:
+    def describe(self) -> list[Metric]:
+        return [self._family(self.name, self.doc, labels=self.label_names)]
+
+    def collect(self) -> list[Metric]:
         try:
             got = self._fn()
-        except Exception:  # a scrape must never fail because one reading did
-            log.debug("gauge %s: reading failed", self.name, exc_info=True)
+        except Exception:
+            log.debug("metric %s: reading failed", self.name, exc_info=True)
             return []
-        items = sorted(got.items()) if isinstance(got, dict) else [((), float(got))]
-        return self.header() + [f"{self.name}{_labels(self.label_names, k)} {_fmt(v)}" for k, v in items]
+        family = self._family(self.name, self.doc, labels=self.label_names)
+        for values, v in sorted(got.items()) if isinstance(got, dict) else [((), got)]:
+            family.add_metric(values, float(v))
+        return [family]
+
+
+class GaugeMetric(_ReadMetric):
+    """A gauge read from ``fn`` at every scrape."""
+
+    _family = GaugeMetricFamily
+
+
+class CallbackCounter(_ReadMetric):
+    """A counter kept elsewhere (the PLC link's, the spool's), read from ``fn`` at every scrape; ``name``
+    ends in ``_total``."""
+
+    _family = CounterMetricFamily
+
+    def __init__(self, name: str, doc: str, fn: Reading, labels: Sequence[str] = ()) -> None:
+        super().__init__(_counter_name(name), doc, fn, labels)
+
+
+def _counter_name(name: str) -> str:
+    if not name.endswith("_total"):
+        raise ValueError(f"counter {name}: a counter's name ends in _total")
+    return name
 
 
 class HistogramMetric(_Metric):
-    kind = "histogram"
-
     def __init__(
         self,
         name: str,
@@ -139,58 +182,63 @@ class HistogramMetric(_Metric):
         initial: Iterable[LabelValues] = (),
     ) -> None:
         super().__init__(name, doc, labels)
-        self.buckets = tuple(sorted(buckets))
-        self._series: dict[LabelValues, list[float]] = {}  # bucket counts..., count, sum
-        for v in initial:
-            self._series[tuple(v)] = [0.0] * (len(self.buckets) + 2)
+        self.buckets = tuple(sorted(float(b) for b in buckets))
+        self._hist = Histogram(name, doc, self.label_names, buckets=self.buckets, registry=None)
+        for values in initial:
+            self._hist.labels(*values)
 
     def observe(self, value: float, *labels: str) -> None:
-        with self._lock:
-            s = self._series.setdefault(labels, [0.0] * (len(self.buckets) + 2))
-            for i, b in enumerate(self.buckets):
-                if value <= b:
-                    s[i] += 1
-            s[-2] += 1
-            s[-1] += value
+        (self._hist.labels(*labels) if labels else self._hist).observe(value)
+
+    def _count_sum(self) -> dict[LabelValues, list[float]]:
+        out: dict[LabelValues, list[float]] = {}
+        for family in self._hist.collect():
+            for s in family.samples:
+                suffix = s.name.removeprefix(self.name)
+                if suffix in ("_count", "_sum"):
+                    key = tuple(s.labels[n] for n in self.label_names)
+                    out.setdefault(key, [0.0, 0.0])[1 if suffix == "_sum" else 0] = float(s.value)
+        return out
 
     def means(self) -> dict[LabelValues, tuple[float, float]]:
         """(count, mean) per label values."""
-        with self._lock:
-            return {k: (v[-2], v[-1] / v[-2] if v[-2] else 0.0) for k, v in self._series.items()}
+        return {k: (n, total / n if n else 0.0) for k, (n, total) in self._count_sum().items()}
 
     def count(self, *labels: str) -> float:
-        with self._lock:
-            s = self._series.get(labels)
-            return s[-2] if s else 0.0
+        return self._count_sum().get(labels, [0.0, 0.0])[0]
 
-    def render(self) -> list[str]:
-        with self._lock:
-            items = sorted((k, list(v)) for k, v in self._series.items())
-        out = self.header()
-        for k, s in items:
-            for b, c in zip(self.buckets, s, strict=False):
-                le = 'le="' + _fmt(b) + '"'
-                out.append(f"{self.name}_bucket{_labels(self.label_names, k, le)} {_fmt(c)}")
-            inf = 'le="+Inf"'
-            out.append(f"{self.name}_bucket{_labels(self.label_names, k, inf)} {_fmt(s[-2])}")
-            out.append(f"{self.name}_count{_labels(self.label_names, k)} {_fmt(s[-2])}")
-            out.append(f"{self.name}_sum{_labels(self.label_names, k)} {_fmt(s[-1])}")
-        return out
+    def describe(self) -> list[Metric]:
+        return list(self._hist.describe())
+
+    def collect(self) -> list[Metric]:
+        return _without_created(self._hist.collect())
+
+
+M = TypeVar("M", bound=_Metric)
 
 
 class MetricsRegistry:
-    def __init__(self) -> None:
-        self._metrics: list[_Metric] = []
+    """The metrics of one service: a ``prometheus_client`` registry of its own, with the process,
+    interpreter and garbage-collector collectors on it, and the service's metrics added in order."""
 
-    def add(self, metric: _Metric) -> Any:
-        self._metrics.append(metric)
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        ProcessCollector(registry=self.registry)
+        PlatformCollector(registry=self.registry)
+        GCCollector(registry=self.registry)  # registers itself on CPython only
+
+    def add(self, metric: M) -> M:
+        """Register ``metric``; a name already taken raises ``ValueError``."""
+        self.registry.register(metric)
         return metric
 
+    def sample(self, name: str, labels: dict[str, str] | None = None) -> float | None:
+        """The value of one exposed sample (``gangue_targets_total``, ``x_bucket`` with ``le``, ...), None if absent."""
+        return self.registry.get_sample_value(name, labels)
+
     def render(self) -> str:
-        lines: list[str] = []
-        for m in self._metrics:
-            lines.extend(m.render())
-        return "\n".join(lines) + "\n"
+        """The exposition, Prometheus text format 0.0.4 (``CONTENT_TYPE``)."""
+        return generate_latest(self.registry).decode()
 
 
 def is_loopback(host: str) -> bool:
@@ -315,7 +363,7 @@ class HealthServer:
                 path = self.path.split("?", 1)[0]
                 try:
                     if path == "/metrics":
-                        body, ctype, code = metrics_fn().encode(), "text/plain; version=0.0.4; charset=utf-8", 200
+                        body, ctype, code = metrics_fn().encode(), CONTENT_TYPE, 200
                     elif path in ("/health", "/healthz"):
                         ok, doc = health_fn()
                         body = (json.dumps(doc, indent=1, sort_keys=True, default=str) + "\n").encode()

@@ -63,6 +63,7 @@ from appliance.service.disk import FILE_SYSTEMS, DiskWatch
 from appliance.service.metrics import (
     INLIER_BUCKETS,
     LATENCY_BUCKETS,
+    CallbackCounter,
     CounterMetric,
     GaugeMetric,
     HistogramMetric,
@@ -1056,12 +1057,16 @@ class Service:
             ("gangue_plc_link_up", "connected", "1 while the PLC link is connected"),
             ("gangue_plc_outbox_queued", "queued", "Targets waiting in the PLC outbox"),
             ("gangue_plc_in_flight", "in_flight", "Targets written to the PLC and not yet acknowledged"),
-            ("gangue_plc_reconnects", "reconnects", "PLC link reconnects since start"),
             ("gangue_plc_delivery_held", "held", "1 while the PLC holds delivery (enable = 0)"),
             ("gangue_plc_journal_ok", "journal_ok", "1 while the delivery journal is writable"),
-            ("gangue_plc_journal_errors", "journal_errors", "Journal write failures and corrupt lines since start"),
         ):
             m.add(GaugeMetric(name, doc, plc(attr)))
+        m.add(CallbackCounter("gangue_plc_reconnects_total", "PLC link reconnects since start", plc("reconnects")))
+        m.add(
+            CallbackCounter(
+                "gangue_plc_journal_errors_total", "Journal write failures and corrupt lines", plc("journal_errors")
+            )
+        )
         m.add(
             GaugeMetric(
                 "gangue_disk_free_bytes",
@@ -1079,20 +1084,26 @@ class Service:
             )
         )
         m.add(
-            GaugeMetric(
-                "gangue_spool_write_errors",
+            CallbackCounter(
+                "gangue_spool_write_errors_total",
                 "Spool renames and .reason files that failed since start (the disk fault bit)",
                 lambda: float(self.spool.write_errors),
             )
         )
         m.add(
-            GaugeMetric(
-                "gangue_spool_retention_deleted_files",
+            CallbackCounter(
+                "gangue_spool_retention_deleted_files_total",
                 "Files deleted from done/ and failed/ by retention since start",
                 lambda: float(self.spool.pruned_files),
             )
         )
-        m.add(GaugeMetric("gangue_encoder_speed_mm_per_second", "Belt speed from the encoder", self._speed_mm_s))
+        m.add(
+            GaugeMetric(
+                "gangue_encoder_speed_meters_per_second",
+                "Belt speed from the encoder",
+                lambda: self._speed_mm_s() / 1e3,
+            )
+        )
         m.add(
             GaugeMetric(
                 "gangue_belt_state",
