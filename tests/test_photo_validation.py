@@ -16,6 +16,7 @@ from locator_support import locate_pair_with
 
 from appliance.base.errors import GangueError
 from appliance.base.paths import REPO_ROOT
+from appliance.locator.settings import MatchRefineSettings
 from lab.bench import report
 from lab.bench.command import _datasets
 from lab.bench.methods import get_method
@@ -165,8 +166,13 @@ def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     photos: tuple[tuple[str, np.ndarray], ...],
 ) -> None:
     # Among the most confident matches are near-misses (a blurred edge of the photo): stopping at confidence
-    # 0.999, PROSAC keeps a model they support; drawing on to the default confidence, it finds the right one.
+    # 0.999, PROSAC keeps a model they support, and a refit on every inlier it takes stays there; drawing on
+    # to the default confidence, it finds the right one. The refit on the best inliers alone (the default
+    # refine.max_matches) recovers even from the early model.
     pair = make_pair("GD-PH", "turned", 11)
-    _, default = locate_pair_with(pair)
-    _, early = locate_pair_with(pair, geometry={"confidence": 0.999})
+    every = {"refine": MatchRefineSettings(max_matches=0)}
+    _, default = locate_pair_with(pair, imssp=every)
+    _, early = locate_pair_with(pair, geometry={"confidence": 0.999}, imssp=every)
     assert default < 1.5 and early > 2.5, (default, early)
+    _, early_best = locate_pair_with(pair, geometry={"confidence": 0.999})
+    assert early_best < 1.5, early_best

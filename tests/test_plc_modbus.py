@@ -24,8 +24,9 @@ from plc_support import modbus_settings as plc_settings
 from pymodbus.client import ModbusTcpClient
 
 from appliance.base.errors import EncoderError, PlcProtocolError
-from drivers.encoder.base import open_encoder
+from drivers.encoder.base import EncoderSample, EncoderSource, open_encoder
 from drivers.encoder.modbus import ModbusEncoder
+from drivers.encoder.poller import ProcessPolledEncoder
 from drivers.encoder.settings import EncoderSettings
 from drivers.plc.base import GraspTarget, PlcLinkStats, open_plc_link
 from drivers.plc.modbus import ModbusPlcLink, next_seq
@@ -315,8 +316,10 @@ def test_seq_wraps_past_zero() -> None:
 # --------------------------------------------------------------------------------------- encoder
 
 
-def encoder_settings(port: int, word_order: WordOrder = "ABCD") -> EncoderSettings:
-    return EncoderSettings(modbus=ModbusEndpoint(port=port, timeout_s=0.3, word_order=word_order))
+def encoder_settings(port: int, word_order: WordOrder = "ABCD", own_process: bool = False) -> EncoderSettings:
+    return EncoderSettings(
+        modbus=ModbusEndpoint(port=port, timeout_s=0.3, word_order=word_order), own_process=own_process
+    )
 
 
 @pytest.mark.parametrize("word_order", ["ABCD", "CDAB"])
@@ -365,6 +368,67 @@ def test_encoder_errors_then_reconnects_lazily(cleanup: list[Any]) -> None:
     else:
         pytest.fail("encoder did not reconnect after the PLC restart")
     enc.shutdown()
+    with pytest.raises(EncoderError, match="shut down"):
+        enc.read()
+    enc.shutdown()  # safe twice
+
+
+def _sample_with(enc: EncoderSource, count: int, within_s: float = 2.0) -> EncoderSample:
+    """The first sample of ``enc`` that reads ``count`` (failed reads reported before it are passed over)."""
+    give_up = time.monotonic() + within_s
+    while time.monotonic() < give_up:
+        try:
+            sample = enc.read()
+        except EncoderError:
+            continue
+        if sample.count == count:
+            return sample
+    pytest.fail(f"no sample read {count} within {within_s} s")
+
+
+def test_the_default_modbus_encoder_polls_in_a_process_of_its_own(cleanup: list[Any]) -> None:
+    value = [7]
+    plc = start_plc(cleanup, encoder=lambda: value[0])
+    enc = open_encoder(encoder_settings(plc.port, own_process=EncoderSettings().own_process))
+    cleanup.append(enc)
+    assert isinstance(enc, ProcessPolledEncoder) and enc.self_paced
+    first = _sample_with(enc, 7)
+    for v in (8, 2**32 - 1, 0x12345678):
+        t_set = time.monotonic()
+        value[0] = v
+        sample = _sample_with(enc, v)
+        # Stamped by the child on the machine's monotonic clock: after the value changed, within its uncertainty.
+        assert sample.host_time + sample.uncertainty_s >= t_set
+        assert sample.host_time <= time.monotonic()
+        assert 0 < sample.uncertainty_s < 0.3
+    times = [enc.read().host_time for _ in range(20)]
+    assert times == sorted(times) and times[0] > first.host_time
+    # About poll_hz samples a second, paced by the child.
+    t0 = time.monotonic()
+    n = sum(1 for _ in range(40) if enc.read())
+    assert 40 / (time.monotonic() - t0) == pytest.approx(EncoderSettings().poll_hz, rel=0.5), n
+
+
+def test_the_encoder_process_forwards_errors_and_comes_back_after_it_dies(cleanup: list[Any]) -> None:
+    port = free_port()
+    enc = open_encoder(encoder_settings(port, own_process=True))
+    cleanup.append(enc)
+    with pytest.raises(EncoderError) as info:
+        enc.read()
+    assert info.value.errno == errno.ECONNREFUSED and "cannot connect" in str(info.value)
+    start_plc(cleanup, port=port, encoder=lambda: 4242)
+    assert _sample_with(enc, 4242).count == 4242
+    assert isinstance(enc, ProcessPolledEncoder) and enc.starts == 1
+    child = enc._proc
+    assert child is not None
+    child.kill()
+    child.wait()
+    with pytest.raises(EncoderError, match="poller process ended"):
+        for _ in range(1000):  # the samples it sent before it died come first
+            enc.read()
+    assert _sample_with(enc, 4242).count == 4242 and enc.starts == 2
+    enc.shutdown()
+    assert child.poll() is not None and enc._proc is None
     with pytest.raises(EncoderError, match="shut down"):
         enc.read()
     enc.shutdown()  # safe twice

@@ -516,7 +516,10 @@ class Service:
                 if failures == 1 or failures % 100 == 0:
                     kind = "stale (no fresh encoder data)" if isinstance(exc, EncoderStaleError) else "failed"
                     log.error("encoder read %s (%d in a row): %s", kind, failures, exc)
-                self._stop.wait(min(1.0, period * failures))
+                if not self._encoder.self_paced:  # else the source backs off itself
+                    self._stop.wait(min(1.0, period * failures))
+            if self._encoder.self_paced:
+                continue  # the source waits for its next sample itself
             next_t += period
             delay = next_t - time.monotonic()
             if delay > 0:

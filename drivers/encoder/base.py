@@ -26,6 +26,8 @@ class EncoderSource(ABC):
     """Reads the belt encoder. ``read`` returns one sample; ``shutdown`` is safe to call twice."""
 
     backend_name = "abstract"
+    # True where the source keeps the pace itself (a poller process): the caller reads as fast as samples come.
+    self_paced = False
 
     def __init__(self, settings: EncoderSettings) -> None:
         self.settings = settings
@@ -66,4 +68,8 @@ registry: BackendRegistry[EncoderSource] = BackendRegistry(
 
 
 def open_encoder(settings: EncoderSettings) -> EncoderSource:
+    if settings.own_process and settings.backend == "modbus":
+        from drivers.encoder.poller import ProcessPolledEncoder
+
+        return ProcessPolledEncoder(settings)
     return registry.load(settings.backend)(settings)

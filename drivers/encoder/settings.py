@@ -28,5 +28,10 @@ class EncoderSettings:
         "this much belt travel (else stale_encoder)",
         min=0,
     )
+    own_process: bool = setting(
+        True,
+        doc="Poll the Modbus encoder in a process of its own: its timestamps then never wait for the "
+        "interpreter lock that the matching threads hold (CAN frames carry the kernel's timestamps)",
+    )
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
     can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
