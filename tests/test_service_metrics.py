@@ -4,6 +4,7 @@ endpoint (127.0.0.1) and the delayed locator backend."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import socket
 import threading
@@ -369,3 +370,8 @@ def test_metrics_of_a_run_on_the_simulated_sorter(sorter: StaticSorter) -> None:
 
     assert other.sample("gangue_targets_total", {"event": "acked"}) == 0
     assert (other.sample("process_resident_memory_bytes") or 0) > 0
+
+
+def test_every_exposed_name_is_in_the_operations_table() -> None:
+    table = (REPO_ROOT / "docs" / "operations.md").read_text(encoding="utf-8")
+    assert not [n for n in DOCUMENTED if not re.search(r"`" + re.escape(n) + r"[`{]", table)]
