@@ -26,6 +26,7 @@ from drivers.encoder.base import registry as encoder_registry
 from drivers.encoder.settings import EncoderSettings
 from drivers.plc.base import registry as plc_registry
 from drivers.plc.settings import PlcSettings
+from drivers.telemetry.settings import TelemetrySettings, mqtt_settings_errors
 
 DEFAULT_STATE_DIR = Path("/var/lib/gangue/state")
 # Registered by the commands that offer it (simulator.delayed_locator): tests and soaks only.
@@ -106,6 +107,7 @@ class ApplianceConfig:
     locator: LocatorSettings = field(default_factory=LocatorSettings)
     plc: PlcSettings = field(default_factory=PlcSettings)
     service: ServiceSettings = field(default_factory=ServiceSettings)
+    telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
     state_dir: Path = setting(
         DEFAULT_STATE_DIR, doc="Persistent state of the appliance (the PLC delivery journal); must be writable"
     )
@@ -171,12 +173,13 @@ class _Checked:
     encoder: EncoderSettings
     locator: LocatorSettings
     plc: PlcSettings
+    telemetry: TelemetrySettings
     classes: dict[str, int]
 
     @classmethod
     def of(cls, config: ApplianceConfig | None, data: dict[str, Any], file: str, base_dir: Path | None) -> _Checked:
         if config is not None:
-            return cls(config.camera, config.encoder, config.locator, config.plc, config.classes)
+            return cls(config.camera, config.encoder, config.locator, config.plc, config.telemetry, config.classes)
         scratch: list[ConfigError] = []  # these errors are reported already, by the whole file's build
 
         def section(name: str, section_cls: type[Any]) -> Any:
@@ -188,6 +191,7 @@ class _Checked:
             section("encoder", EncoderSettings),
             section("locator", LocatorSettings),
             section("plc", PlcSettings),
+            section("telemetry", TelemetrySettings),
             {},  # classes are checked with the configuration only
         )
 
@@ -208,6 +212,7 @@ def _cross_check(config: _Checked, file: str) -> list[Check]:
         if bus.reopen_delay_max_s < bus.reopen_delay_s:
             keys = (f"{section}.reopen_delay_s", f"{section}.reopen_delay_max_s")
             out.append((keys, ConfigError(file, keys[1], f"must be >= {section}.reopen_delay_s")))
+    out.extend(((k,), e) for k, e in mqtt_settings_errors(config.telemetry.mqtt, file))
     lo, hi = config.locator.geometry.scale_range
     if not 0 < lo < hi:
         key = "locator.geometry.scale_range"

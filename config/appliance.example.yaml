@@ -449,6 +449,49 @@ service:
   # 1 ms: a thread busy in Python holds the encoder and grab threads off at most that long (the interpreter's default is 5).
   gil_switch_interval_ms: 1.0
 
+# --- Telemetry: target events and status to the plant's MQTT broker (docs/integrator.md) ---------------
+telemetry:
+  mqtt:
+    # Empty: no MQTT. The plant's broker, e.g. mqtts://broker.plant.example:8883 (TLS) or mqtt://HOST:1883.
+    url: ""
+    # Empty: the host name, so two sorters never share topics; a line name (sorter-3) reads better on a dashboard.
+    appliance: ""
+    # gangue/<appliance>/target, .../status, .../online: one namespace for every sorter of the plant.
+    topic_prefix: gangue
+    # Empty: gangue-<appliance>; fixed, so the broker finds this appliance's persistent session again.
+    client_id: ""
+    # MQTT 5 carries the session expiry; 3.1.1 for an older broker.
+    protocol: "5"
+    # Empty: a broker open to anonymous clients (set the plant's account, with mqtts://).
+    username: ""
+    # Empty: no password.
+    password: ""
+    # false: credentials never travel in plain text beyond loopback (mqtt:// to another host is refused).
+    allow_plaintext_credentials: false
+    tls:
+      # Empty: the system's CA certificates; the plant's CA file if its broker's certificate is its own.
+      ca_file: ""
+      # Empty: no client certificate (the broker authenticates by username/password, if at all).
+      cert_file: ""
+      # Empty: the key is inside cert_file (or there is no client certificate).
+      key_file: ""
+    # A day: the broker keeps the session over a night's network work.
+    session_expiry_s: 86400
+    # 30 s: a dead connection is noticed within a minute, at one small packet per 30 s.
+    keepalive_s: 30
+    # 10000 events: about half an hour of a busy belt while the broker is away, a few MB of memory.
+    buffer_size: 10000
+    # 20 unacknowledged at a time, paho's default: enough to fill a plant network, little to resend.
+    max_inflight: 20
+    # A status every 5 s: a dashboard sees a stopped belt or a fault within seconds.
+    status_period_s: 5.0
+    # Reconnect after 1 s ...
+    reconnect_delay_s: 1
+    # ... doubling up to 30 s, so a broker that is down for long is not flooded.
+    reconnect_delay_max_s: 30
+    # 2 s at stop to hand over what is buffered (within service.drain_timeout_s's budget of the unit's stop).
+    stop_flush_s: 2.0
+
 # --- Persistent state ------------------------------------------------------------------------------
 # The PLC delivery journal (plc-<backend>-journal.jsonl) lives here: writable and surviving reboots.
 state_dir: /var/lib/gangue/state
