@@ -7,10 +7,11 @@ STAMP := $(VENV)/.installed
 # Exact versions of every dependency (tools/write_constraints.py, `make lock`): CI and the sorter install
 # the set the tests last passed with; an upgrade is a commit of this file.
 CONSTRAINTS := constraints.txt
-# Debian packages the tests use (independent Modbus client, real test data, camera simulator).
+# Debian packages the tests use (independent Modbus client, real test data, camera simulator, MQTT broker).
 # aravis-tools: the GigE Vision simulator arv-fake-gv-camera-0.8; gir1.2-aravis-0.8: the GenICam
-# camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv.
-APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config
+# camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv;
+# mosquitto: the MQTT broker the telemetry tests start on 127.0.0.1.
+APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config mosquitto
 
 # NO_APT=1: leave the system's packages alone (make says what it would have installed).
 NO_APT ?=

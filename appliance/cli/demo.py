@@ -39,7 +39,22 @@ def check_state_dir(path: Path | None) -> None:
         raise GangueError(f"--state-dir {path}: not writable")
 
 
+def mqtt_settings(url: str | None) -> dict[str, Any]:
+    """``--mqtt URL`` as overrides of the demo's configuration: telemetry to that broker as appliance ``demo``
+    (``--set telemetry.mqtt.KEY=...`` goes over them); a URL that is not a broker's is refused naming it."""
+    if url is None:
+        return {}
+    from drivers.telemetry.settings import parse_broker_url
+
+    try:
+        parse_broker_url(url)
+    except ValueError as exc:
+        raise GangueError(f"--mqtt {url!r}: {exc}") from None
+    return {"telemetry": {"mqtt": {"url": url, "appliance": "demo"}}}
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    from appliance.config import deep_merge
     from simulator.demo import parse_settings
 
     check_set_values(args.set)
@@ -53,7 +68,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         locator=args.locator,
         faults=args.faults,
         fault_interval_s=args.fault_interval,
-        settings=parse_settings(args.set),
+        settings=deep_merge(mqtt_settings(args.mqtt), parse_settings(args.set)),
     )
     if args.soak is not None:
         from simulator.soak import parse_duration, run_soak
@@ -103,6 +118,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     demo.add_argument(
         "--rate", type=positive_float, default=11.0, help="soak: recognised targets per second (belt speed; default 11)"
+    )
+    demo.add_argument(
+        "--mqtt",
+        default=None,
+        metavar="URL",
+        help="publish the telemetry (an event per target, a status) to this MQTT broker as appliance 'demo', "
+        "e.g. mqtt://127.0.0.1:1883 (topics gangue/demo/...; docs/integrator.md)",
     )
     demo.add_argument(
         "--set",

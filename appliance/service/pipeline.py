@@ -51,7 +51,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -79,6 +79,9 @@ from drivers.camera import Camera, Frame, open_camera
 from drivers.encoder import EncoderSource, open_encoder
 from drivers.plc import DeliveryEvent, GraspTarget, PlcLink, open_plc_link
 from drivers.plc.register_map import load_register_map
+
+if TYPE_CHECKING:
+    from appliance.service.telemetry import MqttTelemetry
 
 log = logging.getLogger("appliance.service")
 
@@ -221,6 +224,13 @@ class Service:
         self._written_at: dict[str, float] = {}
         self.metrics = MetricsRegistry()
         self._build_metrics()
+        self.telemetry: MqttTelemetry | None = None  # telemetry.mqtt.url set: events and status to the broker
+        if config.telemetry.mqtt.url:
+            from appliance.service.telemetry import MqttTelemetry  # paho only where MQTT is configured
+
+            self.telemetry = MqttTelemetry(config.telemetry.mqtt, status=lambda: self.health()[1])
+            self.telemetry.add_metrics(self.metrics)
+            self.add_listener(self.telemetry.on_event)
 
     def journal_path(self) -> Path | None:
         """Where the PLC link journals (None: journal disabled)."""
@@ -245,6 +255,8 @@ class Service:
     def start(self) -> None:
         sys.setswitchinterval(self.config.service.gil_switch_interval_ms / 1e3)
         self._recovered = set(self.spool.recover())
+        if self.telemetry is not None:
+            self.telemetry.start()
         if self._camera is None:
             self._camera = open_camera(self.config.camera)
         else:
@@ -323,6 +335,8 @@ class Service:
         for dev in (self._plc, self._camera, self._encoder):
             if dev is not None:
                 dev.shutdown()
+        if self.telemetry is not None:
+            self.telemetry.stop()
         # Captures and targets left undone stay claimed in the spool (the next start takes them over);
         # let go of their frames and images now rather than whenever this object is collected.
         for q in (self._jobs, self._grabs):
@@ -978,6 +992,8 @@ class Service:
             "fault_bits": sorted(words.fault_bits),
             "counters": dict(self.counters),
         }
+        if self.telemetry is not None:
+            doc["telemetry"] = self.telemetry.stats()
         if self._plc is not None:
             st = self._plc.stats()
             doc["plc"] = {
