@@ -10,8 +10,10 @@ CONSTRAINTS := constraints.txt
 # Debian packages the tests use (independent Modbus client, real test data, camera simulator, MQTT broker).
 # aravis-tools: the GigE Vision simulator arv-fake-gv-camera-0.8; gir1.2-aravis-0.8: the GenICam
 # camera library; libgirepository1.0-dev libcairo2-dev pkg-config: to build PyGObject in the venv;
-# mosquitto: the MQTT broker the telemetry tests start on 127.0.0.1.
-APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config mosquitto
+# mosquitto: the MQTT broker the telemetry tests start on 127.0.0.1;
+# chromium chromium-driver: the headless browser the live view's page is tested in (selenium drives it).
+APT_PACKAGES ?= opencv-doc mbpoll aravis-tools gir1.2-aravis-0.8 libgirepository1.0-dev libcairo2-dev pkg-config mosquitto \
+  chromium chromium-driver
 
 # NO_APT=1: leave the system's packages alone (make says what it would have installed).
 NO_APT ?=

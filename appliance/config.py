@@ -13,6 +13,7 @@ from typing import Any, Literal
 import yaml
 
 from appliance.base.errors import ConfigError, LocatorError
+from appliance.base.net import is_loopback
 from appliance.base.settings import closest, collect, setting
 from appliance.base.textfile import read_problem, yaml_problem
 from appliance.locator.backends import registry as locator_registry
@@ -39,15 +40,89 @@ class CalibrationSettings:
 
 
 @dataclass(frozen=True)
+class HttpAuthSettings:
+    token_file: Path | None = setting(
+        None,
+        doc="File whose first line is the access token: a client sends 'Authorization: Bearer TOKEN', a browser "
+        "opens /?token=TOKEN once (a cookie keeps it); null: no token",
+    )
+    basic_user: str = setting("", doc="User of HTTP basic authentication (needs service.http.tls); empty: none")
+    basic_password_file: Path | None = setting(
+        None, doc="File whose first line is the basic-authentication password (with basic_user)"
+    )
+
+    @property
+    def configured(self) -> bool:
+        return self.token_file is not None or bool(self.basic_user)
+
+    def __post_init__(self) -> None:
+        if bool(self.basic_user) != (self.basic_password_file is not None):
+            raise ValueError("basic_user and basic_password_file go together: set both or neither")
+
+
+@dataclass(frozen=True)
+class HttpTlsSettings:
+    cert_file: Path | None = setting(None, doc="PEM certificate (chain) the endpoint serves HTTPS with; null: HTTP")
+    key_file: Path | None = setting(None, doc="PEM private key of cert_file")
+
+    @property
+    def configured(self) -> bool:
+        return self.cert_file is not None
+
+    def __post_init__(self) -> None:
+        if (self.cert_file is None) != (self.key_file is None):
+            raise ValueError("cert_file and key_file go together: set both or neither")
+
+
+AUTH_KEYS = (
+    "service.http.auth.token_file, or service.http.auth.basic_user and basic_password_file with "
+    "service.http.tls.cert_file and key_file"
+)
+
+
+@dataclass(frozen=True)
 class HttpSettings:
-    enabled: bool = setting(True, doc="Serve /metrics (Prometheus text) and /health (JSON) over HTTP")
-    host: str = setting("127.0.0.1", doc="Address the health/metrics endpoint binds to (loopback by default)")
-    port: int = setting(9310, doc="Port of the health/metrics endpoint (0: any free port, logged)", min=0, max=65535)
+    enabled: bool = setting(True, doc="Serve /metrics (Prometheus text), /health (JSON) and the live view over HTTP")
+    host: str = setting(
+        "127.0.0.1", doc="Address the endpoint binds to (loopback by default; beyond it only with auth configured)"
+    )
+    port: int = setting(9310, doc="Port of the endpoint (0: any free port, logged)", min=0, max=65535)
+    auth: HttpAuthSettings = field(default_factory=HttpAuthSettings)
+    tls: HttpTlsSettings = field(default_factory=HttpTlsSettings)
+
+    def __post_init__(self) -> None:
+        if self.auth.basic_user and not self.tls.configured:
+            raise ValueError(
+                "auth.basic_user: basic authentication sends the password as it is: it needs "
+                "service.http.tls.cert_file and key_file"
+            )
+        if not is_loopback(self.host) and not self.auth.configured:
+            raise ValueError(
+                f"host {self.host!r} is beyond loopback and the endpoint serves what the cameras see: set {AUTH_KEYS}"
+            )
+
+
+@dataclass(frozen=True)
+class LiveViewSettings:
+    enabled: bool = setting(True, doc="Serve the live view at / on the HTTP endpoint: status, rates, the last targets")
+    targets: int = setting(
+        20, doc="Targets the live view keeps in memory with their images, newest first", min=1, max=500
+    )
+    max_mb: float = setting(
+        64.0, doc="Memory for the images the live view keeps: beyond it the oldest targets go first", min=1
+    )
+    save_images: Literal["none", "failed", "all"] = setting(
+        "none", doc="Images written to save_dir: none, those of targets not located (failed), or all"
+    )
+    save_dir: Path | None = setting(None, doc="Where saved images go; null: <state_dir>/images")
+    save_max_mb: float = setting(500.0, doc="Retention of save_dir: the oldest files go beyond this size", min=1)
+    save_max_age_days: float = setting(7.0, doc="Retention of save_dir: files older than this go", min=0.001)
 
 
 @dataclass(frozen=True)
 class ServiceSettings:
     http: HttpSettings = field(default_factory=HttpSettings)
+    live_view: LiveViewSettings = field(default_factory=LiveViewSettings)
     watchdog_stall_s: float = setting(
         10.0,
         doc="A pipeline thread that has not come round its loop for this long counts as hung: the systemd "

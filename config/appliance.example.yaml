@@ -428,12 +428,37 @@ plc:
 # --- Service: systemd watchdog, health and metrics, graceful stop --------------------------------------
 service:
   http:
-    # GET /metrics (Prometheus) and GET /health (JSON) are how the plant monitors the appliance.
+    # GET /metrics (Prometheus), GET /health (JSON) and the live view (GET /) are how the plant watches the appliance.
     enabled: true
-    # Loopback: the endpoints have no authentication, so the plant network reaches them only on purpose.
+    # Loopback: the plant network reaches the endpoint only on purpose; any other address needs auth below.
     host: 127.0.0.1
     # 9310: a fixed port the monitoring can be pointed at (0: any free port, logged and in the systemd STATUS).
     port: 9310
+    auth:
+      # No token on loopback: only this machine's users reach it. For the plant network, a file (mode 0600) holding one.
+      token_file: null
+      # Basic authentication (a browser asks for it) only over TLS: the password travels as it is.
+      basic_user: ""
+      basic_password_file: null
+    tls:
+      # HTTP on loopback; for the plant network a certificate the browsers there trust.
+      cert_file: null
+      key_file: null
+  live_view:
+    # The page at / is how maintenance staff see what the camera saw.
+    enabled: true
+    # 20 targets: two seconds at 10 targets/s, enough to look at the last few refusals.
+    targets: 20
+    # 64 MB holds 20 demo frames (2 MB); a larger camera keeps fewer targets' crops rather than more memory.
+    max_mb: 64.0
+    # Nothing to disk by default: "failed" keeps the pictures of refused targets for later diagnosis.
+    save_images: none
+    # Beside the state: <state_dir>/images.
+    save_dir: null
+    # 500 MB: about 5000 targets' pictures, days of refusals, far below the spool's room.
+    save_max_mb: 500.0
+    # A week: long enough to look at last shift's refusals.
+    save_max_age_days: 7.0
   # 10 s without a pipeline thread coming round its loop is a hang: watchdog pings stop, systemd restarts the service.
   watchdog_stall_s: 10.0
   # Wait up to 10 s for the PLC link before READY=1; then READY anyway, with a STATUS saying what is degraded.

@@ -40,6 +40,7 @@ import itertools
 import json
 import logging
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -57,7 +58,9 @@ from tqdm import tqdm
 from appliance.base.errors import GangueError
 from appliance.base.paths import REPO_ROOT
 from appliance.config import ApplianceConfig, deep_merge, load_config
+from appliance.service.live_view import LiveView
 from appliance.service.pipeline import Service, TargetEvent, failure_kind
+from appliance.service.web import WebServer
 from calibration.model import SortingCalibration, save_calibration
 from simulator import sim_cpu
 from simulator.belt import BeltProfile, SimBelt
@@ -452,6 +455,7 @@ class SorterSetup:
     run: ServiceUnderFaults
     state_dir: Path
     tmp: tempfile.TemporaryDirectory[str] | None  # the state directory when the caller gave none
+    live: LiveView | None = None  # the live view every service generation feeds (live_view=True)
 
     def cleanup(self) -> None:
         """Remove the temporary state directory, if one was made."""
@@ -470,6 +474,7 @@ def set_up_sorter(
     settings: dict[str, Any] | None,
     listener: Callable[[TargetEvent], None],
     tmp_prefix: str,
+    live_view: bool = False,
 ) -> SorterSetup:
     """Start the sorter's PLC and build the appliance against it (``gangue demo`` and its soak): each service
     generation gets its own simulated sorting camera (seed ``seed + generation``) and ``listener``."""
@@ -484,14 +489,19 @@ def set_up_sorter(
         state_dir, sorter.plc.port, log_level, locator, slow_match="slow-match" in fault_names, settings=settings
     )
 
+    serve = live_view and config.service.http.enabled and config.service.live_view.enabled
+    live = LiveView(config.service.live_view, config.state_dir) if serve else None
+
     def new_service(generation: int) -> Service:
         cam = SimCamera(config.camera, sorter.world, sorter.sorting_hw, seed=seed + generation)
         svc = Service(config, calibration=sorter.calibration, camera=cam)
         svc.add_listener(listener)
+        if live is not None:
+            live.attach(svc)
         return svc
 
     run = ServiceUnderFaults(new_service, config.spool.directory, fault_names, sorter.plc, fault_interval_s)
-    return SorterSetup(sorter, config, run, state_dir, tmp)
+    return SorterSetup(sorter, config, run, state_dir, tmp, live)
 
 
 def run_demo(
@@ -530,7 +540,17 @@ def run_demo(
                 bar.update(1)
 
     setup = set_up_sorter(
-        sorter, state_dir, seed, log_level, locator, fault_names, fault_interval_s, settings, on_event, "gangue-demo-"
+        sorter,
+        state_dir,
+        seed,
+        log_level,
+        locator,
+        fault_names,
+        fault_interval_s,
+        settings,
+        on_event,
+        "gangue-demo-",
+        True,
     )
     run, injector = setup.run, setup.run.injector
     recognition = SimRecognitionSystem(
@@ -538,7 +558,13 @@ def run_demo(
     )
     t_start = time.monotonic()
     cpu = sim_cpu.ApplianceCpu()
+    web = None
     try:
+        if setup.live is not None:
+            http = setup.config.service.http
+            web = WebServer(http, lambda: run.service.metrics.render(), lambda: run.service.health(), setup.live)
+            web.start()
+            print(f"live view: {web.url}/", file=sys.stderr, flush=True)
         run.service.start()
         sorter.belt.t0 = time.monotonic() + 1.5
         cpu.start()
@@ -563,6 +589,8 @@ def run_demo(
         sorter.plc.stop()
         sorter.stop_cameras()
         bar.close()
+        if web is not None:
+            web.stop()
     summary = summarise(targets, {k: v for k, v in events.items() if k in expected}, sorter, time.monotonic() - t_start)
     summary.update(cpu_summary(cpu, targets, int(summary["located"]), cameras0, cameras1))
     summary.update(run.summary(faults_left))

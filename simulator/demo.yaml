@@ -30,4 +30,8 @@ plc:
     timeout_s: 0.5
     reconnect_delay_s: 0.05
     reconnect_delay_max_s: 1.0
+service:
+  http:
+    # Any free port: the demo prints its live view's address, and never collides with a service on 9310.
+    port: 0
 log_level: WARNING

@@ -46,6 +46,7 @@ import queue
 import sys
 import threading
 import time
+import weakref
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -571,7 +572,7 @@ class Service:
             self._emit("failed", failure.target_id, reason=failure.reason)
         for target in targets:
             log.info("target %s claimed class=%s count=%d", target.target_id, target.class_name, target.encoder_count)
-            self._emit("claimed", target.target_id)
+            self._emit("claimed", target.target_id, target=weakref.ref(target))
             with self._lock:
                 self._waiting.append(target)
 
@@ -848,6 +849,8 @@ class Service:
         h, w = frame.image.shape[:2]
         box = self.search_box(tracked, count, (w, h))
         hint = self.scale_hint(tracked, count)
+        # What the live view shows (weak references: a listener that keeps events keeps no frame, and no copy).
+        seen: dict[str, Any] = {"image": weakref.ref(frame.image), "box": box}
         prepared = tracked.prepared
         if prepared is None:
             prepared = tracked.prepared = self.locator.prepare(target.image, target.polygon, scale_hint=hint)
@@ -855,14 +858,15 @@ class Service:
         result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, hint)
         self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
-            self._not_found(target.target_id, str(result.reason), result.inliers)
+            self._not_found(target.target_id, str(result.reason), result.inliers, **seen)
             return
         pose: GraspPose = self.geometry.grasp_from_polygon(result.polygon, result.axis)
         predicted = self.tracker.predicted_xy(tracked, count)
         shift = float(np.hypot(pose.x_mm - predicted[0], pose.y_mm - predicted[1]))
         if shift > self.config.tracking.search_margin_mm:
             # The match lies farther from the prediction than a rock moves between the cameras: a neighbour.
-            self._not_found(target.target_id, "far_from_prediction", result.inliers, f"{shift:.0f} mm off")
+            seen["polygon"] = result.polygon
+            self._not_found(target.target_id, "far_from_prediction", result.inliers, f"{shift:.0f} mm off", **seen)
             return
         if time.monotonic() > job.deadline:
             self._refuse(target.target_id, "overload", "located after its deadline: it has passed the robot")
@@ -896,6 +900,8 @@ class Service:
             second_opinion=result.second_opinion,
             timings_ms=result.timings_ms,
             predicted_xy=predicted,
+            polygon=result.polygon,
+            **seen,
         )
         recovered = target.target_id in self._recovered
         self._recovered.discard(target.target_id)
@@ -905,8 +911,8 @@ class Service:
             log.warning("target %s was handed to the PLC link before; not sent again", target.target_id)
         self.spool.finish(target.target_id, ok=True)
 
-    def _not_found(self, target_id: str, reason: str, inliers: int, detail: str = "") -> None:
-        self._emit("not_found", target_id, reason=reason, inliers=inliers)
+    def _not_found(self, target_id: str, reason: str, inliers: int, detail: str = "", **seen: Any) -> None:
+        self._emit("not_found", target_id, reason=reason, inliers=inliers, **seen)
         note = f", {detail}" if detail else ""
         self._fail(target_id, f"not found: {reason} (inliers {inliers}{note})", emit=False)
 

@@ -1,6 +1,7 @@
 """``gangue run`` under systemd: readiness, the watchdog, STATUS lines, the health endpoint, graceful stop.
 
-- ``start``: the health/metrics endpoint comes up first (it answers "starting"), then the service
+- ``start``: the HTTP endpoint (health, metrics, the live view: ``appliance/service/web.py``) comes up
+  first (it answers "starting"), then the service
   (calibration, models and devices are loaded and the locator warmed up in ``Service.start``). Once
   the PLC link is connected and the encoder delivers samples, or after ``service.ready_timeout_s``,
   ``READY=1`` goes out with a ``STATUS=`` line that names what is degraded (PLC link down, encoder, ...).
@@ -19,9 +20,10 @@ import logging
 import threading
 import time
 
-from appliance.service.metrics import HealthServer
+from appliance.service.live_view import LiveView
 from appliance.service.pipeline import Service
 from appliance.service.sdnotify import Notifier
+from appliance.service.web import WebServer
 
 log = logging.getLogger("appliance.service.supervisor")
 
@@ -32,7 +34,7 @@ class Supervisor:
     def __init__(self, service: Service, notifier: Notifier | None = None) -> None:
         self.service = service
         self.notifier = notifier or Notifier()
-        self.http: HealthServer | None = None
+        self.http: WebServer | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._withheld = False
@@ -41,9 +43,16 @@ class Supervisor:
     def start(self) -> None:
         cfg = self.service.config.service
         if cfg.http.enabled:
-            self.http = HealthServer(cfg.http.host, cfg.http.port, self.service.metrics.render, self.service.health)
+            live = None
+            if cfg.live_view.enabled:
+                live = LiveView(cfg.live_view, self.service.config.state_dir)
+                live.attach(self.service)
+            self.http = WebServer(cfg.http, self.service.metrics.render, self.service.health, live)
             self.http.start()
-            log.info("health and metrics on %s/health and %s/metrics", self.http.url, self.http.url)
+            url = self.http.url
+            log.info(
+                "health and metrics on %s/health and %s/metrics%s", url, url, f", live view {url}/" if live else ""
+            )
         self.notifier.status("starting: loading calibration and models")
         self.service.start()
         deadline = time.monotonic() + cfg.ready_timeout_s
