@@ -25,6 +25,7 @@ from drivers.camera.base import registry as camera_registry
 from drivers.camera.settings import CameraSettings, camera_settings_errors
 from drivers.encoder.base import registry as encoder_registry
 from drivers.encoder.settings import EncoderSettings
+from drivers.opcua.settings import OpcUaSettings
 from drivers.plc.base import registry as plc_registry
 from drivers.plc.settings import PlcSettings
 from drivers.telemetry.settings import TelemetrySettings, mqtt_settings_errors
@@ -183,6 +184,7 @@ class ApplianceConfig:
     plc: PlcSettings = field(default_factory=PlcSettings)
     service: ServiceSettings = field(default_factory=ServiceSettings)
     telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
+    opcua: OpcUaSettings = field(default_factory=OpcUaSettings)
     state_dir: Path = setting(
         DEFAULT_STATE_DIR, doc="Persistent state of the appliance (the PLC delivery journal); must be writable"
     )

@@ -517,6 +517,24 @@ telemetry:
     # 2 s at stop to hand over what is buffered (within service.drain_timeout_s's budget of the unit's stop).
     stop_flush_s: 2.0
 
+# --- OPC UA: status, faults, counters and the last targets for SCADA, read-only (docs/integrator.md) -----
+opcua:
+  # Empty: no OPC UA server. opc.tcp://127.0.0.1:4840 for a client on this machine; an address of the plant
+  # network (or 0.0.0.0) only with the certificate, key, user and password below.
+  endpoint: ""
+  # Null: no security, loopback only. The appliance's certificate (DER or PEM): Basic256Sha256 SignAndEncrypt.
+  certificate_file: null
+  # Null with certificate_file; a file (mode 0600) readable by the service's user.
+  private_key_file: null
+  # Empty: anonymous on loopback; beyond it the SCADA's account (a user name token, sent encrypted).
+  user: ""
+  # Null with user; a file (mode 0600) whose first line is the password.
+  password_file: null
+  # 10 targets: a SCADA faceplate's list of the latest picks, about a second of a busy belt.
+  last_targets: 10
+  # 0.5 s: a SCADA polls or samples at about 1 s; each update costs a few writes per changed value.
+  update_period_s: 0.5
+
 # --- Persistent state ------------------------------------------------------------------------------
 # The PLC delivery journal (plc-<backend>-journal.jsonl) lives here: writable and surviving reboots.
 state_dir: /var/lib/gangue/state

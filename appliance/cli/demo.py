@@ -53,6 +53,20 @@ def mqtt_settings(url: str | None) -> dict[str, Any]:
     return {"telemetry": {"mqtt": {"url": url, "appliance": "demo"}}}
 
 
+def opcua_settings(url: str | None) -> dict[str, Any]:
+    """``--opcua URL`` as an override of the demo's configuration (``--set opcua.KEY=...`` goes over it); a URL
+    that is not an OPC UA endpoint is refused naming it."""
+    if url is None:
+        return {}
+    from drivers.opcua.settings import parse_endpoint
+
+    try:
+        parse_endpoint(url)
+    except ValueError as exc:
+        raise GangueError(f"--opcua {url!r}: {exc}") from None
+    return {"opcua": {"endpoint": url}}
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from appliance.config import deep_merge
     from simulator.demo import parse_settings
@@ -68,7 +82,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         locator=args.locator,
         faults=args.faults,
         fault_interval_s=args.fault_interval,
-        settings=deep_merge(mqtt_settings(args.mqtt), parse_settings(args.set)),
+        settings=deep_merge({**mqtt_settings(args.mqtt), **opcua_settings(args.opcua)}, parse_settings(args.set)),
     )
     if args.soak is not None:
         from simulator.soak import parse_duration, run_soak
@@ -125,6 +139,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="URL",
         help="publish the telemetry (an event per target, a status) to this MQTT broker as appliance 'demo', "
         "e.g. mqtt://127.0.0.1:1883 (topics gangue/demo/...; docs/integrator.md)",
+    )
+    demo.add_argument(
+        "--opcua",
+        default=None,
+        metavar="URL",
+        help="serve the appliance's status, counters and last targets read-only over OPC UA at this endpoint, "
+        "e.g. opc.tcp://127.0.0.1:4840 (nodes under Objects/Gangue; docs/integrator.md)",
     )
     demo.add_argument(
         "--set",

@@ -82,6 +82,7 @@ from drivers.plc import DeliveryEvent, GraspTarget, PlcLink, open_plc_link
 from drivers.plc.register_map import load_register_map
 
 if TYPE_CHECKING:
+    from appliance.service.opcua import ServiceOpcUa
     from appliance.service.telemetry import MqttTelemetry
 
 log = logging.getLogger("appliance.service")
@@ -232,6 +233,12 @@ class Service:
             self.telemetry = MqttTelemetry(config.telemetry.mqtt, status=lambda: self.health()[1])
             self.telemetry.add_metrics(self.metrics)
             self.add_listener(self.telemetry.on_event)
+        self.opcua: ServiceOpcUa | None = None  # opcua.endpoint set: the read-only OPC UA server for SCADA
+        if config.opcua.endpoint:
+            from appliance.service.opcua import ServiceOpcUa  # asyncua only where OPC UA is configured
+
+            self.opcua = ServiceOpcUa(self)
+            self.add_listener(self.opcua.on_event)
 
     def journal_path(self) -> Path | None:
         """Where the PLC link journals (None: journal disabled)."""
@@ -258,6 +265,8 @@ class Service:
         self._recovered = set(self.spool.recover())
         if self.telemetry is not None:
             self.telemetry.start()
+        if self.opcua is not None:
+            self.opcua.start()
         if self._camera is None:
             self._camera = open_camera(self.config.camera)
         else:
@@ -338,6 +347,8 @@ class Service:
                 dev.shutdown()
         if self.telemetry is not None:
             self.telemetry.stop()
+        if self.opcua is not None:
+            self.opcua.stop()  # after the drain: the final counts
         # Captures and targets left undone stay claimed in the spool (the next start takes them over);
         # let go of their frames and images now rather than whenever this object is collected.
         for q in (self._jobs, self._grabs):
@@ -1000,6 +1011,8 @@ class Service:
         }
         if self.telemetry is not None:
             doc["telemetry"] = self.telemetry.stats()
+        if self.opcua is not None:
+            doc["opcua"] = self.opcua.server.stats()
         if self._plc is not None:
             st = self._plc.stats()
             doc["plc"] = {
