@@ -355,6 +355,11 @@ locator:
     similarity_fallback: true
     # 0.5 texture correlation: found targets agree 0.58-1.00, other rocks that a few matches agree on 0.01-0.21.
     min_appearance: 0.5
+  global_search:
+    # A rock slipped out of its search box is looked for in the whole image (gangue match, bench); not by the service.
+    enabled: true
+    # 2 places: the coarse search's best guess and one more, within a locate's time each.
+    max_places: 2
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:

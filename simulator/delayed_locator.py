@@ -66,11 +66,12 @@ class DelayedLocator(Locator):
         sorting: np.ndarray,
         search_box: Box | None = None,
         scale_hint: float | None = None,
+        global_search: bool = False,
     ) -> LocateResult:
         if self._delay_s > 0 and next(self._count) % self._every == 0:
             self._wake.clear()
             self._wake.wait(self._delay_s)
-        return self.inner.locate_prepared(prepared, sorting, search_box, scale_hint)
+        return self.inner.locate_prepared(prepared, sorting, search_box, scale_hint, global_search)
 
     def _match(
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None

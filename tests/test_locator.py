@@ -152,18 +152,26 @@ def test_finds_the_target_inside_a_search_box(
 
 
 @pytest.mark.parametrize("box", [(720, 0, 1440, 1080), (0, 0, 1440, 400)])
-def test_search_box_without_the_target_finds_nothing(
-    locator: Locator, recognition: np.ndarray, sorting: np.ndarray, box: tuple[int, int, int, int]
+def test_search_box_without_the_target_finds_nothing_there_and_the_global_search_finds_it(
+    locator: Locator,
+    recognition: np.ndarray,
+    sorting: np.ndarray,
+    truth: np.ndarray,
+    box: tuple[int, int, int, int],
 ) -> None:
-    result = locator.locate(recognition, POLYGON, sorting, box)
+    result = locator.locate(recognition, POLYGON, sorting, box, global_search=False)
     assert not result.found
     assert result.reason in NOT_FOUND
     assert result.rect is None
+    elsewhere = locator.locate(recognition, POLYGON, sorting, box)
+    assert elsewhere.found and elsewhere.elsewhere and elsewhere.polygon is not None, elsewhere.summary()
+    assert np.linalg.norm(elsewhere.polygon.mean(axis=0) - project(truth, POLYGON).mean(axis=0)) < 2.0
+    assert elsewhere.timings_ms["global"] > 0
 
 
 def test_search_box_too_small(locator: Locator, recognition: np.ndarray, sorting: np.ndarray) -> None:
     for box in [(100, 100, 110, 400), (1430, 1070, 1600, 1200), (-50, -50, 5, 5)]:
-        result = locator.locate(recognition, POLYGON, sorting, box)
+        result = locator.locate(recognition, POLYGON, sorting, box, global_search=False)
         assert not result.found
         assert result.reason == "empty_search_region"
 

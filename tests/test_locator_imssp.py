@@ -97,8 +97,23 @@ def test_a_search_region_cut_to_a_strip_at_the_edge_of_the_view_is_refused(
 ) -> None:
     # The view cuts the box to 24 px: too small for the extractor, refused without an error.
     rec, polygon, sort, _ = render_pair(renderer, 1, 0)
-    result = imssp.locate(rec, polygon, sort, box, SCALE_HINT)
+    result = imssp.locate(rec, polygon, sort, box, SCALE_HINT, global_search=False)
     assert not result.found and result.reason == "empty_search_region", result.summary()
+
+
+@pytest.mark.parametrize(("seed", "turn"), [(1, 0), (3, 90), (5, 200)])
+def test_a_rock_outside_its_search_box_is_found_by_the_coarse_search_of_the_whole_image(
+    imssp: Locator, renderer: SceneRenderer, seed: int, turn: float
+) -> None:
+    rec, polygon, sort, truth = render_pair(renderer, seed, turn)
+    c = truth.mean(axis=0)
+    # The box predicted 500 px off (a large slip): the rock is not in it.
+    box = box_around(truth + np.array([500.0 if c[0] < 720 else -500.0, 0.0]), half=200)
+    alone = imssp.locate(rec, polygon, sort, box, SCALE_HINT, global_search=False)
+    assert not alone.found
+    result = imssp.locate(rec, polygon, sort, box, SCALE_HINT)
+    assert result.found and result.elsewhere and result.polygon is not None, result.summary()
+    assert np.linalg.norm(result.polygon.mean(axis=0) - c) < 3.0
 
 
 def test_homography_support_counts_the_matches_one_homography_explains() -> None:

@@ -4,8 +4,8 @@ endpoint (127.0.0.1) and the delayed locator backend."""
 from __future__ import annotations
 
 import json
-import re
 import os
+import re
 import socket
 import threading
 import time

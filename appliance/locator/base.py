@@ -76,10 +76,11 @@ class Locator(ABC):
         sorting: np.ndarray,
         search_box: Box | None = None,
         scale_hint: float | None = None,
+        global_search: bool = True,
     ) -> LocateResult:
         """Prepare and locate in one call (``gangue match``, the benchmark's cold path)."""
         prepared = self.prepare(recognition, polygon, scale_hint=scale_hint)
-        return self.locate_prepared(prepared, sorting, search_box, scale_hint)
+        return self.locate_prepared(prepared, sorting, search_box, scale_hint, global_search)
 
     def locate_prepared(
         self,
@@ -87,13 +88,61 @@ class Locator(ABC):
         sorting: np.ndarray,
         search_box: Box | None = None,
         scale_hint: float | None = None,
+        global_search: bool = False,
     ) -> LocateResult:
         """Find a prepared target in ``sorting`` within ``search_box``. ``scale_hint``: expected sorting
-        pixels per recognition pixel (from the calibrations), None when unknown."""
-        stage = self.match_stage(prepared, sorting, search_box, scale_hint)
+        pixels per recognition pixel (from the calibrations), None when unknown. ``global_search``: when it
+        is not there, look for it elsewhere in the image (:meth:`search_elsewhere`). The service does not:
+        it refuses a rock found far from its prediction as likely a neighbour (far_from_prediction)."""
+        result = self._locate_in(prepared, sorting, search_box, scale_hint)
+        if result.found or not global_search:
+            return result
+        return self.search_elsewhere(prepared, sorting, search_box, scale_hint, result)
+
+    def _locate_in(
+        self, prepared: PreparedTarget, sorting: np.ndarray, box: Box | None, scale_hint: float | None
+    ) -> LocateResult:
+        stage = self.match_stage(prepared, sorting, box, scale_hint)
         if isinstance(stage, LocateResult):
             return stage
         return self.fit_stage(prepared, sorting, stage)
+
+    def search_elsewhere(
+        self,
+        prepared: PreparedTarget,
+        sorting: np.ndarray,
+        search_box: Box | None,
+        scale_hint: float | None,
+        missed: LocateResult,
+    ) -> LocateResult:
+        """The target was not found in ``search_box`` (``missed``): search the places a coarse search of the
+        whole image proposes (``locator.global_search``), each like the box, best first. The result found
+        there (``elsewhere``), else ``missed``; either way with the time spent added ("global")."""
+        gs = self.settings.global_search
+        if not gs.enabled:
+            return missed
+        t0 = time.perf_counter()
+        found: LocateResult | None = None
+        for box in self._propose(prepared, sorting, search_box, scale_hint)[: gs.max_places]:
+            got = self._locate_in(prepared, sorting, box, scale_hint)
+            if got.found:
+                found = got
+                break
+        spent = elapsed_ms(t0)
+        total = missed.timings_ms.get("total", 0.0) + spent
+        if found is not None:
+            return replace(found, timings_ms={**found.timings_ms, "global": spent, "total": total}, elsewhere=True)
+        return replace(missed, timings_ms={**missed.timings_ms, "global": spent, "total": total})
+
+    def _propose(
+        self, prepared: PreparedTarget, sorting: np.ndarray, search_box: Box | None, scale_hint: float | None
+    ) -> list[Box]:
+        """Backend hook: places to search when the target is not in ``search_box``, best first (default: the
+        whole image, unless that was the box)."""
+        h, w = sorting.shape[:2]
+        if search_box is None or tuple(search_box) == (0, 0, w, h):
+            return []
+        return [(0, 0, w, h)]
 
     def match_stage(
         self,
@@ -135,6 +184,7 @@ class Locator(ABC):
             prepared.second = self.second_opinion.prepare(
                 prepared.image, prepared.polygon, scale_hint=prepared.scale_hint
             )
+        # In this region only: the search elsewhere is the primary's, and asks the second opinion in each place.
         other = self.second_opinion.locate_prepared(prepared.second, sorting, stage.box, stage.scale_hint)
         spent = elapsed_ms(t0)
         # The time is the sum: the second opinion runs only after the primary matching has failed.

@@ -33,13 +33,19 @@ from appliance.locator.base import Locator
 from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography, unscale_points
 from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
-from appliance.locator.types import MatchSet, PreparedTarget
+from appliance.locator.types import Box, MatchSet, PreparedTarget
 from appliance.models.runtime import MIN_IMAGE_SIDE, Features, OnnxSettings, load_models
 
 # Copies this near the nearest one's turn rank by evidence, not angle: near half-way the farther one can match better.
 TURN_TIE_DEG = 15.0
 # Cosine similarity a mutual nearest neighbour needs as turn evidence: low enough for harsh light, blur and JPEG.
 TURN_MIN_SIMILARITY = 0.7
+# Pairs one similarity must explain for the coarse whole-image search to propose a place (the fine search there
+# verifies it as any box): below this a fit among the whole image's clutter is chance.
+PLACE_MIN_EVIDENCE = 6
+# The global search's resolution (of the network scale, both images): half finds the place of a rock slipped a few
+# hundred mm in a tenth of a second; the turn probes' windows and budget are too small for the whole image's clutter.
+COARSE_SCALE = 0.5
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,7 @@ class TurnedCopies:
     probes: list[TurnedFeatures]
     probe_scale: float  # probe px per ``image`` px; 0: the probes are the full copies
     full: dict[int, TurnedFeatures] = field(default_factory=dict)
+    coarse: list[TurnedFeatures] = field(default_factory=list)  # every copy for the global search, on first use
 
     @property
     def network_scale(self) -> float:
@@ -438,6 +445,56 @@ class ImsspLocator(Locator):
         if placement is not None and radius > 0:
             near = _near(_place(t.keypoints_original, placement), all_dst, radius)
         return _preselect(sim, fs, keep_n, near)
+
+    def _propose(
+        self, prepared: PreparedTarget, sorting: np.ndarray, search_box: Box | None, scale_hint: float | None
+    ) -> list[Box]:
+        """Where the target may be when it is not in ``search_box``: the whole image and every turned copy
+        at COARSE_SCALE (whole copies, the large top-K graph: the rock is a small part of the image), each
+        copy's mutual nearest neighbours and the similarity that explains most of them; a copy explaining at
+        least PLACE_MIN_EVIDENCE pairs proposes a box around where it puts the target, the size of the search
+        box (twice the target's extent without one), the best copies first, one box per place."""
+        copies: TurnedCopies = prepared.features
+        h, w = sorting.shape[:2]
+        f = copies.network_scale * COARSE_SCALE  # network px per sorting px
+        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
+            f /= scale_hint
+        f = min(f, self.imssp.max_crop_side_px / max(h, w))
+        small = cv2.resize(sorting, (max(32, round(w * f)), max(32, round(h * f))), interpolation=cv2.INTER_AREA)
+        extractor = self.models.extractor
+        fs = extractor.extract(self._enhance(small), top_k=extractor.top_k_max, pad=True)
+        dst = unscale_points(fs.keypoints, small.shape[1] / w, small.shape[0] / h)
+        places: list[tuple[int, np.ndarray]] = []
+        for t in self._coarse(copies):
+            i0, i1 = _mutual_pairs(t.features.descriptors @ fs.descriptors.T)
+            count, _, m = _turn_evidence(t.keypoints_original[i0], dst[i1], 3.0 / f)
+            if m is not None and count >= PLACE_MIN_EVIDENCE:
+                places.append((count, _place(prepared.polygon.astype(np.float64), m).mean(axis=0)))
+        if search_box is not None:
+            side = max(search_box[2] - search_box[0], search_box[3] - search_box[1])
+        else:
+            side = int(2 * np.ptp(prepared.polygon, axis=0).max() * (scale_hint or 1.0))
+        boxes: list[Box] = []
+        for _, c in sorted(places, key=lambda p: -p[0]):
+            box = (int(c[0] - side / 2), int(c[1] - side / 2), int(c[0] + side / 2), int(c[1] + side / 2))
+            if all(abs(box[0] - b[0]) > side / 2 or abs(box[1] - b[1]) > side / 2 for b in boxes):
+                boxes.append(box)
+        return boxes
+
+    def _coarse(self, copies: TurnedCopies) -> list[TurnedFeatures]:
+        """Every turned copy at COARSE_SCALE, whole, extracted on first use and kept with the target."""
+        if not copies.coarse:
+            image, mask, scale = copies.image, copies.mask, copies.scale
+            size = (max(32, round(image.shape[1] * COARSE_SCALE)), max(32, round(image.shape[0] * COARSE_SCALE)))
+            small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            small_mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+            small_scale = (scale[0] * size[0] / image.shape[1], scale[1] * size[1] / image.shape[0])
+            hull = _hull(small_mask)
+            copies.coarse = [
+                self._extract_turned(small, small_mask, hull, small_scale, a, self.onnx.top_k_recognition, 0)
+                for a in copies.angles
+            ]
+        return copies.coarse
 
     def _match(
         self, prepared: PreparedTarget, sorting_crop: np.ndarray, timings: dict[str, float], scale_hint: float | None

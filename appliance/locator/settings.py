@@ -248,6 +248,20 @@ class DelayedLocatorSettings:
 
 
 @dataclass(frozen=True)
+class GlobalSearchSettings:
+    # A large slip or drift carries the rock out of the predicted box; the whole sorting image is searched then.
+    enabled: bool = setting(
+        True,
+        doc="When the target is not in the search box, a coarse search of the whole sorting image proposes "
+        "places, each searched like the box (gangue match, gangue bench; the service searches only the predicted "
+        "box)",
+    )
+    max_places: int = setting(
+        2, doc="Places of the coarse search searched like the box, best first (each costs about one locate)", min=1
+    )
+
+
+@dataclass(frozen=True)
 class LocatorSettings:
     backend: str = setting(
         "imssp",
@@ -259,3 +273,4 @@ class LocatorSettings:
     superpoint_superglue: SuperPointSuperGlueSettings = field(default_factory=SuperPointSuperGlueSettings)
     delayed: DelayedLocatorSettings = field(default_factory=DelayedLocatorSettings)
     geometry: GeometrySettings = field(default_factory=GeometrySettings)
+    global_search: GlobalSearchSettings = field(default_factory=GlobalSearchSettings)

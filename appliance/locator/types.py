@@ -66,6 +66,7 @@ class LocateResult:
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
     model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
     second_opinion: bool = False  # the result is the second opinion's (the primary matching found nothing)
+    elsewhere: bool = False  # found outside the search box, at a place the global search proposed
     appearance: float | None = None  # geometry.appearance_agreement under the fit; None: not measured
     # The recognition rectangle's long side carried by the homography (2 sorting px: centre, a point along it): the
     # direction the grasp rectangle follows where two rectangles are nearly as small (belt_geometry.RECT_AREA_TIE).
@@ -84,6 +85,7 @@ class LocateResult:
             "guided": self.guided,
             "model": self.model,
             "second_opinion": self.second_opinion,
+            "elsewhere": self.elsewhere,
             "appearance": None if self.appearance is None else round(self.appearance, 3),
             "keypoints": list(self.keypoints),
             "ms": round(self.timings_ms.get("total", 0.0), 2),

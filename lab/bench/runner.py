@@ -135,6 +135,8 @@ def _locate_group(group: Sequence[tuple[Method, Locator]], pair: Pair) -> list[L
     for _, loc in group:
         c0 = time.process_time()
         result = stage if isinstance(stage, LocateResult) else loc.fit_stage(prepared, pair.sorting, stage)
+        if not result.found:  # as locate_prepared: not in the box, the rest of the image
+            result = loc.search_elsewhere(prepared, pair.sorting, pair.search_box, pair.scale_hint, result)
         out.append(Located(result, prepared.prepare_ms, prepare_cpu, match_cpu + _cpu_ms(c0)))
     return out
 
