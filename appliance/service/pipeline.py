@@ -88,6 +88,9 @@ if TYPE_CHECKING:
 log = logging.getLogger("appliance.service")
 
 STATUS_PERIOD_S = 0.1
+# At start, how long the pipeline waits for the encoder's first sample before it claims targets regardless (a dead
+# encoder link must not keep the service from starting: it reports the encoder fault instead).
+FIRST_SAMPLE_WAIT_S = 5.0
 IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
 PREPARE_YIELD_MAX_S = 1.0  # a preparation waits at most this long per step for sorting-time matching
 OVERLOAD_HOLD_S = 1.0  # the overload status bit stays set this long after the last overload refusal
@@ -277,14 +280,22 @@ class Service:
             self._plc = open_plc_link(self.config.plc, journal_path=self.journal_path())
         self._plc.add_listener(self._on_delivery)
         self._plc.start()
+        # The encoder first: its samples come while the locator warms up, so that no target is claimed before the
+        # belt's position is known (a claimed target would wait, and reach the camera late).
+        self._beats["encoder"] = time.monotonic()
+        encoder_thread = threading.Thread(target=self._encoder_loop, name="gangue-encoder", daemon=True)
+        encoder_thread.start()
+        self._threads.append(encoder_thread)
         t0 = time.perf_counter()
         self.locator.warm_up()
         log.info("locator %s warmed up in %.0f ms", self.locator.backend_name, (time.perf_counter() - t0) * 1e3)
+        give_up = time.monotonic() + FIRST_SAMPLE_WAIT_S
+        while self.track.latest() is None and time.monotonic() < give_up and not self._stop.is_set():
+            time.sleep(0.01)
         self._ready = True
         self._started_at = time.monotonic()
         workers = [(name, partial(self._locate_loop, name)) for name in self._locate_workers]
         loops: list[tuple[str, Callable[[], None]]] = [
-            ("encoder", self._encoder_loop),
             ("control", self._control_loop),
             ("grab", self._grab_loop),
             *workers,
@@ -794,6 +805,8 @@ class Service:
         the one behind."""
         if not self.config.service.prepare_thread_locates or self.locator.cores_per_call > 1:
             return False
+        if not all(self._busy.get(name) for name in self._locate_workers):
+            return False  # a locate worker is free: the capture is its
         try:
             job = self._jobs.get_nowait()
         except queue.Empty:

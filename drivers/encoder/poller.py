@@ -33,6 +33,9 @@ from drivers.encoder.base import EncoderSample, EncoderSource, open_encoder
 from drivers.encoder.settings import EncoderSettings
 
 STOP_WAIT_S = 2.0  # a child that has not exited this long after being told is killed
+# A new interpreter importing pymodbus takes about a second, several on a loaded machine: until its first message
+# a silent child is starting, not hung.
+START_TIMEOUT_S = 30.0
 
 
 class ProcessPolledEncoder(EncoderSource):
@@ -47,7 +50,11 @@ class ProcessPolledEncoder(EncoderSource):
         self._proc: subprocess.Popen[bytes] | None = None
         self._conn: multiprocessing.connection.Connection | None = None
         self._io_lock = threading.Lock()
+        self._started_at = 0.0
+        self._heard = False  # the child has sent something since it was started
         self.starts = 0
+        # Started now, not at the first read: its interpreter starts while the service warms its locator up.
+        self._start()
 
     def _start(self) -> multiprocessing.connection.Connection:
         ours, theirs = socket.socketpair()
@@ -66,6 +73,7 @@ class ProcessPolledEncoder(EncoderSource):
         conn = multiprocessing.connection.Connection(ours.detach())
         conn.send(replace(self.settings, own_process=False))
         self._proc, self._conn = proc, conn
+        self._started_at, self._heard = time.monotonic(), False
         self.starts += 1
         return conn
 
@@ -77,12 +85,16 @@ class ProcessPolledEncoder(EncoderSource):
             timeout = 1.0 + 2 * self.settings.modbus.timeout_s + 5.0 / self.settings.poll_hz
             try:
                 if not conn.poll(timeout):
+                    starting = time.monotonic() - self._started_at
+                    if not self._heard and starting < START_TIMEOUT_S:
+                        raise EncoderError(f"encoder poller process starting ({starting:.1f} s)")
                     self._stop_child()
                     raise EncoderError(f"encoder poller process sent nothing for {timeout:g} s: restarted")
                 msg = conn.recv()
             except (EOFError, OSError) as exc:
                 rc = self._stop_child()
                 raise EncoderError(f"encoder poller process ended (exit status {rc}): {exc or 'closed'}") from exc
+            self._heard = True
         if msg[0] == "sample":
             return EncoderSample(host_time=msg[1], count=msg[2], uncertainty_s=msg[3])
         _, message, errno, stale = msg
