@@ -1,7 +1,8 @@
 """A short soak (``gangue demo --soak``): the endless simulated belt under every fault, nothing lost.
 
 The 10-minute soak of docs/operations.md is the same function with ``duration_s=600``; here it runs for
-32 s at 6 targets per second (the shared CI CPU), so throughput and memory are reported, not asserted.
+32 s at 6 targets per second under every fault with the classical locator (throughput and memory reported,
+not asserted), and for 40 s at 4 a second with the default locator, where the soak must pass.
 """
 
 from __future__ import annotations
@@ -66,3 +67,14 @@ def test_short_soak_under_every_fault_loses_nothing(tmp_path: Path) -> None:
     # the camera processes (every frame and photograph rendered there) are apart from it.
     assert summary["cpu_s_simulator"] > 0 and summary["cpu_s_cameras"] > 0, summary
     assert (tmp_path / "spool" / "failed").is_dir()
+
+
+def test_soak_with_the_default_locator_passes(tmp_path: Path) -> None:
+    # The default (learned) locator at a feed two cores keep up with beside the simulator and the suite's
+    # other work: everything delivered, nothing lost, no grasp off, memory flat.
+    summary = run_soak(40.0, rate=4.0, seed=3, state_dir=tmp_path, quiet=True, warmup_s=8.0)
+    assert summary["locator"] == "imssp", summary
+    assert summary["min_rate"] == pytest.approx(3.8)
+    assert summary["pass"], summary
+    assert summary["max_error_mm"] is not None and summary["max_error_mm"] <= 5.0, summary
+    assert summary["rss_growth_pct"] <= 5.0, summary
