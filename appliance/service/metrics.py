@@ -28,7 +28,6 @@ accept loop, so a flood of connections never creates a thread.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import json
 import logging
 import queue
@@ -50,6 +49,8 @@ from prometheus_client import (
 )
 from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
 from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
+
+from appliance.base.net import is_loopback
 
 log = logging.getLogger("appliance.service.metrics")
 
@@ -239,16 +240,6 @@ class MetricsRegistry:
     def render(self) -> str:
         """The exposition, Prometheus text format 0.0.4 (``CONTENT_TYPE``)."""
         return generate_latest(self.registry).decode()
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` (a numeric address as bound, or ``localhost``) is a loopback address."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class _PoolServer(HTTPServer):

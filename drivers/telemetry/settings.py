@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import ipaddress
 import socket
 from dataclasses import dataclass, field
 from typing import Literal
 from urllib.parse import urlsplit
 
 from appliance.base.errors import ConfigError
+from appliance.base.net import is_loopback
 from appliance.base.settings import setting
 
 MqttProtocol = Literal["5", "3.1.1"]
@@ -102,16 +102,6 @@ def parse_broker_url(url: str) -> BrokerAddress:
     if parts.path not in ("", "/") or parts.query or parts.fragment:
         raise ValueError(f"a broker URL has no path or query, got {url!r}")
     return BrokerAddress(parts.hostname, port if port is not None else SCHEMES[parts.scheme], parts.scheme == "mqtts")
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is this machine over loopback (127.0.0.0/8, ::1, localhost)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def appliance_name(mqtt: MqttSettings) -> str:
