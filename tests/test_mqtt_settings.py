@@ -232,3 +232,16 @@ def test_publish_is_quick_and_bounded_when_the_publisher_thread_is_not_running()
     assert time.perf_counter() - t0 < 1.0  # no encoding, no network on the caller's thread
     stats = pub.stats()
     assert stats["dropped"] == 5000 - INTAKE_LIMIT and pub.pending() == INTAKE_LIMIT  # what did not fit: counted
+
+
+def test_target_message_of_a_target_replayed_from_the_journal_carries_its_pose() -> None:
+    # Located before a restart of the appliance: this run sees only its delivery, with the grasp it carries.
+    t = time.monotonic()
+    grasp = GraspTarget("t7", 410.0, -52.5, 12.0, 180.0, 95.0, 1, 123456)
+    events = [
+        TargetEvent("written", "t7", t, {"seq": 5, "replayed": True, "grasp": grasp}),
+        TargetEvent("acked", "t7", t + 0.02, {"seq": 5, "replayed": True, "grasp": grasp}),
+    ]
+    msg = target_payload(events)
+    assert msg["result"] == "acked" and msg["replayed"] is True and msg["seq"] == 5
+    assert msg["pose"]["x_mm"] == 410.0 and msg["pose"]["encoder_count"] == 123456

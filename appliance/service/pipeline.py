@@ -395,6 +395,7 @@ class Service:
         data: dict[str, Any] = {"seq": ev.seq}
         if ev.replayed:
             data["replayed"] = True
+            data["grasp"] = ev.target  # located before the restart: this run's listeners have not seen its pose
         tid = ev.target.target_id
         trig = self._trigger_times.get(tid)
         if trig is not None:

@@ -47,7 +47,8 @@ def target_payload(events: list[TargetEvent]) -> dict[str, Any]:
         data.update({f"{e.kind}.{k}": v for k, v in e.data.items()})
     out: dict[str, Any] = {"v": PAYLOAD_VERSION, "id": last.target_id, "result": last.kind}
     out["time"] = wall_time(last.host_time)
-    grasp = data.get("located.grasp")
+    # A target replayed from the journal was located before the restart: its pose comes with its delivery.
+    grasp = next((data[k] for k in ("located.grasp", "written.grasp", "acked.grasp") if k in data), None)
     if isinstance(grasp, GraspTarget):
         out["pose"] = {
             "x_mm": round(grasp.x_mm, 2),
