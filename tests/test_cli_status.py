@@ -17,6 +17,8 @@ from service_process import GANGUE, GangueRun, Notifications, StaticSorter, free
 
 from appliance.cli import main
 from appliance.cli.exits import EX_CONFIG, EX_UNAVAILABLE, EXIT_FAILED, EXIT_OK
+from appliance.config import HttpAuthSettings, HttpSettings
+from appliance.service.web import WebServer
 
 
 def gangue(*args: str) -> subprocess.CompletedProcess[str]:
@@ -137,3 +139,31 @@ def test_status_refuses_a_configuration_without_a_health_endpoint(
         capsys.readouterr().err
         == f"gangue: configuration error: {cfg}: service.http.port: expected an integer, got 'abc'\n"
     )
+
+
+def test_status_sends_the_token_of_an_endpoint_that_asks_for_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    token = tmp_path / "token"
+    token.write_text("s3cret-token\n", encoding="utf-8")
+    http = HttpSettings(host="127.0.0.1", port=0, auth=HttpAuthSettings(token_file=token))
+    server = WebServer(http, lambda: "", lambda: (True, {"status": "ok", "degraded": [], "counters": {}}))
+    server.start()
+    try:
+        config = tmp_path / "appliance.yaml"
+        config.write_text(
+            f"service:\n  http:\n    port: {server.port}\n    auth:\n      token_file: {token}\n", encoding="utf-8"
+        )
+        assert main(["status", "--config", str(config)]) == EXIT_OK
+        assert capsys.readouterr().out.startswith("status: ok")
+        url = f"http://127.0.0.1:{server.port}"
+        assert main(["status", "--url", url]) == EX_UNAVAILABLE
+        assert "HTTP 401, the endpoint asks for a token" in capsys.readouterr().out
+        assert main(["status", "--url", url, "--token-file", str(token)]) == EXIT_OK
+        capsys.readouterr()
+        wrong = tmp_path / "wrong"
+        wrong.write_text("nope\n", encoding="utf-8")
+        assert main(["status", "--url", url, "--token-file", str(wrong)]) == EX_UNAVAILABLE
+        assert "asks for a different token" in capsys.readouterr().out
+    finally:
+        server.stop()

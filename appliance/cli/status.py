@@ -36,12 +36,20 @@ class Unreachable(GangueError):
 
 def health_url(args: argparse.Namespace) -> str:
     """The ``/health`` URL to ask: ``--url``, else the configuration's ``service.http``, else the default port."""
+    return _endpoint(args)[0]
+
+
+def _endpoint(args: argparse.Namespace) -> tuple[str, str | None]:
+    """The ``/health`` URL and the access token to send (``--token-file``, else the configuration's
+    ``service.http.auth.token_file``; None: none)."""
+    token_file: Path | None = getattr(args, "token_file", None)
     if args.url:
         parts = urllib.parse.urlsplit(args.url if "://" in args.url else f"http://{args.url}")
         if parts.scheme not in ("http", "https") or not parts.netloc:
             raise GangueError(f"--url: expected http://HOST:PORT[/health], got {args.url!r}")
         path = parts.path if parts.path not in ("", "/") else "/health"
-        return urllib.parse.urlunsplit((parts.scheme, parts.netloc, path, "", ""))
+        url = urllib.parse.urlunsplit((parts.scheme, parts.netloc, path, "", ""))
+        return url, _token(token_file, "--token-file") if token_file else None
     config: Path | None = args.config
     if config is None and DEFAULT_CONFIG.is_file():
         config = DEFAULT_CONFIG
@@ -51,7 +59,25 @@ def health_url(args: argparse.Namespace) -> str:
         http = HttpSettings()
     else:
         http = _http_settings(config)
-    return f"http://{_connect_host(http.host)}:{http.port}/health"
+    scheme = "https" if http.tls.cert_file is not None else "http"
+    url = f"{scheme}://{_connect_host(http.host)}:{http.port}/health"
+    if token_file is not None:
+        return url, _token(token_file, "--token-file")
+    if http.auth.token_file is not None:
+        return url, _token(Path(http.auth.token_file), "service.http.auth.token_file")
+    return url, None
+
+
+def _token(path: Path, what: str) -> str:
+    """The first line of the token file ``path`` (named ``what`` in the error)."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GangueError(f"{what}: {path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    token = lines[0].strip() if lines else ""
+    if not token:
+        raise GangueError(f"{what}: {path}: empty, the first line is the token")
+    return token
 
 
 def _http_settings(path: Path) -> Any:
@@ -88,13 +114,17 @@ def _connect_host(host: str) -> str:
     return f"[{ip}]" if ip.version == 6 else str(ip)
 
 
-def fetch_health(url: str, timeout_s: float = TIMEOUT_S) -> tuple[int, dict[str, Any]]:
+def fetch_health(url: str, timeout_s: float = TIMEOUT_S, token: str | None = None) -> tuple[int, dict[str, Any]]:
     """(HTTP status, health document); ``Unreachable`` when nothing, or something else, answers."""
+    request = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"} if token else {})
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as resp:
+        with urllib.request.urlopen(request, timeout=timeout_s) as resp:
             code, body = resp.status, resp.read()
     except urllib.error.HTTPError as exc:  # 503: degraded or hung, with the document
         code, body = exc.code, exc.read()
+        if code == 401:
+            need = "a different token" if token else "a token: --token-file FILE, or the configuration's auth"
+            raise Unreachable(f"{url}: HTTP 401, the endpoint asks for {need}") from None
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
         raise Unreachable(f"{url}: no answer: {getattr(reason, 'strerror', None) or reason}") from None
@@ -155,9 +185,9 @@ def describe(doc: dict[str, Any], url: str, code: int) -> list[str]:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    url = health_url(args)
+    url, token = _endpoint(args)
     try:
-        code, doc = fetch_health(url, args.timeout)
+        code, doc = fetch_health(url, args.timeout, token)
     except Unreachable as exc:
         print(f"status: down ({exc})")
         return EX_UNAVAILABLE
@@ -188,6 +218,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=positive_float,
         default=TIMEOUT_S,
         help=f"seconds to wait for the answer (default {TIMEOUT_S:g})",
+    )
+    status.add_argument(
+        "--token-file",
+        type=Path,
+        help="file whose first line is the endpoint's access token (default: the configuration's "
+        "service.http.auth.token_file, if any)",
     )
     status.add_argument("--json", action="store_true", help="print the health document itself")
     status.set_defaults(func=cmd_status)
