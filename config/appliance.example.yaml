@@ -85,8 +85,8 @@ encoder:
   max_sample_uncertainty_s: 0.0025
   # A frame's count is only as exact as its samples' timestamps: 2.5 mm of travel leaves half the 5 mm grasp budget.
   max_sample_uncertainty_mm: 2.5
-  # Its own process: matching threads holding the interpreter lock would otherwise stretch every poll's round trip.
-  own_process: true
+  # In the service's process: polled from a process of its own, a restart located a target 110 mm off its prediction.
+  own_process: false
   modbus:
     # The PLC's address (a documentation address here: set the plant's).
     host: 192.0.2.10

@@ -386,10 +386,11 @@ def _sample_with(enc: EncoderSource, count: int, within_s: float = 2.0) -> Encod
     pytest.fail(f"no sample read {count} within {within_s} s")
 
 
-def test_the_default_modbus_encoder_polls_in_a_process_of_its_own(cleanup: list[Any]) -> None:
+def test_the_modbus_encoder_polls_in_a_process_of_its_own_when_asked(cleanup: list[Any]) -> None:
     value = [7]
     plc = start_plc(cleanup, encoder=lambda: value[0])
-    enc = open_encoder(encoder_settings(plc.port, own_process=EncoderSettings().own_process))
+    assert isinstance(open_encoder(encoder_settings(plc.port)), ModbusEncoder)  # the default: in this process
+    enc = open_encoder(encoder_settings(plc.port, own_process=True))
     cleanup.append(enc)
     assert isinstance(enc, ProcessPolledEncoder) and enc.self_paced
     first = _sample_with(enc, 7)

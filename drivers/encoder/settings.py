@@ -29,9 +29,11 @@ class EncoderSettings:
         min=0,
     )
     own_process: bool = setting(
-        True,
-        doc="Poll the Modbus encoder in a process of its own: its timestamps then never wait for the "
-        "interpreter lock that the matching threads hold (CAN frames carry the kernel's timestamps)",
+        False,
+        doc="Poll the Modbus encoder in a process of its own, whose timestamps never wait for the interpreter "
+        "lock that the matching threads hold (CAN frames carry the kernel's timestamps). Off: after a restart "
+        "of the service a target was found about 110 mm from its prediction in 2 of 5 runs with it, refused "
+        "as far_from_prediction (cause not yet found)",
     )
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
     can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
