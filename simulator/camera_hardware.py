@@ -69,7 +69,7 @@ MAX_ROCKS = 600  # rocks kept built in a camera process (the soak reuses a pool 
 # Stored and unfiltered (zlib level 0): a fifteenth of level 1's encoding CPU and a fifth of the appliance's
 # decoding, for files of 0.5 MB (the sensor noise left level 1 little to compress); the same pixels.
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
-NOISE_BANK_EXPOSURES = 4  # a session's sensor noise, in exposures: every frame reads a stretch of it
+NOISE_BANK_EXPOSURES = 4  # a camera stream's sensor noise, in exposures: every frame reads a stretch of it
 READY_TIMEOUT_S = 120.0  # a cold start imports numpy and OpenCV and builds the belt texture
 BACKEND = "sim"
 

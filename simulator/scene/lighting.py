@@ -113,9 +113,9 @@ def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: flo
 
 
 class NoiseBank:
-    """A camera session's sensor noise: raw generator bytes drawn once, read at a random offset per exposure.
+    """A camera stream's sensor noise: raw generator bytes drawn once, read at a random offset per exposure.
 
-    An exposure's noise is the bank's bytes from an offset drawn from the session's generator, through the
+    An exposure's noise is the bank's bytes from an offset drawn from the stream's generator, through the
     inverse-CDF table of its sigma (as ``_gaussian_noise``): the same distribution and sigma as fresh draws,
     a different stretch in every frame, without generating millions of bytes per frame. The table's pass
     over the whole bank is kept for the sigma asked twice in a row (a sorting camera's fixed sigma).
@@ -160,7 +160,7 @@ def apply_lighting(image: Image, lighting: Lighting, rng: np.random.Generator, n
     """Illumination, motion blur, sensor noise, tone curve and optional JPEG on a BGR uint8 image.
 
     Returns a new array. Noise is added before the tone curve, as in a sensor; it comes from ``noise``
-    when given (a camera session's bank), else it is drawn from ``rng``.
+    when given (a camera stream's bank), else it is drawn from ``rng``.
     """
     h, w = image.shape[:2]
     channels = image.shape[2] if image.ndim == 3 else 1

@@ -51,7 +51,7 @@ class SceneRenderer:
     ) -> Image:
         """BGR uint8 image of size camera.image_size; later rocks are drawn over earlier ones.
 
-        contamination (water stains, slag) lies on the belt, under the rocks. noise: the camera session's
+        contamination (water stains, slag) lies on the belt, under the rocks. noise: the camera stream's
         sensor noise (see ``apply_lighting``).
         """
         frame = self.belt.render(camera, belt_offset_mm, self.fast)
