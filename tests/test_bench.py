@@ -113,11 +113,11 @@ def test_runner_and_report_in_process(orb_run: tuple[BenchRun, list[np.ndarray]]
     assert data["pr_curves"]["GD-OT"]["orb-prosac"]["recall"]
     md = report.markdown_results(text, meta, report.summary_table(run))
     assert report.summary_block(md) == report.summary_table(run)
-    plot = report.pr_plot(report.curves(run), "test")
-    assert plot.shape == (720, 960, 3)
     assert pictures and pictures[0].ndim == 3
-    written = report.write_pr_plots(run, tmp_path)
-    assert [p.name for p in written] == ["pr_all.png", "pr_GD-OT.png"]
+    assert data["pair_times_ms"]["orb-prosac"]["locate"] == [round(r.metrics.time_ms, 2) for r in run.records]
+    written = report.write_plots(data, tmp_path)
+    assert [p.name for p in written] == ["pr_all.png", "pr_GD-OT.png", "latency.png"]
+    assert all(p.stat().st_size > 0 for p in written)
 
 
 def test_an_interrupted_run_resumes_from_its_checkpoint() -> None:

@@ -140,8 +140,10 @@ def charuco_views(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_charuco_intrinsics_round_trip(charuco_views: Path, tmp_path: Path) -> None:
     """ChArUco views rendered with a known camera; tolerances: fx, fy 0.3 % [0.1 %], cx, cy 1.5 px [0.6]."""
     out = tmp_path / "intr.yaml"
-    run = charuco_intrinsics(charuco_views, out, "--dict", "DICT_5X5_100")
+    plot = tmp_path / "intr_residuals.png"
+    run = charuco_intrinsics(charuco_views, out, "--dict", "DICT_5X5_100", "--plot", str(plot))
     assert run.returncode == 0, run.stderr
+    assert cv2.imread(str(plot)) is not None  # the residuals plotted (matplotlib), tests/test_plots.py
     doc = yaml.safe_load(out.read_text())
     k, d = np.array(doc["intrinsics"]["camera_matrix"]), np.array(doc["intrinsics"]["dist_coeffs"])
     assert doc["metadata"]["views"] == 9 and doc["intrinsics"]["rms_px"] < 0.15

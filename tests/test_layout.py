@@ -1,4 +1,5 @@
-"""The service's import graph stays inside the product: no lab (bench, training, export), no simulator, no torch.
+"""The service's import graph stays inside the product: no lab (bench, training, export), no simulator, no torch, no
+matplotlib.
 
 Checked in a fresh interpreter, because this test process has imported the simulator and the lab already. The
 import contracts of pyproject.toml ([tool.importlinter], `make lint`) check the static graph; this checks what a
@@ -11,7 +12,7 @@ import json
 import subprocess
 import sys
 
-FORBIDDEN = ("lab", "simulator", "torch")
+FORBIDDEN = ("lab", "simulator", "torch", "matplotlib")
 
 PROBE = """
 import json, sys

@@ -42,6 +42,22 @@ def _board(args: argparse.Namespace) -> Any:
     )
 
 
+def _plot_wanted(args: argparse.Namespace) -> bool:
+    """``--plot FILE`` asked for: refuse at once, before the work, where matplotlib is missing."""
+    if args.plot is None:
+        return False
+    from lab.plots import require_matplotlib
+
+    require_matplotlib("--plot")
+    return True
+
+
+def _write_plot(fig: Any, path: Path) -> None:
+    from lab.plots import save_png
+
+    print(f"wrote {save_png(fig, path)}")
+
+
 def _report_path(args: argparse.Namespace, suffix: str) -> Path:
     if args.report is not None:
         return Path(args.report)
@@ -56,6 +72,7 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     from calibration.intrinsics import calibrate_intrinsics, expand_images, save_fragment
     from calibration.report import intrinsics_report
 
+    plot = _plot_wanted(args)
     board = _board(args)
     patterns = " ".join(args.images)
     paths = expand_images(args.images)
@@ -84,6 +101,10 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     print("distortion (k1 k2 p1 p2 k3): " + " ".join(f"{v:.6f}" for v in d.ravel()))
     print(f"RMS reprojection error: {result.rms_px:.4f} px (limit {args.max_rms:g})")
     print(f"wrote {report}")
+    if plot:
+        from lab.plots.calibration import intrinsics_figure
+
+        _write_plot(intrinsics_figure(result, args.max_rms), args.plot)
     refusal = result.refusal(args.max_rms)
     if refusal:
         raise CalibrationError(patterns, f"{refusal}; nothing written to {out} (see {report})")
@@ -122,6 +143,7 @@ def cmd_belt(args: argparse.Namespace) -> int:
     from calibration.intrinsics import IntrinsicsFile, load_intrinsics
     from calibration.report import belt_report
 
+    plot = _plot_wanted(args)
     out = Path(args.out)
     base = existing(out, replace_file=args.replace)
     if base is None:
@@ -182,6 +204,10 @@ def cmd_belt(args: argparse.Namespace) -> int:
     print(f"image centre at x {c[0]:.1f} y {c[1]:.1f} mm; {geo.mm_per_px_at((float(c[0]), float(c[1]))):.4f} mm/px")
     print(f"residual: RMS {result.rms_mm:.4f} mm, max {result.max_mm:.4f} mm (limit RMS {args.max_rms_mm:g} mm)")
     print(f"wrote {report}")
+    if plot:
+        from lab.plots.calibration import belt_figure
+
+        _write_plot(belt_figure(result, args.max_rms_mm), args.plot)
     refusal = result.refusal(args.max_rms_mm)
     if refusal:
         raise CalibrationError(str(args.points or args.image), f"{refusal}; nothing written to {out} (see {report})")
@@ -209,6 +235,10 @@ def cmd_encoder(args: argparse.Namespace) -> int:
     from calibration.assemble import update_encoder
     from calibration.encoder_scale import read_samples_csv, scale_from_samples, scale_from_two_counts
 
+    if args.plot is not None and args.samples is None:
+        raise CalibrationError("", "--plot needs --samples: two readings fit exactly and have no residual to plot")
+    plot = _plot_wanted(args)
+    positions: list[float] = []
     if args.samples is not None:
         if any(v is not None for v in (args.count_a, args.count_b, args.distance_mm)):
             raise CalibrationError(str(args.samples), "give either --samples or --count-a/--count-b/--distance-mm")
@@ -229,14 +259,18 @@ def cmd_encoder(args: argparse.Namespace) -> int:
             f"residual: RMS {scale.rms_residual_mm:.4f} mm, max {scale.max_residual_mm:.4f} mm "
             f"(limit RMS {args.max_rms_mm:g} mm)"
         )
-        if scale.rms_residual_mm > args.max_rms_mm:
-            raise CalibrationError(
-                str(args.samples),
-                f"residual RMS {scale.rms_residual_mm:.3f} mm is above the limit "
-                f"{args.max_rms_mm:g} mm: the belt slipped or a reading is wrong; nothing written",
-            )
     else:
         print("residual: none (two readings fit exactly; use --samples with 3 or more to check)")
+    if plot:
+        from lab.plots.calibration import encoder_figure
+
+        _write_plot(encoder_figure(positions, scale.residuals_mm, args.max_rms_mm), args.plot)
+    if scale.rms_residual_mm is not None and scale.rms_residual_mm > args.max_rms_mm:
+        raise CalibrationError(
+            str(args.samples),
+            f"residual RMS {scale.rms_residual_mm:.3f} mm is above the limit "
+            f"{args.max_rms_mm:g} mm: the belt slipped or a reading is wrong; nothing written",
+        )
     if args.out is not None:
         update_encoder(Path(args.out), scale)
         print(f"wrote {args.out} (encoder.counts_per_mm updated)")
@@ -329,6 +363,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _board_args(p, required=True)
     p.add_argument("--out", required=True, type=Path, help="intrinsics YAML fragment to write")
     p.add_argument("--report", type=Path, help="report PNG (default OUT stem + _report.png)")
+    p.add_argument(
+        "--plot", type=Path, help="also plot the residuals into this PNG (matplotlib: the plots or dev extra)"
+    )
     p.add_argument("--camera-serial", default="", help="camera serial number (recorded in the metadata)")
     p.add_argument(
         "--min-views",
@@ -373,6 +410,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("--replace", action="store_true", help="ignore an existing --out instead of merging into it")
     p.add_argument("--report", type=Path, help="report PNG (default OUT stem + _belt_report.png)")
     p.add_argument(
+        "--plot", type=Path, help="also plot the residuals into this PNG (matplotlib: the plots or dev extra)"
+    )
+    p.add_argument(
         "--max-rms-mm",
         type=float,
         default=DEFAULT_MAX_RMS_MM,
@@ -395,6 +435,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument("--max-rms-mm", type=float, default=1.0, help="refuse a --samples fit above this RMS (default 1)")
     p.add_argument("--out", type=Path, help="update encoder.counts_per_mm in this sorting calibration")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        help="with --samples: also plot each reading's residual into this PNG (matplotlib: the plots or dev extra)",
+    )
     p.set_defaults(func=cmd_encoder)
 
     p = cs.add_parser("check", help="print what a calibration means on the belt (mm/px, field of view, offset)")

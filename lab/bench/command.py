@@ -235,7 +235,7 @@ def run(options: BenchOptions, argv: Sequence[str] | None = None) -> int:
 
 
 def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> int:
-    """Print the tables; write the JSON, the results file and the P-R plots where asked."""
+    """Print the tables; write the JSON, the results file and the P-R and latency plots where asked."""
     text = report.format_report(result)
     cpu_rows = throughput.rows(result, meta["machine"].get("nproc")) if options.throughput else None
     if cpu_rows is not None:
@@ -248,17 +248,17 @@ def _outputs(options: BenchOptions, result: BenchRun, meta: dict[str, Any]) -> i
         f"methods; {meta['elapsed_s']:.0f} s, of which pair generation {meta['generation_s']:.0f} s)"
     )
     print(f"machine: {report.machine_line(meta['machine'])}")
+    doc = report.to_json(result, meta)
+    if cpu_rows is not None:
+        doc["throughput"] = {"note": throughput.NOTE, "methods": cpu_rows}
     if options.json_path is not None:
-        doc = report.to_json(result, meta)
-        if cpu_rows is not None:
-            doc["throughput"] = {"note": throughput.NOTE, "methods": cpu_rows}
         report.write_json(options.json_path, doc)
         print(f"wrote {options.json_path}")
     if options.markdown_path is not None:
         report.write_results(options.markdown_path, report.markdown_results(text, meta, report.summary_table(result)))
         print(f"wrote {options.markdown_path}")
     if options.plots_dir is not None:
-        for path in report.write_pr_plots(result, options.plots_dir):
+        for path in report.write_plots(doc, options.plots_dir):
             print(f"wrote {path}")
     return 0
 

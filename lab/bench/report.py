@@ -1,4 +1,5 @@
-"""Benchmark output: the seed's tables as Markdown text, JSON, P-R curves and match pictures as PNG (cv2 only)."""
+"""Benchmark output: the seed's tables as Markdown text, JSON, match pictures as PNG (cv2); the P-R and latency
+plots of the JSON are lab/plots/bench.py (matplotlib)."""
 
 from __future__ import annotations
 
@@ -258,6 +259,19 @@ def to_json(run: BenchRun, meta: dict[str, Any]) -> dict[str, Any]:
             "all": {k: curve(c) for k, c in curves(run).items()},
             **{d: {k: curve(c) for k, c in curves(run, d).items()} for d in run.datasets},
         },
+        "pair_times_ms": pair_times(run),
+    }
+
+
+def pair_times(run: BenchRun) -> dict[str, dict[str, list[float]]]:
+    """Each method's per-pair wall times in run order: ``locate`` (the sorting-time path, ``t``) and
+    ``prepare`` (``prep``), ms; the latency histograms are drawn from them."""
+    return {
+        m.name: {
+            "locate": [round(r.metrics.time_ms, 2) for r in run.select(m.name)],
+            "prepare": [round(r.prepare_ms, 2) for r in run.select(m.name)],
+        }
+        for m in run.methods
     }
 
 
@@ -359,54 +373,10 @@ def summary_block(text: str) -> str:
 
 
 # --------------------------------------------------------------------------------------------------
-# Pictures (cv2 only)
+# Match pictures (cv2); the plots are lab/plots (matplotlib)
 # --------------------------------------------------------------------------------------------------
 
-_PALETTE = [
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
-]  # fmt: skip
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
-
-
-def _bgr(rgb: tuple[int, int, int]) -> tuple[int, int, int]:
-    return rgb[2], rgb[1], rgb[0]
-
-
-def pr_plot(curve_by_method: dict[str, PRCurve], title: str, size: tuple[int, int] = (960, 720)) -> np.ndarray:
-    """Precision (y) against recall (x), one polyline per method, legend with AP: the seed's Fig. 16."""
-    w, h = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 80, 260, 60, 70
-    pw, ph = w - left - right, h - top - bottom
-
-    def at(r: float, p: float) -> tuple[int, int]:
-        return left + round(r * pw), top + round((1.0 - p) * ph)
-
-    for k in range(11):
-        v = k / 10
-        colour = (225, 225, 225)
-        cv2.line(img, at(v, 0.0), at(v, 1.0), colour, 1)
-        cv2.line(img, at(0.0, v), at(1.0, v), colour, 1)
-        if k % 2 == 0:
-            x, y = at(v, 0.0)
-            cv2.putText(img, f"{v:.1f}", (x - 14, y + 22), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-            x, y = at(0.0, v)
-            cv2.putText(img, f"{v:.1f}", (x - 40, y + 5), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.rectangle(img, at(0.0, 1.0), at(1.0, 0.0), (0, 0, 0), 1)
-    cv2.putText(img, "Recall", (left + pw // 2 - 30, h - 20), _FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "Precision", (8, top - 12), _FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, title, (left, 26), _FONT, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
-    for i, (name, c) in enumerate(curve_by_method.items()):
-        colour = _bgr(_PALETTE[i % len(_PALETTE)])
-        if c.recall:
-            pts = np.array([at(r, p) for r, p in zip(c.recall, c.precision, strict=True)], np.int32)
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
-        y = top + 20 + 26 * i
-        cv2.line(img, (w - right + 15, y - 5), (w - right + 45, y - 5), colour, 3, cv2.LINE_AA)
-        label = f"{name}  AP {c.ap:.3f}" if c.ap is not None else f"{name}  AP -"
-        cv2.putText(img, label, (w - right + 52, y), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return img
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -415,15 +385,14 @@ def write_png(path: Path, image: np.ndarray) -> None:
         raise GangueError(f"{path}: cannot write PNG")
 
 
-def write_pr_plots(run: BenchRun, directory: Path) -> list[Path]:
-    written = []
-    for ds_name in [None, *run.datasets]:
-        label = "all" if ds_name is None else ds_name
-        title = f"P-R curves: {'all datasets' if ds_name is None else ds_name} ({run.pairs_per_level} pairs/level)"
-        path = directory / f"pr_{label}.png"
-        write_png(path, pr_plot(curves(run, ds_name), title))
-        written.append(path)
-    return written
+def write_plots(doc: dict[str, Any], directory: Path) -> list[Path]:
+    """The P-R curves and the latency plot of a results JSON (``to_json``), with matplotlib (lab/plots)."""
+    from lab.plots import require_matplotlib
+
+    require_matplotlib("--plots")
+    from lab.plots.bench import write_bench_plots
+
+    return write_bench_plots(doc, directory)
 
 
 def match_picture(pair: Pair, method: str, result: LocateResult, metrics: PairMetrics, height: int = 600) -> np.ndarray:
