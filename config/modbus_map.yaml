@@ -1,6 +1,10 @@
-# Modbus TCP register map between the gangue vision appliance (Modbus client) and the robot PLC
-# (Modbus server). THE single source of truth: the appliance, the simulated PLC and the table in
+# Modbus TCP register map between the gangue vision appliance and the robot PLC. THE single source of truth: the appliance, the simulated PLC and the table in
 # docs/integrator.md are all generated from / checked against this file. Give a copy to the PLC programmer.
+#
+# Either side may host the registers: the robot PLC as the Modbus server and the appliance as its client
+# (plc.modbus.role: client, the default), or the appliance as the server and the PLC as its client
+# (plc.modbus.role: server, for PLCs without a Modbus server). The registers, their writers and the
+# handshake are the same both ways: "writes" below means "writes the register", whoever hosts it.
 #
 # Conventions
 # - Holding registers only (function codes 3 read, 6 / 16 write), 0-based PROTOCOL addresses as sent
@@ -24,11 +28,16 @@
 #   Keep the last consumed seq of every slot in retentive memory: after an appliance restart the
 #   appliance replays unacknowledged targets from its journal into the SAME slot with the SAME seq.
 #
+# Protocol version: the PLC program holds protocol_version = the version of this file (below). The
+# appliance reads it at every connect and with every heartbeat, and writes no target while it differs
+# from its own map's version: it raises appliance_faults.protocol, writes appliance_error =
+# fault_protocol, logs both versions, and delivers as soon as they agree.
+#
 # Commands: plc_command.enable = 0 holds delivery (the appliance keeps locating and queueing; queued
 # targets that pass the robot meanwhile are dropped with appliance_faults.targets_dropped). A rising
 # edge of plc_command.reset_faults clears the latched fault bits whose cause is gone.
 
-version: 1
+version: 2
 
 registers:
   - name: appliance_heartbeat
@@ -72,6 +81,16 @@ registers:
       - {bit: 7, name: can_bus, description: "CAN bus error frames or bus-off (CAN link or CAN encoder)"}
       - {bit: 8, name: disk, description: "Free space on the spool's or the journal's file system is below spool.min_free_mb (no new recognition target is claimed meanwhile), or a spool file could not be written"}
       - {bit: 9, name: stalled, description: "A service thread (pipeline or PLC link) has died or made no progress for service.watchdog_stall_s; the systemd watchdog restarts the service"}
+      - {bit: 10, name: protocol, description: "protocol_version does not hold the appliance's register map version: no target is written until it does"}
+
+  - name: protocol_version
+    address: 3
+    type: u16
+    writer: plc
+    description: >-
+      The version of the register map the PLC program was written for (the map's version). The appliance
+      reads it at every connect and with every heartbeat, and writes no target while it differs from its own
+      map's version (fault bit protocol, appliance_error fault_protocol). 0 reads as a PLC program without it.
 
   - name: plc_heartbeat
     address: 4
@@ -96,7 +115,56 @@ registers:
       Raw belt encoder counter (registers 6 and 7), updated by the PLC at least every scan. Wraps modulo 2**32.
       The appliance polls it at encoder.poll_hz and timestamps each read.
 
-# Registers 3 and 8..99 are reserved for later use; the PLC should keep them and read them as 0.
+  - name: appliance_error
+    address: 8
+    type: u16
+    writer: appliance
+    description: >-
+      Why the appliance last refused, did not find or dropped a target, or which fault bit it raised last, as a
+      code below (0 = nothing since the start or the last reset). A rising edge of plc_command.reset_faults sets
+      it to 0, or to the code of a fault bit still latched.
+    codes:
+      - {code: 0, name: none, description: "Nothing since the start or the last reset_faults edge"}
+      - {code: 1, name: overload, description: "A target refused: it could not be located before it reaches the robot"}
+      - {code: 2, name: stale_encoder, description: "A target refused: its frame's encoder count was not known closely enough"}
+      - {code: 3, name: camera, description: "A target failed: the sorting camera gave no frame"}
+      - {code: 4, name: expired, description: "A target failed: it never reached the trigger line within tracking.max_target_age_s"}
+      - {code: 5, name: bad_input, description: "A recognition target refused by the spool (malformed files or values)"}
+      - {code: 6, name: internal, description: "A target failed on an internal error of the appliance (its log says which)"}
+      - {code: 7, name: duplicate_id, description: "A recognition target whose id was seen before"}
+      - {code: 10, name: not_found, description: "The locator did not find a target (a reason without a code of its own)"}
+      - {code: 11, name: far_from_prediction, description: "Not found: the match lay farther from the tracked position than tracking.search_margin_mm"}
+      - {code: 12, name: few_matches, description: "Not found: too few feature matches"}
+      - {code: 13, name: few_inliers, description: "Not found: too few matches agree on one position"}
+      - {code: 14, name: empty_search_region, description: "Not found: the search region lies outside the sorting image, or too little of it inside"}
+      - {code: 20, name: outbox_full, description: "A located target dropped: the outbox overflowed (fault bit targets_dropped)"}
+      - {code: 21, name: too_old, description: "A located target dropped: it had passed the robot before it could be written (fault bit targets_dropped)"}
+      - {code: 100, name: fault_config, description: "Fault bit config raised"}
+      - {code: 101, name: fault_camera, description: "Fault bit camera raised"}
+      - {code: 102, name: fault_encoder, description: "Fault bit encoder raised"}
+      - {code: 103, name: fault_locator, description: "Fault bit locator raised"}
+      - {code: 104, name: fault_targets_dropped, description: "Fault bit targets_dropped raised"}
+      - {code: 105, name: fault_spool, description: "Fault bit spool raised"}
+      - {code: 106, name: fault_journal, description: "Fault bit journal raised"}
+      - {code: 107, name: fault_can_bus, description: "Fault bit can_bus raised"}
+      - {code: 108, name: fault_disk, description: "Fault bit disk raised"}
+      - {code: 109, name: fault_stalled, description: "Fault bit stalled raised"}
+      - {code: 110, name: fault_protocol, description: "Fault bit protocol raised: protocol_version does not hold this map's version"}
+
+  # Target counters, written by the appliance: each counts since the appliance's start and wraps modulo 2**32.
+  - {name: count_claimed, address: 10, type: u32, writer: appliance, description: "Recognition targets taken from the spool."}
+  - {name: count_located, address: 12, type: u32, writer: appliance, description: "Targets found and verified in the sorting image."}
+  - {name: count_not_found, address: 14, type: u32, writer: appliance, description: "Targets the locator did not find (any reason)."}
+  - {name: count_acked, address: 16, type: u32, writer: appliance, description: "Targets acknowledged by the PLC."}
+  - {name: count_dropped, address: 18, type: u32, writer: appliance, description: "Located targets dropped by the outbox rules (outbox full, or passed the robot)."}
+  - {name: count_refused_overload, address: 20, type: u32, writer: appliance, description: "Targets refused as overload."}
+  - {name: count_refused_stale_encoder, address: 22, type: u32, writer: appliance, description: "Targets refused as stale_encoder."}
+  - {name: count_not_found_far_from_prediction, address: 24, type: u32, writer: appliance, description: "Of count_not_found: found too far from the tracked position."}
+  - {name: count_failed_camera, address: 26, type: u32, writer: appliance, description: "Targets failed because the camera gave no frame."}
+  - {name: count_failed_expired, address: 28, type: u32, writer: appliance, description: "Targets that never reached the trigger line in time."}
+  - {name: count_failed_bad_input, address: 30, type: u32, writer: appliance, description: "Recognition targets the spool refused."}
+
+# Registers 9 and 32..99 are reserved for later use; the PLC should keep them and read them as 0.
 
 mailbox:
   slots: 4

@@ -7,7 +7,8 @@ One thread owns the bus. The robot program:
   of that seq are there (a ``Receipt``) and answers GRASP_ACK ACCEPTED after ``ack_delay_s``; parts
   missing: INCOMPLETE; a seq it consumed before (retentive memory of the last 256, kept across
   ``restart()``): DUPLICATE, counted in ``redelivered``, never received twice;
-- sends PLC_HEARTBEAT (counter, ``enable``, ``reset_faults``, ``last_seq``) every ``heartbeat_period_s``;
+- sends PLC_HEARTBEAT (counter, ``enable``, ``reset_faults``, ``last_seq``, ``protocol_version``: the
+  register map's version unless set otherwise) every ``heartbeat_period_s``;
 - as the encoder node, sends ENCODER_COUNT with ``encoder()`` every ``encoder_period_s``.
 
 Faults: ``ack_enabled = False`` (takes nothing, answers nothing), ``ack_delay_s`` (slow robot),
@@ -67,6 +68,7 @@ class SimulatedCanPlc(SimulatedRobot):
         self.heartbeat_enabled = True
         self.enable = True
         self.reset_faults = False
+        self.protocol_version = self.dbc.register_map.version
         self._consumed: deque[int] = deque(maxlen=RETAINED_SEQS)  # retentive
         self._last_seq = 0  # retentive
         self._malformed = 0
@@ -130,7 +132,8 @@ class SimulatedCanPlc(SimulatedRobot):
                     cmd = self._command()
                     with self._lock:
                         last = self._last_seq
-                    self._send("PLC_HEARTBEAT", self.dbc.encode_plc_heartbeat(heartbeat, cmd, last))
+                    hb = self.dbc.encode_plc_heartbeat(heartbeat, cmd, last, self.protocol_version)
+                    self._send("PLC_HEARTBEAT", hb)
                     next_hb = now + self.heartbeat_period_s
                 if self.encoder is not None and now >= next_enc:
                     count = int(self.encoder()) & 0xFFFF_FFFF

@@ -4,6 +4,8 @@ The server thread runs its own asyncio loop. Its holding registers follow the sh
 (``config/modbus_map.yaml``), addressed with 0-based protocol addresses through pymodbus 3.16's
 ``SimDevice``/``SimData`` (the deprecated ``ModbusSequentialDataBlock`` shifts addresses by one).
 
+- Its PLC program holds ``protocol_version`` = the map's version (``protocol_version`` overrides it, for
+  a PLC programmed for another version) and sets ``plc_command.enable`` at every start.
 - The encoder register is computed from the ``encoder`` callable at the moment of each read (a
   ``SimDevice`` action fills it in before the response is built).
 - The robot task polls the mailbox every ``poll_s`` (5 ms, a PLC's scan cycle): a slot with valid == 1 and
@@ -67,9 +69,11 @@ class SimulatedPlc(SimulatedRobot):
         port: int = 0,
         poll_s: float = 0.005,
         heartbeat_period_s: float = 0.5,
+        protocol_version: int | None = None,
     ) -> None:
         super().__init__(encoder=encoder, ack_delay_s=ack_delay_s, heartbeat_period_s=heartbeat_period_s)
         self.map = register_map if isinstance(register_map, RegisterMap) else load_register_map(register_map)
+        self.protocol_version = self.map.version if protocol_version is None else protocol_version
         self.word_order: WordOrder = word_order
         self.host = host
         self.port = port
@@ -184,6 +188,7 @@ class SimulatedPlc(SimulatedRobot):
         else:
             cmd = self.map.register("plc_command")
             await self._set(cmd.address, [cmd.mask("enable")])
+            await self._set(self.map.register("protocol_version").address, [self.protocol_version])
         robot = asyncio.create_task(self._robot(), name="sim-plc robot")
         self._ready.set()
         try:

@@ -1,6 +1,6 @@
 """``gangue plc probe`` against the project's simulated PLC (a real pymodbus server on 127.0.0.1), a PLC whose
-heartbeat stands still, one that does not serve a register of the map, a refused port and a port that takes
-the connection but never answers Modbus."""
+heartbeat stands still, one programmed for another protocol version, one that does not serve a register of the
+map, a refused port and a port that takes the connection but never answers Modbus."""
 
 from __future__ import annotations
 
@@ -54,13 +54,16 @@ def test_probe_reads_the_map_the_heartbeats_and_the_mailbox(
     rc, lines, err = probe(capsys, probe_config(tmp_path, plc.port))
     assert rc == EXIT_OK, [*lines, err]
     assert lines[0] == f"plc: modbus 127.0.0.1:{plc.port} connected (device id 1, word order ABCD)"
-    assert lines[1].startswith(f"register map: {BUILTIN_REGISTER_MAP}, version 1 (")
+    version = plc.map.version
+    assert lines[1].startswith(f"register map: {BUILTIN_REGISTER_MAP}, version {version} (")
+    assert f"protocol version: the PLC holds {version}, as the register map" in lines
     registers = {
         line.split()[1]: line for line in lines if line.startswith("register ") and not line.startswith("register map")
     }
     assert set(registers) == {r.name for r in load_register_map().registers}
     assert registers["encoder_count"].endswith(f"(6-7, u32, written by the plc): {ENCODER}")
     assert registers["plc_command"].endswith(": 0x0001 (enable)")
+    assert registers["appliance_error"].endswith(": 0 (none)")
     heartbeat = next(line for line in lines if line.startswith("plc heartbeat: "))
     assert heartbeat.endswith(": moves"), heartbeat
     assert any(line.startswith("appliance heartbeat: 0, still 0 after 0.5 s: does not move") for line in lines)
@@ -77,6 +80,16 @@ def test_a_heartbeat_that_stands_still_is_exit_1(tmp_path: Path, capsys: pytest.
     assert rc == EXIT_FAILED
     line = next(line for line in lines if line.startswith("plc heartbeat: "))
     assert line == "plc heartbeat: 1, still 1 after 0.5 s: does not move (is the PLC program running?)"
+
+
+def test_a_plc_of_another_protocol_version_is_exit_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with SimulatedPlc(heartbeat_period_s=0.1, protocol_version=1) as old:
+        rc, lines, _ = probe(capsys, probe_config(tmp_path, old.port))
+    assert rc == EXIT_FAILED
+    version = old.map.version
+    line = next(line for line in lines if line.startswith("protocol version: "))
+    assert line.startswith(f"protocol version: the PLC holds 1, the register map is version {version}: "), line
+    assert any(line.startswith("plc heartbeat: ") and line.endswith(": moves") for line in lines)
 
 
 def test_a_register_the_plc_does_not_serve_is_shown_refused(

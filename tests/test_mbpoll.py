@@ -76,6 +76,9 @@ def test_mbpoll_reads_what_the_appliance_writes(running: tuple[Any, ModbusPlcLin
     rmap, wo = plc.map, plc.word_order
     status = rmap.register("appliance_status")
     link.set_status(status.mask("running") | status.mask("ready") | status.mask("belt_moving"), 0b10001)
+    code = rmap.register("appliance_error").code("stale_encoder")
+    assert code is not None
+    link.set_counters(code, {"located": 0x12345678, "refused_stale_encoder": 2**32 + 9})
     targets = [make_target(i) for i in (3, 8, 21, 34)]
     for t in targets:
         link.submit(t)
@@ -86,8 +89,15 @@ def test_mbpoll_reads_what_the_appliance_writes(running: tuple[Any, ModbusPlcLin
         r = rmap.register(name)
         return from_registers([values[a] for a in range(r.address, r.address + r.width)], r.type, wo)
 
-    head = poll(mbpoll, plc.port, 0, 8)
+    assert wait_until(lambda: plc.read_register("count_located") == 0x12345678)
+    top = max(r.address + r.width for r in rmap.registers)
+    head = poll(mbpoll, plc.port, 0, top)
     assert reg(head, "appliance_status") == 0b100011
+    assert reg(head, "protocol_version") == rmap.version
+    assert reg(head, "appliance_error") == code
+    assert reg(head, "count_located") == 0x12345678  # 32-bit, in the configured word order
+    assert reg(head, "count_refused_stale_encoder") == 9  # wrapped modulo 2**32
+    assert reg(head, "count_acked") == 0
     assert reg(head, "appliance_faults") == 0b10001
     assert reg(head, "plc_command") == rmap.register("plc_command").mask("enable")
     assert reg(head, "encoder_count") == 0x89ABCDEF  # 32-bit, in the configured word order

@@ -153,6 +153,33 @@ def test_thirty_targets_exactly_once_with_status_in_the_heartbeat(channel: str, 
     assert link.plc_command == 1 and link.plc_heartbeat is not None
 
 
+def test_a_plc_of_another_protocol_version_gets_nothing_until_it_agrees(
+    channel: str, cleanup: list[Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="drivers.plc.can")
+    plc = SimulatedCanPlc(channel)
+    plc.protocol_version = 1
+    cleanup.append(plc)
+    plc.start()
+    link, _ = start_link(can_settings(channel), cleanup)
+    targets = [make_target(i) for i in range(5)]
+    for t in targets:
+        link.submit(t)
+    assert wait_until(lambda: link.stats().protocol_mismatch)
+    st = link.stats()
+    assert (st.connected, st.protocol_version, st.written) == (True, 1, 0) and plc.receipts == []
+    rmap = plc.dbc.register_map
+    assert f"holds protocol_version 1, the register map {rmap.file} is version {rmap.version}" in caplog.text
+    code = rmap.register("appliance_error").code("fault_protocol")
+    assert code is not None
+    link.set_counters(code, {})  # the error code travels in the appliance heartbeat
+    assert wait_until(lambda: (hb := plc.appliance_heartbeat) is not None and hb.error_code == code)
+    plc.protocol_version = rmap.version
+    assert link.wait_idle(5)
+    assert_delivered_once(plc.receipts, targets)
+    assert not link.stats().protocol_mismatch
+
+
 def test_slow_ack_resends_with_the_same_seq_and_is_not_received_twice(channel: str, cleanup: list[Any]) -> None:
     plc = start_plc(channel, cleanup, ack_delay_s=0.25)  # longer than ack_timeout_s: the link resends
     link, rec = start_link(can_settings(channel, ack_timeout_s=0.05), cleanup)

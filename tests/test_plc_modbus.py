@@ -57,7 +57,7 @@ def test_thirty_targets_each_acked_exactly_once(cleanup: list[Any]) -> None:
         link.submit(t)
     assert link.wait_idle(10)
     assert link.stats() == PlcLinkStats(
-        connected=True, queued=0, in_flight=0, written=30, acked=30, dropped=0, reconnects=0
+        connected=True, queued=0, in_flight=0, written=30, acked=30, dropped=0, reconnects=0, protocol_version=2
     )
     assert_delivered_once(plc.receipts, targets)
     assert_events_consistent(rec, plc.receipts, targets)
@@ -274,6 +274,79 @@ def test_heartbeat_status_and_plc_words(cleanup: list[Any]) -> None:
     assert link.plc_command == plc.map.register("plc_command").mask("enable")
     hb = link.plc_heartbeat
     assert hb is not None and wait_until(lambda: (link.plc_heartbeat or 0) > hb)
+
+
+def test_a_plc_of_another_protocol_version_gets_nothing_until_it_agrees(
+    cleanup: list[Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, logger="drivers.plc.modbus")
+    plc = start_plc(cleanup, protocol_version=1)
+    link, rec = start_link(plc_settings(plc.port), cleanup)
+    targets = [make_target(i) for i in range(6)]
+    for t in targets:
+        link.submit(t)
+    assert wait_until(lambda: link.stats().protocol_mismatch)  # after PROTOCOL_GRACE_S
+    st = link.stats()
+    assert (st.connected, st.protocol_version, st.queued, st.written) == (True, 1, 6, 0)
+    version = plc.map.version
+    assert f"holds protocol_version 1, the register map {BUILTIN_REGISTER_MAP} is version {version}" in caplog.text
+    assert caplog.text.count("holds protocol_version 1") == 1  # once per connection, not per heartbeat
+    beat = plc.appliance_heartbeat
+    assert wait_until(lambda: plc.appliance_heartbeat != beat)  # the PLC still sees the appliance, and why
+    assert all(plc.read_slot(s).seq == 0 for s in range(plc.map.mailbox.slots)) and plc.receipts == []
+
+    plc.write_register("protocol_version", version)  # the PLC program generated from this map
+    assert link.wait_idle(10)
+    assert_delivered_once(plc.receipts, targets)
+    assert f"holds protocol_version {version} now, as the register map: delivery resumes" in caplog.text
+    st = link.stats()
+    assert (st.protocol_version, st.protocol_mismatch, st.acked) == (version, False, 6)
+    assert rec.ids("acked") == sorted(t.target_id for t in targets)
+
+
+def test_a_mismatch_mid_run_leaves_the_mailbox_alone_until_it_agrees(cleanup: list[Any]) -> None:
+    plc = start_plc(cleanup)
+    link, _ = start_link(plc_settings(plc.port), cleanup)
+    plc.ack_enabled = False
+    targets = [make_target(i) for i in range(4)]
+    for t in targets[:2]:
+        link.submit(t)
+    assert wait_until(lambda: link.stats().written == 2)  # in their slots, not yet acknowledged
+    plc.write_register("protocol_version", 7)  # the PLC program changed without a reconnect
+    assert wait_until(lambda: link.stats().protocol_mismatch)
+    for t in targets[2:]:
+        link.submit(t)
+    plc.ack_enabled = True  # the robot acknowledges what the slots hold; the appliance releases nothing
+    box = plc.map.mailbox
+    assert wait_until(lambda: len(plc.receipts) == 2)
+    time.sleep(0.2)
+    taken = [plc.read_slot(s) for s in range(box.slots) if plc.read_slot(s).seq]
+    assert len(taken) == 2 and all(s.valid == 1 and s.ack == s.seq for s in taken)
+    assert link.stats().written == 2
+    plc.write_register("protocol_version", plc.map.version)
+    assert link.wait_idle(10)
+    assert_delivered_once(plc.receipts, targets)
+    assert plc.redelivered == 0
+
+
+@pytest.mark.parametrize("word_order", ["ABCD", "CDAB"])
+def test_error_code_and_counters_are_written_to_their_registers(cleanup: list[Any], word_order: WordOrder) -> None:
+    plc = start_plc(cleanup, word_order=word_order)
+    link, _ = start_link(plc_settings(plc.port, word_order=word_order), cleanup)
+    err = plc.map.register("appliance_error")
+    code = err.code("far_from_prediction")
+    assert code is not None
+    link.set_counters(code, {"located": 2**32 + 5, "acked": 70000, "refused_overload": 3})
+    assert wait_until(lambda: plc.read_register("count_acked") == 70000)
+    assert plc.read_register("count_located") == 5  # wraps modulo 2**32
+    assert plc.read_register("count_refused_overload") == 3
+    assert plc.read_register("count_not_found") == 0  # a counter not given is 0
+    assert plc.read_register("appliance_error") == code
+    link.set_counters(0, {"located": 6, "acked": 70000, "refused_overload": 3})
+    assert wait_until(lambda: plc.read_register("count_located") == 6)
+    assert plc.read_register("appliance_error") == 0
+    with pytest.raises(ValueError, match="16 bits"):
+        link.set_counters(70000, {})
 
 
 def test_plc_refusing_requests_keeps_targets_queued(

@@ -115,6 +115,10 @@ def test_every_register_and_slot_field_is_named_with_its_address(sources: PackSo
     for word in ("appliance_status", "appliance_faults"):
         for b in rmap.register(word).bits:
             assert f"{word}_bits.{b.name} := ({word} AND 16#{1 << b.bit:04X}) <> 0;" in body
+    assert re.search(rf"MAP_VERSION : UINT := {rmap.version};", st_text)
+    err = rmap.register("appliance_error")
+    for c in err.codes:
+        assert re.search(rf"ERR_{c.name} : UINT := {c.code};", st_text), c.name
 
 
 def test_regenerating_gives_identical_files(sources: PackSources, tmp_path: Path) -> None:
@@ -145,6 +149,8 @@ def test_tag_list_matches_the_map_and_the_dbc(sources: PackSources) -> None:
         expected[reg.name] = (span, reg.type, reg.writer)
         for b in reg.bits:
             expected[f"{reg.name}.{b.name}"] = (f"{reg.address}.{b.bit}", "bool", reg.writer)
+        for c in reg.codes:
+            expected[f"{reg.name}.{c.name}"] = (f"{reg.address}", f"code {c.code}", reg.writer)
     mb = rmap.mailbox
     for slot in range(mb.slots):
         for f in mb.fields:
@@ -291,6 +297,7 @@ def test_plc_registers_heartbeat_command_and_encoder(sources: PackSources) -> No
         enc = rmap.register("encoder_count")
         assert from_registers(regs[enc.address : enc.address + 2], "u32", wo) == 0xFFFF_FFF0
         assert regs[rmap.register("plc_command").address] == rmap.register("plc_command").mask("enable")
+        assert regs[rmap.register("protocol_version").address] == rmap.version  # what the appliance checks
         _offer(regs, src, 1, 5, 7)
         fb.scan(4000)
         assert fb.get("Target")["ENCODER_COUNT"] == make_target(7).encoder_count

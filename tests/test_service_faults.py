@@ -1,10 +1,13 @@
-"""The service's status word and latched fault bits (written through the PLC link), and the demo with
+"""The service's status word and latched fault bits, its error code and target counters (written through the
+PLC link), and the demo with
 every fault injected: the real service against the simulated sorter, lost = 0 and duplicated = 0."""
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +30,7 @@ RMAP = load_register_map()
 STATUS = {b.name: 1 << b.bit for b in RMAP.register("appliance_status").bits}
 FAULT = {b.name: 1 << b.bit for b in RMAP.register("appliance_faults").bits}
 CMD = {b.name: 1 << b.bit for b in RMAP.register("plc_command").bits}
+ERR = {c.name: c.code for c in RMAP.register("appliance_error").codes}
 
 
 class FakeLink(PlcLink):
@@ -39,6 +43,7 @@ class FakeLink(PlcLink):
         self.st = PlcLinkStats(connected=True, queued=0, in_flight=0, written=0, acked=0, dropped=0, reconnects=0)
         self.command: int | None = CMD["enable"]
         self.writes: list[tuple[int, int]] = []
+        self.reports: list[tuple[int, dict[str, int]]] = []
 
     def start(self) -> None:
         pass
@@ -54,6 +59,9 @@ class FakeLink(PlcLink):
 
     def set_status(self, status: int, faults: int) -> None:
         self.writes.append((status, faults))
+
+    def set_counters(self, error_code: int, counters: Mapping[str, int]) -> None:
+        self.reports.append((error_code, dict(counters)))
 
     @property
     def plc_command(self) -> int | None:
@@ -140,6 +148,48 @@ def test_status_and_fault_bits_from_belt_link_and_events(tmp_path: Path, caplog:
     link.command = CMD["enable"] | CMD["reset_faults"]
     w = svc.update_status(now + 3.0)
     assert w.faults == 0
+
+
+def test_error_code_counters_and_the_protocol_fault(tmp_path: Path) -> None:
+    link = FakeLink()
+    svc = make_service(tmp_path, link)
+    now = time.monotonic()
+    feed(svc, now, 8000.0)
+    svc.update_status(now)
+    assert link.reports[-1] == (ERR["none"], {name: 0 for name in RMAP.counters})
+    for i in range(3):
+        svc._emit("claimed", f"t{i}")
+    svc._emit("located", "t0")
+    svc._emit("not_found", "t1", reason="far_from_prediction", inliers=12)
+    svc._emit("failed", "t2", reason="camera: grab timed out")
+    svc.update_status(now)
+    code, counters = link.reports[-1]
+    assert code == ERR["camera"]  # the latest reason
+    assert (counters["claimed"], counters["located"], counters["not_found"]) == (3, 1, 1)
+    assert (counters["not_found_far_from_prediction"], counters["failed_camera"]) == (1, 1)
+    svc._emit("not_found", "t3", reason="outside_view", inliers=30)  # no code of its own in the map
+    svc.update_status(now)
+    assert link.reports[-1][0] == ERR["not_found"]
+    svc._on_delivery(DeliveryEvent("dropped", make_target(4), 0, now, reason="outbox_full"))
+    svc.update_status(now)
+    assert link.reports[-1][0] == ERR["fault_targets_dropped"]  # the fault bit it raised comes after the reason
+
+    link.st = replace(link.st, protocol_version=1, protocol_mismatch=True)
+    w = svc.update_status(now)
+    assert "protocol" in bits(w.faults, FAULT)
+    assert link.reports[-1][0] == ERR["fault_protocol"]
+    svc._ready = True  # as after start: degraded() names what is wrong
+    assert any(f"PLC holds protocol_version 1, the register map is version {RMAP.version}" in d for d in svc.degraded())
+    link.command = CMD["enable"] | CMD["reset_faults"]  # still mismatched: the reset leaves its code
+    w = svc.update_status(now)
+    assert bits(w.faults, FAULT) == {"protocol"} and link.reports[-1][0] == ERR["fault_protocol"]
+    link.command = CMD["enable"]
+    link.st = replace(link.st, protocol_version=RMAP.version, protocol_mismatch=False)
+    svc.update_status(now)
+    link.command = CMD["enable"] | CMD["reset_faults"]
+    w = svc.update_status(now)
+    assert w.faults == 0 and link.reports[-1][0] == ERR["none"]
+    assert svc.health()[1]["error"] == {"code": 0, "name": "none"}
 
 
 def test_fault_latch_keeps_what_is_still_active() -> None:

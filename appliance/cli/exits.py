@@ -22,12 +22,17 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped wit
 
 # (status, meaning), in the order ``gangue --help`` and README.md list them.
 EXIT_STATUSES: tuple[tuple[int, str], ...] = (
-    (EXIT_OK, "done; gangue status: the service is ok; gangue plc probe: the PLC answers and its heartbeat moves"),
+    (
+        EXIT_OK,
+        "done; gangue status: the service is ok; gangue plc probe: the PLC answers, holds the map's protocol "
+        "version and its heartbeat moves",
+    ),
     (
         EXIT_FAILED,
         "the command ran and its result is a failure: a demo that lost or duplicated targets, a failed soak, a "
         "model file that gangue models list finds altered, a service that gangue status finds degraded or hung, "
-        "a PLC whose heartbeat does not move or that refuses a read of the map's registers",
+        "a PLC whose heartbeat does not move, that holds another protocol version or refuses a read of the map's "
+        "registers",
     ),
     (EXIT_ERROR, "a usage error or a refused input: a wrong argument, a missing or unreadable file, a device error"),
     (EXIT_NOT_FOUND, "gangue match found no target"),

@@ -10,9 +10,10 @@ Modbus TCP: connects to ``plc.modbus`` as the service would, then
   a gangue service is connected;
 - prints every mailbox slot, field by field with the map's names and units.
 
-It writes nothing. Exit 0: every read answered and the PLC heartbeat moves; 1: a read refused or the
-heartbeat stands still; 69 (EX_UNAVAILABLE): no PLC answers; 78: the configuration or register map is
-wrong. A CAN link is not probed yet (exit 2, said in one line).
+It writes nothing. Exit 0: every read answered, the PLC holds the map's protocol version and its heartbeat
+moves; 1: a read refused, another protocol version or a heartbeat that stands still; 69 (EX_UNAVAILABLE):
+no PLC answers; 78: the configuration or register map is wrong. A CAN link is not probed yet (exit 2, said
+in one line).
 """
 
 from __future__ import annotations
@@ -25,7 +26,14 @@ from appliance.base.errors import ConfigError, GangueError
 from appliance.cli.args import positive_float
 from appliance.cli.exits import EX_UNAVAILABLE, EXIT_ERROR, EXIT_FAILED, EXIT_OK
 from appliance.cli.plc_pack import register_pack
-from drivers.plc.register_map import Mailbox, RegisterDef, RegisterMap, from_registers, load_register_map
+from drivers.plc.register_map import (
+    VERSION_REGISTER,
+    Mailbox,
+    RegisterDef,
+    RegisterMap,
+    from_registers,
+    load_register_map,
+)
 from drivers.plc.settings import PlcSettings, WordOrder
 
 # The map's PLC heartbeat comes about once a second; half again as long sees a live one move at least once.
@@ -107,7 +115,12 @@ def _register_lines(
             continue
         value = from_registers(regs, reg.type, word_order)
         values[reg.name] = value
-        shown = _bits(value, reg) if reg.bits else f"{value}"
+        if reg.bits:
+            shown = _bits(value, reg)
+        elif reg.codes:
+            shown = f"{value} ({reg.code_name(value) or 'not a code of the map'})"
+        else:
+            shown = f"{value}"
         lines.append(f"register {reg.name} ({at}, {reg.type}, written by the {reg.writer}): {shown}")
     return lines, values, ok
 
@@ -149,12 +162,23 @@ def probe_modbus(probe: ModbusProbe, rmap: RegisterMap, wait_s: float) -> int:
     probe.connect()
     print(f"plc: modbus {probe.where} connected (device id {mb.device_id}, word order {mb.word_order})")
     print(
-        f"register map: {rmap.file}, version {rmap.version} (the version is in the file only: the PLC holds no "
-        f"version register; each of the map's {len(rmap.registers)} named registers is read at its address below)"
+        f"register map: {rmap.file}, version {rmap.version} (each of its {len(rmap.registers)} named registers is "
+        "read at its address below)"
     )
     lines, first, regs_ok = _register_lines(probe, rmap, mb.word_order)
     for line in lines:
         print(line)
+    held = first.get(VERSION_REGISTER)
+    version_ok = held == rmap.version
+    if held is None:
+        print(f"protocol version: not read (the map's is {rmap.version})")
+    elif version_ok:
+        print(f"protocol version: the PLC holds {held}, as the register map")
+    else:
+        print(
+            f"protocol version: the PLC holds {held}, the register map is version {rmap.version}: the service writes "
+            "no target until they agree (is the PLC program generated from this map?)"
+        )
     time.sleep(wait_s)
     again: dict[str, int] = {}
     for name in ("plc_heartbeat", "appliance_heartbeat"):
@@ -171,7 +195,7 @@ def probe_modbus(probe: ModbusProbe, rmap: RegisterMap, wait_s: float) -> int:
     slot_lines, slots_ok = _slot_lines(probe, rmap.mailbox, mb.word_order)
     for line in slot_lines:
         print(line)
-    return EXIT_OK if regs_ok and slots_ok and plc_moves else EXIT_FAILED
+    return EXIT_OK if regs_ok and slots_ok and plc_moves and version_ok else EXIT_FAILED
 
 
 def cmd_plc_probe(args: argparse.Namespace) -> int:
@@ -200,8 +224,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     sub = plc.add_subparsers(dest="plc_command", required=True)
     probe = sub.add_parser(
         "probe",
-        help="connect to the configured PLC, read the register map's registers, its heartbeat twice and the "
-        "mailbox (writes nothing); exit 0 ok, 1 a read refused or the heartbeat stands still, 69 no PLC answers",
+        help="connect to the configured PLC, read the register map's registers, its protocol version, its heartbeat "
+        "twice and the mailbox (writes nothing); exit 0 ok, 1 a read refused, another protocol version or the "
+        "heartbeat stands still, 69 no PLC answers",
     )
     probe.add_argument("--config", required=True, type=Path, help="appliance YAML (its plc section is used)")
     probe.add_argument(

@@ -10,9 +10,9 @@ Threads, one job each:
   belt mm, hands the grasp to the PLC link;
 - prepare: prepares the recognition features of the pending target nearest the trigger line that can
   still be ready before it gets there (the capture prepares the others inline);
-- status: every STATUS_PERIOD_S, the status word and latched fault bits written through the PLC
-  link (``appliance/service/status_words.py``), the belt state (no_data / stale / stopped / running) logged on change,
-  and the PLC's reset_faults edge applied;
+- status: every STATUS_PERIOD_S, the status word and latched fault bits, the error code and the target
+  counters written through the PLC link (``appliance/service/status_words.py``), the belt state (no_data /
+  stale / stopped / running) logged on change, and the PLC's reset_faults edge applied;
 - disk: retention of the spool's done/ and failed/, and the free-space watch (``appliance/service/disk.py``):
   below ``spool.min_free_mb`` the ``disk`` fault bit is set and no new pair is claimed;
 - the PLC link's own thread (inside the driver) delivers with the handshake.
@@ -71,7 +71,17 @@ from appliance.service.metrics import (
     LabelValues,
     MetricsRegistry,
 )
-from appliance.service.status_words import FAULT_BITS, STATUS_BITS, FaultLatch, StatusBits, StatusWords
+from appliance.service.status_words import (
+    FAULT_BITS,
+    NOT_FOUND_CODE,
+    STATUS_BITS,
+    ErrorCodes,
+    FaultLatch,
+    LastError,
+    StatusBits,
+    StatusWords,
+    wire_counters,
+)
 from appliance.spool import RecognitionTarget, SpoolDirectory
 from appliance.tracker import BeltState, EncoderTrack, TrackedTarget, Tracker
 from calibration.belt_geometry import BeltGeometry, GraspPose
@@ -210,7 +220,12 @@ class Service:
         self._lock = threading.Lock()
         self._in_flight = 0
         # Status and faults (status thread; the event set is filled from any thread under _lock).
-        self.status_bits = StatusBits(load_register_map(config.plc.modbus.register_map))
+        rmap = load_register_map(config.plc.modbus.register_map)
+        self.status_bits = StatusBits(rmap)
+        self._map_version = rmap.version
+        self._wire_counters = wire_counters(rmap)  # the counters the map puts on the wire (count_*)
+        self._last_error = LastError(ErrorCodes(rmap))  # appliance_error; under _error_lock
+        self._error_lock = threading.Lock()
         self._faults = FaultLatch()
         self._fault_events: set[str] = set()
         self._words = self.status_bits.words((), ())
@@ -386,6 +401,7 @@ class Service:
     # -- events -------------------------------------------------------------------------------
     def _emit(self, kind: str, target_id: str, **data: Any) -> None:
         self.counters[kind] += 1
+        self._count_reason(kind, data)
         self._count_metrics(kind, data)
         event = TargetEvent(kind, target_id, time.monotonic(), data)
         for cb in self._listeners:
@@ -478,6 +494,8 @@ class Service:
             conditions.add("disk")
         if self.stalled(now):
             conditions.add("stalled")
+        if stats.protocol_mismatch:
+            conditions.add("protocol")
         enc_counters = self._encoder.counters() if self._encoder is not None else {}
         for key, value, fault in (
             ("link_bus_errors", stats.bus_errors, "can_bus"),
@@ -501,7 +519,10 @@ class Service:
             self._last_held = stats.held
         with self._lock:
             events, self._fault_events = self._fault_events, set()
+        before = frozenset(self._faults.latched)
         faults = self._faults.update(conditions, events, reset_edge)
+        with self._error_lock:
+            error_code = self._last_error.update(self._faults.raised(before), reset_edge, faults)
         status = {
             name
             for name, on in (
@@ -518,6 +539,7 @@ class Service:
         }
         words = self.status_bits.words(status, faults)
         plc.set_status(words.status, words.faults)
+        plc.set_counters(error_code, {name: self.counters[name] for name in self._wire_counters})
         with self._lock:
             self._words = words
         return words
@@ -984,6 +1006,12 @@ class Service:
             return ["starting"]
         if self._plc is not None and not self._plc.stats().connected:
             out.append("PLC link down")
+        elif self._plc is not None and self._plc.stats().protocol_mismatch:
+            st = self._plc.stats()
+            out.append(
+                f"PLC holds protocol_version {st.protocol_version}, the register map is version {self._map_version}: "
+                "no target is written"
+            )
         if self._belt_state in ("stale", "no_data"):
             out.append(f"encoder {'link dead' if self._belt_state == 'stale' else 'no data'}")
         if not self._camera_ok:
@@ -1021,6 +1049,7 @@ class Service:
             },
             "status_bits": sorted(words.status_bits),
             "fault_bits": sorted(words.fault_bits),
+            "error": self._error_doc(),
             "counters": dict(self.counters),
         }
         if self.telemetry is not None:
@@ -1041,8 +1070,14 @@ class Service:
                 "held": st.held,
                 "journal_ok": st.journal_ok,
                 "replayed": st.replayed,
+                "protocol_version": st.protocol_version,
             }
         return not stalled and not degraded, doc
+
+    def _error_doc(self) -> dict[str, Any]:
+        """The ``appliance_error`` the PLC reads: its code and name."""
+        with self._error_lock:
+            return {"code": self._last_error.code, "name": self._last_error.name}
 
     def stage_means_ms(self) -> dict[str, float]:
         """Mean latency per stage since start, milliseconds (soak summary)."""
@@ -1188,6 +1223,24 @@ class Service:
                 ["thread"],
             )
         )
+
+    def _count_reason(self, kind: str, data: dict[str, Any]) -> None:
+        """Counters by reason (``failed_<kind>``, ``not_found_<reason>``) and the error code for the PLC."""
+        if kind == "failed":
+            reason = failure_kind(str(data.get("reason", "")))
+            if reason not in REFUSALS:  # those count as refused_<reason>
+                self.counters[f"failed_{reason}"] += 1
+            fallback = None
+        elif kind == "not_found":
+            reason = str(data.get("reason") or NOT_FOUND_CODE)
+            self.counters[f"not_found_{reason}"] += 1
+            fallback = NOT_FOUND_CODE
+        elif kind == "dropped":
+            reason, fallback = str(data.get("reason", "")), None
+        else:
+            return
+        with self._error_lock:
+            self._last_error.note(reason, fallback=fallback)
 
     def _count_metrics(self, kind: str, data: dict[str, Any]) -> None:
         self._m_events.inc(kind)

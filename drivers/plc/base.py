@@ -8,16 +8,18 @@ counted (never silently), and so is a queued target older than ``max_target_age_
 the robot). With a journal (``drivers.plc.journal``) every target not yet acknowledged survives an
 appliance restart and is replayed with its sequence number.
 
-Status words: ``set_status`` takes the ``appliance_status`` / ``appliance_faults`` words and
-``plc_command`` returns the PLC's command word, all with the bit meanings of the register map
-(``config/modbus_map.yaml``) whatever the transport.
+Status words: ``set_status`` takes the ``appliance_status`` / ``appliance_faults`` words,
+``set_counters`` the ``appliance_error`` code and the target counters, and ``plc_command`` returns the
+PLC's command word, all with the meanings of the register map (``config/modbus_map.yaml``) whatever the
+transport. A link that hears the PLC's ``protocol_version`` writes no target while it differs from the
+map's version (``PlcLinkStats.protocol_mismatch``).
 """
 
 from __future__ import annotations
 
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -82,6 +84,8 @@ class PlcLinkStats:
     journal_errors: int = 0  # journal writes that failed + corrupt lines found at start
     bus_errors: int = 0  # CAN error frames and bus-off events (CAN links only)
     malformed: int = 0  # frames / answers that could not be decoded (counted, logged, ignored)
+    protocol_version: int | None = None  # the PLC's protocol_version as last heard; None before
+    protocol_mismatch: bool = False  # it differs from the map's version while the PLC is there: nothing is written
 
 
 EventCallback = Callable[[DeliveryEvent], None]
@@ -128,6 +132,11 @@ class PlcLink(ABC):
     @abstractmethod
     def set_status(self, status: int, faults: int) -> None:
         """``appliance_status`` and ``appliance_faults`` words (register-map bits), sent with the heartbeat."""
+
+    def set_counters(self, error_code: int, counters: Mapping[str, int]) -> None:
+        """The ``appliance_error`` code and the target counters (``Service.counters`` names, the map's
+        ``count_<name>`` registers), sent with the heartbeat where the transport carries them."""
+        return None
 
     @property
     @abstractmethod

@@ -14,7 +14,11 @@ The same delivery guarantees as the Modbus mailbox, with frames instead of regis
 - The outbox (bounded, age-limited, de-duplicated) and the journal are those of the Modbus link
   (``drivers.plc.outbox``): after an appliance restart the journalled targets are resent with their
   seq; the PLC answers DUPLICATE for the ones it had taken.
-- APPLIANCE_HEARTBEAT every ``heartbeat_period_s`` carries the status and fault bits.
+- APPLIANCE_HEARTBEAT every ``heartbeat_period_s`` carries the status and fault bits and the error
+  code (``set_counters``; the counters have no frame on CAN).
+- PLC_HEARTBEAT's ``protocol_version`` must hold the register map's version: while it differs no target
+  is sent (``drivers.plc.delivery.ProtocolCheck``: logged with both versions, the ``protocol`` fault);
+  when it agrees again every target in flight is sent again (same seq).
 
 Bus health: error frames are counted, logged (rate-limited) and raise the ``can_bus`` fault bit in
 the service; a bus-off error frame, or a send that fails, closes the bus and re-opens it with
@@ -48,7 +52,7 @@ from drivers.plc.dbc import (
     PlcHeartbeat,
     load_dbc,
 )
-from drivers.plc.delivery import DeliveryLink, next_seq
+from drivers.plc.delivery import DeliveryLink, ProtocolCheck, next_seq
 from drivers.plc.outbox import OutboxEntry, Replay
 from drivers.plc.settings import CanBusSettings, PlcSettings
 
@@ -175,6 +179,9 @@ class CanPlcLink(DeliveryLink):
         self._heartbeat = 0
         self._next_heartbeat = 0.0
         self._plc_alive = False
+        rmap = self._dbc.register_map
+        self._protocol = ProtocolCheck(rmap.version, rmap.file, f"on CAN {self._cs.interface}/{self._cs.channel}", log)
+        self._plc_version: int | None = None  # guarded by _lock
         self._log_malformed = RateLimitedLog(log)
         self._log_bus_error = RateLimitedLog(log)
         with self._lock:
@@ -204,8 +211,13 @@ class CanPlcLink(DeliveryLink):
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
+            connected = self._bus_open and self._plc_alive
             return self._stats_locked(
-                connected=self._bus_open and self._plc_alive, bus_errors=self._bus_errors, malformed=self._malformed
+                connected=connected,
+                bus_errors=self._bus_errors,
+                malformed=self._malformed,
+                protocol_version=self._protocol.version,
+                protocol_mismatch=self._protocol.mismatch(connected),
             )
 
     @property
@@ -288,9 +300,10 @@ class CanPlcLink(DeliveryLink):
         now = time.monotonic()
         if now >= self._next_heartbeat:
             with self._lock:
-                status, faults = self._status, self._faults
+                status, faults, code = self._status, self._faults, self._error_code
             self._heartbeat = (self._heartbeat + 1) & 0xFFFF
-            self._send("APPLIANCE_HEARTBEAT", self._dbc.encode_appliance_heartbeat(self._heartbeat, status, faults))
+            hb = self._dbc.encode_appliance_heartbeat(self._heartbeat, status, faults, code)
+            self._send("APPLIANCE_HEARTBEAT", hb)
             self._next_heartbeat = now + self._cs.heartbeat_period_s
         msg = self._recv(_RECV_SLICE_S)
         for _ in range(256):  # everything waiting, without starving the sends
@@ -309,9 +322,18 @@ class CanPlcLink(DeliveryLink):
                         p.sent_at = None  # the PLC may have lost what it had not acknowledged
             if alive:
                 log.info("PLC heard on CAN (heartbeat %s)", self._plc_heartbeat)
+                self._protocol.reset(now)
             else:
                 log.warning("PLC silent on CAN for more than %.2fs: holding targets", self._cs.plc_timeout_s)
         if not alive:
+            return
+        with self._lock:
+            version = self._plc_version
+        if self._protocol.check(version, now):
+            with self._lock:
+                for p in self._inflight.values():
+                    p.sent_at = None  # held while the versions differed: send them again now
+        if not self._protocol.ok:
             return
         if not self._seq_seeded:
             self._seed_seq()
@@ -409,6 +431,7 @@ class CanPlcLink(DeliveryLink):
                 self._plc_heartbeat = decoded.counter
                 self._plc_command = decoded.command
                 self._plc_last_seq = decoded.last_seq
+                self._plc_version = decoded.protocol_version
                 self._plc_seen_at = time.monotonic()
         elif isinstance(decoded, GraspAck):
             self._on_ack(decoded)

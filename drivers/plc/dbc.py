@@ -9,9 +9,11 @@ Frames (names are the contract; identifiers, layout and scaling come from the fi
   over three 8-byte frames, each carrying the target's ``seq``; COMMIT is sent last (data-valid last).
 - ``GRASP_ACK`` (PLC -> appliance): ``seq`` + ``result`` (ACCEPTED, DUPLICATE, INCOMPLETE).
 - ``APPLIANCE_HEARTBEAT`` (appliance -> PLC): counter + one signal per status bit (``status_<bit>``)
-  and per fault bit (``fault_<bit>``) of the register map's ``appliance_status``/``appliance_faults``.
+  and per fault bit (``fault_<bit>``) of the register map's ``appliance_status``/``appliance_faults``,
+  and ``error_code`` (the map's ``appliance_error``).
 - ``PLC_HEARTBEAT`` (PLC -> appliance): counter, the ``plc_command`` bits (``enable``,
-  ``reset_faults``) and ``last_seq``, the last seq the PLC consumed.
+  ``reset_faults``), ``last_seq``, the last seq the PLC consumed, and ``protocol_version`` (the map's
+  ``protocol_version``).
 - ``ENCODER_COUNT`` (encoder node -> appliance): the raw 32-bit counter.
 
 Physical values are rounded to the nearest step of the signal's scale (cantools itself truncates),
@@ -41,8 +43,8 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     "GRASP_SHAPE": ("seq", "angle", "length", "width"),
     "GRASP_COMMIT": ("seq", "encoder_count", "class_code"),
     "GRASP_ACK": ("seq", "result"),
-    "APPLIANCE_HEARTBEAT": ("counter",),
-    "PLC_HEARTBEAT": ("counter", "last_seq"),
+    "APPLIANCE_HEARTBEAT": ("counter", "error_code"),
+    "PLC_HEARTBEAT": ("counter", "last_seq", "protocol_version"),
     "ENCODER_COUNT": ("count",),
 }
 ACK_RESULTS = ("ACCEPTED", "DUPLICATE", "INCOMPLETE")
@@ -81,6 +83,7 @@ class PlcHeartbeat:
     counter: int
     command: int  # plc_command word, bits of the register map
     last_seq: int
+    protocol_version: int
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,7 @@ class ApplianceHeartbeat:
     counter: int
     status: int
     faults: int
+    error_code: int
 
 
 Decoded = PlcHeartbeat | GraspAck | EncoderCount | TargetPart | ApplianceHeartbeat
@@ -198,16 +202,20 @@ class GangueDbc:
             frames.append((name, self.encode(name, values)))
         return frames
 
-    def encode_appliance_heartbeat(self, counter: int, status: int, faults: int) -> bytes:
-        values: dict[str, float | int] = {"counter": counter & 0xFFFF}
+    def encode_appliance_heartbeat(self, counter: int, status: int, faults: int, error_code: int = 0) -> bytes:
+        values: dict[str, float | int] = {"counter": counter & 0xFFFF, "error_code": error_code}
         for sig, bit in self.word_bits["appliance_status"].items():
             values[sig] = (status >> bit) & 1
         for sig, bit in self.word_bits["appliance_faults"].items():
             values[sig] = (faults >> bit) & 1
         return self.encode("APPLIANCE_HEARTBEAT", values)
 
-    def encode_plc_heartbeat(self, counter: int, command: int, last_seq: int) -> bytes:
-        values: dict[str, float | int] = {"counter": counter & 0xFFFF, "last_seq": last_seq}
+    def encode_plc_heartbeat(self, counter: int, command: int, last_seq: int, protocol_version: int) -> bytes:
+        values: dict[str, float | int] = {
+            "counter": counter & 0xFFFF,
+            "last_seq": last_seq,
+            "protocol_version": protocol_version,
+        }
         for sig, bit in self.word_bits["plc_command"].items():
             values[sig] = (command >> bit) & 1
         return self.encode("PLC_HEARTBEAT", values)
@@ -250,7 +258,7 @@ class GangueDbc:
                 raise MalformedFrameError(f"{name}.{sig.name} = {v} outside [{sig.minimum}, {sig.maximum}]")
         if name == "PLC_HEARTBEAT":
             cmd = sum(int(raw[sig]) << bit for sig, bit in self.word_bits["plc_command"].items())
-            return PlcHeartbeat(int(raw["counter"]), cmd, int(raw["last_seq"]))
+            return PlcHeartbeat(int(raw["counter"]), cmd, int(raw["last_seq"]), int(raw["protocol_version"]))
         if name == "GRASP_ACK":
             sig = msg.get_signal_by_name("result")
             choice = (sig.choices or {}).get(int(raw["result"]))
@@ -262,7 +270,7 @@ class GangueDbc:
         if name == "APPLIANCE_HEARTBEAT":
             status = sum(int(raw[s]) << b for s, b in self.word_bits["appliance_status"].items())
             faults = sum(int(raw[s]) << b for s, b in self.word_bits["appliance_faults"].items())
-            return ApplianceHeartbeat(int(raw["counter"]), status, faults)
+            return ApplianceHeartbeat(int(raw["counter"]), status, faults, int(raw["error_code"]))
         if name in TARGET_FRAMES:
             values = {s: float(phys[s]) for s in phys if s != "seq"}
             return TargetPart(name, int(raw["seq"]), values)

@@ -22,6 +22,7 @@ import threading
 import time
 from abc import abstractmethod
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 
 from appliance.base.errors import PlcConnectionError
@@ -31,11 +32,69 @@ from drivers.plc.outbox import Dropped, Outbox, Replay
 from drivers.plc.settings import PlcSettings
 
 SEQ_MAX = 0xFFFF
+# A protocol_version that differs for this long while the PLC is there raises the protocol fault (the
+# delivery is held at once): a PLC that writes its registers a moment after it connects is not a fault.
+PROTOCOL_GRACE_S = 1.0
 
 
 def next_seq(seq: int) -> int:
     """1..65535, wrapping past 0 (0 means "never used" on the PLC)."""
     return seq % SEQ_MAX + 1
+
+
+class ProtocolCheck:
+    """The PLC's ``protocol_version`` against the register map's ``version``.
+
+    The link thread calls ``check`` with each value heard and ``reset`` at each new connection (the PLC
+    heard again); a mismatch holds delivery at once and is logged with both versions, once per connection
+    and per change. ``mismatch`` (any thread) is True once it has lasted ``PROTOCOL_GRACE_S`` while the
+    PLC is there: the service's ``protocol`` fault bit."""
+
+    def __init__(self, expected: int, map_file: str, where: str, logger: logging.Logger) -> None:
+        self.expected = expected
+        self.map_file = map_file
+        self.where = where
+        self._log = logger
+        self._lock = threading.Lock()
+        self.ok: bool | None = None  # None: not heard on this connection (delivery held)
+        self.version: int | None = None
+        self._since: float | None = None  # time.monotonic() the mismatch began on this connection
+        self._connected_at = 0.0
+
+    def reset(self, now: float) -> None:
+        with self._lock:
+            self.ok, self._since, self._connected_at = None, None, now
+
+    def check(self, version: int | None, now: float) -> bool:
+        """True when delivery may resume after a mismatch (the caller sends what is in flight again)."""
+        ok = version == self.expected
+        with self._lock:
+            before, self.version = self.ok, version
+            if ok == before:
+                return False
+            self.ok = ok
+            self._since = None if ok else max(now, self._connected_at)
+        if not ok:
+            self._log.error(
+                "PLC %s holds protocol_version %s, the register map %s is version %d: no target is written until "
+                "they agree (fault bit protocol)",
+                self.where,
+                version,
+                self.map_file,
+                self.expected,
+            )
+            return False
+        if before is False:
+            self._log.warning("PLC %s holds protocol_version %d now, as the register map: delivery resumes",
+                              self.where, version)  # fmt: skip
+            return True
+        return False
+
+    def mismatch(self, present: bool, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            since = self._since
+        return present and since is not None and now - since >= PROTOCOL_GRACE_S
 
 
 class DeliveryLink(PlcLink):
@@ -65,6 +124,8 @@ class DeliveryLink(PlcLink):
         self._written = self._acked = self._reconnects = 0
         self._status = 0
         self._faults = 0
+        self._error_code = 0
+        self._counters: dict[str, int] = {}
         self._plc_heartbeat: int | None = None
         self._plc_command: int | None = None
 
@@ -129,7 +190,14 @@ class DeliveryLink(PlcLink):
         self._wake_thread()
         return accepted
 
-    def _stats_locked(self, *, connected: bool, **transport: int) -> PlcLinkStats:
+    def _stats_locked(
+        self,
+        *,
+        connected: bool,
+        protocol_version: int | None = None,
+        protocol_mismatch: bool = False,
+        **transport: int,
+    ) -> PlcLinkStats:
         """Under the lock: the stats every transport reports, plus ``transport``'s own counters."""
         ob = self._outbox
         return PlcLinkStats(
@@ -146,6 +214,8 @@ class DeliveryLink(PlcLink):
             replayed=ob.replayed,
             journal_ok=ob.journal_ok,
             journal_errors=ob.journal_errors,
+            protocol_version=protocol_version,
+            protocol_mismatch=protocol_mismatch,
             **transport,
         )
 
@@ -166,6 +236,14 @@ class DeliveryLink(PlcLink):
                 raise ValueError(f"{name} must fit 16 bits, got {value}")
         with self._lock:
             self._status, self._faults = status, faults
+
+    def set_counters(self, error_code: int, counters: Mapping[str, int]) -> None:
+        """Error code and counters sent with the next heartbeat; a counter is sent modulo 2**32 (it wraps)."""
+        if not 0 <= error_code <= 0xFFFF:
+            raise ValueError(f"error code must fit 16 bits, got {error_code}")
+        wrapped = {name: int(value) & 0xFFFF_FFFF for name, value in counters.items()}
+        with self._lock:
+            self._error_code, self._counters = error_code, wrapped
 
     @property
     def plc_heartbeat(self) -> int | None:

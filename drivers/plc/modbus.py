@@ -19,6 +19,18 @@ it stays queued until the journal is writable again (``drivers.plc.outbox``).
 
 ``plc_command.enable`` = 0 holds delivery: nothing new is written into a slot (targets in flight
 still complete their handshake) until enable returns; queued targets keep aging meanwhile.
+
+Protocol version: the heartbeat reads the PLC's ``protocol_version`` with ``plc_heartbeat`` and
+``plc_command``, the first time right after each connect, before any mailbox access. While it differs
+from the map's ``version`` the link leaves the mailbox alone (no write, no release; the heartbeat, the
+status words, the error code and the counters still go out, so the PLC sees why), logs both versions
+once per connection and per change, and reports ``protocol_mismatch`` once it has lasted
+``delivery.PROTOCOL_GRACE_S`` (the service raises the ``protocol`` fault bit). When they agree again the slots
+in flight are rewritten with their seqs, as after a reconnect.
+
+The appliance's registers go out in as few requests as they allow: each run of consecutive addresses
+in one write (the heartbeat, status and fault words together), the error code and counters only
+when one of them changed since the last write on this connection.
 """
 
 from __future__ import annotations
@@ -36,10 +48,11 @@ from pymodbus.exceptions import ModbusException
 from appliance.base.backoff import Backoff
 from appliance.base.errors import PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
-from drivers.plc.delivery import DeliveryLink, next_seq
+from drivers.plc.delivery import DeliveryLink, ProtocolCheck, next_seq
 from drivers.plc.outbox import OutboxEntry, Replay
 from drivers.plc.register_map import (
     MAX_READ_REGISTERS,
+    MAX_WRITE_REGISTERS,
     RegisterDef,
     RegisterMap,
     SlotState,
@@ -49,6 +62,21 @@ from drivers.plc.register_map import (
 from drivers.plc.settings import PlcSettings
 
 log = logging.getLogger("drivers.plc.modbus")
+# The PLC's registers read with every heartbeat (in one request where they lie close together).
+PLC_WORDS = ("protocol_version", "plc_heartbeat", "plc_command")
+# The appliance's registers written with every heartbeat; the error code and the counters follow them.
+HEARTBEAT_WORDS = ("appliance_heartbeat", "appliance_status", "appliance_faults")
+
+
+def register_runs(values: dict[int, int], limit: int = MAX_WRITE_REGISTERS) -> list[tuple[int, list[int]]]:
+    """Address -> value as runs of consecutive addresses, each at most ``limit`` long: (first address, values)."""
+    runs: list[tuple[int, list[int]]] = []
+    for address in sorted(values):
+        if runs and runs[-1][0] + len(runs[-1][1]) == address and len(runs[-1][1]) < limit:
+            runs[-1][1].append(values[address])
+        else:
+            runs.append((address, [values[address]]))
+    return runs
 
 
 def connect_client(client: ModbusTcpClient, host: str, port: int, timeout_s: float) -> None:
@@ -111,6 +139,8 @@ class ModbusPlcLink(DeliveryLink):
         self._resync = False
         self._heartbeat = 0
         self._next_heartbeat = 0.0
+        self._sent: dict[int, int] = {}  # address -> value of the error code and counters written on this connection
+        self._protocol = ProtocolCheck(self._map.version, self._map.file, f"{self._mb.host}:{self._mb.port}", log)
         with self._lock:
             self._adopt(self._outbox.load())
 
@@ -156,7 +186,11 @@ class ModbusPlcLink(DeliveryLink):
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
-            return self._stats_locked(connected=self._connected)
+            return self._stats_locked(
+                connected=self._connected,
+                protocol_version=self._protocol.version,
+                protocol_mismatch=self._protocol.mismatch(self._connected),
+            )
 
     # --------------------------------------------------------------------------------- link thread
 
@@ -189,6 +223,8 @@ class ModbusPlcLink(DeliveryLink):
                     ever_connected = True
                     self._resync = True
                     self._next_heartbeat = 0.0
+                    self._sent = {}
+                    self._protocol.reset(time.monotonic())
                 try:
                     self._cycle()
                 except (ModbusException, OSError, PlcProtocolError) as exc:
@@ -232,8 +268,12 @@ class ModbusPlcLink(DeliveryLink):
     def _cycle(self) -> None:
         now = time.monotonic()
         if now >= self._next_heartbeat:
-            self._write_heartbeat()
+            version = self._write_heartbeat()
+            if self._protocol.check(version, now):
+                self._resync = True  # the slots in flight are rewritten with their seqs
             self._next_heartbeat = now + self._mb.heartbeat_period_s
+        if not self._protocol.ok:
+            return  # the PLC holds another protocol version: the mailbox is left alone
         states = self._read_slots()
         if not self._seq_seeded:
             # Carry on after the highest seq left in the mailbox, so seqs keep rising across restarts.
@@ -321,29 +361,43 @@ class ModbusPlcLink(DeliveryLink):
             self._slots[slot] = None
             self._changed.notify_all()
 
-    def _write_heartbeat(self) -> None:
+    def _write_heartbeat(self) -> int:
+        """Write the appliance's registers, read the PLC's; returns the PLC's protocol_version."""
         self._heartbeat = (self._heartbeat + 1) & 0xFFFF
         with self._lock:
-            status, faults = self._status, self._faults
-        values = {
-            "appliance_heartbeat": self._heartbeat,
-            "appliance_status": status,
-            "appliance_faults": faults,
-        }
-        for name, value in values.items():
-            reg = self._map.register(name)
-            self._write(reg.address, to_registers(value, reg.type, self._wo, field=name))
-        hb, cmd = self._map.register("plc_heartbeat"), self._map.register("plc_command")
-        lo = min(hb.address, cmd.address)
-        hi = max(hb.address + hb.width, cmd.address + cmd.width)
+            words = {"appliance_heartbeat": self._heartbeat, "appliance_status": self._status}
+            words["appliance_faults"] = self._faults
+            report = {f"count_{name}": value for name, value in self._counters.items()}
+            report["appliance_error"] = self._error_code
+        heartbeat = self._encode(words)
+        changed = {a: v for a, v in self._encode(report).items() if self._sent.get(a) != v}
+        for address, run in register_runs(heartbeat):
+            self._write(address, run)
+        for address, run in register_runs(changed):  # the error code and counters, when one changed
+            self._write(address, run)
+            self._sent.update(zip(range(address, address + len(run)), run, strict=True))
+        regs = [self._map.register(n) for n in PLC_WORDS]
+        lo, hi = min(r.address for r in regs), max(r.address + r.width for r in regs)
         if hi - lo <= MAX_READ_REGISTERS:
-            regs = self._read(lo, hi - lo)
-            hb_value, cmd_value = regs[hb.address - lo], regs[cmd.address - lo]
+            block = self._read(lo, hi - lo)
+            values = {r.name: block[r.address - lo] for r in regs}
         else:
-            hb_value, cmd_value = self._read(hb.address, 1)[0], self._read(cmd.address, 1)[0]
+            values = {r.name: self._read(r.address, 1)[0] for r in regs}
         with self._lock:
-            self._plc_heartbeat = hb_value
-            self._plc_command = cmd_value
+            self._plc_heartbeat = values["plc_heartbeat"]
+            self._plc_command = values["plc_command"]
+        return values["protocol_version"]
+
+    def _encode(self, values: dict[str, int]) -> dict[int, int]:
+        """Register name -> value as address -> register value, for the names the map has."""
+        out: dict[int, int] = {}
+        for name, value in values.items():
+            if not self._map.has(name):
+                continue
+            reg = self._map.register(name)
+            regs = to_registers(value, reg.type, self._wo, field=name)
+            out.update(zip(range(reg.address, reg.address + reg.width), regs, strict=True))
+        return out
 
     def _read_slots(self) -> list[SlotState]:
         box = self._box

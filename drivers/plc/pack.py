@@ -10,7 +10,8 @@ a scale or a word order. Generating twice gives the same bytes (no dates, sorted
   with valid = 1 and seq != ack is latched and acknowledged (ack = seq) unless its seq is the slot's
   retained last seq, which is only acknowledged again. The FB works on the holding-register image the
   PLC's Modbus server serves (``Regs``, index = protocol address) and names every register and slot
-  field of the map as a constant with its address in a comment.
+  field of the map as a constant with its address in a comment; it writes ``protocol_version`` from
+  ``MAP_VERSION`` and names every code of ``appliance_error`` as an ``ERR_`` constant.
 - ``gangue_tags.csv``: every Modbus register, status/command bit, slot field (per slot) and CAN signal.
 - ``README.md``: the integrator's note (files, the FB's interface, wiring to Siemens and Rockwell blocks).
 """
@@ -49,8 +50,8 @@ ST_TYPES: dict[str, str] = {"u16": "UINT", "i16": "INT", "u32": "UDINT", "i32": 
 HEARTBEAT_TIMEOUT = "T#2S"
 # The map asks the PLC for a heartbeat increment about once a second.
 PLC_HEARTBEAT_PERIOD = "T#1S"
-# PLC-written registers the FB drives itself (from its own timer and inputs).
-FB_DRIVEN = ("plc_heartbeat", "plc_command", "encoder_count")
+# PLC-written registers the FB drives itself (from its own timer, its inputs and the map's version).
+FB_DRIVEN = ("protocol_version", "plc_heartbeat", "plc_command", "encoder_count")
 # Status words decoded into a STRUCT of BOOLs, and the name of that type.
 BIT_TYPES: dict[str, str] = {"appliance_status": "GangueApplianceStatus", "appliance_faults": "GangueApplianceFaults"}
 
@@ -319,6 +320,11 @@ def structured_text(src: PackSources) -> str:
                 str(r.address),
             )
         )
+    w(_decl("MAP_VERSION", "UINT", "the register map version this program speaks: written to protocol_version",
+            str(rmap.version)))  # fmt: skip
+    err = rmap.error_register
+    for c in err.codes if err is not None else ():
+        w(_decl(f"ERR_{c.name}", "UINT", f"{err.name if err else ''} = {c.code}: {c.description}", str(c.code)))
     w(_decl("MAILBOX_SLOTS", "INT", "slots in the mailbox", str(mb.slots)))
     w(_decl("MAILBOX_BASE", "UINT", "slot k starts at MAILBOX_BASE + k * MAILBOX_STRIDE", str(mb.base_address)))
     w(_decl("MAILBOX_STRIDE", "UINT", "registers per slot", str(mb.stride)))
@@ -372,6 +378,7 @@ def structured_text(src: PackSources) -> str:
     w("    END_IF;")
     w("")
     w("    (* Registers written by the PLC *)")
+    w("    Regs[ADDR_protocol_version] := UINT_TO_WORD(MAP_VERSION);")
     w("    BeatTimer(IN := NOT BeatTimer.Q, PT := PlcHeartbeatPeriod);")
     w("    IF BeatTimer.Q THEN")
     w("        IF plc_heartbeat = 65535 THEN")
@@ -466,6 +473,8 @@ def tag_rows(src: PackSources) -> list[dict[str, str]]:
         add("modbus", r.name, _span(r.address, r.width), r.type, _unit(r.scale, r.unit), r.writer, r.description)
         for b in r.bits:
             add("modbus", f"{r.name}.{b.name}", f"{r.address}.{b.bit}", "bool", "", r.writer, b.description)
+        for c in r.codes:
+            add("modbus", f"{r.name}.{c.name}", f"{r.address}", f"code {c.code}", "", r.writer, c.description)
     mb = rmap.mailbox
     for slot in range(mb.slots):
         for f in sorted(mb.fields, key=lambda f: f.offset):
@@ -556,6 +565,12 @@ def integrator_note(src: PackSources) -> str:
         "- `WatchdogFault` latches when `appliance_heartbeat` stands still for `HeartbeatTimeout`; a rising "
         "edge of `reset_faults` clears it once the heartbeat runs again (the same edge asks the appliance to "
         "clear its latched faults).",
+        f"- The FB writes `protocol_version` = `MAP_VERSION` ({rmap.version}) every scan. The appliance reads it "
+        "at every connect and writes no target while it differs from its own map's version (fault bit "
+        "`protocol`). Regenerate the pack when the map's version changes.",
+        "- `appliance_error` is an output with its codes as `ERR_*` constants (why the appliance last refused, "
+        "missed or dropped a target, or which fault it raised last); the `count_*` outputs are the appliance's "
+        "target counters (32-bit, wrapping).",
         "",
         "The file is plain IEC 61131-3 (TYPE, FUNCTION, FUNCTION_BLOCK, VAR RETAIN, VAR CONSTANT, TON, R_TRIG, "
         "the standard `*_TO_*` conversions). Import it as an ST source (CODESYS, TwinCAT, Beremiz/OpenPLC) or "

@@ -43,15 +43,21 @@ RANGE: dict[str, tuple[int, int]] = {
 MAX_READ_REGISTERS = 125
 MAX_WRITE_REGISTERS = 123
 
+# The protocol version this appliance speaks: the map's ``version``, held by the PLC in protocol_version.
+PROTOCOL_VERSION = 2
 # Registers the appliance code relies on; the map may not drop or rename them.
 REQUIRED_REGISTERS = (
     "appliance_heartbeat",
     "appliance_status",
     "appliance_faults",
+    "protocol_version",
     "plc_heartbeat",
     "plc_command",
     "encoder_count",
 )
+VERSION_REGISTER = "protocol_version"
+ERROR_REGISTER = "appliance_error"  # optional: the appliance writes it where the map names it
+COUNTER_PREFIX = "count_"  # count_<name>: the service's counter <name>, optional, as many as the map names
 # Mailbox payload field -> GraspTarget attribute.
 PAYLOAD_FIELDS: dict[str, str] = {
     "x": "x_mm",
@@ -162,6 +168,15 @@ class BitDef:
 
 
 @dataclass(frozen=True)
+class CodeDef:
+    """One value of a code register (``appliance_error``)."""
+
+    code: int
+    name: str
+    description: str
+
+
+@dataclass(frozen=True)
 class RegisterDef:
     """One named register (1 or 2 protocol addresses starting at ``address``)."""
 
@@ -173,10 +188,24 @@ class RegisterDef:
     scale: float = 1.0
     unit: str = ""
     bits: tuple[BitDef, ...] = ()
+    codes: tuple[CodeDef, ...] = ()
 
     @property
     def width(self) -> int:
         return WIDTH[self.type]
+
+    def code(self, name: str) -> int | None:
+        """The value of a named code of this register, None when the map does not define it."""
+        for c in self.codes:
+            if c.name == name:
+                return c.code
+        return None
+
+    def code_name(self, value: int) -> str | None:
+        for c in self.codes:
+            if c.code == value:
+                return c.name
+        return None
 
     def mask(self, bit_name: str) -> int:
         """The bit mask of a named bit of this status/command word."""
@@ -336,6 +365,19 @@ class RegisterMap:
                 return r
         raise KeyError(f"register map {self.file} has no register {name!r}")
 
+    def has(self, name: str) -> bool:
+        return any(r.name == name for r in self.registers)
+
+    @property
+    def counters(self) -> dict[str, RegisterDef]:
+        """Counter name (``count_<name>`` without the prefix) -> its register, by address."""
+        regs = sorted(self.registers, key=lambda r: r.address)
+        return {r.name[len(COUNTER_PREFIX) :]: r for r in regs if r.name.startswith(COUNTER_PREFIX)}
+
+    @property
+    def error_register(self) -> RegisterDef | None:
+        return self.register(ERROR_REGISTER) if self.has(ERROR_REGISTER) else None
+
     @property
     def size(self) -> int:
         """One past the highest address in use: a PLC data block of this many registers holds it all."""
@@ -363,7 +405,13 @@ def load_register_map(path: str | Path = BUILTIN_REGISTER_MAP) -> RegisterMap:
 
 def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
     top = _mapping(data, file, "", required=("version", "registers", "mailbox"), optional=())
-    version = _int(top["version"], file, "version", lo=1, hi=1)
+    version = _int(top["version"], file, "version", lo=1, hi=0xFFFF)
+    if version != PROTOCOL_VERSION:
+        raise ConfigError(
+            file,
+            "version",
+            f"this appliance speaks register map version {PROTOCOL_VERSION}, the file is version {version}",
+        )
     raw_regs = top["registers"]
     if not isinstance(raw_regs, list) or not raw_regs:
         raise ConfigError(file, "registers", "expected a non-empty list of registers")
@@ -380,6 +428,8 @@ def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
     enc = next(r for r in registers if r.name == "encoder_count")
     if enc.type not in ("u16", "u32"):
         raise ConfigError(file, "registers.encoder_count.type", f"encoder counter must be u16 or u32, got {enc.type}")
+    for r in registers:
+        _check_role(r, file)
     mailbox = _mailbox(top["mailbox"], file)
 
     owner: dict[int, str] = {}
@@ -399,6 +449,30 @@ def register_map_from_dict(data: Any, *, file: str) -> RegisterMap:
     return RegisterMap(file=file, version=version, registers=tuple(registers), mailbox=mailbox)
 
 
+def _check_role(r: RegisterDef, file: str) -> None:
+    """The registers whose meaning the appliance code knows: their type and writer."""
+    where = f"registers.{r.name}"
+    want: tuple[str, str] | None = None
+    if r.name == VERSION_REGISTER:
+        want = ("u16", "plc")
+    elif r.name == ERROR_REGISTER:
+        want = ("u16", "appliance")
+        if not r.codes:
+            raise ConfigError(file, f"{where}.codes", "the error register needs its table of codes")
+    elif r.name.startswith(COUNTER_PREFIX):
+        want = ("u32", "appliance")
+    if want is None:
+        if r.codes:
+            raise ConfigError(file, f"{where}.codes", f"codes are only allowed on {ERROR_REGISTER}")
+        return
+    if r.type != want[0]:
+        raise ConfigError(file, f"{where}.type", f"{r.name} must be {want[0]}, got {r.type}")
+    if r.writer != want[1]:
+        raise ConfigError(file, f"{where}.writer", f"{r.name} is written by the {want[1]}")
+    if r.scale != 1:
+        raise ConfigError(file, f"{where}.scale", f"{r.name} is a raw integer: scale must be 1")
+
+
 def _register(item: Any, file: str, index: int) -> RegisterDef:
     where = _item_key(item, "registers", index)
     d = _mapping(
@@ -406,7 +480,7 @@ def _register(item: Any, file: str, index: int) -> RegisterDef:
         file,
         where,
         required=("name", "address", "type", "writer", "description"),
-        optional=("scale", "unit", "bits"),
+        optional=("scale", "unit", "bits", "codes"),
     )
     name = _name(d["name"], file, f"{where}.name")
     reg_type = _choice(d["type"], REG_TYPES, file, f"{where}.type")
@@ -414,19 +488,12 @@ def _register(item: Any, file: str, index: int) -> RegisterDef:
     if "bits" in d:
         if reg_type != "u16":
             raise ConfigError(file, f"{where}.bits", "bit meanings are only allowed on u16 registers")
-        if not isinstance(d["bits"], list):
-            raise ConfigError(file, f"{where}.bits", "expected a list of {bit, name, description}")
-        for j, b in enumerate(d["bits"]):
-            bw = f"{where}.bits[{j}]"
-            bd = _mapping(b, file, bw, required=("bit", "name", "description"), optional=())
-            bit = BitDef(
-                bit=_int(bd["bit"], file, f"{bw}.bit", lo=0, hi=15),
-                name=_name(bd["name"], file, f"{bw}.name"),
-                description=_text(bd["description"], file, f"{bw}.description"),
-            )
-            if any(o.bit == bit.bit or o.name == bit.name for o in bits):
-                raise ConfigError(file, f"{bw}", f"bit {bit.bit} ({bit.name}) is defined twice")
-            bits.append(bit)
+        bits = [BitDef(*e) for e in _value_table(d["bits"], file, f"{where}.bits", "bit", 15, allow_empty=True)]
+    codes: list[CodeDef] = []
+    if "codes" in d:
+        if reg_type != "u16":
+            raise ConfigError(file, f"{where}.codes", "codes are only allowed on u16 registers")
+        codes = [CodeDef(*e) for e in _value_table(d["codes"], file, f"{where}.codes", "code", 0xFFFF)]
     return RegisterDef(
         name=name,
         address=_int(d["address"], file, f"{where}.address", lo=0, hi=0xFFFF),
@@ -436,7 +503,28 @@ def _register(item: Any, file: str, index: int) -> RegisterDef:
         scale=_scale(d.get("scale", 1), file, f"{where}.scale"),
         unit=_str(d.get("unit", ""), file, f"{where}.unit"),
         bits=tuple(bits),
+        codes=tuple(codes),
     )
+
+
+def _value_table(
+    data: Any, file: str, where: str, value_key: str, hi: int, *, allow_empty: bool = False
+) -> list[tuple[int, str, str]]:
+    """A list of {<value_key>, name, description} (the bits of a word, the codes of a register) as
+    (value, name, description); each value and each name at most once."""
+    if not isinstance(data, list) or not (data or allow_empty):
+        what = "a list" if allow_empty else "a non-empty list"
+        raise ConfigError(file, where, f"expected {what} of {{{value_key}, name, description}}")
+    out: list[tuple[int, str, str]] = []
+    for j, item in enumerate(data):
+        iw = f"{where}[{j}]"
+        d = _mapping(item, file, iw, required=(value_key, "name", "description"), optional=())
+        value = _int(d[value_key], file, f"{iw}.{value_key}", lo=0, hi=hi)
+        name = _name(d["name"], file, f"{iw}.name")
+        if any(v == value or n == name for v, n, _ in out):
+            raise ConfigError(file, iw, f"{value_key} {value} ({name}) is defined twice")
+        out.append((value, name, _text(d["description"], file, f"{iw}.description")))
+    return out
 
 
 def _mailbox(data: Any, file: str) -> Mailbox:
@@ -594,7 +682,24 @@ def markdown_table(rmap: RegisterMap) -> str:
         desc = " ".join(r.description.split())
         if r.bits:
             desc += " Bits: " + ", ".join(f"{b.bit} {b.name}" for b in r.bits) + "."
+        if r.codes:
+            desc += " Codes: the table below."
         lines.append(f"| {addr} | {r.name} | {r.type} | {unit(r.scale, r.unit)} | {r.writer} | {desc} |")
+    if rmap.counters:
+        lines += [
+            "",
+            f"Each `{COUNTER_PREFIX}*` register counts since the appliance's start and wraps modulo 2**32.",
+        ]
+    err = rmap.error_register
+    if err is not None:
+        lines += [
+            "",
+            f"Codes of `{err.name}` (register {err.address}):",
+            "",
+            "| code | name | meaning |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {c.code} | {c.name} | {' '.join(c.description.split())} |" for c in err.codes]
     mb = rmap.mailbox
     lines += [
         "",
