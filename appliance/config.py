@@ -192,6 +192,14 @@ class ApplianceConfig:
         factory=lambda: {"gangue": 1, "coal": 2}, doc="Class name -> class code written to the PLC"
     )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = setting("INFO", doc="Log level")
+    log_target: Literal["auto", "journal", "stderr"] = setting(
+        "auto",
+        doc="auto: journal entries with fields (TARGET_ID, REASON) when stderr is systemd's journal, else plain "
+        "lines on stderr; journal or stderr: always that",
+    )
+    log_journal_socket: Path = setting(
+        Path("/run/systemd/journal/socket"), doc="journald's native socket (a journal namespace has its own)"
+    )
 
 
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> ApplianceConfig:

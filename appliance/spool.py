@@ -268,7 +268,8 @@ class SpoolDirectory:
         dest = self.root / ("done" if ok else "failed")
         claimed = self.root / "claimed"
         if not ok:
-            log.warning("target %s failed: %s", target_id, reason)
+            fields = {"TARGET_ID": target_id, "TARGET_EVENT": "failed", "REASON": reason}  # journal fields
+            log.warning("target %s failed: %s", target_id, reason, extra=fields)
         try:
             suffix = self._free_suffix(dest, target_id)
             for ext in (".png", ".json"):
@@ -565,7 +566,9 @@ class SpoolDirectory:
                 moved += 1
         if not moved:
             return None  # all gone since the listing: nothing to give a reason for
-        log.warning("target %r failed: %s", tid, reason)
+        log.warning(
+            "target %r failed: %s", tid, reason, extra={"TARGET_ID": tid, "TARGET_EVENT": "failed", "REASON": reason}
+        )
         try:
             self._write_reason(dest / f"{safe}{suffix}.reason", reason)
         except OSError as exc:

@@ -552,3 +552,7 @@ classes:
 
 # INFO logs each target's outcome without flooding the journal (DEBUG, INFO, WARNING, ERROR).
 log_level: INFO
+# auto: under systemd, journal entries with fields (journalctl -u gangue TARGET_ID=...), else lines on stderr.
+log_target: auto
+# journald's native socket; a journal namespace (systemd-journald@NS) has /run/systemd/journal.NS/socket.
+log_journal_socket: /run/systemd/journal/socket

@@ -1,17 +1,27 @@
-"""The log format of every ``gangue`` command: one event per line, journald priorities under systemd."""
+"""The log of every ``gangue`` command: one event per line; under systemd, journal entries with fields.
+
+``log_target`` (``gangue run``'s configuration): ``auto`` writes journal entries through journald's native
+protocol (``appliance/service/journald.py``: TARGET_ID, REASON, ... as fields) when stderr is the journal
+(systemd's ``JOURNAL_STREAM`` rule), plain lines on stderr otherwise; ``journal`` and ``stderr`` choose.
+"""
 
 from __future__ import annotations
 
 import logging
-import os
 import sys
+from pathlib import Path
+from typing import Literal
+
+from appliance.service.journald import JOURNAL_SOCKET, JournalHandler, journal_stream_is_stderr, priority
+
+LogTarget = Literal["auto", "journal", "stderr"]
 
 
 class _JournaldPriority(logging.Filter):
-    """Under systemd (``JOURNAL_STREAM`` set): prefix each line with its syslog priority, ``<3>`` etc."""
+    """stderr is the journal stream: prefix each line with its syslog priority, ``<3>`` etc."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        record.priority = {"DEBUG": 7, "INFO": 6, "WARNING": 4, "ERROR": 3, "CRITICAL": 2}.get(record.levelname, 6)
+        record.priority = priority(record.levelno)
         return True
 
 
@@ -29,14 +39,22 @@ class _OneEventPerLine(logging.Filter):
         return True
 
 
-def setup_logging(level: str) -> None:
-    # One event per line: journald and plain log files both read it well. Under journald (the
-    # unit's stdout/stderr) the journal stamps the time and reads the <priority> prefix.
-    handler = logging.StreamHandler(sys.stderr)
-    handler.addFilter(_OneEventPerLine())
-    if os.environ.get("JOURNAL_STREAM"):
-        handler.addFilter(_JournaldPriority())
-        handler.setFormatter(logging.Formatter("<%(priority)d>%(levelname)s %(name)s: %(message)s"))
+def setup_logging(level: str, target: LogTarget = "auto", journal_socket: str | Path = JOURNAL_SOCKET) -> str:
+    """Route the root logger to the journal or stderr (``target``); returns which: ``journal`` or ``stderr``."""
+    # One event per line: journald and plain log files both read it well. When stderr is the journal
+    # stream, the journal stamps the time and reads the <priority> prefix.
+    stream = logging.StreamHandler(sys.stderr)
+    stream.addFilter(_OneEventPerLine())
+    if journal_stream_is_stderr():
+        stream.addFilter(_JournaldPriority())
+        stream.setFormatter(logging.Formatter("<%(priority)d>%(levelname)s %(name)s: %(message)s"))
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        stream.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler: logging.Handler = stream
+    chosen = "journal" if target == "journal" or (target == "auto" and journal_stream_is_stderr()) else "stderr"
+    if chosen == "journal":
+        handler = JournalHandler(journal_socket, fallback=stream)  # what the journal refuses goes to stderr
+        handler.addFilter(_OneEventPerLine())
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=getattr(logging, level, logging.INFO), handlers=[handler], force=True)
+    return chosen

@@ -40,7 +40,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         config = load_config(args.config)
     except ConfigError as exc:
         return refuse(args.config, exc)
-    setup_logging(config.log_level)
+    setup_logging(config.log_level, config.log_target, config.log_journal_socket)
     tune_malloc()  # frames from mmap, two arenas: RSS does not creep over months (appliance/base/memory.py)
     stop = threading.Event()
 

@@ -429,10 +429,12 @@ class Service:
             data["reason"] = ev.reason
             self.counters[f"dropped_{ev.reason}"] += 1
             self._fault_event("targets_dropped")
-            log.warning("target %s dropped by the PLC link: %s", ev.target.target_id, ev.reason)
+            fields = {"TARGET_ID": tid, "TARGET_EVENT": "dropped", "REASON": ev.reason}  # journal fields
+            log.warning("target %s dropped by the PLC link: %s", tid, ev.reason, extra=fields)
         else:
             note = " (replayed from the journal)" if ev.replayed else ""
-            log.info("target %s %s seq=%d%s", ev.target.target_id, ev.kind, ev.seq, note)
+            event = {"TARGET_ID": tid, "TARGET_EVENT": ev.kind, "SEQ": str(ev.seq)}
+            log.info("target %s %s seq=%d%s", tid, ev.kind, ev.seq, note, extra=event)
         self._emit(ev.kind, ev.target.target_id, **data)
 
     # -- status -------------------------------------------------------------------------------
@@ -616,7 +618,10 @@ class Service:
         for failure in failures:
             self._emit("failed", failure.target_id, reason=failure.reason)
         for target in targets:
-            log.info("target %s claimed class=%s count=%d", target.target_id, target.class_name, target.encoder_count)
+            log.info(
+                "target %s claimed class=%s count=%d", target.target_id, target.class_name, target.encoder_count,
+                extra={"TARGET_ID": target.target_id, "TARGET_EVENT": "claimed"},
+            )  # fmt: skip
             self._emit("claimed", target.target_id, target=weakref.ref(target))
             with self._lock:
                 self._waiting.append(target)
@@ -764,7 +769,8 @@ class Service:
                 self._prepare_time.add(time.monotonic() - t0)
             except Exception:  # the capture will try again and fail the target with the reason
                 tracked.prepare_failed = True
-                log.exception("target %s: preparing recognition features failed", tracked.target.target_id)
+                tid = tracked.target.target_id
+                log.exception("target %s: preparing recognition features failed", tid, extra={"TARGET_ID": tid})
             finally:
                 self._busy.pop("prepare", None)
 
@@ -854,7 +860,7 @@ class Service:
                     self._locate_one(job, tracked)
                     self._locate_time.add(time.monotonic() - t0)
             except Exception as exc:  # a bug on one target must not kill the pipeline
-                log.exception("target %s: locate failed", tid)
+                log.exception("target %s: locate failed", tid, extra={"TARGET_ID": tid})
                 self._fault_event("locator")
                 self._fail(tid, f"internal error: {exc}")
             finally:
@@ -938,6 +944,7 @@ class Service:
             result.inliers,
             result.timings_ms.get("total", 0),
             " by the second opinion" if result.second_opinion else "",
+            extra={"TARGET_ID": target.target_id, "TARGET_EVENT": "located"},
         )
         self._emit(
             "located",
@@ -955,7 +962,10 @@ class Service:
         if not self.plc.submit(grasp, recovered=recovered):
             # Known to the link (journal): handed over before a crash, the spool returned the pair.
             self.counters["duplicate_submit"] += 1
-            log.warning("target %s was handed to the PLC link before; not sent again", target.target_id)
+            log.warning(
+                "target %s was handed to the PLC link before; not sent again", target.target_id,
+                extra={"TARGET_ID": target.target_id},
+            )  # fmt: skip
         self.spool.finish(target.target_id, ok=True)
 
     def _not_found(self, target_id: str, reason: str, inliers: int, detail: str = "", **seen: Any) -> None:
