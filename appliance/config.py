@@ -27,6 +27,7 @@ from drivers.encoder.base import registry as encoder_registry
 from drivers.encoder.settings import EncoderSettings
 from drivers.opcua.settings import OpcUaSettings
 from drivers.plc.base import registry as plc_registry
+from drivers.plc.base import transports as modbus_roles
 from drivers.plc.settings import PlcSettings
 from drivers.telemetry.settings import TelemetrySettings, mqtt_settings_errors
 
@@ -297,6 +298,14 @@ def _cross_check(config: _Checked, file: str) -> list[Check]:
         if bus.reopen_delay_max_s < bus.reopen_delay_s:
             keys = (f"{section}.reopen_delay_s", f"{section}.reopen_delay_max_s")
             out.append((keys, ConfigError(file, keys[1], f"must be >= {section}.reopen_delay_s")))
+    if config.plc.backend == "modbus" and config.plc.modbus.role == "server" and not config.plc.journal:
+        keys = ("plc.modbus.role", "plc.journal")
+        why = (
+            "role server needs plc.journal: true (the mailbox lives in the appliance: after a restart only the "
+            "journal carries the seq numbering on, and a PLC that retains each slot's last seq would skip a target "
+            "whose seq repeats it)"
+        )
+        out.append((keys, ConfigError(file, keys[0], why)))
     out.extend(((k,), e) for k, e in mqtt_settings_errors(config.telemetry.mqtt, file))
     lo, hi = config.locator.geometry.scale_range
     if not 0 < lo < hi:
@@ -321,6 +330,7 @@ def _name_check(config: _Checked, file: str) -> list[Check]:
     name("camera.backend", "camera backend", config.camera.backend, camera_registry.names())
     name("encoder.backend", "encoder backend", config.encoder.backend, encoder_registry.names())
     name("plc.backend", "PLC backend", config.plc.backend, plc_registry.names())
+    name("plc.modbus.role", "Modbus role", config.plc.modbus.role, modbus_roles.names())
     loc = config.locator
     locators = locator_registry.names()
     name("locator.backend", "locator backend", loc.backend, locators)

@@ -398,6 +398,13 @@ plc:
     word_order: ABCD
     # The register map shared with the PLC program.
     register_map: modbus_map.yaml
+    # client: the PLC hosts the registers (its Modbus server); server: the appliance hosts them on host:port
+    # (0.0.0.0: every interface) and the PLC polls them, for a PLC without a Modbus server (Rockwell Logix).
+    role: client
+    # Server only: a PLC that has written nothing for 1 s is away; no target is written meanwhile.
+    plc_timeout_s: 1.0
+    # Server only: encoder_count unwritten for 0.25 s, read alone, is a device failure (a dead link, not a stopped belt).
+    encoder_timeout_s: 0.25
     # 2 retries ride out a lost packet before the link counts as down.
     retries: 2
     # Reconnect after 0.2 s: a PLC that restarts its server is back quickly.

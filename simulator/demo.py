@@ -2,7 +2,12 @@
 
 The simulated PLC (a pymodbus server) serves the encoder of the simulated belt and acknowledges
 grasp targets like a robot; the simulated recognition system feeds the spool; the simulated
-sorting camera renders the belt at each trigger. Errors are measured from what the PLC actually
+sorting camera renders the belt at each trigger. With ``plc_role="server"`` (``gangue demo --plc-role
+server``, or ``--set plc.modbus.role=server``) the appliance hosts the mailbox and the simulated robot
+is its Modbus client (``simulator/robot_client.py``): it writes the belt's encoder count into the
+appliance every scan, and the appliance's Modbus encoder reads it there. The faults keep their names:
+``plc-restart`` power-cycles the robot, ``plc-drop`` breaks its connection, ``plc-refuse`` silences it
+for 1 s. Errors are measured from what the PLC actually
 received against the simulator's ground truth at the encoder count written with the target.
 
 ``faults`` (``gangue demo --faults LIST``, ``all`` for every one) injects faults on a schedule: the
@@ -39,6 +44,7 @@ import gc
 import itertools
 import json
 import logging
+import socket
 import statistics
 import sys
 import tempfile
@@ -69,6 +75,7 @@ from simulator.camera_hardware import CameraHardware
 from simulator.delayed_locator import DelayedLocator
 from simulator.plc import SimulatedPlc
 from simulator.recognition import RECOGNITION_MM_PER_PX, SimRecognitionSystem, write_atomic
+from simulator.robot_client import SimulatedRobotClient
 from simulator.scene import CameraModel
 from simulator.world import SimRock, SimWorld
 
@@ -97,6 +104,9 @@ RESET_PULSE_S = 0.7  # longer than the link's heartbeat period (0.5 s), so the a
 
 log = logging.getLogger("simulator.demo")
 
+# The robot PLC of the demo: the Modbus server (plc.modbus.role client) or the client of the appliance's server.
+RobotPlc = SimulatedPlc | SimulatedRobotClient
+
 
 def parse_faults(text: str | Sequence[str] | None) -> list[str]:
     """``"a,b"``, a list of names or ``"all"`` -> fault names in order; an unknown name is an error."""
@@ -123,7 +133,7 @@ class SimulatedSorter:
     belt: SimBelt
     world: SimWorld
     sorting_camera: CameraModel
-    plc: SimulatedPlc
+    plc: RobotPlc
     calibration: SortingCalibration
     # The two cameras' own processes (started by build; wait_ready before the belt's clock starts).
     sorting_hw: CameraHardware
@@ -138,6 +148,7 @@ class SimulatedSorter:
         rock_pool: int = 0,
         sorting_size: tuple[int, int] = SORTING_SIZE,
         sorting_mm_per_px: float = SORTING_MM_PER_PX,
+        plc_role: str = "client",
     ) -> SimulatedSorter:
         belt = SimBelt(profile or BeltProfile(), t0)
         world = SimWorld(belt, seed, RECOGNITION_OFFSET_MM, rock_pool=rock_pool)
@@ -155,9 +166,12 @@ class SimulatedSorter:
             recognition_mm_per_px=RECOGNITION_MM_PER_PX,
             metadata={"source": "simulator", "seed": seed},
         )
-        plc = SimulatedPlc(
-            REPO_ROOT / "config" / "modbus_map.yaml", encoder=lambda: belt.encoder_count(time.monotonic())
-        )
+        rmap, encoder = REPO_ROOT / "config" / "modbus_map.yaml", lambda: belt.encoder_count(time.monotonic())
+        plc: RobotPlc
+        if plc_role == "server":  # the appliance's server listens on a free port; the robot connects to it
+            plc = SimulatedRobotClient(rmap, port=free_port(), encoder=encoder)
+        else:
+            plc = SimulatedPlc(rmap, encoder=encoder)
         return cls(belt, world, cam, plc, calibration, sorting_hw, recognition_hw)
 
     def wait_ready(self) -> None:
@@ -178,6 +192,19 @@ class SimulatedSorter:
         """CPU seconds both camera processes have used (None when one is not running)."""
         a, b = self.sorting_hw.cpu_s(), self.recognition_hw.cpu_s()
         return None if a is None or b is None else a + b
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for the appliance's Modbus server in the demo)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def plc_role_of(settings: dict[str, Any] | None) -> str:
+    """``plc.modbus.role`` of ``gangue demo --set`` overrides (client unless they say server)."""
+    modbus = ((settings or {}).get("plc") or {}).get("modbus") or {}
+    return str(modbus.get("role", "client")) if isinstance(modbus, dict) else "client"
 
 
 def demo_config(
@@ -272,7 +299,7 @@ class FaultInjector:
     def __init__(
         self,
         faults: Sequence[str],
-        plc: SimulatedPlc,
+        plc: RobotPlc,
         restart_appliance: Callable[[], None],
         interval_s: float,
         hooks: dict[str, Callable[[], None]] | None = None,
@@ -378,7 +405,7 @@ class ServiceUnderFaults:
         make_service: Callable[[int], Service],
         spool: Path,
         fault_names: Sequence[str],
-        plc: SimulatedPlc,
+        plc: RobotPlc,
         interval_s: float,
     ) -> None:
         self.lock = threading.Lock()
@@ -515,10 +542,15 @@ def run_demo(
     faults: str | Sequence[str] | None = None,
     fault_interval_s: float = 4.0,
     settings: dict[str, Any] | None = None,
+    plc_role: str | None = None,
 ) -> dict[str, Any]:
+    """``plc_role``: client (the simulated PLC hosts the mailbox) or server (the appliance does); None: as
+    ``settings`` say (``plc.modbus.role``), client by default."""
     fault_names = parse_faults(faults)
     logging.getLogger().setLevel(log_level)
-    sorter = SimulatedSorter.build(seed, t0=time.monotonic())
+    if plc_role is not None:
+        settings = deep_merge(settings or {}, {"plc": {"modbus": {"role": plc_role}}})
+    sorter = SimulatedSorter.build(seed, t0=time.monotonic(), plc_role=plc_role_of(settings))
     first_u = -RECOGNITION_OFFSET_MM - 150.0
     sim_targets = [sorter.world.add_group(first_u - i * GROUP_SPACING_MM, f"t{i:05d}") for i in range(targets)]
     sorter.announce(sorter.world.rocks)

@@ -1,6 +1,7 @@
 """Simulated robot PLC: a real pymodbus Modbus TCP server on 127.0.0.1 plus a robot task.
 
-The server thread runs its own asyncio loop. Its holding registers follow the shared register map
+The server thread runs its own asyncio loop (``drivers.plc.modbus_server.ServerLoop``, the appliance's own
+server in ``plc.modbus.role: server`` runs on it too). Its holding registers follow the shared register map
 (``config/modbus_map.yaml``), addressed with 0-based protocol addresses through pymodbus 3.16's
 ``SimDevice``/``SimData`` (the deprecated ``ModbusSequentialDataBlock`` shifts addresses by one).
 
@@ -8,11 +9,8 @@ The server thread runs its own asyncio loop. Its holding registers follow the sh
   a PLC programmed for another version) and sets ``plc_command.enable`` at every start.
 - The encoder register is computed from the ``encoder`` callable at the moment of each read (a
   ``SimDevice`` action fills it in before the response is built).
-- The robot task polls the mailbox every ``poll_s`` (5 ms, a PLC's scan cycle): a slot with valid == 1 and
-  seq != ack is latched into ``receipts`` and acknowledged (ack = seq) after ``ack_delay_s``.
-- Like a real robot program it remembers, per slot, the last seq it consumed in retentive memory,
-  so a slot rewritten with an already consumed seq (after a reconnect or a restart) is only
-  re-acknowledged, never received twice (``redelivered`` counts those).
+- The robot task polls the mailbox every ``poll_s`` (5 ms, a PLC's scan cycle) and runs the robot program of
+  ``simulator.robot.MailboxRobot``: latch, acknowledge, re-acknowledge a consumed seq (retentive memory).
 
 Faults for tests and ``gangue demo --faults``: ``ack_enabled = False`` (the robot takes no targets),
 ``ack_delay_s`` (slow robot), ``restart()`` (registers reset as after a power cycle, same port; the
@@ -24,16 +22,14 @@ again with the registers as they were: a PLC whose Modbus server task was stoppe
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
 from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusTcpServer
-from pymodbus.simulator import DataType, SimData, SimDevice
 
+from drivers.plc.modbus_server import Access, ServerLoop
 from drivers.plc.register_map import (
     RegisterMap,
     SlotState,
@@ -42,15 +38,14 @@ from drivers.plc.register_map import (
     to_registers,
 )
 from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
-from simulator.robot import SimulatedRobot
+from simulator.robot import MailboxRobot
 
 T = TypeVar("T")
 
 _READ_CODES = frozenset({3, 4})  # read holding / input registers (one shared block here)
-_WRITE_CODE = 16
 
 
-class SimulatedPlc(SimulatedRobot):
+class SimulatedPlc(MailboxRobot):
     """Robot PLC on ``host``; ``port=0`` picks a free port (read ``.port`` after ``start``)."""
 
     thread_name = "sim-plc"
@@ -78,12 +73,9 @@ class SimulatedPlc(SimulatedRobot):
         self.host = host
         self.port = port
         self.poll_s = poll_s
-        self._consumed: dict[int, int] = {}  # slot -> last seq consumed (survives restart())
         self._refusals = 0
         self._restore: list[int] | None = None  # registers to load at the next start (refuse_connections)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._server: ModbusTcpServer | None = None
-        self._stop_event: asyncio.Event | None = None
+        self._srv: ServerLoop | None = None  # the server of the current start
 
     # -------------------------------------------------------------------------------- faults
 
@@ -104,7 +96,8 @@ class SimulatedPlc(SimulatedRobot):
         """Close every client connection (the server keeps listening); returns how many."""
 
         async def drop() -> int:
-            server = self._require_server()
+            server = self._require_server().server
+            assert server is not None
             conns = list(server.active_connections.values())
             for conn in conns:
                 conn.close()
@@ -143,45 +136,27 @@ class SimulatedPlc(SimulatedRobot):
     # ----------------------------------------------------------------------------- server thread
 
     def _halt(self) -> None:
-        loop, stop_event = self._loop, self._stop_event
-        if loop is not None and stop_event is not None:
-            with contextlib.suppress(RuntimeError):  # loop already closed
-                loop.call_soon_threadsafe(stop_event.set)
+        if self._srv is not None:
+            self._srv.halt()
 
     def _start_failure(self) -> str:
         return f"simulated PLC could not listen on {self.host}:{self.port}"
 
     def _thread_main(self) -> None:
-        loop = asyncio.new_event_loop()
-        self._loop = loop
+        # A fresh image per start: a restart resets every register, as a power cycle would.
+        srv = self._srv = ServerLoop(self.host, self.port, self.map.size, self._action)
         try:
-            loop.run_until_complete(self._main())
+            srv.run(self._ready.set, self._power_on, self._robot)
         except BaseException as exc:  # reported by start() when it happens before listening
             if not self._ready.is_set():
                 self._start_error = exc
         finally:
-            pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
-            for task in pending:
-                task.cancel()
-            if pending:
-                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
-            loop.run_until_complete(loop.shutdown_asyncgens())
-            loop.close()
-            self._loop = None
             self._ready.set()
 
-    async def _main(self) -> None:
-        self._stop_event = asyncio.Event()
-        # A fresh device per start: a restart resets every register, as a power cycle would.
-        device = SimDevice(
-            id=0,  # answers every device id
-            simdata=[SimData(address=0, count=self.map.size, values=0, datatype=DataType.REGISTERS)],
-            action=self._action,
-        )
-        server = ModbusTcpServer(device, address=(self.host, self.port))
-        await server.serve_forever(background=True)  # RuntimeError when it cannot listen
-        self.port = server.transport.sockets[0].getsockname()[1]  # type: ignore[attr-defined]
-        self._server = server
+    async def _power_on(self) -> None:
+        """Before the first request: the registers kept by refuse_connections, or the PLC program's start values."""
+        assert self._srv is not None
+        self.port = self._srv.port
         restore, self._restore = self._restore, None
         if restore is not None:
             await self._set(0, restore)
@@ -189,42 +164,24 @@ class SimulatedPlc(SimulatedRobot):
             cmd = self.map.register("plc_command")
             await self._set(cmd.address, [cmd.mask("enable")])
             await self._set(self.map.register("protocol_version").address, [self.protocol_version])
-        robot = asyncio.create_task(self._robot(), name="sim-plc robot")
-        self._ready.set()
-        try:
-            await self._stop_event.wait()
-        finally:
-            robot.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await robot
-            self._server = None
-            await server.shutdown()
 
-    async def _action(
-        self,
-        function_code: int,
-        start_address: int,
-        address: int,
-        count: int,
-        registers: list[int],
-        set_values: list[int] | list[bool] | None,
-    ) -> ExcCodes | None:
+    async def _action(self, a: Access) -> ExcCodes | None:
         """Called by pymodbus on every access, before the response is built: fill in the encoder."""
         enc = self.map.register("encoder_count")
         if (
             self.encoder is None
-            or set_values is not None
-            or function_code not in _READ_CODES
-            or address >= enc.address + enc.width
-            or address + count <= enc.address
+            or a.values is not None
+            or a.function_code not in _READ_CODES
+            or a.address >= enc.address + enc.width
+            or a.address + a.count <= enc.address
         ):
             return None
         try:
             value = int(self.encoder()) & ((1 << (16 * enc.width)) - 1)  # a hardware counter wraps
         except Exception:
             return ExcCodes.DEVICE_FAILURE
-        at = enc.address - start_address
-        registers[at : at + enc.width] = to_registers(value, enc.type, self.word_order, field="encoder_count")
+        at = enc.address - a.start_address
+        a.registers[at : at + enc.width] = to_registers(value, enc.type, self.word_order, field="encoder_count")
         return None
 
     async def _robot(self) -> None:
@@ -254,46 +211,24 @@ class SimulatedPlc(SimulatedRobot):
                     await self._set(box.address(slot, "ack"), [ack])
             await asyncio.sleep(self.poll_s)
 
-    def _serve_slot(self, slot: int, st: SlotState, pending: dict[int, tuple[int, float]], now: float) -> int | None:
-        """The robot program for one slot; returns the seq to acknowledge now, if any."""
-        if not self.ack_enabled:
-            return None
-        if not st.valid or st.seq == 0 or st.seq == st.ack:
-            pending.pop(slot, None)
-            return None
-        if slot not in pending or pending[slot][0] != st.seq:  # else latched, awaiting the robot's reaction time
-            self._latch(slot, st.seq, st.target, now)
-            pending[slot] = (st.seq, now + self.ack_delay_s)
-        seq, due = pending[slot]
-        if now < due:
-            return None
-        del pending[slot]
-        return seq
-
-    def _seen(self, slot: int, seq: int) -> bool:
-        return self._consumed.get(slot) == seq
-
-    def _retain(self, slot: int, seq: int) -> None:
-        self._consumed[slot] = seq
-
     # ------------------------------------------------------------------------------- helpers
 
-    def _require_server(self) -> ModbusTcpServer:
-        if self._server is None:
+    def _require_server(self) -> ServerLoop:
+        srv = self._srv
+        if srv is None or not srv.running:
             raise RuntimeError("simulated PLC is not running")
-        return self._server
+        return srv
 
     async def _get(self, address: int, count: int) -> list[int]:
-        values = await self._require_server().async_getValues(0, 3, address, count)
-        return [int(v) for v in values]
+        return await self._require_server().get(address, count)
 
     async def _set(self, address: int, values: list[int]) -> None:
-        await self._require_server().async_setValues(0, _WRITE_CODE, address, values)
+        await self._require_server().set(address, values)
 
     def _call(self, coro: Coroutine[Any, Any, T]) -> T:
         """Run a coroutine on the server loop from another thread."""
-        loop = self._loop
-        if loop is None or self._server is None:
+        srv = self._srv
+        if srv is None:
             coro.close()
             raise RuntimeError("simulated PLC is not running")
-        return asyncio.run_coroutine_threadsafe(coro, loop).result(timeout=5)
+        return srv.call(coro, 5.0)  # RuntimeError while it is not running

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import ClassVar, Self
 
-from drivers.plc.register_map import DecodedTarget
+from drivers.plc.register_map import DecodedTarget, SlotState
 from simulator import sim_cpu
 
 
@@ -204,3 +204,39 @@ class SimulatedRobot(ABC):
     def restarts(self) -> int:
         with self._lock:
             return self._restarts
+
+
+class MailboxRobot(SimulatedRobot):
+    """The robot program of the Modbus mailbox, whichever side hosts the registers (``simulator.plc``: the PLC
+    as server; ``simulator.robot_client``: the PLC as client of the appliance's server).
+
+    Each slot with valid == 1 and seq != ack is latched into ``receipts`` and acknowledged (ack = seq) after
+    ``ack_delay_s``; the last seq consumed per slot is retentive (survives ``restart()``), so a slot rewritten
+    with it is only acknowledged again (``redelivered``), never received twice."""
+
+    def __init__(self, *, encoder: Callable[[], int] | None, ack_delay_s: float, heartbeat_period_s: float) -> None:
+        super().__init__(encoder=encoder, ack_delay_s=ack_delay_s, heartbeat_period_s=heartbeat_period_s)
+        self._consumed: dict[int, int] = {}  # slot -> last seq consumed (retentive: survives restart())
+
+    def _serve_slot(self, slot: int, st: SlotState, pending: dict[int, tuple[int, float]], now: float) -> int | None:
+        """The robot program for one slot; returns the seq to acknowledge now, if any. ``pending``: slot -> (seq,
+        ack due), the program's volatile memory."""
+        if not self.ack_enabled:
+            return None
+        if not st.valid or st.seq == 0 or st.seq == st.ack:
+            pending.pop(slot, None)
+            return None
+        if slot not in pending or pending[slot][0] != st.seq:  # else latched, awaiting the robot's reaction time
+            self._latch(slot, st.seq, st.target, now)
+            pending[slot] = (st.seq, now + self.ack_delay_s)
+        seq, due = pending[slot]
+        if now < due:
+            return None
+        del pending[slot]
+        return seq
+
+    def _seen(self, slot: int, seq: int) -> bool:
+        return self._consumed.get(slot) == seq
+
+    def _retain(self, slot: int, seq: int) -> None:
+        self._consumed[slot] = seq

@@ -58,6 +58,7 @@ from simulator.demo import (
     SimulatedSorter,
     cpu_summary,
     parse_faults,
+    plc_role_of,
     refusal_kind,
     set_up_sorter,
 )
@@ -179,6 +180,7 @@ def run_soak(
         rock_pool=ROCK_POOL,
         sorting_size=SOAK_SORTING_SIZE,
         sorting_mm_per_px=SOAK_SORTING_MM_PER_PX,
+        plc_role=plc_role_of(settings),
     )
     sorter.wait_ready()
     sorter.belt.t0 = time.monotonic() + 1.5  # the belt's clock starts once both cameras serve

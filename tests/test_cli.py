@@ -117,8 +117,8 @@ def test_config_check_says_ok_or_lists_every_error(tmp_path: Path) -> None:
     assert out.returncode == EX_CONFIG
     assert out.stdout.splitlines() == [
         f"{bad}: plc.modbus.prot: unknown key (did you mean 'port'? valid keys here: ack_poll_s, device_id, "
-        "heartbeat_period_s, host, port, reconnect_delay_max_s, reconnect_delay_s, register_map, retries, timeout_s, "
-        "word_order)",
+        "encoder_timeout_s, heartbeat_period_s, host, plc_timeout_s, port, reconnect_delay_max_s, reconnect_delay_s, "
+        "register_map, retries, role, timeout_s, word_order)",
         f"{bad}: plc.modbus.heartbeat_period_s: inf is not a finite number",
         f"{bad}: plc.backend: unknown PLC backend 'modbs' (did you mean 'modbus'? valid names: can, modbus)",
     ]

@@ -6,18 +6,21 @@ from __future__ import annotations
 
 import socket
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import yaml
-from plc_support import free_port
+from plc_support import free_port, modbus_settings, wait_until
 from pymodbus.client import ModbusTcpClient
 
 from appliance.cli import main
 from appliance.cli.exits import EX_CONFIG, EX_UNAVAILABLE, EXIT_ERROR, EXIT_FAILED, EXIT_OK
+from drivers.plc.modbus import ModbusPlcLink
 from drivers.plc.register_map import load_register_map, to_registers
 from drivers.plc.settings import BUILTIN_REGISTER_MAP
 from simulator.plc import SimulatedPlc
+from simulator.robot_client import SimulatedRobotClient
 
 ENCODER = 4_000_000_123  # a 32-bit count with both words non-zero: the word order shows
 
@@ -90,6 +93,27 @@ def test_a_plc_of_another_protocol_version_is_exit_1(tmp_path: Path, capsys: pyt
     line = next(line for line in lines if line.startswith("protocol version: "))
     assert line.startswith(f"protocol version: the PLC holds 1, the register map is version {version}: "), line
     assert any(line.startswith("plc heartbeat: ") and line.endswith(": moves") for line in lines)
+
+
+def test_role_server_reads_what_the_service_hosts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    port = free_port()
+    s = modbus_settings(port)
+    link = ModbusPlcLink(replace(s, modbus=replace(s.modbus, role="server", host="0.0.0.0")))
+    robot = SimulatedRobotClient(port=port, encoder=lambda: ENCODER, heartbeat_period_s=0.1)
+    link.start()
+    robot.start()
+    try:
+        assert wait_until(lambda: link.stats().connected)
+        rc, lines, _ = probe(capsys, probe_config(tmp_path, port, role="server", host="0.0.0.0"))
+    finally:
+        robot.stop()
+        link.shutdown()
+    assert rc == EXIT_OK, lines
+    assert lines[0].startswith(f"plc: modbus 127.0.0.1:{port} connected")
+    assert lines[1].startswith("role server: these are the registers the running gangue service hosts")
+    assert any(line.startswith("plc heartbeat: ") and line.endswith(": moves") for line in lines)
+    assert any(line.startswith("appliance heartbeat: ") and "moves" in line for line in lines)
+    assert f"protocol version: the PLC holds {robot.map.version}, as the register map" in lines
 
 
 def test_a_register_the_plc_does_not_serve_is_shown_refused(

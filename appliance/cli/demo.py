@@ -67,6 +67,11 @@ def opcua_settings(url: str | None) -> dict[str, Any]:
     return {"opcua": {"endpoint": url}}
 
 
+def plc_role_settings(role: str | None) -> dict[str, Any]:
+    """``--plc-role ROLE`` as an override of the demo's configuration (``plc.modbus.role``)."""
+    return {} if role is None else {"plc": {"modbus": {"role": role}}}
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from appliance.config import deep_merge
     from simulator.demo import parse_settings
@@ -82,7 +87,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         locator=args.locator,
         faults=args.faults,
         fault_interval_s=args.fault_interval,
-        settings=deep_merge({**mqtt_settings(args.mqtt), **opcua_settings(args.opcua)}, parse_settings(args.set)),
+        settings=deep_merge(
+            {**mqtt_settings(args.mqtt), **opcua_settings(args.opcua), **plc_role_settings(args.plc_role)},
+            parse_settings(args.set),
+        ),
     )
     if args.soak is not None:
         from simulator.soak import parse_duration, run_soak
@@ -146,6 +154,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="URL",
         help="serve the appliance's status, counters and last targets read-only over OPC UA at this endpoint, "
         "e.g. opc.tcp://127.0.0.1:4840 (nodes under Objects/Gangue; docs/integrator.md)",
+    )
+    demo.add_argument(
+        "--plc-role",
+        choices=["client", "server"],
+        default=None,
+        help="client (default): the simulated PLC hosts the Modbus mailbox; server: the appliance hosts it "
+        "(plc.modbus.role: server) and the simulated robot is its Modbus client",
     )
     demo.add_argument(
         "--set",

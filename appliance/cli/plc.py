@@ -10,6 +10,10 @@ Modbus TCP: connects to ``plc.modbus`` as the service would, then
   a gangue service is connected;
 - prints every mailbox slot, field by field with the map's names and units.
 
+With ``plc.modbus.role: server`` the registers live in the running service's own Modbus server: the probe
+reads them there (``plc.modbus.host``, loopback for a wildcard address), so it shows what the PLC, as the
+client, has written (its heartbeat, protocol version and acks) and what the service offers it.
+
 It writes nothing. Exit 0: every read answered, the PLC holds the map's protocol version and its heartbeat
 moves; 1: a read refused, another protocol version or a heartbeat that stands still; 69 (EX_UNAVAILABLE):
 no PLC answers; 78: the configuration or register map is wrong. A CAN link is not probed yet (exit 2, said
@@ -68,14 +72,17 @@ class ModbusProbe:
 
         self.mb = settings.modbus
         self.timeout_s = timeout_s or self.mb.timeout_s
-        self.where = f"{self.mb.host}:{self.mb.port}"
-        self.client = ModbusTcpClient(self.mb.host, port=self.mb.port, timeout=self.timeout_s, retries=self.mb.retries)
+        # Role server: the running service hosts the registers; a wildcard listening address is reached on loopback.
+        server = self.mb.role == "server"
+        self.host = "127.0.0.1" if server and self.mb.host in ("", "0.0.0.0", "::") else self.mb.host
+        self.where = f"{self.host}:{self.mb.port}"
+        self.client = ModbusTcpClient(self.host, port=self.mb.port, timeout=self.timeout_s, retries=self.mb.retries)
 
     def connect(self) -> None:
         from drivers.plc.modbus import connect_client
 
         try:
-            connect_client(self.client, self.mb.host, self.mb.port, self.timeout_s)
+            connect_client(self.client, self.host, self.mb.port, self.timeout_s)
         except OSError as exc:
             raise PlcUnreachable(f"{self.where}: no answer: {exc.strerror or exc}") from None
 
@@ -161,6 +168,8 @@ def probe_modbus(probe: ModbusProbe, rmap: RegisterMap, wait_s: float) -> int:
     mb = probe.mb
     probe.connect()
     print(f"plc: modbus {probe.where} connected (device id {mb.device_id}, word order {mb.word_order})")
+    if mb.role == "server":
+        print("role server: these are the registers the running gangue service hosts; the PLC writes its own there")
     print(
         f"register map: {rmap.file}, version {rmap.version} (each of its {len(rmap.registers)} named registers is "
         "read at its address below)"

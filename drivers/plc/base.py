@@ -22,10 +22,13 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from appliance.base.registry import BackendRegistry
 from drivers.plc.settings import PlcSettings
+
+if TYPE_CHECKING:
+    from drivers.plc.modbus_transport import ModbusTransport
 
 
 @dataclass(frozen=True)
@@ -162,6 +165,14 @@ class PlcLink(ABC):
 
 registry: BackendRegistry[PlcLink] = BackendRegistry(
     "plc", {"modbus": "drivers.plc.modbus:ModbusPlcLink", "can": "drivers.plc.can:CanPlcLink"}
+)
+# Where the Modbus link's registers live (plc.modbus.role): the PLC's server, or the appliance's own.
+transports: BackendRegistry[ModbusTransport] = BackendRegistry(
+    "plc.modbus.role",
+    {
+        "client": "drivers.plc.modbus_transport:ModbusClientTransport",
+        "server": "drivers.plc.modbus_server:ModbusServerTransport",
+    },
 )
 
 

@@ -1,12 +1,15 @@
 """Modbus TCP PLC link: grasp targets through the mailbox of ``config/modbus_map.yaml``.
 
-One background thread owns the synchronous pymodbus client (a pymodbus client is not shared across
-threads). Each cycle it writes the heartbeat when due, reads every mailbox slot, completes slots
-whose ack matches, and writes queued targets into free slots: seq + payload in one request, then
-valid = 1 in a second one (data-valid last). ``submit`` only touches the outbox under a lock.
+One background thread owns the transport (``drivers.plc.modbus_transport``, chosen by
+``plc.modbus.role``): the appliance as the Modbus client of the PLC's server (``client``), or as the
+server the PLC polls (``server``). Everything below is the same code for both. Each cycle the thread
+writes the heartbeat when due, reads every mailbox slot, completes slots whose ack matches, and
+writes queued targets into free slots: seq + payload in one request, then valid = 1 in a second one
+(data-valid last). ``submit`` only touches the outbox under a lock.
 
 Delivery is at-most-once per sequence number: a target keeps its seq for life, and after a
-reconnect an unacknowledged slot is rewritten with that same seq, so a PLC that de-duplicates by seq
+reconnect (or, as the server, when the PLC comes back after ``plc.modbus.plc_timeout_s`` without a
+write) an unacknowledged slot is rewritten with that same seq, so a PLC that de-duplicates by seq
 never sees a duplicate. Nothing is dropped while the PLC is unreachable, except by outbox overflow
 (oldest first) or age (``plc.max_target_age_s``: it has passed the robot), each counted, logged and
 reported with a "dropped" event (``drivers.plc.outbox``).
@@ -35,20 +38,20 @@ when one of them changed since the last write on this connection.
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import socket
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from appliance.base.backoff import Backoff
 from appliance.base.errors import PlcProtocolError
 from drivers.plc.base import DeliveryEvent, GraspTarget, PlcLinkStats
 from drivers.plc.delivery import DeliveryLink, ProtocolCheck, next_seq
+from drivers.plc.modbus_transport import ModbusTransport, connect_client, open_transport
 from drivers.plc.outbox import OutboxEntry, Replay
 from drivers.plc.register_map import (
     MAX_READ_REGISTERS,
@@ -64,8 +67,6 @@ from drivers.plc.settings import PlcSettings
 log = logging.getLogger("drivers.plc.modbus")
 # The PLC's registers read with every heartbeat (in one request where they lie close together).
 PLC_WORDS = ("protocol_version", "plc_heartbeat", "plc_command")
-# The appliance's registers written with every heartbeat; the error code and the counters follow them.
-HEARTBEAT_WORDS = ("appliance_heartbeat", "appliance_status", "appliance_faults")
 
 
 def register_runs(values: dict[int, int], limit: int = MAX_WRITE_REGISTERS) -> list[tuple[int, list[int]]]:
@@ -77,17 +78,6 @@ def register_runs(values: dict[int, int], limit: int = MAX_WRITE_REGISTERS) -> l
         else:
             runs.append((address, [values[address]]))
     return runs
-
-
-def connect_client(client: ModbusTcpClient, host: str, port: int, timeout_s: float) -> None:
-    """Open the client's socket ourselves so the caller gets the OSError (with errno).
-
-    ``ModbusTcpClient.connect`` logs and swallows it; it then reuses an already set ``socket``.
-    """
-    client.close()
-    sock = socket.create_connection((host, port), timeout=timeout_s)
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small request/response frames
-    client.socket = sock
 
 
 @dataclass
@@ -113,6 +103,9 @@ def bit_mask(register: RegisterDef, name: str) -> int:
     return 0
 
 
+__all__ = ["ModbusPlcLink", "connect_client", "next_seq", "register_runs"]
+
+
 class ModbusPlcLink(DeliveryLink):
     """``PlcLink`` over Modbus TCP. ``register_map`` overrides the map named in the settings."""
 
@@ -129,18 +122,19 @@ class ModbusPlcLink(DeliveryLink):
         self._wake = threading.Event()
         self._enable_mask = bit_mask(self._map.register("plc_command"), "enable")
         self._status = self._map.register("appliance_status").mask("running")
+        self._transport: ModbusTransport = open_transport(self._mb, self._map)
         # Guarded by _lock:
         self._slots: list[_InFlight | None] = [None] * self._box.slots
-        self._connected = False
+        self._connected = False  # the transport is open (connected; or serving)
+        self._present = False  # and the PLC is there
         # Link thread only:
-        self._client: ModbusTcpClient | None = None
         self._seq = 0  # last seq handed out
         self._seq_seeded = False
         self._resync = False
         self._heartbeat = 0
         self._next_heartbeat = 0.0
         self._sent: dict[int, int] = {}  # address -> value of the error code and counters written on this connection
-        self._protocol = ProtocolCheck(self._map.version, self._map.file, f"{self._mb.host}:{self._mb.port}", log)
+        self._protocol = ProtocolCheck(self._map.version, self._map.file, self._transport.where, log)
         with self._lock:
             self._adopt(self._outbox.load())
 
@@ -167,6 +161,14 @@ class ModbusPlcLink(DeliveryLink):
 
     # ---------------------------------------------------------------------------------------- API
 
+    def start(self) -> None:
+        """As the server, listen before returning (a Modbus encoder of this appliance reads the same server); a
+        port that cannot be had yet is retried by the link thread, logged, as an unreachable PLC is."""
+        if self._transport.role == "server" and self._thread is None and not self._closed:
+            with contextlib.suppress(OSError):
+                self._transport.open()
+        super().start()
+
     def _check_target(self, target: GraspTarget) -> None:
         """``RegisterRangeError`` at once if a field does not fit its register."""
         self._box.encode_block(target, 1, self._wo)
@@ -182,21 +184,26 @@ class ModbusPlcLink(DeliveryLink):
 
     def _stop_transport(self) -> None:
         with self._lock:
-            self._connected = False
+            self._connected = self._present = False
+        self._transport.shutdown()
+
+    @property
+    def transport(self) -> ModbusTransport:
+        return self._transport
 
     def stats(self) -> PlcLinkStats:
         with self._lock:
+            up = self._connected and self._present
             return self._stats_locked(
-                connected=self._connected,
+                connected=up,
                 protocol_version=self._protocol.version,
-                protocol_mismatch=self._protocol.mismatch(self._connected),
+                protocol_mismatch=self._protocol.mismatch(up),
             )
 
     # --------------------------------------------------------------------------------- link thread
 
     def _run(self) -> None:
-        mb = self._mb
-        self._client = ModbusTcpClient(mb.host, port=mb.port, timeout=mb.timeout_s, retries=mb.retries, name="plc")
+        mb, transport = self._mb, self._transport
         # Backoff doubles on every failed connect or failed cycle and resets only after a good cycle,
         # so a PLC that accepts connections but refuses requests is not hammered either. One warning
         # per outage (the first failure); further retries only at debug level.
@@ -208,32 +215,30 @@ class ModbusPlcLink(DeliveryLink):
                 self._flush_events()
                 if not self._connected:
                     try:
-                        connect_client(self._client, mb.host, mb.port, mb.timeout_s)
+                        transport.open()
                     except OSError as exc:
                         level = logging.DEBUG if backoff.failures else logging.WARNING
                         delay = backoff.next_wait()
-                        log.log(level, "PLC %s:%d unreachable: %s; retry in %.2fs", mb.host, mb.port, exc, delay)
+                        log.log(level, "%s unreachable: %s; retry in %.2fs", transport.where, exc, delay)
                         self._sleep(delay, wake_early=False)
                         continue
                     with self._lock:
                         self._connected = True
+                        self._present = False  # the first cycle sees the PLC (again) and starts afresh
                         if ever_connected:
                             self._reconnects += 1
-                    log.info("connected to PLC %s:%d", mb.host, mb.port)
+                    if transport.role == "client":
+                        log.info("connected to %s", transport.where)
                     ever_connected = True
-                    self._resync = True
-                    self._next_heartbeat = 0.0
-                    self._sent = {}
-                    self._protocol.reset(time.monotonic())
                 try:
                     self._cycle()
                 except (ModbusException, OSError, PlcProtocolError) as exc:
                     level = logging.DEBUG if backoff.failures else logging.WARNING
                     delay = backoff.next_wait()
                     log.log(level, "PLC link down: %s; reconnect in %.2fs", exc, delay)
-                    self._client.close()
+                    transport.close()
                     with self._lock:
-                        self._connected = False
+                        self._connected = self._present = False
                     self._sleep(delay, wake_early=False)
                     continue
                 backoff.reset()
@@ -242,11 +247,34 @@ class ModbusPlcLink(DeliveryLink):
             log.exception("PLC link thread failed")
             raise
         finally:
-            self._client.close()
+            transport.close()
             with self._lock:
-                self._connected = False
+                self._connected = self._present = False
                 self._changed.notify_all()
             self._flush_events()
+
+    def _peer(self, now: float) -> bool:
+        """Whether the PLC is there; when it comes (after a connect, or back after an absence) the link starts
+        afresh: heartbeat and version read first, the slots in flight written again with their seqs."""
+        present = self._transport.present(now)
+        if present == self._present:
+            return present
+        with self._lock:
+            self._present = present
+        if present:
+            if self._transport.role != "client":
+                log.info("PLC writing to the %s", self._transport.where)
+            self._resync = True
+            self._next_heartbeat = 0.0
+            self._sent = {}
+            self._protocol.reset(now)
+        else:
+            log.warning(
+                "PLC away: no write to the %s for %.2fs; no target is written until it is back",
+                self._transport.where,
+                self._mb.plc_timeout_s,
+            )
+        return present
 
     def _sleep(self, duration_s: float, *, wake_early: bool) -> None:
         """Wait, emitting queued events; ``wake_early``: return as soon as a target is submitted."""
@@ -267,13 +295,14 @@ class ModbusPlcLink(DeliveryLink):
 
     def _cycle(self) -> None:
         now = time.monotonic()
+        present = self._peer(now)
         if now >= self._next_heartbeat:
             version = self._write_heartbeat()
-            if self._protocol.check(version, now):
+            if present and self._protocol.check(version, now):
                 self._resync = True  # the slots in flight are rewritten with their seqs
             self._next_heartbeat = now + self._mb.heartbeat_period_s
-        if not self._protocol.ok:
-            return  # the PLC holds another protocol version: the mailbox is left alone
+        if not present or not self._protocol.ok:
+            return  # the PLC is away, or holds another protocol version: the mailbox is left alone
         states = self._read_slots()
         if not self._seq_seeded:
             # Carry on after the highest seq left in the mailbox, so seqs keep rising across restarts.
@@ -411,18 +440,7 @@ class ModbusPlcLink(DeliveryLink):
         return states
 
     def _read(self, address: int, count: int) -> list[int]:
-        assert self._client is not None
-        rr = self._client.read_holding_registers(address, count=count, device_id=self._mb.device_id)
-        if rr.isError():
-            raise PlcProtocolError(f"read of {count} register(s) at {address} refused: {rr}", backend="modbus")
-        regs = list(rr.registers)
-        if len(regs) < count:
-            raise PlcProtocolError(f"read at {address}: asked {count} registers, got {len(regs)}", backend="modbus")
-        return regs[:count]
+        return self._transport.read(address, count)
 
     def _write(self, address: int, values: list[int]) -> None:
-        # Function 16 even for one register: the PLC program then needs only functions 3 and 16.
-        assert self._client is not None
-        rr = self._client.write_registers(address, values, device_id=self._mb.device_id)
-        if rr.isError():
-            raise PlcProtocolError(f"write of {len(values)} register(s) at {address} refused: {rr}", backend="modbus")
+        self._transport.write(address, values)

@@ -8,8 +8,9 @@ a scale or a word order. Generating twice gives the same bytes (no dates, sorted
   status and fault words), ``GangueWords32`` (two registers -> DWORD in the chosen word order) and
   ``FB_GangueMailbox``, the PLC side of the mailbox handshake as ``simulator/plc.py`` runs it: a slot
   with valid = 1 and seq != ack is latched and acknowledged (ack = seq) unless its seq is the slot's
-  retained last seq, which is only acknowledged again. The FB works on the holding-register image the
-  PLC's Modbus server serves (``Regs``, index = protocol address) and names every register and slot
+  retained last seq, which is only acknowledged again. The FB works on the holding-register image (``Regs``,
+  index = protocol address) that the PLC's Modbus server serves, or that its client copies from the
+  appliance's server (``plc.modbus.role: server``) and names every register and slot
   field of the map as a constant with its address in a comment; it writes ``protocol_version`` from
   ``MAP_VERSION`` and names every code of ``appliance_error`` as an ``ERR_`` constant.
 - ``gangue_tags.csv``: every Modbus register, status/command bit, slot field (per slot) and CAN signal.
@@ -253,7 +254,7 @@ def structured_text(src: PackSources) -> str:
         _decl(
             "Regs",
             f"ARRAY[0..{rmap.size - 1}] OF WORD",
-            "the holding registers the PLC's Modbus server serves; index = protocol address",
+            "the holding registers (the PLC's server's, or its copy of the appliance's); index = protocol address",
         )
     )
     w("    END_VAR")
@@ -523,15 +524,24 @@ def _lines(*parts: str | Iterable[str]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _address_runs(rmap: RegisterMap, writer: str) -> str:
+    """The registers (outside the mailbox) that ``writer`` writes, as runs: ``0..2, 8, 10..31``."""
+    addresses = sorted(a for r in rmap.registers if r.writer == writer for a in range(r.address, r.address + r.width))
+    runs: list[list[int]] = []
+    for a in addresses:
+        if runs and runs[-1][1] == a - 1:
+            runs[-1][1] = a
+        else:
+            runs.append([a, a])
+    return ", ".join(f"{lo}" if lo == hi else f"{lo}..{hi}" for lo, hi in runs)
+
+
 def integrator_note(src: PackSources) -> str:
     rmap = src.register_map
     mb = rmap.mailbox
     cmd = rmap.register("plc_command")
     size = rmap.size
-    appliance_regs = [r for r in sorted(rmap.registers, key=lambda r: r.address) if r.writer == "appliance"]
-    plc_regs = [r for r in sorted(rmap.registers, key=lambda r: r.address) if r.writer == "plc"]
-    span_a = f"{appliance_regs[0].address}..{max(r.address + r.width for r in appliance_regs) - 1}"
-    span_p = f"{plc_regs[0].address}..{max(r.address + r.width for r in plc_regs) - 1}"
+    span_a, span_p = _address_runs(rmap, "appliance"), _address_runs(rmap, "plc")
     return _lines(
         "# PLC integrator pack: gangue vision appliance",
         "",
@@ -578,9 +588,20 @@ def integrator_note(src: PackSources) -> str:
         "",
         "## Wiring to the vendor's Modbus blocks",
         "",
-        f"The appliance is the Modbus TCP client: the PLC serves the {size} holding registers. The appliance "
-        f"writes registers {span_a} and the mailbox slots ({mb.slots} x {mb.stride} from {mb.base_address}); "
-        f"the PLC writes {span_p} and each slot's `ack`.",
+        f"The appliance writes registers {span_a} and the mailbox slots ({mb.slots} x {mb.stride} from "
+        f"{mb.base_address}); the PLC writes {span_p} and each slot's `ack`, whichever side hosts them "
+        "(`plc.modbus.role` of the appliance):",
+        "",
+        f"- `client` (the default): the PLC is the Modbus TCP server of the {size} holding registers and the "
+        "appliance its client.",
+        f"- `server`: the appliance is the server (`plc.modbus.host`, `plc.modbus.port`) and the PLC its client. "
+        f"Every scan, or at a short RPI: read registers 0..{size - 1} into `Regs` (function 3, at most 125 registers "
+        f"a request), call the FB, then write {span_p} (function 16, one request per run) and each slot's `ack` "
+        "(one register a request). The appliance refuses a write to any other register (exception 2). A PLC that "
+        "writes nothing for `plc.modbus.plc_timeout_s` (1 s) counts as away: no target is offered meanwhile. "
+        "`encoder_count` unwritten for `plc.modbus.encoder_timeout_s`, read alone (as the appliance's Modbus "
+        "encoder does), answers exception 4: a dead link, not a stopped belt. The count is as old as the PLC's last "
+        "write: write it every scan.",
         "",
         "**Siemens S7-1200 / S7-1500 (TIA Portal).**",
         "- `MB_SERVER`: point `MB_HOLD_REG` at the array that is `Regs` (a global DB holding "
@@ -591,21 +612,20 @@ def integrator_note(src: PackSources) -> str:
         "- Port the file to SCL: `FUNCTION_BLOCK` and `TYPE` become an SCL FB and PLC data types (UDTs); "
         "`VAR RETAIN` becomes a retentive section of the instance DB (set Retain on `LastSeq` and `LastTaken`); "
         "TON and R_TRIG are IEC timers / edge instances as multi-instances.",
-        "- `MB_CLIENT` serves where the registers live in another Modbus server (a gateway, say): read the "
-        "appliance's registers and the slots with `MB_MODE` 0 (function 3) into `Regs`, write the PLC's "
-        "registers and each `ack` "
-        "with `MB_MODE` 1 (function 16), `MB_DATA_ADDR` = 40001 + address, `MB_DATA_LEN` = the count. Write "
-        "an `ack` only after the read of that slot that showed the seq.",
+        "- `MB_CLIENT` serves where the registers live in another Modbus server (the appliance as `server`, or a "
+        "gateway): read the appliance's registers and the slots with `MB_MODE` 0 (function 3) into `Regs`, write "
+        "the PLC's registers and each `ack` with `MB_MODE` 1 (function 16), `MB_DATA_ADDR` = 40001 + address, "
+        "`MB_DATA_LEN` = the count. Write an `ack` only after the read of that slot that showed the seq.",
         "",
         "**Rockwell ControlLogix / CompactLogix (Studio 5000).**",
-        "- Logix has no built-in Modbus TCP server. Use a Modbus TCP server Add-On Instruction built on the "
-        "controller's socket objects, or a Modbus TCP gateway module; map its holding registers to an "
-        f"`INT[{size}]` tag (register 0 = 40001) and pass that tag as `Regs`.",
+        "- Logix has no built-in Modbus TCP server: run the appliance as the server (`plc.modbus.role: server`) "
+        "and poll it with a Modbus TCP client (a MSG-based client Add-On Instruction on the controller's socket "
+        f"objects) into an `INT[{size}]` tag (register 0 = 40001), written back as above; pass that tag as `Regs`. "
+        "A Modbus TCP server AOI or a gateway module works with the appliance as client.",
         "- Port the FB to an Add-On Instruction: `Regs` as an InOut parameter (INT array, the values are the "
         "16-bit registers), the TYPEs as user-defined types, `LastSeq` and `LastTaken` as local tags "
         "(Logix tags keep their values across a power cycle), TON as a Logix timer (TONR in ST, preset in ms), "
         "R_TRIG as a rising one-shot (OSRI in ST).",
-        "- A client-side module (a MSG-based Modbus client) polls and writes as with `MB_CLIENT` above.",
         "",
         "## Handshake in short",
         "",

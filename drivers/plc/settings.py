@@ -40,6 +40,20 @@ class CanBusSettings:
 
 @dataclass(frozen=True)
 class ModbusPlcSettings(ModbusEndpoint):
+    host: str = setting(
+        "127.0.0.1",
+        doc="role client: the PLC's address; role server: the address the appliance listens on (0.0.0.0: all)",
+    )
+    port: int = setting(502, doc="Modbus TCP port (of the PLC, or the one the appliance listens on)", min=1, max=65535)
+    role: str = setting(
+        "client",
+        doc="client: the PLC hosts the registers (its Modbus server), the appliance connects; server: the appliance "
+        "hosts them and the PLC is the Modbus client (a PLC without a Modbus server)",
+    )
+    # Role server: the PLC is there while it writes; encoder_count read alone and unwritten for encoder_timeout_s is
+    # answered with a device failure, so a Modbus encoder reading it reports a dead link, not a stopped belt.
+    plc_timeout_s: float = setting(1.0, doc="role server: a PLC silent this long is away (nothing written)", min=0.05)
+    encoder_timeout_s: float = setting(0.25, doc="role server: encoder_count older is a device failure", min=0.01)
     retries: int = setting(2, doc="Retries of one request before the link counts as down", min=0, max=20)
     reconnect_delay_s: float = setting(0.2, doc="First reconnect delay", min=0.01)
     reconnect_delay_max_s: float = setting(5.0, doc="Reconnect delay cap (exponential backoff)", min=0.01)
