@@ -169,9 +169,15 @@ class StaticSorter:
     def spool(self) -> Path:
         return self.root / "spool"
 
-    def write_target(self, target_id: str) -> None:
+    def write_target(self, target_id: str, upstream_mm: float = 0.0) -> None:
+        """The rock reported ``upstream_mm`` farther up the belt than the recognition line: it reaches the
+        trigger line (OFFSET_MM + upstream_mm) / speed after this call. The one sorting image shows it there,
+        so a capture is right only when the service triggers on time; a late trigger sees it off its
+        prediction (the static frame cannot show a rock that has moved on)."""
         self.spool.mkdir(parents=True, exist_ok=True)
         doc = dict(self.recognition_doc, id=target_id, encoder_count=self.belt.encoder_count(time.monotonic()))
+        pos = self.recognition_doc["belt_position_mm"]
+        doc["belt_position_mm"] = {"x": pos["x"] - upstream_mm, "y": pos["y"]}
         write_atomic(self.spool / f"{target_id}.png", self.recognition_png)
         write_atomic(self.spool / f"{target_id}.json", json.dumps(doc).encode())
         self.written.append(target_id)

@@ -35,6 +35,7 @@ pytestmark = pytest.mark.slow
 UNIT = REPO_ROOT / "systemd" / "gangue.service"
 SANDBOX = Path(__file__).with_name("unit_sandbox.py")
 NOBODY = 65534  # stands in for User=gangue (the unit's user need not exist on a development machine)
+RESTART_LEAD_MM = 4000.0  # 10 s of belt travel at 400 mm/s: room for a restart on a loaded 2-core machine
 
 
 @pytest.fixture
@@ -139,8 +140,12 @@ def test_sigterm_mid_run_and_restart_ack_every_located_target_once(sorter: Stati
         rc = first.terminate(timeout_s=40)  # mid-run: several claimed on their way, some unacknowledged
         assert rc == 0, first.tail()
         assert notify.times("STOPPING=1")
-        for i in range(6):  # the recognition system goes on while the appliance restarts
-            sorter.write_target(f"b{i:02d}")
+        # The recognition system goes on while the appliance restarts. These rocks are reported far enough up
+        # the belt that the restarted service is ready before they reach the camera (a start-up takes longer
+        # than the 2 s from recognition to trigger on a loaded machine, and the static frame cannot show a rock
+        # that has moved past the trigger line).
+        for i in range(6):
+            sorter.write_target(f"b{i:02d}", upstream_mm=RESTART_LEAD_MM)
             time.sleep(0.2)
         second = GangueRun(config, notify.path)
         runs.append(second)
@@ -160,7 +165,8 @@ def test_sigterm_mid_run_and_restart_ack_every_located_target_once(sorter: Stati
             r.kill()
     located = Counter(first.events("located") + second.events("located"))
     acked = Counter(first.events("acked") + second.events("acked"))
-    assert set(located) == set(sorter.written), "every target was located (the camera always sees the rock)"
+    reasons = [line for line in first.log + second.log if re.search(r"target \S+ failed", line)]
+    assert set(located) == set(sorter.written), f"every target was located (each is captured on time): {reasons}"
     assert [t for t, n in located.items() if n > 1] == [], "no target located twice"
     assert {t: acked[t] for t in located} == dict.fromkeys(located, 1), "every located target acked exactly once"
     # The robot's side: every target received once (seq -> id from both runs' logs).
