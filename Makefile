@@ -52,8 +52,15 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 	$(VENV)/bin/lint-imports --no-cache
 
+# Two parts: the suite on TEST_WORKERS pytest-xdist workers (a file's tests stay on one worker, so a
+# module's fixture runs once), then the tests marked serial alone, as their throughput figures need the
+# machine to themselves. Exit status 5 (nothing collected) is a failure; the first failing part's status wins.
+TEST_WORKERS ?= 2
 test: $(STAMP) system-packages lint
-	$(PY) -m pytest -q -m "not export"; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 1; fi; exit $$rc
+	@rc=0; \
+	$(PY) -m pytest -q -m "not export and not serial" -n $(TEST_WORKERS) --dist loadfile; r=$$?; [ $$r -eq 0 ] || rc=$$r; \
+	$(PY) -m pytest -q -m "serial and not export" -p no:xdist; r=$$?; [ $$r -eq 0 ] || [ $$rc -ne 0 ] || rc=$$r; \
+	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; rc=1; fi; exit $$rc
 
 # The unit, sysusers/tmpfiles entries, configuration, PLC contract files and models, as a package would
 # place them (systemd/install.sh; DESTDIR=... stages a tree, PREFIX=/opt/gangue is the app's venv).

@@ -69,6 +69,7 @@ def test_short_soak_under_every_fault_loses_nothing(tmp_path: Path) -> None:
     assert (tmp_path / "spool" / "failed").is_dir()
 
 
+@pytest.mark.serial  # a feed rate to keep up with: not beside another test
 def test_soak_with_the_default_locator_passes(tmp_path: Path) -> None:
     # The default (learned) locator at a feed two cores keep up with beside the simulator and the suite's
     # other work: everything delivered, nothing lost, no grasp off, memory flat.
