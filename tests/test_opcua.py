@@ -27,6 +27,7 @@ from appliance.base.errors import ConfigError
 from appliance.base.paths import REPO_ROOT
 from appliance.cli import main
 from appliance.config import load_config
+from appliance.service.status_words import FAULT_BITS as SERVICE_FAULT_BITS
 from drivers.opcua.server import NAMESPACE_URI, Layout, OpcUaError, OpcUaServer, Snapshot, TargetRecord
 from drivers.opcua.settings import SECURE_KEYS, OpcUaSettings
 
@@ -148,7 +149,8 @@ def test_a_demo_run_is_seen_over_opcua_as_its_summary_says(capsys: pytest.Captur
 
     assert values["Status/State"] in ("ok", "degraded") and values["Status/Ready"] is True
     bits = {k.removeprefix("Faults/"): v for k, v in values.items() if isinstance(v, bool) and k.startswith("Faults/")}
-    assert len(bits) == 10 and sorted(values["Faults/Active"]) == sorted(k for k, v in bits.items() if v)
+    assert len(bits) == len(SERVICE_FAULT_BITS), sorted(bits)  # one Boolean per fault bit of the status word
+    assert sorted(values["Faults/Active"]) == sorted(k for k, v in bits.items() if v)
     assert (values["Faults/Word"] == 0) == (not values["Faults/Active"])
     assert len(values["Config/Hash"]) == 16 and values["Config/MapVersion"] >= 1
 
