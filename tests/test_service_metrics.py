@@ -20,22 +20,22 @@ from prometheus_client.metrics_core import Metric
 from prometheus_client.parser import text_string_to_metric_families
 from service_process import StaticSorter
 
+from appliance.base.net import is_loopback
 from appliance.base.paths import REPO_ROOT
-from appliance.config import config_from_dict, load_config
+from appliance.config import HttpSettings, config_from_dict, load_config
 from appliance.locator.settings import LocatorSettings
 from appliance.service.metrics import (
     LATENCY_BUCKETS,
     CallbackCounter,
     CounterMetric,
     GaugeMetric,
-    HealthServer,
     HistogramMetric,
     MetricsRegistry,
-    is_loopback,
 )
 from appliance.service.pipeline import Service, failure_kind
 from appliance.service.sdnotify import Notifier
 from appliance.service.supervisor import Supervisor
+from appliance.service.web import WebServer
 
 
 def test_notify_sends_one_datagram_per_message(tmp_path: Path) -> None:
@@ -128,9 +128,12 @@ def test_metric_names_and_registries_are_checked() -> None:
     assert one.sample("gangue_x") == 1 and two.sample("gangue_x") == 3
 
 
-def test_health_server_on_loopback() -> None:
+LOOPBACK_ANY_PORT = HttpSettings(host="127.0.0.1", port=0)
+
+
+def test_health_and_metrics_on_loopback() -> None:
     state = {"ok": True}
-    srv = HealthServer("127.0.0.1", 0, lambda: "m 1\n", lambda: (state["ok"], {"status": "ok" if state["ok"] else "x"}))
+    srv = WebServer(LOOPBACK_ANY_PORT, lambda: "m 1\n", lambda: (state["ok"], {"status": "ok" if state["ok"] else "x"}))
     srv.start()
     try:
         assert srv.host == "127.0.0.1" and srv.port > 0
@@ -166,15 +169,15 @@ def _get(url: str) -> bytes:
 
 
 @pytest.fixture
-def small_server() -> Iterator[HealthServer]:
+def small_server() -> Iterator[WebServer]:
     """Two workers, 0.6 s per connection."""
-    srv = HealthServer("127.0.0.1", 0, lambda: "m 1\n", lambda: (True, {"status": "ok"}), workers=2, timeout_s=0.6)
+    srv = WebServer(LOOPBACK_ANY_PORT, lambda: "m 1\n", lambda: (True, {"status": "ok"}), workers=2, timeout_s=0.6)
     srv.start()
     yield srv
     srv.stop()
 
 
-def test_silent_and_trickling_clients_are_cut_off_at_the_deadline(small_server: HealthServer) -> None:
+def test_silent_and_trickling_clients_are_cut_off_at_the_deadline(small_server: WebServer) -> None:
     srv = small_server
     with (
         socket.create_connection((srv.host, srv.port)) as silent,
@@ -194,7 +197,7 @@ def test_silent_and_trickling_clients_are_cut_off_at_the_deadline(small_server: 
     assert _get(f"{srv.url}/metrics") == b"m 1\n"  # both workers free again
 
 
-def test_a_flood_of_connections_creates_no_thread(small_server: HealthServer) -> None:
+def test_a_flood_of_connections_creates_no_thread(small_server: WebServer) -> None:
     srv = small_server
     assert _get(f"{srv.url}/metrics") == b"m 1\n"
     assert len({t.name for t in srv.threads}) == 3  # the accept loop and two workers

@@ -1,6 +1,6 @@
 """The service's HTTP endpoint: ``/metrics``, ``/health`` and the live view, with authentication and TLS.
 
-Served by ``appliance/service/metrics.py``'s worker pool (a fixed number of workers, every connection
+Served by ``appliance/service/http_pool.py``'s worker pool (a fixed number of workers, every connection
 within its deadline, one beyond the pool answered 503 from the accept loop):
 
 - ``GET /metrics``: Prometheus text format 0.0.4; ``GET /health``: the JSON health document (200 when
@@ -35,9 +35,9 @@ from typing import Any
 from appliance.base.errors import ConfigError
 from appliance.base.net import is_loopback
 from appliance.config import HttpSettings
+from appliance.service.http_pool import HTTP_WORKERS, REQUEST_TIMEOUT_S, PoolServer
 from appliance.service.live_page import PAGE
 from appliance.service.live_view import LiveView
-from appliance.service.metrics import HTTP_WORKERS, REQUEST_TIMEOUT_S, _PoolServer
 
 log = logging.getLogger("appliance.service.web")
 
@@ -100,7 +100,7 @@ class Authenticator:
         return 'Basic realm="gangue", charset="UTF-8"' if self.user else 'Bearer realm="gangue"'
 
 
-class _TlsPoolServer(_PoolServer):
+class _TlsPoolServer(PoolServer):
     """The pool server whose TLS handshake runs on the worker, within the connection's deadline."""
 
     def finish_request(self, request: Any, client_address: Any) -> None:
@@ -170,6 +170,11 @@ class WebServer:
     def refused(self) -> int:
         """Connections answered 503 because every worker was busy."""
         return self._server.refused
+
+    @property
+    def timed_out(self) -> int:
+        """Connections shut down at their deadline."""
+        return self._server.timed_out
 
     @property
     def threads(self) -> list[threading.Thread]:
