@@ -9,14 +9,14 @@ import pytest
 
 from appliance.cli import main
 from appliance.cli.exits import EX_CONFIG
-from drivers.plc.pack import NOTE_FILE, ST_FILE, TAGS_FILE, build_pack, load_sources
+from drivers.plc.pack import NOTE_FILE, PLCOPEN_FILE, ST_FILE, TAGS_FILE, build_pack, load_sources
 from drivers.plc.settings import BUILTIN_REGISTER_MAP
 
 
 def test_cli_writes_the_pack(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["plc", "pack", "--out", str(tmp_path / "pack")]) == 0
     printed = capsys.readouterr().out.split()
-    assert printed == [str(tmp_path / "pack" / name) for name in (ST_FILE, TAGS_FILE, NOTE_FILE)]
+    assert printed == [str(tmp_path / "pack" / name) for name in (ST_FILE, PLCOPEN_FILE, TAGS_FILE, NOTE_FILE)]
     for name, text in build_pack(load_sources()).items():
         assert (tmp_path / "pack" / name).read_text(encoding="utf-8") == text
 

@@ -22,6 +22,7 @@ from appliance.base.errors import ConfigError
 from drivers.plc.pack import (
     FB_NAME,
     NOTE_FILE,
+    PLCOPEN_FILE,
     ST_FILE,
     TAG_COLUMNS,
     TAGS_FILE,
@@ -124,7 +125,7 @@ def test_every_register_and_slot_field_is_named_with_its_address(sources: PackSo
 def test_regenerating_gives_identical_files(sources: PackSources, tmp_path: Path) -> None:
     first = write_pack(sources, tmp_path / "a")
     second = write_pack(load_sources(), tmp_path / "b")
-    assert [p.name for p in first] == [ST_FILE, TAGS_FILE, NOTE_FILE]
+    assert [p.name for p in first] == [ST_FILE, PLCOPEN_FILE, TAGS_FILE, NOTE_FILE]
     for a, b in zip(first, second, strict=True):
         assert a.read_bytes() == b.read_bytes(), a.name
 
@@ -171,7 +172,8 @@ def test_tag_list_matches_the_map_and_the_dbc(sources: PackSources) -> None:
 
 def test_note_names_the_files_and_the_vendor_blocks(sources: PackSources) -> None:
     note = build_pack(sources)[NOTE_FILE]
-    for needle in (ST_FILE, TAGS_FILE, FB_NAME, "MB_SERVER", "MB_HOLD_REG", "MB_CLIENT", "Rockwell", "LastSeq"):
+    vendor_blocks = ("MB_SERVER", "MB_HOLD_REG", "MB_CLIENT", "Rockwell", "LastSeq")
+    for needle in (ST_FILE, PLCOPEN_FILE, TAGS_FILE, FB_NAME, *vendor_blocks):
         assert needle in note
 
 

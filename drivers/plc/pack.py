@@ -13,6 +13,7 @@ a scale or a word order. Generating twice gives the same bytes (no dates, sorted
   appliance's server (``plc.modbus.role: server``) and names every register and slot
   field of the map as a constant with its address in a comment; it writes ``protocol_version`` from
   ``MAP_VERSION`` and names every code of ``appliance_error`` as an ``ERR_`` constant.
+- ``gangue_mailbox.xml``: the same TYPEs and POUs as a PLCopen XML project (``drivers/plc/plcopen.py``).
 - ``gangue_tags.csv``: every Modbus register, status/command bit, slot field (per slot) and CAN signal.
 - ``README.md``: the integrator's note (files, the FB's interface, wiring to Siemens and Rockwell blocks).
 """
@@ -24,10 +25,12 @@ import hashlib
 import io
 from collections.abc import Iterable
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 from appliance.base.errors import ConfigError
 from drivers.plc.dbc import GangueDbc, load_dbc
+from drivers.plc.plcopen import plcopen_xml
 from drivers.plc.register_map import (
     PAYLOAD_FIELDS,
     RegisterDef,
@@ -40,6 +43,7 @@ from drivers.plc.settings import BUILTIN_DBC, BUILTIN_REGISTER_MAP, WordOrder
 ST_FILE = "gangue_mailbox.st"
 TAGS_FILE = "gangue_tags.csv"
 NOTE_FILE = "README.md"
+PLCOPEN_FILE = "gangue_mailbox.xml"  # the same POUs as PLCopen XML (TC6 v2.01), for tools that import that
 FB_NAME = "FB_GangueMailbox"
 TARGET_TYPE = "GangueGraspTarget"
 WORDS32_FUNCTION = "GangueWords32"
@@ -97,11 +101,22 @@ def _check_map(rmap: RegisterMap) -> None:
 
 def build_pack(sources: PackSources) -> dict[str, str]:
     """File name -> text of every file of the pack."""
+    st = structured_text(sources)
+    project = Path(ST_FILE).stem
+    version = f"map {sources.register_map.version}, sha256 {sources.map_sha256[:16]}"
     return {
-        ST_FILE: structured_text(sources),
+        ST_FILE: st,
+        PLCOPEN_FILE: plcopen_xml(st, project, version, _product_version()),
         TAGS_FILE: tag_list(sources),
         NOTE_FILE: integrator_note(sources),
     }
+
+
+def _product_version() -> str:
+    try:
+        return metadata.version("gangue-appliance")
+    except metadata.PackageNotFoundError:  # run from a source tree that is not installed
+        return "source"
 
 
 def write_pack(sources: PackSources, out: str | Path) -> list[Path]:
@@ -553,6 +568,8 @@ def integrator_note(src: PackSources) -> str:
         "|---|---|",
         f"| `{ST_FILE}` | IEC 61131-3 Structured Text: `{TARGET_TYPE}` and the status/fault STRUCTs, "
         f"`{WORDS32_FUNCTION}`, `{FB_NAME}` (the PLC side of the mailbox handshake) |",
+        f"| `{PLCOPEN_FILE}` | the same types and POUs as PLCopen XML (TC6 v2.01), for an engineering tool that "
+        "imports PLCopen XML (CODESYS, TwinCAT, Beremiz) instead of .st files |",
         f"| `{TAGS_FILE}` | every Modbus register, bit and slot field, and every CAN signal: "
         f"{', '.join(TAG_COLUMNS)} |",
         f"| `{NOTE_FILE}` | this note |",
