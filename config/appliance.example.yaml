@@ -358,8 +358,8 @@ locator:
   global_search:
     # A rock slipped out of its search box is looked for in the whole image (gangue match, bench); not by the service.
     enabled: true
-    # 2 places: the coarse search's best guess and one more, within a locate's time each.
-    max_places: 2
+    # 4 places: the coarse search's best guesses; a wrong place costs one copy's matching, the right one a locate.
+    max_places: 4
 
 # --- PLC link --------------------------------------------------------------------------------------
 plc:

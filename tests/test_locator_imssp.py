@@ -595,3 +595,51 @@ def test_a_reduced_network_scale_maps_its_keypoints_back_and_still_finds_the_roc
     result = reduced.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
     assert result.found and result.polygon is not None, result.reason
     assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0
+
+
+# A zoomed-out sorting view (1 mm/px: 1.44 x 1.08 m) with rocks all over it: the box is where the tracker
+# predicted the target, which slipped half a metre along the belt.
+WIDE_CAM = CameraModel.looking_down((1440, 1080), (0.0, 0.0), 1.0, tilt_deg=(2.0, 1.0))
+
+
+def render_slipped(
+    renderer: SceneRenderer, seed: int, turn_deg: float, absent: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+    """Recognition image + outline, the wide sorting image with the target 0.5 m from its prediction (or
+    without it: picked), its true outline there and the search box around the prediction."""
+    rng = np.random.default_rng(seed)
+    factory = RockFactory(seed)
+    rock = factory.make("gangue", 1, size_mm=160)
+    rec_cam = CameraModel.looking_down(RECOGNITION_SIZE, (0.0, 0.0), RECOGNITION_MM_PER_PX)
+    rec, polygon = recognition_view(renderer, rec_cam, rock, Pose2D(0, 0, 15), [], 0.0, Lighting(), rng)
+    others = [
+        (factory.make(kind, 2 + i, size_mm=float(rng.uniform(90, 170))), Pose2D(x, y, float(rng.uniform(0, 360))))
+        for i, (kind, x, y) in enumerate(
+            [("coal", -250, -20), ("gangue", -420, 280), ("coal", -80, 330), ("gangue", 30, -300), ("coal", 520, -330)]
+        )
+    ]
+    pose = Pose2D(250, 40, 15 + turn_deg)
+    rocks = others if absent else [(rock, pose), *others]
+    sort = renderer.render(WIDE_CAM, rocks, 0.0, Lighting(gain=0.9, gamma=1.1, noise_sigma=2.0), rng)
+    truth = WIDE_CAM.world_to_image(pose.transform(rock.outline_mm))
+    predicted = WIDE_CAM.world_to_image(np.array([[pose.x_mm - 500.0, pose.y_mm]]))
+    return rec, polygon, sort, truth, box_around(predicted, half=180)
+
+
+def test_a_rock_half_a_metre_from_its_box_is_found_by_the_global_search_with_its_pose(
+    imssp: Locator, renderer: SceneRenderer
+) -> None:
+    rec, polygon, sort, truth, box = render_slipped(renderer, 8, 130)
+    result = imssp.locate(rec, polygon, sort, box, RECOGNITION_MM_PER_PX / 1.0)
+    assert result.found and result.elsewhere and result.homography is not None, result.summary()
+    # The pose: the recognition outline carried by the homography lies on the true outline.
+    placed = cv2.perspectiveTransform(polygon.reshape(-1, 1, 2).astype(np.float64), result.homography).reshape(-1, 2)
+    assert np.abs(placed - truth).max() < 3.0
+
+
+def test_the_global_search_does_not_find_a_rock_that_is_not_in_the_image(
+    imssp: Locator, renderer: SceneRenderer
+) -> None:
+    rec, polygon, sort, _, box = render_slipped(renderer, 7, 0, absent=True)
+    result = imssp.locate(rec, polygon, sort, box, RECOGNITION_MM_PER_PX / 1.0)
+    assert not result.found, result.summary()

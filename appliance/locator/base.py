@@ -124,7 +124,7 @@ class Locator(ABC):
         t0 = time.perf_counter()
         found: LocateResult | None = None
         for box in self._propose(prepared, sorting, search_box, scale_hint)[: gs.max_places]:
-            got = self._locate_in(prepared, sorting, box, scale_hint)
+            got = self._locate_place(prepared, sorting, box, scale_hint)
             if got.found:
                 found = got
                 break
@@ -143,6 +143,12 @@ class Locator(ABC):
         if search_box is None or tuple(search_box) == (0, 0, w, h):
             return []
         return [(0, 0, w, h)]
+
+    def _locate_place(
+        self, prepared: PreparedTarget, sorting: np.ndarray, box: Box, scale_hint: float | None
+    ) -> LocateResult:
+        """Backend hook: locate in a place the coarse search proposed (default: as in the search box)."""
+        return self._locate_in(prepared, sorting, box, scale_hint)
 
     def match_stage(
         self,

@@ -20,6 +20,7 @@ matcher before the next copy is tried. When no copy gives a verified target, the
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -33,7 +34,7 @@ from appliance.locator.base import Locator
 from appliance.locator.classical import ClassicalLocator
 from appliance.locator.geometry import robust_homography, unscale_points
 from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, LocatorSettings, MatchRefineSettings
-from appliance.locator.types import Box, MatchSet, PreparedTarget
+from appliance.locator.types import Box, LocateResult, MatchSet, PreparedTarget
 from appliance.models.runtime import MIN_IMAGE_SIDE, Features, OnnxSettings, load_models
 
 # Copies this near the nearest one's turn rank by evidence, not angle: near half-way the farther one can match better.
@@ -41,11 +42,17 @@ TURN_TIE_DEG = 15.0
 # Cosine similarity a mutual nearest neighbour needs as turn evidence: low enough for harsh light, blur and JPEG.
 TURN_MIN_SIMILARITY = 0.7
 # Pairs one similarity must explain for the coarse whole-image search to propose a place (the fine search there
-# verifies it as any box): below this a fit among the whole image's clutter is chance.
+# verifies it as any box): below this a fit among the clutter is chance.
 PLACE_MIN_EVIDENCE = 6
-# The global search's resolution (of the network scale, both images): half finds the place of a rock slipped a few
-# hundred mm in a tenth of a second; the turn probes' windows and budget are too small for the whole image's clutter.
+# Places of the coarse search's vote whose pairs are fitted: the true place is among the strongest few even where
+# look-alike clutter outvotes it, and each fit costs well under a millisecond.
+PLACE_PEAKS = 5
+# The global search's resolution (of the network scale, both images): half keeps the descriptors of a rock slipped
+# a metre (zoomed out: a third of its recognised size) apart from the belt's; the turn probes' windows and budget
+# are too small for the whole image's clutter.
 COARSE_SCALE = 0.5
+# Tile side (network px) of the whole sorting image in the coarse search: each tile gets the extractor's top-K.
+COARSE_TILE_PX = 400
 
 
 @dataclass(frozen=True)
@@ -139,6 +146,7 @@ class ImsspLocator(Locator):
         self.onnx = self._onnx_settings(settings)
         self.models = load_models(settings=self.onnx)  # verifies sha256 of every model file
         self.second_opinion = self._open_second_opinion(settings)
+        self._place_locator: ImsspLocator | None = None  # the places' locator (:meth:`_locate_place`)
 
     def _open_second_opinion(self, settings: LocatorSettings) -> Locator | None:
         """The classical locator asked when the networks find nothing (``locator.imssp.second_opinion``): it
@@ -449,37 +457,108 @@ class ImsspLocator(Locator):
     def _propose(
         self, prepared: PreparedTarget, sorting: np.ndarray, search_box: Box | None, scale_hint: float | None
     ) -> list[Box]:
-        """Where the target may be when it is not in ``search_box``: the whole image and every turned copy
-        at COARSE_SCALE (whole copies, the large top-K graph: the rock is a small part of the image), each
-        copy's mutual nearest neighbours and the similarity that explains most of them; a copy explaining at
-        least PLACE_MIN_EVIDENCE pairs proposes a box around where it puts the target, the size of the search
-        box (twice the target's extent without one), the best copies first, one box per place."""
+        """Where the target may be when it is not in ``search_box``, best first: every turned copy at
+        COARSE_SCALE (:meth:`_coarse`) against the whole sorting image resampled to match (:meth:`_coarse_sorting`).
+        Each copy keypoint's most similar sorting keypoint votes for where the target's centre would be, by the
+        copy's turn and the scale hint; at each of the PLACE_PEAKS strongest places the votes cast there are
+        explained by one similarity transform (RANSAC, per copy). A place where it explains at least
+        PLACE_MIN_EVIDENCE pairs proposes a box around the target's centre that transform gives, the size of
+        the search box (twice the target's extent without one), the most explained first, one box per place."""
         copies: TurnedCopies = prepared.features
+        hint = scale_hint if scale_hint is not None and scale_hint > 0 else 1.0
+        fs, dst, f = self._coarse_sorting(sorting, copies.network_scale, scale_hint)
         h, w = sorting.shape[:2]
-        f = copies.network_scale * COARSE_SCALE  # network px per sorting px
-        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
-            f /= scale_hint
-        f = min(f, self.imssp.max_crop_side_px / max(h, w))
-        small = cv2.resize(sorting, (max(32, round(w * f)), max(32, round(h * f))), interpolation=cv2.INTER_AREA)
-        extractor = self.models.extractor
-        fs = extractor.extract(self._enhance(small), top_k=extractor.top_k_max, pad=True)
-        dst = unscale_points(fs.keypoints, small.shape[1] / w, small.shape[0] / h)
-        places: list[tuple[int, np.ndarray]] = []
+        centre = prepared.polygon.astype(np.float64).mean(axis=0)
+        extent = max(8.0, float(np.ptp(prepared.polygon, axis=0).max()) * hint)  # the target's side, sorting px
+        cell = extent / 8
+        votes = np.zeros((int(h / cell) + 1, int(w / cell) + 1), np.float32)
+        cast = []
         for t in self._coarse(copies):
-            i0, i1 = _mutual_pairs(t.features.descriptors @ fs.descriptors.T)
-            count, _, m = _turn_evidence(t.keypoints_original[i0], dst[i1], 3.0 / f)
-            if m is not None and count >= PLACE_MIN_EVIDENCE:
-                places.append((count, _place(prepared.polygon.astype(np.float64), m).mean(axis=0)))
+            sim = t.features.descriptors @ fs.descriptors.T
+            if not sim.size:
+                continue
+            i1 = sim.argmax(axis=1)
+            i0 = np.flatnonzero(sim[np.arange(len(i1)), i1] > TURN_MIN_SIMILARITY)
+            i1 = i1[i0]
+            m, _ = turn_matrix(t.angle_deg, 1, 1)
+            at = dst[i1] + (centre - t.keypoints_original[i0]) @ (hint * m[:, :2]).T  # the centre each pair puts
+            cast.append((t, i0, i1, at))
+            g = np.floor(at / cell).astype(np.intp)
+            inside = (g[:, 0] >= 0) & (g[:, 0] < votes.shape[1]) & (g[:, 1] >= 0) & (g[:, 1] < votes.shape[0])
+            np.add.at(votes, (g[inside, 1], g[inside, 0]), 1.0)
+        votes = np.asarray(cv2.GaussianBlur(votes, (0, 0), 1.0), np.float32)
+        places: list[tuple[int, np.ndarray]] = []
+        reach = int(np.ceil(extent / cell))
+        for _ in range(PLACE_PEAKS):
+            y, x = np.unravel_index(int(np.argmax(votes)), votes.shape)
+            if votes[y, x] <= 0:
+                break
+            votes[max(0, y - reach) : y + reach + 1, max(0, x - reach) : x + reach + 1] = 0
+            peak = np.array([(x + 0.5) * cell, (y + 0.5) * cell])
+            best: tuple[int, np.ndarray | None] = (0, None)
+            for t, i0, i1, at in cast:
+                near = np.hypot(*(at - peak).T) < extent / 3
+                if near.sum() >= 3:
+                    count, _, fit = _turn_evidence(t.keypoints_original[i0[near]], dst[i1[near]], 3.0 / f)
+                    if fit is not None and count > best[0]:
+                        best = (count, fit)
+            if best[1] is not None and best[0] >= PLACE_MIN_EVIDENCE:
+                places.append((best[0], _place(centre[None], best[1])[0]))
         if search_box is not None:
             side = max(search_box[2] - search_box[0], search_box[3] - search_box[1])
         else:
-            side = int(2 * np.ptp(prepared.polygon, axis=0).max() * (scale_hint or 1.0))
+            side = int(2 * extent)
         boxes: list[Box] = []
         for _, c in sorted(places, key=lambda p: -p[0]):
             box = (int(c[0] - side / 2), int(c[1] - side / 2), int(c[0] + side / 2), int(c[1] + side / 2))
             if all(abs(box[0] - b[0]) > side / 2 or abs(box[1] - b[1]) > side / 2 for b in boxes):
                 boxes.append(box)
         return boxes
+
+    def _locate_place(
+        self, prepared: PreparedTarget, sorting: np.ndarray, box: Box, scale_hint: float | None
+    ) -> LocateResult:
+        """A place the coarse search proposed: the normal locate and verification with the copy nearest the turn
+        estimate only and without the slow fallbacks (every copy at full resolution, the second opinion). The
+        coarse search has found the rock's features there, so a place either gives a verified target at that
+        copy or is a wrong place, which then costs one copy's matching instead of every fallback."""
+        if self._place_locator is None:
+            quick = copy.copy(self)
+            quick.imssp = replace(self.imssp, turn_probe_fallback=False, rotation_candidates=1)
+            quick.second_opinion = None
+            self._place_locator = quick
+        return self._place_locator._locate_in(prepared, sorting, box, scale_hint)
+
+    def _coarse_sorting(
+        self, sorting: np.ndarray, network_scale: float, scale_hint: float | None
+    ) -> tuple[Features, np.ndarray, float]:
+        """The whole sorting image as the coarse search sees it: resampled so the target appears as in the coarse
+        copies (at most ``max_crop_side_px`` a side), enhanced, and extracted in tiles of about COARSE_TILE_PX,
+        each with the large graph's whole top-K (one top-K over the whole image leaves a small rock among many
+        only a few dozen keypoints). Returns the features, their keypoints in sorting px and the network px per
+        sorting px."""
+        h, w = sorting.shape[:2]
+        f = network_scale * COARSE_SCALE
+        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
+            f /= scale_hint
+        f = min(f, self.imssp.max_crop_side_px / max(h, w))
+        small = cv2.resize(sorting, (max(32, round(w * f)), max(32, round(h * f))), interpolation=cv2.INTER_AREA)
+        image = self._enhance(small)
+        sh, sw = image.shape[:2]
+        extractor = self.models.extractor
+        rows, cols = max(1, round(sh / COARSE_TILE_PX)), max(1, round(sw / COARSE_TILE_PX))
+        points, descriptors = [], []
+        for r in range(rows):
+            for c in range(cols):
+                # Tiles overlap by the network's stride, so no keypoint is lost to a tile's border.
+                y0, y1 = max(0, r * sh // rows - 32), min(sh, (r + 1) * sh // rows + 32)
+                x0, x1 = max(0, c * sw // cols - 32), min(sw, (c + 1) * sw // cols + 32)
+                tile = extractor.extract(image[y0:y1, x0:x1], top_k=extractor.top_k_max, pad=True)
+                points.append(tile.keypoints + np.array([x0, y0], np.float32))
+                descriptors.append(tile.descriptors)
+        kp = np.concatenate(points)
+        fs = Features(kp, np.ones(len(kp), np.float32), np.concatenate(descriptors), (sw, sh))
+        return fs, unscale_points(kp, sw / w, sh / h), min(sw / w, sh / h)
 
     def _coarse(self, copies: TurnedCopies) -> list[TurnedFeatures]:
         """Every turned copy at COARSE_SCALE, whole, extracted on first use and kept with the target."""

@@ -257,7 +257,10 @@ class GlobalSearchSettings:
         "box)",
     )
     max_places: int = setting(
-        2, doc="Places of the coarse search searched like the box, best first (each costs about one locate)", min=1
+        4,
+        doc="Places of the coarse search searched, best first, each with the normal locate and verification on "
+        "the copy nearest the turn estimate, without its slow fallbacks (a wrong place costs one copy's matching)",
+        min=1,
     )
 
 
