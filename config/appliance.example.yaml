@@ -355,6 +355,9 @@ locator:
     similarity_fallback: true
     # 0.5 texture correlation: found targets agree 0.58-1.00, other rocks that a few matches agree on 0.01-0.21.
     min_appearance: 0.5
+    # A quarter: GD-OC's rocks under others (30-60 % hidden) show 0.3 and more, another rock's place under 0.1; rocks
+    # showing a quarter or more of themselves gave grasps within 3 mm and 1.2 deg (reason occluded below it).
+    min_visible_fraction: 0.25
   global_search:
     # A rock slipped out of its search box is looked for in the whole image (gangue match, bench); not by the service.
     enabled: true

@@ -137,6 +137,7 @@ registers:
       - {code: 12, name: few_matches, description: "Not found: too few feature matches"}
       - {code: 13, name: few_inliers, description: "Not found: too few matches agree on one position"}
       - {code: 14, name: empty_search_region, description: "Not found: the search region lies outside the sorting image, or too little of it inside"}
+      - {code: 15, name: occluded, description: "Not found: the rock lies mostly under others, too little of it visible to trust the grasp (locator.geometry.min_visible_fraction)"}
       - {code: 20, name: outbox_full, description: "A located target dropped: the outbox overflowed (fault bit targets_dropped)"}
       - {code: 21, name: too_old, description: "A located target dropped: it had passed the robot before it could be written (fault bit targets_dropped)"}
       - {code: 100, name: fault_config, description: "Fault bit config raised"}

@@ -15,7 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.locator.fit import elapsed_ms, fit_matches
+from appliance.locator.fit import OCCLUDED, elapsed_ms, fit_matches
 from appliance.locator.settings import GuidedMatchSettings, LocatorSettings, MatchRefineSettings
 from appliance.locator.types import Box, LocateResult, MatchSet, MatchStage, PreparedTarget
 
@@ -195,7 +195,8 @@ class Locator(ABC):
         spent = elapsed_ms(t0)
         # The time is the sum: the second opinion runs only after the primary matching has failed.
         timings = {**result.timings_ms, "second_opinion": spent, "total": result.timings_ms.get("total", 0.0) + spent}
-        if other.found:
+        # A target it sees partly hidden (occluded) says more than the primary's lack of evidence: its reason stands.
+        if other.found or (other.reason == OCCLUDED and result.reason != OCCLUDED):
             return replace(other, timings_ms=timings, second_opinion=True)
         return replace(result, timings_ms=timings)
 

@@ -11,8 +11,9 @@ import time
 import numpy as np
 
 from appliance.locator.geometry import (
+    Appearance,
     HomographyFit,
-    appearance_agreement,
+    appearance,
     fit_homography,
     project,
     refine_matches_ncc,
@@ -70,10 +71,10 @@ def fit_matches(
         timings["refine"] = elapsed_ms(t2)
     if with_guided is not None:
         fit = one_to_one(fit, with_guided.pairs)
-    appearance = None
+    looks: Appearance | None = None
     if fit.reason is None and fit.homography is not None and geometry.min_appearance > 0:
         t3 = time.perf_counter()
-        appearance = appearance_agreement(prepared.grey32, polygon, sorting, fit.homography)
+        looks = appearance(prepared.grey32, polygon, sorting, fit.homography, geometry.min_appearance)
         timings["appearance"] = elapsed_ms(t3)
     timings["total"] = stage.ms + elapsed_ms(t1)
 
@@ -102,7 +103,8 @@ def fit_matches(
             all_dst=all_dst,
             model=fit.model,
             axis=axis,
-            appearance=appearance,
+            appearance=None if looks is None else looks.score,
+            visible=None if looks is None else looks.visible,
         )
 
     if fit.reason is not None or fit.homography is None:
@@ -111,10 +113,39 @@ def fit_matches(
     centre = outline.mean(axis=0)
     if not (0 <= centre[0] < w and 0 <= centre[1] < h):
         return result(False, "outside_view", outline)
-    if appearance is not None and appearance < geometry.min_appearance:
-        # Matches that agree on a transform, on a rock that does not look like the target: another rock.
-        return result(False, "appearance", outline)
+    refused = None if looks is None else appearance_verdict(looks, geometry)
+    if refused is not None:
+        return result(False, refused, outline)
     return result(True, None, outline)
+
+
+OCCLUDED = "occluded"  # the refusal of a target too little of which is visible to trust its grasp
+# Fewer agreeing cells than this are no evidence that any part of the target is there: on another rock, up to 2 of
+# 50 cells agree by chance.
+VISIBLE_MIN_CELLS = 4
+# This many cells that do not agree but find their texture a few pixels off show a transform right on one part of the
+# target only (one such cell turns up by chance on an occluded rock now and then, two do not).
+MISPLACED_MIN_CELLS = 2
+# Below this visible fraction the agreeing cells are too few to tell a buried target from another rock (the least
+# geometry.min_visible_fraction).
+OCCLUDED_MIN_VISIBLE = 0.1
+
+
+def appearance_verdict(looks: Appearance, geometry: GeometrySettings) -> str | None:
+    """The appearance check's refusal (None: the fit passes it). The target passes when its outline as a whole
+    looks like it; otherwise when the part of it that is visible does: at least ``min_visible_fraction`` of the
+    outline's cells agree, each on its own (another rock lying on the rest), and the rest is not the target's own
+    texture a few pixels off (a transform right on one part of it only). Less of it visible, but enough to show that
+    it is there, is refused as ``occluded`` (a grasp carried from so small a part is not to be trusted); nothing
+    visible, or a part misplaced, as ``appearance``."""
+    if looks.score is None or looks.score >= geometry.min_appearance:
+        return None
+    visible = looks.visible or 0.0
+    if looks.agreeing < VISIBLE_MIN_CELLS or visible < OCCLUDED_MIN_VISIBLE or looks.misplaced >= MISPLACED_MIN_CELLS:
+        return "appearance"
+    if visible >= geometry.min_visible_fraction:
+        return None
+    return OCCLUDED
 
 
 def refine_fit(

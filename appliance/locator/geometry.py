@@ -5,7 +5,7 @@ Shared by every matching backend so that the same checks guard whatever reaches 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -250,6 +250,33 @@ def check_homography(h: np.ndarray, settings: GeometrySettings, target_polygon: 
 APPEARANCE_FINE_SIGMA_PX = 1.0
 APPEARANCE_COARSE_SIGMA_PX = 6.0
 APPEARANCE_MIN_PIXELS = 200  # fewer target pixels in view: nothing to compare, the check abstains
+# The outline is judged part by part on square cells this many coarse sigmas a side (24 recognition px at the
+# finest detail): each holds a few dozen independent texture grains, so another rock's cell correlates well below
+# any threshold that the target's own cells pass.
+APPEARANCE_CELL_SIGMAS = 4.0
+APPEARANCE_CELL_FILL = 0.5  # a cell is judged when at least this much of it lies inside the (eroded) outline, in view
+# A cell whose recognition texture carries less than this fraction of the outline's mean band-passed energy is
+# featureless there (a smooth face, a highlight): it can tell nothing and is not judged.
+APPEARANCE_CELL_MIN_ENERGY = 0.1
+# A cell that does not agree where the fit puts it, but whose texture correlates this well within half a cell of it,
+# shows the target misplaced there (chance peaks over another rock stay below it in all but one cell of a hundred).
+APPEARANCE_MISPLACED_NCC = 0.6
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """The appearance check's measurements under a fit. ``score``: the texture correlation over the whole
+    outline. ``visible``: the fraction of the outline's judged cells (by area) whose own correlation reaches the
+    cell threshold (measured where the whole outline does not): where another rock lies on the target, its cells
+    there do not agree and the rest do.
+    ``cells``: how many cells were judged, ``agreeing``: how many of them agree; ``misplaced``: of the cells wholly
+    inside that do not agree, how many find their texture within half a cell. None: too little in view."""
+
+    score: float | None
+    visible: float | None = None
+    cells: int = 0
+    agreeing: int = 0
+    misplaced: int = 0
 
 
 def appearance_agreement(
@@ -261,12 +288,26 @@ def appearance_agreement(
     by chance; None when too little of the target is in view to tell. Band-passed, so gain, offset and
     gradients of the light between the cameras do not count; 1-3 ms on this 2-core VM (only the target's box).
     ``recognition_grey``: float32 single channel; ``sorting``: the sorting frame (BGR or grey)."""
+    return appearance(recognition_grey, polygon, sorting, h).score
+
+
+def appearance(
+    recognition_grey: np.ndarray,
+    polygon: np.ndarray,
+    sorting: np.ndarray,
+    h: np.ndarray,
+    cell_threshold: float | None = None,
+) -> Appearance:
+    """The whole outline's texture correlation (:func:`appearance_agreement`) and, with ``cell_threshold`` where
+    the whole outline correlates less, the same correlation on each cell of a grid over the outline
+    (APPEARANCE_CELL_SIGMAS coarse sigmas a side): the visible fraction is the area of the cells that reach
+    ``cell_threshold`` over the area of those judged."""
     poly = np.asarray(polygon, np.float64).reshape(-1, 2)
     rh, rw = recognition_grey.shape[:2]
     x0, y0 = np.maximum(np.floor(poly.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(poly.max(axis=0)).astype(int) + 1, [rw, rh])
     if x1 - x0 < 8 or y1 - y0 < 8:
-        return None
+        return Appearance(None)
     # The sorting side: only the box around the projected outline is converted (the frame is 1.5 Mpx).
     outline = project(h, poly)
     sh, sw = sorting.shape[:2]
@@ -274,10 +315,69 @@ def appearance_agreement(
     bx0, by0 = np.maximum(np.floor(outline.min(axis=0)).astype(int) - pad, 0)
     bx1, by1 = np.minimum(np.ceil(outline.max(axis=0)).astype(int) + pad, [sw, sh])
     if bx1 - bx0 < 8 or by1 - by0 < 8:
-        return None
+        return Appearance(None)
+    # Sorting pixels per recognition pixel at the centre: where the sorting image is coarser, its finest detail
+    # is 1 / scale recognition pixels wide, so both images are compared at that detail.
+    c = poly.mean(axis=0)
+    p = project(h, c + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    scale = float(np.sqrt(abs(np.linalg.det(np.stack([p[1] - p[0], p[2] - p[0]])))))
+    fine = APPEARANCE_FINE_SIGMA_PX * max(1.0, 1.0 / max(scale, 1e-6))
+    coarse = max(APPEARANCE_COARSE_SIGMA_PX, 4.0 * fine)
+
+    def band(img: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(img, (0, 0), fine) - cv2.GaussianBlur(img, (0, 0), coarse)
+
+    box = (int(x0), int(y0), int(x1), int(y1))
+    back, seen = _taken_back(sorting, h, outline, box, pad)
+    mask = np.zeros(back.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(poly - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)], 1)
+    inner = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    keep = (inner > 0) & (seen > 0)
+    if keep.sum() < APPEARANCE_MIN_PIXELS:
+        return Appearance(None)
+    ba, bb = band(np.ascontiguousarray(recognition_grey[y0:y1, x0:x1], np.float32)), band(back)
+    a = ba[keep].astype(np.float64)
+    b = bb[keep].astype(np.float64)
+    a -= a.mean()
+    b -= b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    if den < 1e-6 * len(a):
+        return Appearance(None)  # featureless on one side: nothing to compare
+    score = float((a * b).sum() / den)
+    if cell_threshold is None or score >= cell_threshold:
+        return Appearance(score)  # the whole outline agrees: its cells are not asked
+    side = round(APPEARANCE_CELL_SIGMAS * coarse)
+    looks, grid = _cells(ba, bb, keep, score, side, cell_threshold)
+    if looks.visible is None:
+        return looks
+    # Where the part that does not agree lies: under something else, or the target's own texture a few pixels off
+    # (a transform right on one part of it only). Searched up to half a cell around, in a box taken back that much
+    # larger (each pixel taken back is the same whatever the box).
+    k = side // 2
+    reach = pad + int(np.ceil(k * max(scale, 1.0))) + 1  # sorting px
+    wide, _ = _taken_back(sorting, h, outline, (box[0] - k, box[1] - k, box[2] + k, box[3] + k), reach)
+    misplaced = 0
+    bw = band(wide)
+    for cy, cx in zip(*np.nonzero(grid), strict=True):
+        y, x = cy * side, cx * side
+        window, template = bw[y : y + side + 2 * k, x : x + side + 2 * k], ba[y : y + side, x : x + side]
+        peak = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+        misplaced += int(peak.max() >= APPEARANCE_MISPLACED_NCC)
+    return replace(looks, misplaced=misplaced)
+
+
+def _taken_back(
+    sorting: np.ndarray, h: np.ndarray, outline: np.ndarray, box: tuple[int, int, int, int], pad: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sorting image around ``outline`` (its box grown by ``pad`` sorting px, grey float32) taken back by ``h``
+    onto the recognition ``box`` (x0, y0, x1, y1), and where it was in view (uint8 1)."""
+    sh, sw = sorting.shape[:2]
+    bx0, by0 = np.maximum(np.floor(outline.min(axis=0)).astype(int) - pad, 0)
+    bx1, by1 = np.minimum(np.ceil(outline.max(axis=0)).astype(int) + pad, [sw, sh])
     region = sorting[by0:by1, bx0:bx1]
     grey = cv2.cvtColor(region, cv2.COLOR_BGR2GRAY) if region.ndim == 3 else region
     grey = np.ascontiguousarray(grey, np.float32)
+    x0, y0, x1, y1 = box
     # Recognition box pixel p -> sorting region pixel: shift(-bx0, -by0) . H . shift(x0, y0).
     m = (
         np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64)
@@ -288,32 +388,41 @@ def appearance_agreement(
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     back = cv2.warpPerspective(grey, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
     seen = cv2.warpPerspective(np.ones_like(grey, np.uint8), m, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
-    mask = np.zeros((size[1], size[0]), np.uint8)
-    cv2.fillPoly(mask, [np.round(poly - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)], 1)
-    inner = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
-    keep = (inner > 0) & (seen > 0)
-    if keep.sum() < APPEARANCE_MIN_PIXELS:
-        return None
-    # Sorting pixels per recognition pixel at the centre: where the sorting image is coarser, its finest detail
-    # is 1 / scale recognition pixels wide, so both images are compared at that detail.
-    c = poly.mean(axis=0)
-    p = project(h, c + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
-    scale = float(np.sqrt(abs(np.linalg.det(np.stack([p[1] - p[0], p[2] - p[0]])))))
-    fine = APPEARANCE_FINE_SIGMA_PX * max(1.0, 1.0 / max(scale, 1e-6))
-    coarse = max(APPEARANCE_COARSE_SIGMA_PX, 4.0 * fine)
-    rec = np.ascontiguousarray(recognition_grey[y0:y1, x0:x1], np.float32)
+    return back, seen
 
-    def band(img: np.ndarray) -> np.ndarray:
-        return cv2.GaussianBlur(img, (0, 0), fine) - cv2.GaussianBlur(img, (0, 0), coarse)
 
-    a = band(rec)[keep].astype(np.float64)
-    b = band(back)[keep].astype(np.float64)
-    a -= a.mean()
-    b -= b.mean()
-    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
-    if den < 1e-6 * len(a):
-        return None  # featureless on one side: nothing to compare
-    return float((a * b).sum() / den)
+def _cells(
+    a: np.ndarray, b: np.ndarray, keep: np.ndarray, score: float, side: int, threshold: float
+) -> tuple[Appearance, np.ndarray]:
+    """Per square cell of ``side`` px: the zero-mean correlation of the band-passed textures ``a`` and ``b`` over
+    its pixels in ``keep``; the visible fraction of the judged cells (see :class:`Appearance`), and the cells
+    (a bool grid) that are judged, wholly inside ``keep`` and do not agree."""
+    h, w = keep.shape
+    ny, nx = -(-h // side), -(-w // side)
+    shape = (ny * side, nx * side)
+
+    def sums(img: np.ndarray) -> np.ndarray:  # per-cell sums over the kept pixels, (ny, nx)
+        out = np.zeros(shape, np.float64)
+        out[:h, :w] = np.where(keep, img, 0.0)
+        return out.reshape(ny, side, nx, side).sum(axis=(1, 3))
+
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    n = sums(np.ones_like(a64))
+    sa, sb = sums(a64), sums(b64)
+    saa, sbb, sab = sums(a64 * a64), sums(b64 * b64), sums(a64 * b64)
+    var_a = saa - sa * sa / np.maximum(n, 1)
+    var_b = sbb - sb * sb / np.maximum(n, 1)
+    cov = sab - sa * sb / np.maximum(n, 1)
+    mean_energy = float(var_a.sum() / max(n.sum(), 1))
+    judged = (n >= APPEARANCE_CELL_FILL * side * side) & (var_a > APPEARANCE_CELL_MIN_ENERGY * mean_energy * n)
+    if not judged.any():
+        return Appearance(score), np.zeros_like(judged)
+    den = np.sqrt(np.maximum(var_a, 0.0) * np.maximum(var_b, 0.0))
+    # A cell flat on the sorting side (under something smooth, or saturated) does not agree.
+    ncc = np.divide(cov, den, out=np.zeros_like(cov), where=den > 1e-6 * np.maximum(n, 1))
+    agree = judged & (ncc >= threshold)
+    visible = float(n[agree].sum() / n[judged].sum())
+    return Appearance(score, visible, int(judged.sum()), int(agree.sum())), judged & ~agree & (n == side * side)
 
 
 def unscale_points(points: np.ndarray, fx: float, fy: float | None = None) -> np.ndarray:

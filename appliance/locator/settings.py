@@ -70,6 +70,15 @@ class GeometrySettings:
         min=0,
         max=1,
     )
+    # Rocks lying on the target hide part of it: the part still visible must look like it, cell by cell.
+    min_visible_fraction: float = setting(
+        0.25,
+        doc="Where the outline as a whole agrees less than min_appearance, the fraction of it (by cells, each "
+        "agreeing at min_appearance) that must look like the target: a rock partly under others is found from the "
+        "part that is visible; less visible: not found (reason 'occluded'); 1: the whole outline must agree",
+        min=0.1,
+        max=1,
+    )
     similarity_fallback: bool = setting(
         True,
         doc="A homography refused for its shape (perspective, anisotropic) is replaced by a robust similarity "

@@ -65,12 +65,21 @@ class LocateResult:
     all_src: np.ndarray | None = None  # every recognition keypoint (px)
     all_dst: np.ndarray | None = None  # every sorting keypoint (px, full image)
     model: str = "homography"  # "similarity" when a homography refused for its shape was replaced
-    second_opinion: bool = False  # the result is the second opinion's (the primary matching found nothing)
+    second_opinion: bool = False  # the result is the second opinion's (the primary found nothing, or it saw occluded)
     elsewhere: bool = False  # found outside the search box, at a place the global search proposed
     appearance: float | None = None  # geometry.appearance_agreement under the fit; None: not measured
+    visible: float | None = None  # the fraction of its cells that agree where the whole does not (geometry.Appearance)
     # The recognition rectangle's long side carried by the homography (2 sorting px: centre, a point along it): the
     # direction the grasp rectangle follows where two rectangles are nearly as small (belt_geometry.RECT_AREA_TIE).
     axis: np.ndarray | None = None
+
+    @property
+    def detail(self) -> str:
+        """What a refusal's text says beyond its reason (the service's failed/<id>.reason): how much of an
+        occluded target's outline is visible."""
+        if self.reason == "occluded" and self.visible is not None:
+            return f"{100 * self.visible:.0f} % of its outline visible"
+        return ""
 
     def summary(self) -> dict[str, object]:
         """The JSON of ``gangue match --json``: sorting-image pixels, milliseconds."""
@@ -87,6 +96,7 @@ class LocateResult:
             "second_opinion": self.second_opinion,
             "elsewhere": self.elsewhere,
             "appearance": None if self.appearance is None else round(self.appearance, 3),
+            "visible": None if self.visible is None else round(self.visible, 3),
             "keypoints": list(self.keypoints),
             "ms": round(self.timings_ms.get("total", 0.0), 2),
             "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},

@@ -911,7 +911,7 @@ class Service:
         result: LocateResult = self.locator.locate_prepared(prepared, frame.image, box, hint)
         self._m_stage.observe(time.monotonic() - t_match, "match")
         if not result.found or result.polygon is None:
-            self._not_found(target.target_id, str(result.reason), result.inliers, **seen)
+            self._not_found(target.target_id, str(result.reason), result.inliers, result.detail, **seen)
             return
         pose: GraspPose = self.geometry.grasp_from_polygon(result.polygon, result.axis)
         predicted = self.tracker.predicted_xy(tracked, count)

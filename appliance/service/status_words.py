@@ -64,6 +64,7 @@ WIRE_COUNTERS = (
     "not_found_few_matches",
     "not_found_few_inliers",
     "not_found_empty_search_region",
+    "not_found_occluded",
 )
 NOT_FOUND_CODE = "not_found"  # the code of a locator reason the map has no code of its own for
 
