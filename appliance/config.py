@@ -6,7 +6,7 @@ there, so the two cannot drift apart.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,6 +24,8 @@ from appliance.tracker import TrackingSettings
 from drivers.camera.base import registry as camera_registry
 from drivers.camera.settings import CameraSettings, camera_settings_errors
 from drivers.encoder.base import registry as encoder_registry
+from drivers.encoder.plc_server import BACKEND as PLC_SERVER_ENCODER
+from drivers.encoder.plc_server import own_server
 from drivers.encoder.settings import EncoderSettings
 from drivers.opcua.settings import OpcUaSettings
 from drivers.plc.base import registry as plc_registry
@@ -244,6 +246,8 @@ def config_from_dict(
             errors.append(error)
     if errors or config is None:
         raise ConfigError.combine(errors)
+    if own_server(config.encoder, config.plc):  # the count is the PLC's writes into this server: stamp them
+        config = replace(config, encoder=replace(config.encoder, backend=PLC_SERVER_ENCODER))
     return config
 
 
@@ -306,6 +310,7 @@ def _cross_check(config: _Checked, file: str) -> list[Check]:
             "whose seq repeats it)"
         )
         out.append((keys, ConfigError(file, keys[0], why)))
+    out.extend(_plc_server_encoder_check(config.encoder, config.plc, file))
     out.extend(((k,), e) for k, e in mqtt_settings_errors(config.telemetry.mqtt, file))
     lo, hi = config.locator.geometry.scale_range
     if not 0 < lo < hi:
@@ -315,6 +320,56 @@ def _cross_check(config: _Checked, file: str) -> list[Check]:
         if not 0 <= code <= 0xFFFF:
             error = ConfigError(file, f"classes.{name}", f"class code must fit 16 bits, got {code}")
             out.append(((f"classes.{name}",), error))
+    return out
+
+
+def _plc_server_encoder_check(enc: EncoderSettings, plc: PlcSettings, file: str) -> list[Check]:
+    """The ``plc_server`` encoder: named, it needs role server; in use (named, or ``modbus`` at the appliance's own
+    server), it runs in the service's process, its latency bound passes the sample filter, and an encoder that
+    names the server reads the map and word order the PLC writes with."""
+    out: list[Check] = []
+    keys: tuple[str, ...]
+    role = plc.modbus.role if plc.backend == "modbus" else None
+    if enc.backend == PLC_SERVER_ENCODER and role != "server":
+        keys = ("encoder.backend", "plc.backend", "plc.modbus.role")
+        now = f"plc.modbus.role {role}" if role else f"plc.backend {plc.backend}"
+        why = (
+            "plc_server takes the count the PLC writes into the appliance's Modbus server: it needs plc.backend "
+            f"modbus and plc.modbus.role server ({now} here)"
+        )
+        out.append((keys, ConfigError(file, keys[0], why)))
+        return out
+    named = own_server(enc, plc)
+    if enc.backend != PLC_SERVER_ENCODER and not named:
+        return out
+    what = (
+        f"encoder.modbus {enc.modbus.host}:{enc.modbus.port} is the appliance's own Modbus server (plc.modbus.role "
+        "server): the samples are the PLC's writes into it (plc_server)"
+        if named
+        else "encoder.backend plc_server: the samples are the PLC's writes into the appliance's Modbus server"
+    )
+    if enc.own_process:
+        keys = ("encoder.own_process", "encoder.backend")
+        why = f"must be false: {what}, stamped in the service's process, where that server runs"
+        out.append((keys, ConfigError(file, keys[0], why)))
+    if enc.plc_write_latency_s > enc.max_sample_uncertainty_s:
+        keys = ("encoder.plc_write_latency_s", "encoder.max_sample_uncertainty_s", "encoder.backend")
+        why = (
+            f"{enc.plc_write_latency_s:g} s exceeds encoder.max_sample_uncertainty_s ({enc.max_sample_uncertainty_s:g}"
+            f" s), and no sample less certain is used: {what}, each at least as uncertain as "
+            "encoder.plc_write_latency_s"
+        )
+        out.append((keys, ConfigError(file, keys[0], why)))
+    if named:
+        differ = {
+            "word_order": enc.modbus.word_order != plc.modbus.word_order,
+            "register_map": enc.modbus.register_map.resolve() != plc.modbus.register_map.resolve(),
+        }
+        for key in (k for k, d in differ.items() if d):
+            mine, theirs = getattr(enc.modbus, key), getattr(plc.modbus, key)
+            keys = (f"encoder.modbus.{key}", f"plc.modbus.{key}")
+            why = f"{mine} differs from plc.modbus.{key} {theirs}: {what}, which it writes by plc.modbus.{key}"
+            out.append((keys, ConfigError(file, keys[0], why)))
     return out
 
 

@@ -77,7 +77,8 @@ tracking:
 
 # --- Encoder source --------------------------------------------------------------------------------
 encoder:
-  # modbus: the PLC's counter register, polled; can: an encoder node sending ENCODER_COUNT frames (config/gangue.dbc).
+  # modbus: the PLC's counter register, polled; can: an encoder node sending ENCODER_COUNT frames (config/gangue.dbc);
+  # plc_server: the count the PLC writes into the appliance's Modbus server (plc.modbus.role server; modbus there means it).
   backend: modbus
   # 200 Hz polling stamps each count to within a few milliseconds at belt speed.
   poll_hz: 200.0
@@ -85,6 +86,8 @@ encoder:
   max_sample_uncertainty_s: 0.0025
   # A frame's count is only as exact as its samples' timestamps: 2.5 mm of travel leaves half the 5 mm grasp budget.
   max_sample_uncertainty_mm: 2.5
+  # plc_server: a write as quick as the others arrives within 2 ms of the PLC's reading (later ones are measured).
+  plc_write_latency_s: 0.002
   # In the service's process: polled from a process of its own, a restart located a target 110 mm off its prediction.
   own_process: false
   modbus:

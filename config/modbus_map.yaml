@@ -113,7 +113,8 @@ registers:
     writer: plc
     description: >-
       Raw belt encoder counter (registers 6 and 7), updated by the PLC at least every scan. Wraps modulo 2**32.
-      The appliance polls it at encoder.poll_hz and timestamps each read.
+      The appliance polls it at encoder.poll_hz and timestamps each read; as the server (plc.modbus.role server) it
+      stamps each write of both registers in one request at its arrival, and refuses a write of one alone.
 
   - name: appliance_error
     address: 8

@@ -5,10 +5,11 @@ grasp targets like a robot; the simulated recognition system feeds the spool; th
 sorting camera renders the belt at each trigger. With ``plc_role="server"`` (``gangue demo --plc-role
 server``, or ``--set plc.modbus.role=server``) the appliance hosts the mailbox and the simulated robot
 is its Modbus client (``simulator/robot_client.py``): it writes the belt's encoder count into the
-appliance every scan, and the appliance's Modbus encoder reads it there. The faults keep their names:
-``plc-restart`` power-cycles the robot, ``plc-drop`` breaks its connection, ``plc-refuse`` silences it
-for 1 s. Errors are measured from what the PLC actually
-received against the simulator's ground truth at the encoder count written with the target.
+appliance every scan, and the appliance's encoder takes each write, stamped at its arrival (the
+embedded configuration's Modbus encoder points at the appliance's own server: ``plc_server``). The faults
+keep their names: ``plc-restart`` power-cycles the robot, ``plc-drop`` breaks its connection,
+``plc-refuse`` silences it for 1 s. Errors are measured from what the PLC actually received against the
+simulator's ground truth at the encoder count written with the target.
 
 ``faults`` (``gangue demo --faults LIST``, ``all`` for every one) injects faults on a schedule: the
 first ``fault_interval_s`` after the start, then one every ``fault_interval_s``, cycling through the

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from drivers.plc.settings import BUILTIN_REGISTER_MAP, WordOrder
 from simulator.robot import MailboxRobot
 
 _MAX_READ = 125
+_WRITES_KEPT = 10_000  # the record of encoder writes: 50 s at the default scan
 
 
 class ClientDown(Exception):
@@ -80,6 +82,9 @@ class SimulatedRobotClient(MailboxRobot):
         self._drop = threading.Event()
         self._away_until = 0.0
         self._connects = 0
+        # The robot's own record of each encoder_count it wrote, the latest _WRITES_KEPT: (host monotonic time it read
+        # its encoder, host monotonic time the write was answered, the count).
+        self.encoder_writes: deque[tuple[float, float, int]] = deque(maxlen=_WRITES_KEPT)
 
     # -------------------------------------------------------------------------------- faults
 
@@ -187,8 +192,10 @@ class SimulatedRobotClient(MailboxRobot):
         """One PLC scan: its registers out, the mailbox in, the robot program, the acks out."""
         values = dict(self.words)
         values["plc_heartbeat"] = heartbeat
+        read_at = None
         if self.encoder is not None:
             enc = self.map.register("encoder_count")
+            read_at = time.monotonic()
             values["encoder_count"] = int(self.encoder()) & ((1 << (16 * enc.width)) - 1)  # a counter wraps
         image: dict[int, int] = {}
         for name, value in values.items():
@@ -197,6 +204,8 @@ class SimulatedRobotClient(MailboxRobot):
             image.update(zip(range(reg.address, reg.address + reg.width), regs, strict=True))
         for address, run in register_runs(image):
             self._write(client, address, run)
+        if read_at is not None:
+            self.encoder_writes.append((read_at, time.monotonic(), values["encoder_count"]))
         box = self.map.mailbox
         regs = self._read(client, box.base_address, box.slots * box.stride)
         for slot in range(box.slots):

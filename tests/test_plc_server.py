@@ -1,34 +1,44 @@
 """``plc.modbus.role: server``: the appliance hosts the mailbox in a real pymodbus TCP server on 127.0.0.1 and the
 robot PLC is its client: the simulated robot client (simulator/robot_client.py) and Debian's ``mbpoll``.
 
-The link is ModbusPlcLink with its outbox, journal and handshake unchanged; only the transport differs.
+The link is ModbusPlcLink with its outbox, journal and handshake unchanged; only the transport differs. The encoder
+count the PLC writes into the server reaches the ``plc_server`` encoder, stamped at its arrival.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import socket
+import statistics
 import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from plc_support import assert_delivered_once, free_port, make_target, modbus_settings, start_link, wait_until
 from pymodbus.client import ModbusTcpClient
 from st_subset import load
 from test_mbpoll import poll, require_mbpoll
 
-from appliance.base.errors import ConfigError, EncoderError
+from appliance.base.errors import ConfigError, EncoderError, EncoderStaleError
+from appliance.cli import main
 from appliance.config import config_from_dict
+from appliance.tracker import EncoderTrack
 from drivers.encoder.modbus import ModbusEncoder
+from drivers.encoder.plc_server import MIN_REFERENCES, PlcServerEncoder
 from drivers.encoder.settings import EncoderSettings
+from drivers.plc.modbus import ModbusPlcLink
 from drivers.plc.modbus_server import ModbusServerTransport, plc_addresses
 from drivers.plc.modbus_transport import connect_client
 from drivers.plc.pack import FB_NAME, load_sources, structured_text
-from drivers.plc.register_map import from_registers, load_register_map
-from drivers.plc.settings import ModbusEndpoint, PlcSettings
+from drivers.plc.register_map import from_registers, load_register_map, to_registers
+from drivers.plc.settings import ModbusEndpoint, PlcSettings, WordOrder
+from simulator.demo import demo_config
 from simulator.robot_client import SimulatedRobotClient
 
 RMAP = load_register_map()
@@ -192,8 +202,179 @@ def test_the_modbus_encoder_reads_the_count_the_plc_writes_and_tells_a_silent_pl
     assert wait_until(lambda: _read_or_none(enc) == 17)
     robot.stop()  # the PLC stops writing: a dead link, not a belt standing still
     time.sleep(0.4)
-    with pytest.raises(EncoderError, match=r"refused the read of encoder_count.*exception_code=4"):
-        enc.read()  # exception 4, server device failure
+    # Exception 4, server device failure, from the server it reads: here the appliance's own.
+    with pytest.raises(EncoderError, match=rf"Modbus server 127.0.0.1:{port} refused the read of encoder_count.*=4"):
+        enc.read()
+
+
+def plc_server_encoder(link: ModbusPlcLink, cleanup: list[Any], **settings: Any) -> PlcServerEncoder:
+    """The ``plc_server`` encoder taking the writes into ``link``'s server, as the service wires it."""
+    enc = PlcServerEncoder(EncoderSettings(backend="plc_server", **settings))
+    cleanup.append(enc)
+    assert isinstance(link.transport, ModbusServerTransport)
+    enc.listen_to(link.transport)
+    return enc
+
+
+def test_each_count_the_robot_writes_is_a_sample_stamped_at_its_arrival(cleanup: list[Any]) -> None:
+    """A robot writing every 20 ms the count of its own clock on a 3 m/s belt (60 mm between writes): each write is a
+    sample, stamped between the robot's reading of its counter and the answer to its write, so its count is the true
+    count at its timestamp to within the belt travel of the latency bound whenever the robot keeps that bound."""
+    port = free_port()
+    link, _ = start_link(server_settings(port), cleanup)
+    latency = 0.01
+    enc = plc_server_encoder(link, cleanup, plc_write_latency_s=latency)
+    speed = 20 * 3000.0  # counts/s: 20 counts/mm at 3 m/s
+    t0 = time.monotonic()
+    robot = start_robot(port, cleanup, encoder=lambda: int(1000 + speed * (time.monotonic() - t0)), poll_s=0.02)
+    samples = [enc.read() for _ in range(30)]
+    robot.stop()
+    record = list(robot.encoder_writes)  # (read its counter, write answered, count)
+    assert [s.count for s in samples] == [c for _, _, c in record[: len(samples)]]  # every write, in order, once
+    read_at, counts = [r for r, _, _ in record], [c for _, _, c in record]
+    assert [s.uncertainty_s for s in samples[:MIN_REFERENCES]] == [math.inf] * MIN_REFERENCES  # nothing to compare
+    kept = 0
+    for s, (read, answered, _) in zip(samples, record, strict=False):
+        assert read <= s.host_time <= answered  # its arrival, not when anyone read the register
+        assert s.uncertainty_s >= latency
+        moved = float(np.interp(s.host_time, read_at, counts)) - s.count  # belt travel since the robot read it
+        assert moved >= -1
+        if answered - read <= latency:  # the robot's write arrived within the bound
+            kept += 1
+            assert moved <= speed * latency + 1, (s, read, answered)
+    assert kept >= len(samples) // 2
+
+
+def test_a_write_that_arrives_late_is_as_uncertain_as_it_is_late(cleanup: list[Any]) -> None:
+    """A PLC writing every 10 ms on a 2 m/s belt holds one write back 15 ms after reading its counter: its sample is
+    about that much more uncertain, and the tracker does not use it; the writes on time are, as a rule, late by no
+    more than their own round trips (the PLC's record) say they can be."""
+    port = free_port()
+    link, _ = start_link(server_settings(port), cleanup)
+    latency = 0.002
+    enc = plc_server_encoder(link, cleanup, plc_write_latency_s=latency)
+    reg, speed, held = RMAP.register("encoder_count"), 20 * 2000.0, 8
+    client = ModbusTcpClient("127.0.0.1", port=port, timeout=1.0, retries=0)
+    t0 = time.monotonic()
+    round_trips = []  # the PLC's record: from reading its counter to the answer to its write
+    try:
+        assert wait_until(lambda: _connects(client, port))
+        for k in range(14):
+            read = time.monotonic()
+            count = int(1000 + speed * (read - t0))  # the PLC reads its counter
+            if k == held:
+                time.sleep(0.015)
+            assert not client.write_registers(reg.address, to_registers(count, "u32"), device_id=1).isError()
+            round_trips.append(time.monotonic() - read)
+            time.sleep(0.01)
+    finally:
+        client.close()
+    samples = [enc.read() for _ in range(14)]
+    late = [s.uncertainty_s - latency for s in samples]
+    assert 0.012 <= late[held] <= round_trips[held] + 0.002, (late[held], round_trips[held])
+    on_time = [late[k] - round_trips[k] for k in range(MIN_REFERENCES, len(samples)) if k != held]
+    assert statistics.median(on_time) <= 0.002, (late, round_trips)  # a millisecond or two: the belt's speed
+    track = EncoderTrack(max_uncertainty_s=EncoderSettings().max_sample_uncertainty_s)
+    for s in samples:
+        track.add(s)
+    assert track.rejected >= MIN_REFERENCES + 1  # the first three and the late one
+    at_arrival = track.count_between_samples(samples[held].host_time, 0.1)  # from the writes on time around it
+    assert at_arrival is None or at_arrival > samples[held].count + speed * 0.01, at_arrival
+
+
+@pytest.mark.parametrize("word_order", ["ABCD", "CDAB"])
+def test_a_write_of_half_the_count_is_refused_and_gives_no_sample(
+    cleanup: list[Any], caplog: pytest.LogCaptureFixture, word_order: WordOrder
+) -> None:
+    caplog.set_level(logging.WARNING, logger="drivers.plc.modbus_server")
+    port = free_port()
+    link, _ = start_link(server_settings(port, word_order=word_order, encoder_timeout_s=0.1), cleanup)
+    enc = plc_server_encoder(link, cleanup)
+    reg = RMAP.register("encoder_count")
+    count = 3_000_000_017
+    client = ModbusTcpClient("127.0.0.1", port=port, timeout=1.0, retries=0)
+    try:
+        assert wait_until(lambda: _connects(client, port))
+        assert not client.write_registers(reg.address, to_registers(count, "u32", word_order), device_id=1).isError()
+        first = enc.read()
+        assert first.count == count  # decoded in plc.modbus.word_order
+        enable = RMAP.register("plc_command").mask("enable")
+        for address, values in ((reg.address, [1]), (reg.address + 1, [2]), (reg.address - 1, [enable, 3])):
+            rr = client.write_registers(address, values, device_id=1)
+            assert rr.isError() and rr.exception_code == 2, (address, rr)  # illegal data address
+        with pytest.raises(EncoderStaleError, match=rf"no write of encoder_count by the PLC into the appliance's Modb"
+                           rf"us server 127.0.0.1:{port} .* for 0.1 s"):  # fmt: skip
+            enc.read()
+        rr = client.read_holding_registers(reg.address - 1, count=1 + reg.width, device_id=1)
+        assert from_registers(rr.registers[1:], "u32", word_order) == count  # the image holds the whole count
+    finally:
+        client.close()
+    assert isinstance(link.transport, ModbusServerTransport) and link.transport.refused_writes == 3
+    assert f"it writes part of encoder_count (registers {reg.address}-{reg.address + 1})" in caplog.text
+
+
+def test_the_demo_in_server_role_grasps_from_the_stamped_writes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``gangue demo --plc-role server``: the robot client writes the count every 5 ms, the plc_server encoder stamps
+    each write; every located target reaches the robot and is grasped within the 5 mm tolerance."""
+    server = {"plc": {"modbus": {"role": "server"}}}
+    assert demo_config(tmp_path, free_port(), "WARNING", settings=server).encoder.backend == "plc_server"
+    rc = main(["demo", "--plc-role", "server", "--targets", "4", "--seed", "2", "--quiet"])
+    out = capsys.readouterr().out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert rc == 0, out
+    assert summary["lost"] == 0 and summary["duplicated"] == 0, summary
+    assert summary["located"] >= 3 and summary["acked"] == summary["located"], summary
+    assert summary["max_error_mm"] <= 5.0, summary
+
+
+CONFIG_BASE = {"spool": {"directory": "/tmp/unused"}, "calibration": {"file": "/tmp/unused.yaml"}}
+
+
+def _config(plc_modbus: dict[str, Any], encoder: dict[str, Any], plc_backend: str = "modbus") -> Any:
+    data = {**CONFIG_BASE, "plc": {"backend": plc_backend, "modbus": plc_modbus}, "encoder": encoder}
+    return config_from_dict(data, file="a.yaml")
+
+
+@pytest.mark.parametrize(
+    ("listen", "encoder_host"), [("127.0.0.1", "127.0.0.1"), ("0.0.0.0", "127.0.0.1"), ("10.0.0.5", "10.0.0.5")]
+)
+def test_a_modbus_encoder_at_the_appliances_own_server_is_the_plc_server_encoder(
+    listen: str, encoder_host: str
+) -> None:
+    own = _config({"role": "server", "host": listen, "port": 1502}, {"modbus": {"host": encoder_host, "port": 1502}})
+    assert own.encoder.backend == "plc_server"
+    named = _config({"role": "server", "host": listen, "port": 1502}, {"backend": "plc_server"})
+    assert named.encoder.backend == "plc_server"
+    elsewhere = _config({"role": "server", "host": listen, "port": 1502}, {"modbus": {"host": "10.0.0.9", "port": 502}})
+    assert elsewhere.encoder.backend == "modbus"  # another PLC's server: polled
+    client = _config({"role": "client", "port": 1502}, {"modbus": {"host": encoder_host, "port": 1502}})
+    assert client.encoder.backend == "modbus"
+
+
+@pytest.mark.parametrize(
+    ("plc_modbus", "encoder", "plc_backend", "keys"),
+    [
+        ({"role": "client"}, {"backend": "plc_server"}, "modbus", ["encoder.backend", "plc.modbus.role client"]),
+        ({}, {"backend": "plc_server"}, "can", ["encoder.backend", "plc.backend can"]),
+        ({"role": "server"}, {"backend": "plc_server", "own_process": True}, "modbus", ["encoder.own_process"]),
+        ({"role": "server"}, {"own_process": True}, "modbus", ["encoder.own_process", "127.0.0.1:502"]),
+        (
+            {"role": "server"},
+            {"backend": "plc_server", "plc_write_latency_s": 0.004},
+            "modbus",
+            ["encoder.plc_write_latency_s", "encoder.max_sample_uncertainty_s"],
+        ),
+        ({"role": "server"}, {"modbus": {"word_order": "CDAB"}}, "modbus", ["encoder.modbus.word_order", "plc.modbus"]),
+    ],
+)
+def test_a_misconfigured_plc_server_encoder_names_the_keys(
+    plc_modbus: dict[str, Any], encoder: dict[str, Any], plc_backend: str, keys: list[str]
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        _config(plc_modbus, encoder, plc_backend)
+    assert len(info.value.errors) == 1 and all(k in str(info.value) for k in keys), str(info.value)
 
 
 def test_role_server_needs_the_journal_and_a_known_role() -> None:

@@ -1,7 +1,8 @@
 """The sorter service: wires recognition source -> tracker -> camera -> locator -> belt -> PLC link.
 
 Threads, one job each:
-- encoder: polls the encoder source and feeds the track;
+- encoder: reads the encoder source and feeds the track (a ``plc_server`` encoder is fed by the PLC link's
+  Modbus server, each write of ``encoder_count`` stamped at its arrival);
 - control: claims spool pairs, releases targets at the trigger line and triggers the camera;
 - grab: takes the triggered frames in trigger order (so waiting for a frame's exposure and transfer
   never delays the next trigger) and fixes each frame's encoder count at once, from the samples around
@@ -88,6 +89,7 @@ from calibration.belt_geometry import BeltGeometry, GraspPose
 from calibration.model import SortingCalibration, load_calibration
 from drivers.camera import Camera, Frame, open_camera
 from drivers.encoder import EncoderSource, open_encoder
+from drivers.encoder.plc_server import PlcServerEncoder
 from drivers.plc import DeliveryEvent, GraspTarget, PlcLink, open_plc_link
 from drivers.plc.register_map import load_register_map
 
@@ -293,6 +295,7 @@ class Service:
             self._encoder = open_encoder(self.config.encoder)
         if self._plc is None:
             self._plc = open_plc_link(self.config.plc, journal_path=self.journal_path())
+        self._feed_encoder_from_plc_server()
         self._plc.add_listener(self._on_delivery)
         self._plc.start()
         # The encoder first: its samples come while the locator warms up, so that no target is claimed before the
@@ -325,6 +328,28 @@ class Service:
             th.start()
             self._threads.append(th)
         log.info("service started")
+
+    def _feed_encoder_from_plc_server(self) -> None:
+        """The ``plc_server`` encoder takes every write of ``encoder_count`` into the PLC link's Modbus server."""
+        enc = self._encoder
+        if not isinstance(enc, PlcServerEncoder):
+            return
+        from drivers.plc.modbus_server import ModbusServerTransport  # pymodbus: only with a Modbus link
+
+        transport = getattr(self._plc, "transport", None)
+        if not isinstance(transport, ModbusServerTransport):
+            raise EncoderError(
+                "encoder.backend plc_server needs the PLC link to be the appliance's Modbus server "
+                "(plc.backend modbus, plc.modbus.role server)",
+                backend=enc.backend_name,
+            )
+        enc.listen_to(transport)
+        log.info(
+            "encoder: the PLC's writes of encoder_count into the appliance's %s, stamped at their arrival "
+            "(uncertain by encoder.plc_write_latency_s %g ms, and by what each arrives late)",
+            transport.where,
+            enc.settings.plc_write_latency_s * 1e3,
+        )
 
     def stop_claiming(self) -> None:
         """Stop taking new recognition targets; those already claimed are still processed."""

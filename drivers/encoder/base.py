@@ -63,7 +63,12 @@ class EncoderSource(ABC):
 
 
 registry: BackendRegistry[EncoderSource] = BackendRegistry(
-    "encoder", {"modbus": "drivers.encoder.modbus:ModbusEncoder", "can": "drivers.encoder.can:CanEncoder"}
+    "encoder",
+    {
+        "modbus": "drivers.encoder.modbus:ModbusEncoder",
+        "can": "drivers.encoder.can:CanEncoder",
+        "plc_server": "drivers.encoder.plc_server:PlcServerEncoder",
+    },
 )
 
 

@@ -2,8 +2,10 @@
 
 A connection of its own, separate from the PLC link's: the encoder is polled at a few hundred hertz
 and must not wait behind mailbox traffic. Each sample is timestamped at the midpoint of the request,
-the best estimate of when the PLC copied the counter. A failed read raises ``EncoderError``; the next
-read reconnects.
+the best estimate of when the PLC's server copied the counter. A failed read raises ``EncoderError``;
+the next read reconnects. The appliance's own server (``plc.modbus.role: server``) holds a count only as
+fresh as the PLC's last write: there the ``plc_server`` backend stamps each write instead
+(``drivers.encoder.plc_server``).
 """
 
 from __future__ import annotations
@@ -59,8 +61,10 @@ class ModbusEncoder(EncoderSource):
                 ) from exc
             t_after = time.monotonic()
             if rr.isError():
-                raise EncoderError(f"PLC refused the read of encoder_count at {self._reg.address}: {rr}",
-                                   backend=self.backend_name)  # fmt: skip
+                raise EncoderError(
+                    f"Modbus server {mb.host}:{mb.port} refused the read of encoder_count at {self._reg.address}: {rr}",
+                    backend=self.backend_name,
+                )
             regs = list(rr.registers)[: self._reg.width]
             if len(regs) != self._reg.width:
                 self._client.close()

@@ -9,15 +9,23 @@ the seq + payload block is one write here too, and the PLC reads it whole or not
 The map's writers are enforced: a client may write only the registers the map gives to the PLC
 (``protocol_version``, ``plc_heartbeat``, ``plc_command``, ``encoder_count``, ...) and each slot's
 ``ack``. Any other write is refused with exception 2 (illegal data address), counted and logged: a
-PLC program that writes a slot's seq or an appliance word is wrong, and says so at once.
+PLC program that writes a slot's seq or an appliance word is wrong, and says so at once. So is a write of
+part of a 32-bit register of the PLC's (one word of ``encoder_count``): between its two halves the image
+would hold a count that never was.
+
+Each write of the whole ``encoder_count`` goes to the listeners of ``add_encoder_listener`` (the
+``plc_server`` encoder, ``drivers.encoder.plc_server``) with the count, decoded in
+``plc.modbus.word_order``, and the host monotonic time at which the write arrived, taken before pymodbus
+applies it: the count is the PLC's reading of its counter shortly before that time, however long it then
+stays in the register.
 
 The PLC is there (``present``) while it writes: a write accepted within ``plc.modbus.plc_timeout_s``.
-A connection alone proves nothing (the appliance's own Modbus encoder is a client too). While the PLC
+A connection alone proves nothing (``gangue plc probe`` or any reader is a client too). While the PLC
 is away the link writes no target, as when a PLC server is unreachable in client mode. A read of
 ``encoder_count`` alone when the PLC has not written it for ``plc.modbus.encoder_timeout_s`` is answered
-with exception 4 (server device failure): a Modbus encoder polling it (``encoder.backend: modbus`` at this
-server's address) then reports the encoder link dead instead of a belt that stands still. A read of a
-larger block (the PLC copying the registers) is answered as it is.
+with exception 4 (server device failure): a Modbus encoder polling it from outside then reports the
+encoder link dead instead of a belt that stands still. A read of a larger block (the PLC copying the
+registers) is answered as it is.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Awaitable, Callable, Coroutine, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -37,7 +45,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from appliance.base.errors import PlcProtocolError
 from drivers.plc.modbus_transport import ModbusTransport
-from drivers.plc.register_map import RegisterMap
+from drivers.plc.register_map import RegisterMap, from_registers
 from drivers.plc.settings import ModbusPlcSettings
 
 log = logging.getLogger("drivers.plc.modbus_server")
@@ -63,6 +71,8 @@ class Access:
 
 
 Action = Callable[[Access], Awaitable[ExcCodes | None]]
+# A write of the whole encoder_count: (host monotonic time of its arrival, the raw count).
+EncoderListener = Callable[[float, int], None]
 
 _READ_CODE = 3
 _WRITE_CODE = 16
@@ -197,8 +207,16 @@ class ModbusServerTransport(ModbusTransport):
         super().__init__(settings, register_map)
         self._writable = plc_addresses(register_map)
         enc = register_map.register("encoder_count")
+        self._encoder_reg = enc
         self._encoder = range(enc.address, enc.address + enc.width)
         self._names = {a: r.name for r in register_map.registers for a in range(r.address, r.address + r.width)}
+        # The PLC's registers of more than one word: written whole, in one request, or not at all.
+        self._whole = [
+            (r.name, range(r.address, r.address + r.width))
+            for r in register_map.registers
+            if r.writer == "plc" and r.width > 1
+        ]
+        self._encoder_listeners: list[EncoderListener] = []
         self._lock = threading.Lock()
         self._plc_wrote_at: float | None = None  # guarded by _lock
         self._encoder_at: float | None = None
@@ -258,9 +276,15 @@ class ModbusServerTransport(ModbusTransport):
 
     @property
     def refused_writes(self) -> int:
-        """Client writes refused because they touched a register the map gives to the appliance."""
+        """Client writes refused: they touched a register the map gives to the appliance, or part of one of the PLC's
+        32-bit registers."""
         with self._lock:
             return self._refused
+
+    def add_encoder_listener(self, listener: EncoderListener) -> None:
+        """Call ``listener(arrived, count)`` on the server's thread for each write of the whole ``encoder_count``
+        (before the write is answered: it must return at once)."""
+        self._encoder_listeners.append(listener)
 
     # ------------------------------------------------------------------------------ the image
 
@@ -317,10 +341,17 @@ class ModbusServerTransport(ModbusTransport):
             if foreign is not None:
                 self._refuse(a.address, a.count, foreign)
                 return ExcCodes.ILLEGAL_ADDRESS
+            torn = next((name for name, regs in self._whole if _partly(regs, a.span)), None)
+            if torn is not None:
+                self._refuse(a.address, a.count, torn=torn)
+                return ExcCodes.ILLEGAL_ADDRESS
+            counted = a.span.start <= self._encoder.start and self._encoder.stop <= a.span.stop
             with self._lock:
                 self._plc_wrote_at = now
-                if any(n in self._encoder for n in a.span):
+                if counted:
                     self._encoder_at = now
+            if counted and self._encoder_listeners:
+                self._announce_count(now, a.values[self._encoder.start - a.address : self._encoder.stop - a.address])
             return None
         if a.span and all(n in self._encoder for n in a.span):  # the counter alone: what a Modbus encoder polls
             with self._lock:
@@ -329,21 +360,31 @@ class ModbusServerTransport(ModbusTransport):
                 return ExcCodes.DEVICE_FAILURE  # the PLC does not write the counter: not a stopped belt
         return None
 
-    def _refuse(self, address: int, count: int, foreign: int) -> None:
+    def _announce_count(self, arrived: float, words: Sequence[int | bool]) -> None:
+        reg = self._encoder_reg
+        count = from_registers([int(w) for w in words], reg.type, self.settings.word_order)
+        for listener in self._encoder_listeners:
+            try:
+                listener(arrived, count)
+            except Exception:  # a listener's bug must not take the server down
+                log.exception("encoder_count listener failed")
+
+    def _refuse(self, address: int, count: int, foreign: int | None = None, torn: str | None = None) -> None:
         with self._lock:
             self._refused += 1
             n = self._refused
         if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
-            name = self._names.get(foreign) or self._slot_field(foreign) or "reserved"
-            log.warning(
-                "PLC write of %d register(s) at %d refused: register %d (%s) is not the PLC's to write "
-                "(%d refused so far)",
-                count,
-                address,
-                foreign,
-                name,
-                n,
-            )
+            if torn is not None:
+                reg = self.map.register(torn)
+                why = (
+                    f"it writes part of {torn} (registers {reg.address}-{reg.address + reg.width - 1}), which the "
+                    "PLC writes whole, in one request"
+                )
+            else:
+                assert foreign is not None
+                name = self._names.get(foreign) or self._slot_field(foreign) or "reserved"
+                why = f"register {foreign} ({name}) is not the PLC's to write"
+            log.warning("PLC write of %d register(s) at %d refused: %s (%d refused so far)", count, address, why, n)
 
     def _slot_field(self, address: int) -> str | None:
         box = self.map.mailbox
@@ -352,3 +393,9 @@ class ModbusServerTransport(ModbusTransport):
         slot, offset = divmod(address - box.base_address, box.stride)
         field = next((f.name for f in box.fields if f.offset <= offset < f.offset + f.width), "spare")
         return f"slot {slot} {field}"
+
+
+def _partly(regs: range, span: range) -> bool:
+    """``span`` holds some of ``regs``, not all."""
+    inside = sum(1 for n in regs if n in span)
+    return 0 < inside < len(regs)
