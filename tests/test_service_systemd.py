@@ -68,6 +68,7 @@ def test_ready_watchdog_health_metrics_and_stopping(sorter: StaticSorter, notify
         t_ready = notify.wait_for("READY=1", 60)
         status = [m for m in notify.lines("STATUS=") if "running" in m or "degraded" in m]
         assert status, notify.lines()
+        assert "encoder" not in status[0], status  # READY comes after the first encoder sample
         for i in range(3):
             sorter.write_target(f"ok{i}")
             time.sleep(0.3)

@@ -310,6 +310,8 @@ class Service:
         give_up = time.monotonic() + FIRST_SAMPLE_WAIT_S
         while self.track.latest() is None and time.monotonic() < give_up and not self._stop.is_set():
             time.sleep(0.01)
+        now = time.monotonic()
+        self._log_belt_state(self._belt_state_at(now), now)  # READY's status then knows the first sample
         self._ready = True
         self._started_at = time.monotonic()
         workers = [(name, partial(self._locate_loop, name)) for name in self._locate_workers]
@@ -496,13 +498,13 @@ class Service:
 
     def update_status(self, now: float) -> StatusWords:
         """Compute status and faults now, apply a reset_faults edge, write both through the PLC link."""
-        tr = self.config.tracking
-        state = self.track.state(now, tr.encoder_stale_s, tr.stopped_below_mm_s * self.calibration.counts_per_mm)
+        state = self._belt_state_at(now)
         self._log_belt_state(state, now)
         plc = self.plc
         stats = plc.stats()
         conditions: set[str] = set()
-        if state == "stale" or (state == "no_data" and now - self._started_at > tr.encoder_stale_s):
+        stale_s = self.config.tracking.encoder_stale_s
+        if state == "stale" or (state == "no_data" and now - self._started_at > stale_s):
             conditions.add("encoder")
         if not self._camera_ok:
             conditions.add("camera")
@@ -570,6 +572,10 @@ class Service:
         with self._lock:
             self._words = words
         return words
+
+    def _belt_state_at(self, now: float) -> BeltState:
+        tr = self.config.tracking
+        return self.track.state(now, tr.encoder_stale_s, tr.stopped_below_mm_s * self.calibration.counts_per_mm)
 
     def _log_belt_state(self, state: BeltState, now: float) -> None:
         old, self._belt_state = self._belt_state, state
