@@ -87,11 +87,12 @@ def test_broker_restart_mid_run_loses_nothing(
     broker: Broker, subscriber: Subscriber, capsys: pytest.CaptureFixture[str]
 ) -> None:
     window: dict[str, float] = {}
+    demo_over = threading.Event()  # the demo ended (or failed): never restart a broker after the test
 
     def restart_after_two_events() -> None:
-        deadline = time.monotonic() + 120
-        while len(subscriber.payloads("target")) < 2 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        while len(subscriber.payloads("target")) < 2:
+            if demo_over.wait(0.02):
+                return
         window["down"] = time.time()
         broker.stop()
         time.sleep(4.0)  # a few targets finish while the broker is away
@@ -100,8 +101,11 @@ def test_broker_restart_mid_run_loses_nothing(
 
     th = threading.Thread(target=restart_after_two_events, daemon=True)
     th.start()
-    demo(broker, 10, capsys)
-    th.join(timeout=30)
+    try:
+        demo(broker, 10, capsys)
+    finally:
+        demo_over.set()
+        th.join(timeout=30)
     assert "up" in window, "the broker was not restarted during the run"
     ids = {f"t{i:05d}" for i in range(10)}
     wait_until(lambda: {p["id"] for p in subscriber.payloads("target")} >= ids, 15, "every target event")
