@@ -31,7 +31,7 @@ def recognition_view(
     """The recognition image and the target outline in its pixels, (N, 2) float32.
 
     The target is drawn last, so clutter never covers it and the outline is its visible boundary. noise:
-    the camera session's sensor noise (see ``apply_lighting``).
+    the recognition camera's sensor-noise bank (see ``apply_lighting``).
     """
     image = renderer.render(camera, [*clutter, (rock, pose)], belt_offset_mm, lighting, rng, noise=noise)
     outline = camera.world_to_image(pose.transform(rock.outline_mm)).astype(np.float32)
