@@ -171,6 +171,8 @@ camera:
 locator:
   # imssp (improved MSRCR + XFeat + LighterGlue, ONNX Runtime) locates the most targets (docs/matching.md: the others).
   backend: imssp
+  # 1 OpenCV thread: prepare and locate run on a core each; a second thread per call spins against the other stage.
+  opencv_threads: 1
   imssp:
     # The improved MSRCR evens out harsh light and dust before the networks see the images (the seed's step 1).
     enhance: true

@@ -27,6 +27,8 @@ class Locator(ABC):
 
     def __init__(self, settings: LocatorSettings) -> None:
         self.settings = settings
+        if settings.opencv_threads > 0:
+            cv2.setNumThreads(settings.opencv_threads)
         # Another locator asked when this one finds no verified target (set by a backend from its settings).
         self.second_opinion: Locator | None = None
 

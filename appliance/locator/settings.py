@@ -280,6 +280,14 @@ class LocatorSettings:
         doc="Matching backend: imssp (learned, default), superpoint+superglue (the seed's networks, weights "
         "trained here), classical, or delayed (tests: slow matching)",
     )
+    opencv_threads: int = setting(
+        1,
+        doc="OpenCV's worker threads, process-wide (0: OpenCV's default, every core). The service prepares on "
+        "one core while it locates on the other: a second OpenCV thread per call only spins against the other "
+        "stage, costing CPU for no shorter wall time",
+        min=0,
+        max=256,
+    )
     classical: ClassicalLocatorSettings = field(default_factory=ClassicalLocatorSettings)
     imssp: ImsspSettings = field(default_factory=ImsspSettings)
     superpoint_superglue: SuperPointSuperGlueSettings = field(default_factory=SuperPointSuperGlueSettings)
