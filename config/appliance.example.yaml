@@ -88,7 +88,7 @@ encoder:
   max_sample_uncertainty_mm: 2.5
   # plc_server: a write as quick as the others arrives within 2 ms of the PLC's reading (later ones are measured).
   plc_write_latency_s: 0.002
-  # In the service's process: polled from a process of its own, a restart located a target 110 mm off its prediction.
+  # In the service's process: side by side, a process of its own acked no more targets a second (docs/operations.md).
   own_process: false
   modbus:
     # The PLC's address (a documentation address here: set the plant's).

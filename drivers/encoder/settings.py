@@ -45,9 +45,9 @@ class EncoderSettings:
     own_process: bool = setting(
         False,
         doc="Poll the Modbus encoder in a process of its own, whose timestamps never wait for the interpreter "
-        "lock that the matching threads hold (CAN frames carry the kernel's timestamps). Off: after a restart "
-        "of the service a target was found about 110 mm from its prediction in 2 of 5 runs with it, refused "
-        "as far_from_prediction (cause not yet found)",
+        "lock that the matching threads hold (CAN frames carry the kernel's timestamps). Off: side by side at 10 "
+        "targets a second on two cores it acked no more targets than the in-process poller, and it costs a "
+        "process (docs/operations.md, Fast belts)",
     )
     modbus: ModbusEndpoint = field(default_factory=ModbusEndpoint)
     can: CanEncoderSettings = field(default_factory=CanEncoderSettings)
