@@ -198,8 +198,8 @@ locator:
     recognition_lowpass: true
     # false: shrinking to the network's multiple of 32 px (at most 31 px a side) keeps its input smaller than padding.
     pad: false
-    # 0: full copies on whole turned images; on windows the network's input normalisation sees mostly rock (GD-PH suffers).
-    recognition_context_px: 0
+    # 64 px of belt around each copy's outline: half an unturned image's pixels, a third of a turned one's; GD-PH holds.
+    recognition_context_px: 64
     # 16 px around each turned outline for the probes: they only tell the turn, at a quarter the pixels.
     turn_probe_context_px: 16
     # Half-resolution probes of every turned copy tell the rock's turn; only the copies they choose are extracted in full.

@@ -37,6 +37,10 @@ from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, Lo
 from appliance.locator.types import Box, LocateResult, MatchSet, PreparedTarget
 from appliance.models.runtime import MIN_IMAGE_SIDE, Features, OnnxSettings, load_models
 
+# The small graph's top-K times the outline's share of the window must hold the budget this many times over.
+SMALL_GRAPH_BUDGET_FACTOR = 1.5
+# A turn estimate's scale within 25 % of the calibrations': rock height and lens tilt change it by a few percent.
+TURN_FIT_SCALE_TOLERANCE = 0.25
 # Copies this near the nearest one's turn rank by evidence, not angle: near half-way the farther one can match better.
 TURN_TIE_DEG = 15.0
 # Cosine similarity a mutual nearest neighbour needs as turn evidence: low enough for harsh light, blur and JPEG.
@@ -97,6 +101,7 @@ class SortingSide:
     scale: float
     enhanced: np.ndarray
     probe: tuple[Features, np.ndarray, float] | None = None  # (features, keypoints in crop px, scale), lazily
+    expected_scale: float | None = None  # crop px per recognition px by the calibrations (the scale hint)
 
 
 def turn_matrix(angle_deg: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -280,11 +285,15 @@ class ImsspLocator(Locator):
         ``margin_px`` (0: the whole turned image), the keypoints mapped back to recognition pixels (``scale``:
         image px per recognition px)."""
         img, window_mask, m = _turned_window(image, mask, hull, angle, margin_px)
-        # A window around the outline is mostly target: the small top-K graph, masked after its top-K, still
-        # leaves about the budget inside the outline, and its descriptor sampling costs a quarter. The whole
-        # image (no margin) needs the large graph: most of its top-K lies off the target.
+        # The graph's top-K is taken before the mask: the small graph (its descriptor sampling costs a quarter)
+        # only where the outline fills enough of the window to keep the budget inside it, as a probe's tight
+        # window does; a copy's window with room for context, or the whole image, needs the large one.
         small = self.models.sorting_extractor
-        extractor = small if small is not None and margin_px > 0 else self.models.extractor
+        extractor = self.models.extractor
+        if small is not None and margin_px > 0:
+            inside = np.count_nonzero(window_mask) / window_mask.size
+            if small.top_k_max * inside >= SMALL_GRAPH_BUDGET_FACTOR * top_k:
+                extractor = small
         k = min(top_k, extractor.top_k_max)
         f = extractor.extract(img, top_k=k, mask=window_mask, pad=self.imssp.pad)
         back = _place(f.keypoints.astype(np.float64), cv2.invertAffineTransform(m))
@@ -323,7 +332,8 @@ class ImsspLocator(Locator):
         timings["enhance"] = (t2 - t1) * 1e3
         timings["features"] = (time.perf_counter() - t2) * 1e3
         all_dst = unscale_points(fs.keypoints, fx, fy)
-        return SortingSide(fs, all_dst, min(fx, fy), crop)
+        expected = scale_hint if scale_hint is not None and scale_hint > 0 else None
+        return SortingSide(fs, all_dst, min(fx, fy), crop, expected_scale=expected)
 
     def _sorting_probe(self, side: SortingSide, probe_scale: float) -> tuple[Features, np.ndarray, float]:
         """The crop's features at the probes' resolution (made once per crop): keypoints in crop px, and the
@@ -386,7 +396,7 @@ class ImsspLocator(Locator):
             expected = _nearest_turn(copies.angles, 0.0)
             if expected in copies.full:
                 count, m = judge(expected)
-                if m is not None and count >= self.imssp.preselect_min_evidence:
+                if m is not None and count >= self.imssp.preselect_min_evidence and _plausible(m, side.expected_scale):
                     angle = _fit_angle(m)
                     order = sorted(range(len(copies.angles)), key=lambda i: _turn_off(copies.angles[i], angle))
                     ties = _near_turns(copies.angles, angle, order)[:n]
@@ -798,6 +808,16 @@ def _turn_off(a: float, b: float) -> float:
 def _nearest_turn(angles: Sequence[float], angle: float) -> int:
     """Index of the turn in ``angles`` nearest to ``angle``."""
     return min(range(len(angles)), key=lambda i: _turn_off(angles[i], angle))
+
+
+def _plausible(m: np.ndarray, expected_scale: float | None) -> bool:
+    """Whether a similarity fit's scale agrees with the calibrations' (within TURN_FIT_SCALE_TOLERANCE; any
+    scale without them). A handful of descriptor pairs can agree on a similarity by chance, at a scale the
+    cameras cannot give."""
+    if expected_scale is None:
+        return True
+    scale = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
+    return abs(scale / expected_scale - 1.0) <= TURN_FIT_SCALE_TOLERANCE
 
 
 def _fit_angle(m: np.ndarray) -> float:

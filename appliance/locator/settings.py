@@ -179,10 +179,10 @@ class ImsspSettings:
         doc="Mirror-pad images to the network's multiple of 32 px instead of letting it shrink them "
         "(a scale change of up to 31 px per side)",
     )
-    # On windows around the outline the network's input normalisation sees mostly rock, not the belt around it as in
-    # the sorting crop: held-out photographed surfaces (GD-PH) are localized 92.5 % instead of 98.8 %.
+    # 64 px: the descriptors near the outline still see belt around the rock, as in the sorting crop; a tighter
+    # window leaves the network's input normalisation mostly rock (held-out photographed surfaces, GD-PH, suffer).
     recognition_context_px: int = setting(
-        0,
+        64,
         doc="Each full-resolution turned copy is extracted on the turned outline's bounding box grown by this "
         "much (px, then to a multiple of 32); 0 = the whole turned image",
         min=0,
