@@ -57,12 +57,14 @@ Per-process caches (belt texture, rock pools, targets) make a pair cost about 0.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from appliance.tracker import TrackingSettings
@@ -1009,8 +1011,22 @@ def render_scene(scene: PairScene, renderer: SceneRenderer | None = None) -> Pai
 
 
 def make_pair(dataset: str, level: str, index: int, seed: int = 0) -> Pair:
-    """Pair (dataset, level, index, seed): the same images bit for bit on every call."""
-    return render_scene(build_scene(dataset, level, index, seed))
+    """Pair (dataset, level, index, seed): the same images bit for bit on every call, on any machine."""
+    with one_opencv_thread():
+        return render_scene(build_scene(dataset, level, index, seed))
+
+
+@contextlib.contextmanager
+def one_opencv_thread() -> Iterator[None]:
+    """OpenCV on one thread for the block, then as it was. Its blurs and warps round differently when split
+    across threads (a grey level here and there): a pair rendered with the machine's core count, or with the
+    appliance's locator.opencv_threads set by a locator opened before, would be another pair."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 def iter_pairs(dataset: str, pairs: int, seed: int = 0, levels: list[str] | None = None) -> Iterator[Pair]:

@@ -169,7 +169,7 @@ def test_prosac_draws_until_confident_near_misses_cannot_hide_the_right_fit(
     # 0.999, PROSAC keeps a model they support, and a refit on every inlier it takes stays there; drawing on
     # to the default confidence, it finds the right one. The refit on the best inliers alone (the default
     # refine.max_matches) recovers even from the early model.
-    pair = make_pair("GD-PH", "turned", 11)
+    pair = make_pair("GD-PH", "plain", 20)
     every = {"refine": MatchRefineSettings(max_matches=0)}
     _, default = locate_pair_with(pair, imssp=every)
     _, early = locate_pair_with(pair, geometry={"confidence": 0.999}, imssp=every)
