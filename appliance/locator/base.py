@@ -15,9 +15,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from appliance.locator.fit import OCCLUDED, elapsed_ms, fit_matches
+from appliance.locator.fit import elapsed_ms, fit_matches
 from appliance.locator.settings import GuidedMatchSettings, LocatorSettings, MatchRefineSettings
-from appliance.locator.types import Box, LocateResult, MatchSet, MatchStage, PreparedTarget
+from appliance.locator.types import OCCLUDED, Box, LocateResult, MatchSet, MatchStage, PreparedTarget
 
 
 class Locator(ABC):

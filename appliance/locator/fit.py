@@ -21,7 +21,7 @@ from appliance.locator.geometry import (
 )
 from appliance.locator.guided import WithGuided, add_guided, one_to_one
 from appliance.locator.settings import GeometrySettings, GuidedMatchSettings, MatchRefineSettings
-from appliance.locator.types import Box, LocateResult, MatchStage, PreparedTarget, to_grey32
+from appliance.locator.types import OCCLUDED, Box, LocateResult, MatchStage, PreparedTarget, to_grey32
 from calibration.belt_geometry import direction_deg, rect_pose
 
 
@@ -119,7 +119,6 @@ def fit_matches(
     return result(True, None, outline)
 
 
-OCCLUDED = "occluded"  # the refusal of a target too little of which is visible to trust its grasp
 # Fewer agreeing cells than this are no evidence that any part of the target is there: on another rock, up to 2 of
 # 50 cells agree by chance.
 VISIBLE_MIN_CELLS = 4

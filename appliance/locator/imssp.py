@@ -313,10 +313,7 @@ class ImsspLocator(Locator):
         # Resample the crop to the recognition scale: the network then sees the rock at the size it was
         # recognised at, and a smaller crop is faster.
         ch, cw = sorting_crop.shape[:2]
-        f = network_scale  # the recognition features' scale
-        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
-            f /= scale_hint
-        f = min(f, self.imssp.max_crop_side_px / max(ch, cw))
+        f = self._network_px_per_sorting_px(network_scale, scale_hint, max(ch, cw))
         crop = sorting_crop
         if abs(f - 1.0) > 0.02:
             crop = cv2.resize(
@@ -334,6 +331,15 @@ class ImsspLocator(Locator):
         all_dst = unscale_points(fs.keypoints, fx, fy)
         expected = scale_hint if scale_hint is not None and scale_hint > 0 else None
         return SortingSide(fs, all_dst, min(fx, fy), crop, expected_scale=expected)
+
+    def _network_px_per_sorting_px(self, network_scale: float, scale_hint: float | None, side_px: int) -> float:
+        """The resampling of a sorting image (longest side ``side_px``) for the networks: to the recognition
+        features' scale (``network_scale`` network px per recognition px) through the scale hint with
+        ``imssp.rescale``, and never beyond ``imssp.max_crop_side_px`` a side."""
+        f = network_scale
+        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
+            f /= scale_hint
+        return min(f, self.imssp.max_crop_side_px / side_px)
 
     def _sorting_probe(self, side: SortingSide, probe_scale: float) -> tuple[Features, np.ndarray, float]:
         """The crop's features at the probes' resolution (made once per crop): keypoints in crop px, and the
@@ -548,10 +554,7 @@ class ImsspLocator(Locator):
         only a few dozen keypoints). Returns the features, their keypoints in sorting px and the network px per
         sorting px."""
         h, w = sorting.shape[:2]
-        f = network_scale * COARSE_SCALE
-        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
-            f /= scale_hint
-        f = min(f, self.imssp.max_crop_side_px / max(h, w))
+        f = self._network_px_per_sorting_px(network_scale * COARSE_SCALE, scale_hint, max(h, w))
         small = cv2.resize(sorting, (max(32, round(w * f)), max(32, round(h * f))), interpolation=cv2.INTER_AREA)
         image = self._enhance(small)
         sh, sw = image.shape[:2]

@@ -10,6 +10,8 @@ import numpy as np
 
 from calibration.belt_geometry import GraspPose, rect_pose
 
+OCCLUDED = "occluded"  # the refusal of a target too little of which is visible to trust its grasp
+
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) in sorting pixels
 
 
@@ -77,7 +79,7 @@ class LocateResult:
     def detail(self) -> str:
         """What a refusal's text says beyond its reason (the service's failed/<id>.reason): how much of an
         occluded target's outline is visible."""
-        if self.reason == "occluded" and self.visible is not None:
+        if self.reason == OCCLUDED and self.visible is not None:
             return f"{100 * self.visible:.0f} % of its outline visible"
         return ""
 
