@@ -176,8 +176,13 @@ class SimulatedSorter:
         return cls(belt, world, cam, plc, calibration, sorting_hw, recognition_hw)
 
     def wait_ready(self) -> None:
-        self.sorting_hw.wait_ready()
-        self.recognition_hw.wait_ready()
+        """Both camera processes serve, with the world's rock pool (if any) built in them as in the world."""
+        recipes = self.world.fill_pool() if self.world.rock_pool > 0 else []
+        for hw in (self.sorting_hw, self.recognition_hw):
+            hw.wait_ready()
+            hw.announce(recipes)
+        for hw in (self.sorting_hw, self.recognition_hw):
+            hw.cpu_s()  # a round trip: the process has built what was announced before it answers
 
     def announce(self, rocks: Sequence[SimRock]) -> None:
         """Rocks now on the belt: both camera processes build them before a frame needs them."""

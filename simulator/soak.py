@@ -196,8 +196,7 @@ def run_soak(
 
     # The endless belt: groups placed ahead of the recognition line, forgotten once past the robot.
     stop_feed = threading.Event()
-    # The first row reaches the recognition line START_S after the belt's t0: the service is warm by then.
-    next_u = [-RECOGNITION_OFFSET_MM - 150.0 - START_S * profile.speed_mm_s]
+    next_u = [0.0]  # belt coordinate of the next row, set when the feed starts
     n_targets = [0]
 
     def feed() -> None:
@@ -262,6 +261,11 @@ def run_soak(
         run.service.start()
         cpu.start()
         cameras0 = sorter.camera_cpu_s()
+        # The first row reaches the recognition line START_S after the feed starts, wherever the belt has got
+        # to while the service started: no rock is recognised already past the sorting camera.
+        next_u[0] = (
+            -RECOGNITION_OFFSET_MM - 150.0 - world.belt.position_mm(time.monotonic()) - START_S * profile.speed_mm_s
+        )
         feeder.start()
         recognition.start()
         sampler.start()

@@ -59,6 +59,7 @@ class SimWorld:
         self.recognition_offset_mm = recognition_offset_mm
         self.disturbance = disturbance or Disturbance()
         self.rng = np.random.default_rng(seed)
+        self._seed = seed
         self.factory = RockFactory(seed)
         self.rocks: list[SimRock] = []
         self.targets: dict[str, SimRock] = {}
@@ -87,6 +88,18 @@ class SimWorld:
             rock = self.factory.make(kind, self._next_id, size_mm=size)  # type: ignore[arg-type]
         self._recipes[rock.rock_id] = (kind, rock.rock_id, size)
         return rock
+
+    def fill_pool(self) -> list[RockRecipe]:
+        """Build the whole rock pool now (``rock_pool`` > 0), before the belt starts: rocks built while it runs
+        delay the recognition photographs behind them. Sizes as ``add_group`` draws them (a gangue rock is a
+        target in about 45 % of the draws: one per group beside 1.2 gangue clutter rocks); returns every pool
+        rock's recipe, for the camera processes to build too."""
+        rng = np.random.default_rng([self._seed, 1])
+        for kind in ("gangue", "coal"):
+            while len(self._pool.get(kind, [])) < self.rock_pool:
+                target = kind == "gangue" and rng.random() < 0.45
+                self._rock(kind, float(rng.uniform(110, 190) if target else rng.uniform(60, 140)))
+        return [self.recipe(rock) for pool in self._pool.values() for rock in pool]
 
     def recipe(self, rock: Rock) -> RockRecipe:
         """How to build ``rock`` again from the world's seed."""
