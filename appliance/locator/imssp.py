@@ -329,16 +329,16 @@ class ImsspLocator(Locator):
         timings["enhance"] = (t2 - t1) * 1e3
         timings["features"] = (time.perf_counter() - t2) * 1e3
         all_dst = unscale_points(fs.keypoints, fx, fy)
-        expected = scale_hint if scale_hint is not None and scale_hint > 0 else None
-        return SortingSide(fs, all_dst, min(fx, fy), crop, expected_scale=expected)
+        return SortingSide(fs, all_dst, min(fx, fy), crop, expected_scale=_valid_hint(scale_hint))
 
     def _network_px_per_sorting_px(self, network_scale: float, scale_hint: float | None, side_px: int) -> float:
         """The resampling of a sorting image (longest side ``side_px``) for the networks: to the recognition
         features' scale (``network_scale`` network px per recognition px) through the scale hint with
         ``imssp.rescale``, and never beyond ``imssp.max_crop_side_px`` a side."""
         f = network_scale
-        if self.imssp.rescale and scale_hint is not None and scale_hint > 0:
-            f /= scale_hint
+        hint = _valid_hint(scale_hint)
+        if self.imssp.rescale and hint is not None:
+            f /= hint
         return min(f, self.imssp.max_crop_side_px / side_px)
 
     def _sorting_probe(self, side: SortingSide, probe_scale: float) -> tuple[Features, np.ndarray, float]:
@@ -481,7 +481,7 @@ class ImsspLocator(Locator):
         PLACE_MIN_EVIDENCE pairs proposes a box around the target's centre that transform gives, the size of
         the search box (twice the target's extent without one), the most explained first, one box per place."""
         copies: TurnedCopies = prepared.features
-        hint = scale_hint if scale_hint is not None and scale_hint > 0 else 1.0
+        hint = _valid_hint(scale_hint) or 1.0
         fs, dst, f = self._coarse_sorting(sorting, copies.network_scale, scale_hint)
         h, w = sorting.shape[:2]
         centre = prepared.polygon.astype(np.float64).mean(axis=0)
@@ -811,6 +811,11 @@ def _turn_off(a: float, b: float) -> float:
 def _nearest_turn(angles: Sequence[float], angle: float) -> int:
     """Index of the turn in ``angles`` nearest to ``angle``."""
     return min(range(len(angles)), key=lambda i: _turn_off(angles[i], angle))
+
+
+def _valid_hint(scale_hint: float | None) -> float | None:
+    """The scale hint where it is one (a positive scale), else None: a hint of 0 or below says nothing."""
+    return scale_hint if scale_hint is not None and scale_hint > 0 else None
 
 
 def _plausible(m: np.ndarray, expected_scale: float | None) -> bool:

@@ -336,9 +336,10 @@ class Service:
         enc = self._encoder
         if not isinstance(enc, PlcServerEncoder):
             return
-        from drivers.plc.modbus_server import ModbusServerTransport  # pymodbus: only with a Modbus link
+        from drivers.plc.modbus import ModbusPlcLink  # pymodbus: only with a Modbus link
+        from drivers.plc.modbus_server import ModbusServerTransport
 
-        transport = getattr(self._plc, "transport", None)
+        transport = self._plc.transport if isinstance(self._plc, ModbusPlcLink) else None
         if not isinstance(transport, ModbusServerTransport):
             raise EncoderError(
                 "encoder.backend plc_server needs the PLC link to be the appliance's Modbus server "
