@@ -212,6 +212,8 @@ locator:
     turn_probe_top_k: 128
     # true: when the probes' choice is weakly supported, every copy is judged in full (those targets only).
     turn_probe_fallback: true
+    # 1 x min_inliers: chosen copies that support a verifiable fit need no fallback (it found no better copy on the bench).
+    turn_fallback_support: 1.0
     # sift looks again where the networks find nothing (rocks hidden by harsh light, gloss and dust); "" for none.
     second_opinion: sift
     # false: SIFT detects the recognition image only for the few targets the networks miss, not for every one.

@@ -304,6 +304,30 @@ def test_only_the_copies_the_probes_choose_are_extracted_in_full(imssp: Locator,
     assert result.timings_ms["copies"] > 0 and result.timings_ms["turn"] > 0
 
 
+def test_the_fallback_judges_every_copy_only_below_its_support(renderer: SceneRenderer) -> None:
+    """The rock turned by 100 degrees, as above, where the 90-degree copy's homography explains about 116
+    matches: with min_inliers 80 both chosen copies are matched (116 is below the 2 x 80 that ends the search).
+    Then every copy is extracted in full only while the best support is below turn_fallback_support x 80:
+    at 1 (the default) the fallback does not run, at 2 it does; the rock is found either way."""
+    rec, polygon, sort, truth = render_pair(renderer, 4, 100)
+    base = LocatorSettings()
+    assert base.imssp.turn_fallback_support == 1.0
+    geometry = dataclasses.replace(base.geometry, min_inliers=80)
+    for support, everything in ((1.0, False), (2.0, True)):
+        imssp = dataclasses.replace(base.imssp, expected_turn_ahead=False, turn_fallback_support=support)
+        locator = ImsspLocator(dataclasses.replace(base, imssp=imssp, geometry=geometry))
+        prepared = locator.prepare(rec, polygon, scale_hint=SCALE_HINT)
+        result = locator.locate_prepared(prepared, sort, box_around(truth), SCALE_HINT)
+        assert result.found and result.polygon is not None, (support, result.reason)
+        assert np.linalg.norm(result.polygon.mean(axis=0) - truth.mean(axis=0)) < 3.0
+        copies: TurnedCopies = prepared.features
+        extracted = {copies.angles[i] for i in copies.full}
+        if everything:
+            assert extracted == set(copies.angles)
+        else:
+            assert 90.0 in extracted and len(extracted) == 2, extracted  # the chosen copy and the next nearest
+
+
 def test_turned_features_map_back_onto_the_target(imssp: Locator, renderer: SceneRenderer) -> None:
     rec, polygon, _, _ = render_pair(renderer, 9, 0)
     prepared = imssp.prepare(rec, polygon)

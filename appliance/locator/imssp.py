@@ -361,13 +361,18 @@ class ImsspLocator(Locator):
         return side.probe
 
     def _matcher_inputs(
-        self, copies: TurnedCopies, side: SortingSide, timings: dict[str, float] | None = None
+        self,
+        copies: TurnedCopies,
+        side: SortingSide,
+        timings: dict[str, float] | None = None,
+        supported: Callable[[], bool] = lambda: False,
     ) -> Iterator[tuple[TurnedFeatures, Features, np.ndarray | None]]:
         """What the matcher is given, best turned copy first: the copy, the sorting features (pre-selected) and
         their indices into ``side.features`` (None: all of them). Up to ``rotation_candidates`` copies by the
         probes' evidence; then, with ``turn_probe_fallback``, as many again by every full copy's evidence.
         ``timings`` gains the ms spent on the sorting probe and the turn estimate ("turn") and on extracting
-        full copies ("copies")."""
+        full copies ("copies"). ``supported()``, asked before the fallback: the copies tried explain enough
+        matches (``turn_fallback_support``), so the fallback is not needed."""
         timings = {} if timings is None else timings
         t0 = time.perf_counter()
         fs, all_dst, f = side.features, side.keypoints, side.scale
@@ -437,7 +442,7 @@ class ImsspLocator(Locator):
                 full_sims[i] = t.features.descriptors @ fs.descriptors.T
             tried.append(i)
             yield t, *self._preselected(t, full_sims[i], fs, all_dst, f, placement)
-        if not (probing and self.imssp.turn_probe_fallback):
+        if not (probing and self.imssp.turn_probe_fallback) or supported():
             return
         # The probes misjudged the turn (or the rock is not there): judge every copy at full resolution.
         t0 = time.perf_counter()
@@ -604,7 +609,9 @@ class ImsspLocator(Locator):
         best_support = -1
         geometry = self.settings.geometry
         plenty = 2 * geometry.min_inliers  # supported matches enough for a verified fit: no other matcher run
-        for t, sub, idx in self._matcher_inputs(copies, side, timings):
+        fallback_support = self.imssp.turn_fallback_support * geometry.min_inliers
+        inputs = self._matcher_inputs(copies, side, timings, lambda: best_support >= fallback_support)
+        for t, sub, idx in inputs:
             for matcher in (self.models.matcher, self.models.fallback_matcher):
                 if matcher is None:
                     break

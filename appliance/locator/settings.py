@@ -224,6 +224,12 @@ class ImsspSettings:
         doc="When the copies the probes chose give too weakly supported matches, judge every copy at full "
         "resolution and try the best of the rest (costs up to all the full extractions, on those targets only)",
     )
+    turn_fallback_support: float = setting(
+        1.0,
+        doc="The fallback (every copy in full) runs while the chosen copies' best homography explains fewer "
+        "matches than this many times geometry.min_inliers",
+        min=0,
+    )
     second_opinion: Literal["", "sift", "akaze", "orb"] = setting(
         "sift",
         doc="When the networks' matches give no verified target, match the same search region again with this "
