@@ -31,7 +31,9 @@
 # Protocol version: the PLC program holds protocol_version = the version of this file (below). The
 # appliance reads it at every connect and with every heartbeat, and writes no target while it differs
 # from its own map's version: it raises appliance_faults.protocol, writes appliance_error =
-# fault_protocol, logs both versions, and delivers as soon as they agree.
+# fault_protocol, logs both versions, and delivers as soon as they agree. The version changes when a
+# register is added, moves or changes its type, scaling or a code's meaning; a new code or a new bit in
+# unused bits keeps it (docs/integrator.md, "Protocol version").
 #
 # Commands: plc_command.enable = 0 holds delivery (the appliance keeps locating and queueing; queued
 # targets that pass the robot meanwhile are dropped with appliance_faults.targets_dropped). A rising
