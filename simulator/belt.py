@@ -46,6 +46,10 @@ class SimBelt:
     def encoder_count(self, t: float) -> int:
         return self.unwrapped_count(t) % self.modulus
 
+    def count_at_travel(self, travel_mm: float) -> int:
+        """What the encoder shows when the belt has travelled ``travel_mm``."""
+        return (self.profile.encoder_start + math.floor(travel_mm * self.profile.counts_per_mm)) % self.modulus
+
     def position_at_count(self, raw: int, near_t: float) -> float:
         """Belt travel at which the encoder showed ``raw``; ``near_t`` resolves the wrap."""
         ref = self.unwrapped_count(near_t)

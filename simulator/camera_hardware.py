@@ -25,12 +25,16 @@ The process is ``python -m simulator.camera_hardware FD`` on one end of a socket
 main module is not imported again. Its first message is ``(seed, model)``; then, one request at a time
 under a lock: ``("session", key, seed)``; ``("rocks", [recipe, ...])``, no answer; ``("frame", key, travel, [(recipe,
 pose), ...])`` -> the image's bytes; ``("recognise", key, ...)`` -> (PNG bytes, fields of the JSON);
-``("cpu",)`` -> the process's CPU seconds; ``None`` ends it.
+``("spool", key, directory, belt profile, t0, offset, noise)``, no answer: the session writes its photographs
+into the spool itself (``_SpoolWriter``); ``("plan", key, target id, recipe, pose, neighbours, travel)``, no
+answer: the photograph of that instant, written when the belt gets there; ``("taken", key, final)`` -> the
+(target id, host time) written since the last ask; ``("cpu",)`` -> the process's CPU seconds; ``None`` ends it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing.connection
 import os
 import socket
@@ -40,6 +44,8 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -47,6 +53,7 @@ import numpy as np
 
 from appliance.base.errors import CameraError, CameraTimeoutError
 from calibration.belt_geometry import rect_pose
+from simulator.belt import BeltProfile, SimBelt
 from simulator.scene import (
     BeltTexture,
     CameraModel,
@@ -72,6 +79,13 @@ PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRIT
 NOISE_BANK_EXPOSURES = 4  # a camera stream's sensor noise, in exposures: every frame reads a stretch of it
 READY_TIMEOUT_S = 120.0  # a cold start imports numpy and OpenCV and builds the belt texture
 BACKEND = "sim"
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a temporary name: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def camera_renderer(seed: int) -> SceneRenderer:
@@ -156,6 +170,36 @@ def recognition_shot(
     return png.tobytes(), fields
 
 
+@dataclass
+class _SpoolWriter:
+    """The recognition system's output stage, in the camera's process: each planned photograph is rendered when
+    its plan arrives and written into the spool (PNG, then JSON) once the belt has carried the rock onto the
+    recognition line, with the encoder count of that instant. So the files come on time however busy the
+    appliance's process is, and the simulator's threads in it only send a plan per target."""
+
+    spool: Path
+    belt: SimBelt
+    offset_mm: float
+    noise_mm: float
+    due: list[tuple[float, str, bytes, dict[str, Any]]] = field(default_factory=list)  # (travel, id, png, fields)
+    written: list[tuple[str, float]] = field(default_factory=list)  # (id, host time), not yet reported
+
+    def write_due(self) -> float:
+        """Write what the belt has reached; the seconds until the next is due (at most 0.05)."""
+        now = time.monotonic()
+        travel = self.belt.position_mm(now)
+        while self.due and self.due[0][0] <= travel:
+            at, target_id, png, fields = self.due.pop(0)
+            doc = {"id": target_id, "class": "gangue", "encoder_count": self.belt.count_at_travel(at), **fields}
+            write_atomic(self.spool / f"{target_id}.png", png)
+            write_atomic(self.spool / f"{target_id}.json", json.dumps(doc).encode())
+            self.written.append((target_id, time.monotonic()))
+        if not self.due:
+            return 0.05
+        # The belt never runs slower than half its nominal speed (the profile's fluctuation is far smaller).
+        return min(0.05, max(0.0, (self.due[0][0] - travel) / (0.5 * self.belt.profile.speed_mm_s)))
+
+
 class _Firmware:
     """The camera process's state: the scene assets, the rocks built so far, a generator per session."""
 
@@ -165,6 +209,7 @@ class _Firmware:
         self.model = model
         self.rocks: OrderedDict[int, Rock] = OrderedDict()
         self.sessions: dict[int, CameraSession] = {}
+        self.writers: dict[int, _SpoolWriter] = {}
 
     def rock(self, recipe: RockRecipe) -> Rock:
         kind, rock_id, size = recipe
@@ -184,7 +229,12 @@ class _Firmware:
     def serve(self, conn: multiprocessing.connection.Connection) -> None:
         conn.send("ready")
         while True:
+            wait: float | None = None
+            for writer in self.writers.values():
+                wait = min(writer.write_due(), 0.05 if wait is None else wait)
             try:
+                if wait is not None and not conn.poll(wait):
+                    continue
                 msg = conn.recv()
             except EOFError:
                 return
@@ -215,6 +265,30 @@ class _Firmware:
                     self.sessions[key],
                 )
                 conn.send(shot)
+            elif op == "spool":
+                _, key, spool, profile, t0, offset, noise_mm = msg
+                self.writers[key] = _SpoolWriter(Path(spool), SimBelt(profile, t0), offset, noise_mm)
+            elif op == "plan":
+                _, key, target_id, recipe, pose, neighbours, travel = msg
+                writer = self.writers[key]
+                png, fields = recognition_shot(
+                    self.renderer,
+                    self.rock(recipe),
+                    Pose2D(*pose),
+                    self.placed(neighbours),
+                    travel,
+                    writer.offset_mm,
+                    writer.noise_mm,
+                    self.sessions[key],
+                )
+                writer.due.append((travel, target_id, png, fields))
+            elif op == "taken":
+                _, key, final = msg
+                writer = self.writers[key]
+                if final:
+                    writer.due.clear()
+                conn.send(writer.written)
+                writer.written = []
             elif op == "cpu":
                 conn.send(time.process_time())
 
@@ -359,6 +433,39 @@ class CameraHardware:
                 raise CameraTimeoutError(f"{self.name}: no image within {timeout_s:.0f} s", backend=BACKEND)
             png, fields = conn.recv()
         return png, fields
+
+    def start_recognition(
+        self, key: int, spool: Path, profile: BeltProfile, t0: float, offset_mm: float, position_noise_mm: float
+    ) -> None:
+        """Session ``key`` writes its photographs into ``spool`` itself, each when the belt (``profile``
+        from ``t0``) has carried its rock onto the recognition line (``plan``)."""
+        with self._lock:
+            self._live_conn().send(("spool", key, str(spool), profile, t0, offset_mm, position_noise_mm))
+
+    def plan(
+        self,
+        key: int,
+        target_id: str,
+        target: tuple[RockRecipe, PoseTuple],
+        neighbours: Sequence[tuple[RockRecipe, PoseTuple]],
+        travel_mm: float,
+    ) -> None:
+        """Photograph ``target`` as it lies at belt travel ``travel_mm`` (its recognition instant), rendered
+        now, written into the spool once the belt gets there; no answer."""
+        with self._lock:
+            self._live_conn().send(("plan", key, target_id, target[0], target[1], list(neighbours), travel_mm))
+
+    def taken(self, key: int, final: bool = False) -> list[tuple[str, float]]:
+        """The photographs written since the last call, as (target id, host time); ``final``: the planned
+        ones not yet written are dropped first (the recognition system stops)."""
+        with self._lock:
+            conn = self._live_conn()
+            conn.send(("taken", key, final))
+            if not conn.poll(READY_TIMEOUT_S):
+                self._late.append("obj")
+                raise CameraTimeoutError(f"{self.name}: no answer within {READY_TIMEOUT_S:.0f} s", backend=BACKEND)
+            written: list[tuple[str, float]] = conn.recv()
+        return written
 
     def cpu_s(self) -> float | None:
         """CPU seconds the camera process has used (None once it is stopped)."""

@@ -280,8 +280,7 @@ def run_soak(
         rate_s = t_feed_end - (recognition.first_at or t_start)
         stop_feed.set()
         injector.stop()
-        recognition.endless = False  # it writes what is queued, then ends
-        recognition.stop()
+        recognition.stop()  # rocks planned and not yet on the recognition line are never recognised
         recognised = list(recognition.recognised)
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and (

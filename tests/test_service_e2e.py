@@ -19,7 +19,7 @@ import pytest
 
 from simulator.camera_hardware import RECOGNITION_SIZE, CameraSession, camera_renderer, recognition_shot, sorting_frame
 from simulator.demo import SimulatedSorter, run_demo
-from simulator.recognition import write_atomic
+from simulator.recognition import SimRecognitionSystem, write_atomic
 
 pytestmark = pytest.mark.slow
 
@@ -166,5 +166,43 @@ def test_camera_process_renders_the_world_at_the_instant_asked() -> None:
             assert png == expected[0] and fields == expected[1]
         cpu = sorter.camera_cpu_s()
         assert cpu is not None and cpu > 0
+    finally:
+        sorter.stop_cameras()
+
+
+def test_the_recognition_camera_writes_each_photograph_when_its_rock_reaches_the_line(tmp_path: Path) -> None:
+    """The recognition system's files come from its camera's process: each written once the belt has carried
+    its rock onto the recognition line, with the encoder count of that instant, and byte for byte the
+    photograph an in-process render of that instant gives."""
+    sorter = SimulatedSorter.build(4, t0=time.monotonic() + 60.0)
+    try:
+        sorter.wait_ready()
+        world = sorter.world
+        line = -world.recognition_offset_mm
+        targets = [world.add_group(line - 100.0 - i * 330.0, f"t{i}") for i in range(2)]
+        sorter.announce(world.rocks)
+        sorter.belt.t0 = time.monotonic() + 0.2
+        spool = tmp_path / "spool"
+        spool.mkdir()
+        recognition = SimRecognitionSystem(world, sorter.recognition_hw, spool, targets, seed=5)
+        recognition.start()
+        deadline = time.monotonic() + 30.0
+        while len(recognition.recognised) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        first_at = recognition.first_at
+        recognition.stop()
+        recognition.stop()  # safe twice
+        assert recognition.recognised == ["t0", "t1"]
+        assert first_at is not None and sorter.belt.position_mm(first_at) >= line - targets[0].pre.x_mm
+        renderer, session = camera_renderer(4), CameraSession(5 + 7, RECOGNITION_SIZE)
+        for target in targets:
+            travel = line - target.pre.x_mm
+            doc = json.loads((spool / f"{target.target_id}.json").read_text())
+            assert doc["id"] == target.target_id and doc["encoder_count"] == sorter.belt.count_at_travel(travel)
+            pose = world.world_pose(target, travel)
+            near = world.neighbours(target, travel)
+            png, fields = recognition_shot(renderer, target.rock, pose, near, travel, -line, 3.0, session)
+            assert (spool / f"{target.target_id}.png").read_bytes() == png
+            assert {k: doc[k] for k in fields} == json.loads(json.dumps(fields))
     finally:
         sorter.stop_cameras()
