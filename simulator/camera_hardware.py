@@ -23,12 +23,12 @@ their poses and the neighbours of its request.
 The process is ``python -m simulator.camera_hardware FD`` on one end of a socket pair (a
 ``multiprocessing`` connection): a new interpreter, so nothing of the caller's threads is copied and its
 main module is not imported again. Its first message is ``(seed, model)``; then, one request at a time
-under a lock: ``("session", key, seed)``; ``("rocks", [recipe, ...])``, no answer; ``("frame", key, travel, [(recipe,
-pose), ...])`` -> the image's bytes; ``("recognise", key, ...)`` -> (PNG bytes, fields of the JSON);
-``("spool", key, directory, belt profile, t0, offset, noise)``, no answer: the session writes its photographs
-into the spool itself (``_SpoolWriter``); ``("plan", key, target id, recipe, pose, neighbours, travel)``, no
-answer: the photograph of that instant, written when the belt gets there; ``("taken", key, final)`` -> the
-(target id, host time) written since the last ask; ``("cpu",)`` -> the process's CPU seconds; ``None`` ends it.
+under a lock: ``("session", key, seed)``; ``("rocks", [recipe, ...])``, no answer; ``("frame", key, travel,
+[(recipe, pose), ...])`` -> the image's bytes; ``("spool", key, directory, belt profile, t0, offset, noise)``,
+no answer: the session writes its photographs into the spool itself (``_SpoolWriter``); ``("plan", key,
+target id, recipe, pose, neighbours, travel)``, no answer: the photograph of that instant, rendered now and
+written when the belt gets there; ``("taken", key, final)`` -> the (target id, host time) written since the
+last ask; ``("cpu",)`` -> the process's CPU seconds; ``None`` ends it.
 """
 
 from __future__ import annotations
@@ -252,19 +252,6 @@ class _Firmware:
                 assert self.model is not None
                 image = sorting_frame(self.renderer, self.model, self.placed(items), travel, self.sessions[key])
                 conn.send_bytes(np.ascontiguousarray(image).reshape(-1).data)
-            elif op == "recognise":
-                _, key, recipe, pose, neighbours, travel, offset, noise_mm = msg
-                shot = recognition_shot(
-                    self.renderer,
-                    self.rock(recipe),
-                    Pose2D(*pose),
-                    self.placed(neighbours),
-                    travel,
-                    offset,
-                    noise_mm,
-                    self.sessions[key],
-                )
-                conn.send(shot)
             elif op == "spool":
                 _, key, spool, profile, t0, offset, noise_mm = msg
                 self.writers[key] = _SpoolWriter(Path(spool), SimBelt(profile, t0), offset, noise_mm)
@@ -412,27 +399,6 @@ class CameraHardware:
         if n != len(buf):
             raise CameraError(f"{self.name}: frame of {n} bytes, expected {len(buf)}", backend=BACKEND)
         return np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 3)
-
-    def shot(
-        self,
-        key: int,
-        target: tuple[RockRecipe, PoseTuple],
-        neighbours: Sequence[tuple[RockRecipe, PoseTuple]],
-        travel_mm: float,
-        offset_mm: float,
-        position_noise_mm: float,
-        timeout_s: float = 30.0,
-    ) -> tuple[bytes, dict[str, Any]]:
-        """The recognition camera's photograph of ``target`` (see ``recognition_shot``)."""
-        with self._lock:
-            conn = self._live_conn()
-            conn.send(("recognise", key, target[0], target[1], list(neighbours), travel_mm, offset_mm,
-                       position_noise_mm))  # fmt: skip
-            if not conn.poll(timeout_s):
-                self._late.append("obj")
-                raise CameraTimeoutError(f"{self.name}: no image within {timeout_s:.0f} s", backend=BACKEND)
-            png, fields = conn.recv()
-        return png, fields
 
     def start_recognition(
         self, key: int, spool: Path, profile: BeltProfile, t0: float, offset_mm: float, position_noise_mm: float

@@ -137,13 +137,14 @@ def test_malformed_input_failed_with_reason_and_service_carried_on(
 
 
 def test_camera_process_renders_the_world_at_the_instant_asked() -> None:
-    """Each camera's own process gives, pixel for pixel, the frame (and byte for byte the photograph) an
-    in-process render gives for the same belt travel, rocks and session (what keeps the demo's grasp errors
-    true)."""
+    """The sorting camera's own process gives, pixel for pixel, the frame an in-process render gives for the
+    same belt travel, rocks and session (what keeps the demo's grasp errors true; the recognition camera's
+    photographs: the next test)."""
     sorter = SimulatedSorter.build(4, t0=time.monotonic())
     try:
         world = sorter.world
-        targets = [world.add_group(-i * 330.0, f"t{i}") for i in range(3)]
+        for i in range(3):
+            world.add_group(-i * 330.0, f"t{i}")
         key = sorter.sorting_hw.open_session(9)
         renderer, session = camera_renderer(4), CameraSession(9, sorter.sorting_camera.image_size)
         for travel in (120.0, 455.5):
@@ -152,18 +153,6 @@ def test_camera_process_renders_the_world_at_the_instant_asked() -> None:
             placed = [(world.recipe(rock), (p.x_mm, p.y_mm, p.theta_deg)) for rock, p in visible]
             frame = sorter.sorting_hw.frame(key, travel, placed, timeout_s=60.0)
             assert np.array_equal(frame, sorting_frame(renderer, sorter.sorting_camera, visible, travel, session))
-        shot_key = sorter.recognition_hw.open_session(5)
-        shot_session = CameraSession(5, RECOGNITION_SIZE)
-        for target in targets:
-            travel = 40.0 - target.pre.x_mm
-            pose = world.world_pose(target, travel)
-            near = world.neighbours(target, travel)
-            sent = [(world.recipe(r), (p.x_mm, p.y_mm, p.theta_deg)) for r, p in near]
-            png, fields = sorter.recognition_hw.shot(
-                shot_key, (world.recipe(target.rock), (pose.x_mm, pose.y_mm, pose.theta_deg)), sent, travel, 1500.0, 3.0
-            )
-            expected = recognition_shot(renderer, target.rock, pose, near, travel, 1500.0, 3.0, shot_session)
-            assert png == expected[0] and fields == expected[1]
         cpu = sorter.camera_cpu_s()
         assert cpu is not None and cpu > 0
     finally:
