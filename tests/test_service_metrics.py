@@ -201,6 +201,11 @@ def test_a_flood_of_connections_creates_no_thread(small_server: WebServer) -> No
     srv = small_server
     assert _get(f"{srv.url}/metrics") == b"m 1\n"
     assert len({t.name for t in srv.threads}) == 3  # the accept loop and two workers
+    # The answer can reach the client before its worker has closed the connection: wait until both are free.
+    deadline = time.monotonic() + 3.0
+    while srv.serving and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert srv.serving == 0
     before = threading.active_count()
     flood = [socket.create_connection((srv.host, srv.port)) for _ in range(40)]
     try:

@@ -60,6 +60,12 @@ class PoolServer(HTTPServer):
     def threads(self) -> list[threading.Thread]:
         return list(self._threads)
 
+    @property
+    def serving(self) -> int:
+        """Connections handed to a worker and not yet closed."""
+        with self._lock:
+            return len(self._deadlines)
+
     def process_request(self, request: Any, client_address: Any) -> None:
         """In the accept loop: hand the connection to a worker, or answer 503 when all are busy."""
         with self._lock:

@@ -177,6 +177,11 @@ class WebServer:
         return self._server.timed_out
 
     @property
+    def serving(self) -> int:
+        """Connections a worker is serving now (a connection counts until its worker has closed it)."""
+        return self._server.serving
+
+    @property
     def threads(self) -> list[threading.Thread]:
         """The accept thread and the workers: every thread the endpoint runs."""
         return [self._thread, *self._server.threads]
