@@ -106,6 +106,9 @@ FIRST_SAMPLE_WAIT_S = 5.0
 IDLE_BEAT_S = 0.5  # a thread waiting for work wakes this often to show it is alive
 PREPARE_YIELD_MAX_S = 1.0  # a preparation waits at most this long per step for sorting-time matching
 OVERLOAD_HOLD_S = 1.0  # the overload status bit stays set this long after the last overload refusal
+# A located target hands over to the PLC link this long before its deadline at the latest: the link takes tens of
+# ms to write it, and one it gets later would be dropped there as too old instead of refused here (overload).
+WRITE_MARGIN_S = 0.1
 COUNT_WAIT_EXTRA_S = 0.05  # a sample taken within max_count_gap_s of the exposure reaches the track this much later
 ESTIMATE_WEIGHT = 0.2  # weight of the newest measurement in the running locate / prepare time estimates
 REFUSALS = ("overload", "stale_encoder")  # targets refused with these reasons are never located
@@ -953,8 +956,8 @@ class Service:
             seen["polygon"] = result.polygon
             self._not_found(target.target_id, "far_from_prediction", result.inliers, f"{shift:.0f} mm off", **seen)
             return
-        if time.monotonic() > job.deadline:
-            self._refuse(target.target_id, "overload", "located after its deadline: it has passed the robot")
+        if time.monotonic() > job.deadline - WRITE_MARGIN_S:
+            self._refuse(target.target_id, "overload", "located too near its deadline to be written before the robot")
             return
         grasp = GraspTarget(
             target_id=target.target_id,
