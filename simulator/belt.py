@@ -41,14 +41,17 @@ class SimBelt:
         return s * (tau + wobble)
 
     def unwrapped_count(self, t: float) -> int:
-        return self.profile.encoder_start + math.floor(self.position_mm(t) * self.profile.counts_per_mm)
+        return self._unwrapped_at_travel(self.position_mm(t))
 
     def encoder_count(self, t: float) -> int:
-        return self.unwrapped_count(t) % self.modulus
+        return self.count_at_travel(self.position_mm(t))
 
     def count_at_travel(self, travel_mm: float) -> int:
         """What the encoder shows when the belt has travelled ``travel_mm``."""
-        return (self.profile.encoder_start + math.floor(travel_mm * self.profile.counts_per_mm)) % self.modulus
+        return self._unwrapped_at_travel(travel_mm) % self.modulus
+
+    def _unwrapped_at_travel(self, travel_mm: float) -> int:
+        return self.profile.encoder_start + math.floor(travel_mm * self.profile.counts_per_mm)
 
     def position_at_count(self, raw: int, near_t: float) -> float:
         """Belt travel at which the encoder showed ``raw``; ``near_t`` resolves the wrap."""
